@@ -1,0 +1,34 @@
+"""Exception tree of fta-hil.
+
+Every error raised for bad input names the field, the offending value and the allowed range,
+and also inherits the builtin a caller would naturally catch (`ValueError`).
+"""
+
+from __future__ import annotations
+
+__all__ = ["AttitudeDomainError", "ConfigError", "FtaHilError", "GraphError"]
+
+
+class FtaHilError(Exception):
+    """Base class of every error raised by fta-hil on purpose."""
+
+
+class ConfigError(FtaHilError, ValueError):
+    """A configuration value is missing, of the wrong type or out of its allowed range."""
+
+    def __init__(self, field: str, value: object, allowed: str, why: str = "") -> None:
+        self.field = field
+        self.value = value
+        self.allowed = allowed
+        msg = f"{field} = {value!r} is not allowed; allowed: {allowed}"
+        if why:
+            msg += f" ({why})"
+        super().__init__(msg)
+
+
+class GraphError(ConfigError):
+    """A communication graph is malformed or disconnected."""
+
+
+class AttitudeDomainError(ConfigError):
+    """An attitude lies at or beyond the principal branch of log (rotation angle >= pi)."""
