@@ -51,6 +51,7 @@ class SimConfig:
     :func:`default_tolerance`. ``record_every``: steps between samples (``0`` = automatic, at
     most 20 000 samples). ``record_states``: keep per-agent ``x`` and ``omega`` at each sample.
     ``engine``: ``"numpy"`` or ``"numba"`` (fused kernels; identical law, see ``kernels``).
+    ``settle``: stop early once the disagreement has stayed within ``tol`` for this long (s).
     """
 
     dt: float = 1e-3
@@ -60,6 +61,7 @@ class SimConfig:
     record_every: int = 0
     record_states: bool = True
     engine: Literal["numpy", "numba"] = "numpy"
+    settle: float | None = None
 
     def __post_init__(self) -> None:
         for name in ("dt", "duration"):
@@ -74,6 +76,8 @@ class SimConfig:
             raise ConfigError("tol", self.tol, "a finite number of rad > 0")
         if not isinstance(self.record_every, int) or self.record_every < 0:
             raise ConfigError("record_every", self.record_every, "an integer >= 0")
+        if self.settle is not None and not (math.isfinite(self.settle) and self.settle > 0):
+            raise ConfigError("settle", self.settle, "a finite number of seconds > 0")
         if self.engine not in ("numpy", "numba"):
             raise ConfigError("engine", self.engine, "numpy | numba")
 
@@ -236,6 +240,7 @@ def simulate(
     r = 1
     step = 0
     left: dict[str, float] | None = None
+    inside_since: float | None = None if dis[0] > tol else 0.0
     while step < steps:
         n = min(every, steps - step)
         exit_ = engine.advance(cfg.dt, n)
@@ -248,6 +253,13 @@ def simulate(
         if n == every:
             record(r, step)
             r += 1
+            if dis[r - 1] > tol:
+                inside_since = None
+            elif inside_since is None:
+                inside_since = float(ts[r - 1])
+            if cfg.settle is not None and inside_since is not None:
+                if ts[r - 1] - inside_since >= cfg.settle:
+                    break
         if progress is not None:
             progress(step / steps)
     if r < nrec or left is not None:
@@ -281,10 +293,13 @@ class ProgressBar:
         self.stream = stream if stream is not None else sys.stderr
         self.t0 = time.perf_counter()
         self.shown = False
+        self.done = False
         self.last = 0.0
 
     def __call__(self, frac: float) -> None:
         now = time.perf_counter()
+        if self.done or (frac >= 1.0 and not self.shown):
+            return
         if now - self.t0 < 1.0 or (now - self.last < 0.1 and frac < 1.0):
             return
         self.last = now
@@ -297,5 +312,6 @@ class ProgressBar:
         stream = self.stream
         stream.write(msg)  # type: ignore[attr-defined]
         if frac >= 1.0:
+            self.done = True
             stream.write("\n")  # type: ignore[attr-defined]
         stream.flush()  # type: ignore[attr-defined]

@@ -28,8 +28,8 @@ from .errors import AttitudeDomainError, ConfigError
 __all__ = [
     "PI",
     "angle_of",
-    "check_angles",
     "c1_coefficient",
+    "check_angles",
     "exp_so3",
     "hat",
     "inv_right_jacobian",
@@ -81,6 +81,8 @@ def hat(v: ArrayLike) -> Array:
 def vee(M: ArrayLike) -> Array:
     """Inverse of :func:`hat` on the skew part: ``vee(hat(v)) == v``; shape ``(..., 3)``."""
     m = np.asarray(M, dtype=np.float64)
+    if m.shape[-2:] != (3, 3):
+        raise ConfigError("M", f"array of shape {m.shape}", "shape (..., 3, 3)")
     return 0.5 * np.stack(
         [m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0], m[..., 1, 0] - m[..., 0, 1]],
         -1,
@@ -178,14 +180,19 @@ def right_jacobian(x: ArrayLike) -> Array:
     return np.asarray(eye - B * K + C * (K @ K))
 
 
-def quat_normalize(q: ArrayLike) -> Array:
-    """Unit quaternions; a zero or non-finite quaternion raises with its index."""
-    a = _as4(q, "q")
+def _indexed(field: str, idx: tuple[int, ...]) -> str:
+    """``field[i, j]`` for an entry of a batch, plain ``field`` for an unbatched input."""
+    return f"{field}{list(idx)}" if idx else field
+
+
+def quat_normalize(q: ArrayLike, *, field: str = "q") -> Array:
+    """Unit quaternions; a zero or non-finite quaternion raises naming ``field[index]``."""
+    a = _as4(q, field)
     n = np.linalg.norm(a, axis=-1, keepdims=True)
     bad = ~np.isfinite(n[..., 0]) | (n[..., 0] < 1e-12)
     if np.any(bad):
         idx = tuple(int(i) for i in np.argwhere(bad)[0])
-        raise ConfigError(f"q{list(idx)}", a[idx].tolist(), "finite, non-zero quaternion")
+        raise ConfigError(_indexed(field, idx), a[idx].tolist(), "finite, non-zero quaternion")
     return np.asarray(a / n)
 
 
@@ -227,7 +234,7 @@ def quat_log(q: ArrayLike, *, field: str = "q", max_angle: float = PI) -> Array:
     The sign of ``q`` is chosen with ``w >= 0`` so the angle lies in ``[0, pi]``; an angle
     ``>= max_angle`` (default pi) raises :class:`AttitudeDomainError` naming ``field[index]``.
     """
-    a = quat_normalize(q)
+    a = quat_normalize(q, field=field)
     a = np.where(a[..., :1] < 0.0, -a, a)
     w = a[..., 0]
     v = a[..., 1:]
@@ -240,7 +247,7 @@ def quat_log(q: ArrayLike, *, field: str = "q", max_angle: float = PI) -> Array:
 
 
 def check_angles(theta: ArrayLike, *, field: str, max_angle: float = PI) -> None:
-    """Raise :class:`AttitudeDomainError` for the first angle that is non-finite or ``>= max_angle``."""
+    """Raise :class:`AttitudeDomainError` for the first angle non-finite or ``>= max_angle``."""
     t = np.asarray(theta, dtype=np.float64)
     bad = ~np.isfinite(t) | (t >= max_angle)
     if np.any(bad):
@@ -249,7 +256,8 @@ def check_angles(theta: ArrayLike, *, field: str, max_angle: float = PI) -> None
         raise AttitudeDomainError(
             f"{field}{list(idx) if idx else ''} rotation angle",
             val,
-            f"finite and in [0, {max_angle:.17g}) rad (principal branch of log; pi has no unique log)",
+            f"finite and in [0, {max_angle:.17g}) rad"
+            " (principal branch of log; pi has no unique log)",
         )
 
 
@@ -260,7 +268,7 @@ def validate_rotvecs(x: ArrayLike, *, field: str = "x", max_angle: float = PI) -
     fin = np.isfinite(a).all(axis=-1)
     if not np.all(fin):
         idx = tuple(int(i) for i in np.argwhere(~fin)[0])
-        raise ConfigError(f"{field}{list(idx)}", a[idx].tolist(), "finite numbers (rad)")
+        raise ConfigError(_indexed(field, idx), a[idx].tolist(), "finite numbers (rad)")
     check_angles(angle_of(a), field=field, max_angle=max_angle)
     return a
 
@@ -279,16 +287,22 @@ def quat_to_rotmat(q: ArrayLike) -> Array:
     )
 
 
-def rotmat_to_quat(R: ArrayLike) -> Array:
+def rotmat_to_quat(R: ArrayLike, *, field: str = "R") -> Array:
     """Unit quaternions (``w >= 0``) of rotation matrices, by Shepperd's method (accurate at
-    every angle, including near pi, where the trace formula loses half the digits)."""
+    every angle, including near pi, where the trace formula loses half the digits).
+
+    A non-finite matrix raises :class:`ConfigError` naming ``field[index]``."""
     m = np.asarray(R, dtype=np.float64)
     if m.shape[-2:] != (3, 3):
-        raise ConfigError("R", f"array of shape {m.shape}", "shape (..., 3, 3)")
+        raise ConfigError(field, f"array of shape {m.shape}", "shape (..., 3, 3)")
+    fin = np.isfinite(m).all(axis=(-2, -1))
+    if not np.all(fin):
+        idx = tuple(int(i) for i in np.argwhere(~fin)[0])
+        raise ConfigError(_indexed(field, idx), m[idx].tolist(), "finite rotation matrix")
     tr = m[..., 0, 0] + m[..., 1, 1] + m[..., 2, 2]
     diag = np.stack([tr, m[..., 0, 0], m[..., 1, 1], m[..., 2, 2]], -1)
     choice = np.argmax(diag, axis=-1)
-    out = np.empty(m.shape[:-2] + (4,))
+    out = np.empty((*m.shape[:-2], 4))
     # case 0: w largest
     with np.errstate(invalid="ignore", divide="ignore"):
         r0 = np.sqrt(np.maximum(1.0 + tr, 0.0))
@@ -322,7 +336,7 @@ def log_so3(R: ArrayLike, *, field: str = "R", max_angle: float = PI) -> Array:
 
     Computed through the quaternion (accurate up to pi); an angle ``>= max_angle`` raises.
     """
-    return quat_log(rotmat_to_quat(R), field=field, max_angle=max_angle)
+    return quat_log(rotmat_to_quat(R, field=field), field=field, max_angle=max_angle)
 
 
 def rotvec_to_axis_angle(v: ArrayLike) -> tuple[Array, Array]:

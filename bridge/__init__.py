@@ -1,0 +1,1 @@
+"""I/O shell: MAVLink endpoints and the neighbour mesh (Zenoh, CAN, loopback)."""

@@ -1,0 +1,1 @@
+"""Portable per-agent controller (pure math; runs under MicroPython)."""

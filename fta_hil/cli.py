@@ -1,0 +1,211 @@
+"""The ``fta-hil`` command line."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from . import __version__
+from .errors import ConfigError, FtaHilError
+from .graphs import parse_graph
+from .protocols import Protocol
+from .scenarios import SCENARIOS, Scenario, build_scenario, random_rotvecs
+from .sim import ProgressBar, SimConfig
+
+__all__ = ["build_parser", "main"]
+
+
+def _positive_float(name: str) -> type:
+    def conv(text: str) -> float:
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name} = {text!r} is not a number") from None
+        if not math.isfinite(v) or v <= 0:
+            raise argparse.ArgumentTypeError(f"{name} = {text!r}; allowed: a finite number > 0")
+        return v
+
+    conv.__name__ = name
+    return conv  # type: ignore[return-value]
+
+
+def _agent_list(text: str) -> list[int]:
+    if text.strip() == "":
+        return []
+    try:
+        return [int(t) for t in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"--lipschitz-agents = {text!r}; allowed: comma-separated 0-based agent indices"
+        ) from None
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="fta-hil",
+        description="Finite-time attitude synchronization: simulate the paper's protocols, "
+        "check its theorems, benchmark the simulator.",
+    )
+    p.add_argument("--version", action="version", version=f"fta-hil {__version__}")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND")
+
+    s = sub.add_parser("simulate", help="simulate a named scenario or a custom fleet",
+                       description="Simulate a fleet in discrete time (zero-order-hold rates, "
+                       "exact SO(3) plant), check the paper's conditions and compare the measured "
+                       "convergence time with the finite-time bound.")
+    s.add_argument("--scenario", choices=sorted(SCENARIOS), help="a named scenario (the paper's "
+                   "examples or 'random'); other options override its dt/duration/gain/seed")
+    s.add_argument("--graph", help="complete|line|ring|star|random[:P] or an edge list '0-1,1-2'")
+    s.add_argument("--agents", type=int, help="number of agents (custom fleet)")
+    s.add_argument("--protocol", type=int, choices=(1, 2), default=1, help="1: direction-"
+                   "preserving sign / Lipschitz per agent; 2: component-wise sign (default 1)")
+    s.add_argument("--lipschitz-agents", type=_agent_list, default=[0],
+                   help="0-based agents in I_c (protocol 1), comma-separated; '' for none "
+                   "(default 0)")
+    s.add_argument("--lipschitz-kind", choices=("linear", "saturated"), default="linear")
+    s.add_argument("--lipschitz-gain", type=_positive_float("--lipschitz-gain"), default=1.0,
+                   help="slope of the Lipschitz map (1/s, default 1)")
+    s.add_argument("--limit", type=_positive_float("--limit"), default=math.inf,
+                   help="rate limit of the saturated map (rad/s)")
+    s.add_argument("--gain", type=_positive_float("--gain"), help="sign gain (rad/s, default 1)")
+    s.add_argument("--dt", type=_positive_float("--dt"), help="control period (s, default 1e-3)")
+    s.add_argument("--duration", type=_positive_float("--duration"), help="simulated time (s)")
+    s.add_argument("--seed", type=int, help="seed of random graphs and attitudes (default 0)")
+    s.add_argument("--init-angle", type=_positive_float("--init-angle"), default=0.8 * math.pi,
+                   help="largest initial rotation angle of a custom fleet (rad, < pi)")
+    s.add_argument("--tol", type=_positive_float("--tol"), help="disagreement band (rad) for the "
+                   "convergence time (default 20 * dt * max rate)")
+    s.add_argument("--integrator", choices=("so3", "xdot"), default="so3")
+    s.add_argument("--engine", choices=("numpy", "numba"), default="numpy")
+    s.add_argument("--out", type=Path, default=Path("runs/simulate"), help="output folder")
+    s.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    s.add_argument("--json", action="store_true", help="print summary.json instead of the table")
+
+    c = sub.add_parser("check", help="check a theorem against random trials")
+    csub = c.add_subparsers(dest="what", metavar="WHAT")
+    ct = csub.add_parser("theorem", help="Theorem 1 on random graphs, sizes, gains, attitudes")
+    ct.add_argument("--trials", type=int, default=1000)
+    ct.add_argument("--seed", type=int, default=0)
+    ct.add_argument("--max-agents", type=int, default=10)
+    ct.add_argument("--dt", type=_positive_float("--dt"), default=1e-3)
+    ct.add_argument("--engine", choices=("numpy", "numba"), default="numba")
+    ct.add_argument("--json", action="store_true")
+
+    b = sub.add_parser("bench", help="benchmarks (figures measured side by side in one run)")
+    bsub = b.add_subparsers(dest="what", metavar="WHAT")
+    bs = bsub.add_parser("sim", help="vectorised simulator vs a Python loop, solve_ivp, memcpy")
+    bs.add_argument("--quick", action="store_true", help="tiny sizes (seconds)")
+    bs.add_argument("--json", action="store_true")
+    return p
+
+
+def _scenario_from_args(a: argparse.Namespace) -> tuple[Scenario, SimConfig]:
+    dt = a.dt if a.dt is not None else 1e-3
+    gain = a.gain if a.gain is not None else 1.0
+    seed = a.seed if a.seed is not None else 0
+    if a.scenario:
+        if a.graph or a.agents is not None:
+            raise ConfigError("--graph/--agents", a.graph or a.agents,
+                              "not together with --scenario (a scenario fixes its fleet)")
+        sc = build_scenario(a.scenario, dt=dt, gain=gain, seed=seed)
+        duration = a.duration if a.duration is not None else sc.duration
+    else:
+        if not a.graph:
+            raise ConfigError("--scenario/--graph", None, "one of them")
+        g = parse_graph(a.graph, a.agents, seed=seed)
+        if a.agents is not None and a.agents != g.n:
+            raise ConfigError("--agents", a.agents, f"{g.n} (the edge list's node count)")
+        if not a.init_angle < math.pi:
+            raise ConfigError("--init-angle", a.init_angle, "0 < angle < pi rad")
+        if a.protocol == 1:
+            proto = Protocol.protocol1(
+                g.n, lipschitz_agents=a.lipschitz_agents, gain=gain,
+                lipschitz_kind=a.lipschitz_kind, lipschitz_gain=a.lipschitz_gain, limit=a.limit,
+            )
+        else:
+            proto = Protocol.protocol2(g.n, gain=gain)
+        x0 = random_rotvecs(g.n, a.init_angle, np.random.default_rng(seed))
+        duration = a.duration if a.duration is not None else 10.0
+        sc = Scenario("custom", f"{g.kind} graph of {g.n}, seed {seed}", g, proto, x0, dt,
+                      duration, "finite-time")
+    cfg = SimConfig(dt=dt, duration=duration, integrator=a.integrator, tol=a.tol, engine=a.engine)
+    return sc, cfg
+
+
+def _cmd_simulate(a: argparse.Namespace) -> int:
+    from .runner import format_table, run_scenario, write_outputs
+
+    sc, cfg = _scenario_from_args(a)
+    run = run_scenario(sc, cfg, progress=ProgressBar("simulate"))
+    paths = write_outputs(run, a.out, plots=not a.no_plots)
+    if a.json:
+        print(json.dumps(json.loads(paths[0].read_text()), indent=2))
+    else:
+        print(format_table(run))
+        print(f"wrote {', '.join(p.name for p in paths)} to {a.out}")
+    return 0
+
+
+def _cmd_check(a: argparse.Namespace) -> int:
+    if a.what != "theorem":
+        raise ConfigError("check", a.what, "theorem")
+    if a.trials < 1:
+        raise ConfigError("--trials", a.trials, "an integer >= 1")
+    if a.max_agents < 2:
+        raise ConfigError("--max-agents", a.max_agents, "an integer >= 2")
+    from .check import check_theorem
+
+    res = check_theorem(a.trials, seed=a.seed, max_agents=a.max_agents, dt=a.dt, engine=a.engine,
+                        progress=ProgressBar("check theorem"))
+    if a.json:
+        print(json.dumps({"trials": res.trials, "within_bound": res.converged_within_bound,
+                          "fraction": res.fraction, "T_over_bound": res.quantiles(),
+                          "failures": res.failures}, indent=2))
+    else:
+        print(res.format())
+    return 0 if res.converged_within_bound == res.trials else 1
+
+
+def _cmd_bench(a: argparse.Namespace) -> int:
+    if a.what != "sim":
+        raise ConfigError("bench", a.what, "sim")
+    from .bench import run_bench_sim
+
+    figures = run_bench_sim(quick=a.quick)
+    if a.json:
+        print(json.dumps(figures, indent=2))
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    a = parser.parse_args(argv)
+    try:
+        if a.command == "simulate":
+            return _cmd_simulate(a)
+        if a.command == "check":
+            if a.what is None:
+                parser.parse_args(["check", "--help"])
+            return _cmd_check(a)
+        if a.command == "bench":
+            if a.what is None:
+                parser.parse_args(["bench", "--help"])
+            return _cmd_bench(a)
+        parser.print_help()
+        return 2
+    except FtaHilError as e:
+        print(f"fta-hil: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("fta-hil: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
