@@ -90,8 +90,8 @@ def _paper_modified(dt: float, gain: float, seed: int) -> Scenario:
         "Example 2 modified: agents 1 and 3 linear, 2 sign; from x1 + x3 = x2 = 0 decays like e^-t",
         Graph.line(3),
         # sign(u) = 0 for |u| <= 1e-12 rad: the group product leaves x1 + x3 ~ 1e-17 off zero,
-        # which an exact sign would amplify into another Filippov solution (one that converges
-        # in finite time); this keeps the run on the paper's e^-t solution.
+        # which an exact sign amplifies to g*dt (agent 2 then chatters around 0: another
+        # Filippov solution); this keeps the run on the paper's e^-t solution.
         Protocol.protocol1(
             3, lipschitz_agents=[0, 2], gain=gain, lipschitz_gain=gain, zero_tol=1e-12
         ),
