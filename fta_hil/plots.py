@@ -7,11 +7,12 @@ from pathlib import Path
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
+from matplotlib.figure import Figure
 
-from .sim import SimResult  # noqa: E402
-from .theory import Verdict  # noqa: E402
+from .sim import SimResult
+from .theory import Verdict
 
 __all__ = ["write_plots"]
 
@@ -79,7 +80,7 @@ def write_plots(result: SimResult, verdict: Verdict, out: Path, *, title: str = 
     return paths
 
 
-def _save(fig: plt.Figure, path: Path) -> Path:
+def _save(fig: Figure, path: Path) -> Path:
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -22,7 +22,7 @@ import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Literal, TextIO
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -83,7 +83,7 @@ class SimConfig:
 
     @property
     def steps(self) -> int:
-        return int(round(self.duration / self.dt))
+        return round(self.duration / self.dt)
 
 
 @dataclass
@@ -130,10 +130,6 @@ def default_tolerance(graph: Graph, protocol: Protocol, dt: float, d0: float) ->
     return max(band, 1e-9 * max(d0, 1.0))
 
 
-class _Stop(Exception):
-    pass
-
-
 class NumpyEngine:
     """Reference engine: plain numpy, one step at a time."""
 
@@ -169,7 +165,7 @@ class NumpyEngine:
 
 
 def _xdot(x: Array, omega: Array) -> Array:
-    return np.einsum("nij,nj->ni", so3.inv_right_jacobian(x), omega)
+    return np.asarray(np.einsum("nij,nj->ni", so3.inv_right_jacobian(x), omega))
 
 
 def _rk4_xdot(x: Array, omega: Array, h: float) -> Array:
@@ -257,9 +253,12 @@ def simulate(
                 inside_since = None
             elif inside_since is None:
                 inside_since = float(ts[r - 1])
-            if cfg.settle is not None and inside_since is not None:
-                if ts[r - 1] - inside_since >= cfg.settle:
-                    break
+            if (
+                cfg.settle is not None
+                and inside_since is not None
+                and ts[r - 1] - inside_since >= cfg.settle
+            ):
+                break
         if progress is not None:
             progress(step / steps)
     if r < nrec or left is not None:
@@ -288,9 +287,9 @@ def simulate(
 class ProgressBar:
     """A one-line progress bar on stderr that appears only once a run has lasted > 1 s."""
 
-    def __init__(self, label: str = "simulate", stream: object = None) -> None:
+    def __init__(self, label: str = "simulate", stream: TextIO | None = None) -> None:
         self.label = label
-        self.stream = stream if stream is not None else sys.stderr
+        self.stream: TextIO = stream if stream is not None else sys.stderr
         self.t0 = time.perf_counter()
         self.shown = False
         self.done = False
@@ -305,13 +304,14 @@ class ProgressBar:
         self.last = now
         self.shown = True
         width = 30
-        fill = int(round(width * frac))
+        fill = round(width * frac)
         elapsed = now - self.t0
         eta = elapsed * (1 - frac) / frac if frac > 0 else float("nan")
-        msg = f"\r{self.label} [{'#' * fill}{'.' * (width - fill)}] {100 * frac:5.1f}% {elapsed:5.1f}s eta {eta:5.1f}s"
+        bar = "#" * fill + "." * (width - fill)
+        msg = f"\r{self.label} [{bar}] {100 * frac:5.1f}% {elapsed:5.1f}s eta {eta:5.1f}s"
         stream = self.stream
-        stream.write(msg)  # type: ignore[attr-defined]
+        stream.write(msg)
         if frac >= 1.0:
             self.done = True
-            stream.write("\n")  # type: ignore[attr-defined]
-        stream.flush()  # type: ignore[attr-defined]
+            stream.write("\n")
+        stream.flush()

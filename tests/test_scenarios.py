@@ -123,7 +123,7 @@ def test_every_scenario_is_listed_and_unknown_names_are_refused() -> None:
     assert set(SCENARIOS) == {
         "paper-sliding", "paper-global", "paper-modified", "protocol2-local", "random"
     }
-    with pytest.raises(ConfigError, match="scenario = 'paper'.*paper-global"):
+    with pytest.raises(ConfigError, match=r"scenario = 'paper'.*paper-global"):
         build_scenario("paper")
     with pytest.raises(ConfigError, match="dt = 0"):
         build_scenario("paper-global", dt=0)
