@@ -56,18 +56,23 @@ class Graph:
         if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 2:
             raise GraphError("graph.n", n, "integer >= 2", "consensus needs at least two agents")
         n = int(n)
-        e = np.asarray(edges)
+        try:
+            e = np.asarray(edges)
+            ef = e if np.issubdtype(e.dtype, np.integer) else e.astype(float)
+        except (TypeError, ValueError):  # ragged lists, strings, None
+            raise GraphError("graph.edges", edges, "a list of (i, j) integer pairs") from None
         if e.size == 0:
             raise GraphError("graph.edges", [], "at least one edge", "the graph is disconnected")
         if e.ndim != 2 or e.shape[1] != 2:
             raise GraphError("graph.edges", e.tolist(), "a list of (i, j) pairs")
-        if not np.issubdtype(e.dtype, np.integer):
-            if not np.all(np.isfinite(e.astype(float))) or np.any(e != np.round(e)):
-                raise GraphError("graph.edges", e.tolist(), "integer node indices")
+        if ef is not e and (not np.all(np.isfinite(ef)) or np.any(ef != np.round(ef))):
+            raise GraphError("graph.edges", e.tolist(), "integer node indices")
         e = e.astype(np.int64)
         for k, (i, j) in enumerate(e):
             if not (0 <= i < n and 0 <= j < n):
-                raise GraphError(f"graph.edges[{k}]", (int(i), int(j)), f"node indices in [0, {n - 1}]")
+                raise GraphError(
+                    f"graph.edges[{k}]", (int(i), int(j)), f"node indices in [0, {n - 1}]"
+                )
             if i == j:
                 raise GraphError(f"graph.edges[{k}]", (int(i), int(j)), "i != j", "no self-loops")
         e = np.sort(e, axis=1)
@@ -82,7 +87,7 @@ class Graph:
                 k = int(np.argmax(bad))
                 raise GraphError(f"graph.weights[{k}]", float(w[k]), "finite and > 0")
         keys = e[:, 0] * n + e[:, 1]
-        uniq, first, counts = np.unique(keys, return_index=True, return_counts=True)
+        uniq, counts = np.unique(keys, return_counts=True)
         if np.any(counts > 1):
             k = int(np.nonzero(keys == uniq[np.argmax(counts > 1)])[0][1])
             raise GraphError(f"graph.edges[{k}]", tuple(int(v) for v in e[k]), "each edge once")
@@ -154,7 +159,8 @@ class Graph:
                 a = rng.integers(0, n, m_extra)
                 b = rng.integers(0, n, m_extra)
                 keep = a != b
-                edges += [tuple(sorted(t)) for t in zip(a[keep].tolist(), b[keep].tolist(), strict=True)]
+                pairs = zip(a[keep].tolist(), b[keep].tolist(), strict=True)
+                edges += [tuple(sorted(t)) for t in pairs]
         uniq = np.unique(np.asarray(edges, dtype=np.int64), axis=0)
         return cls.from_edges(n, uniq, kind="random")
 
@@ -167,14 +173,17 @@ class Graph:
     @property
     def m(self) -> int:
         """Number of edges."""
-        return int(len(self.edges))
+        return len(self.edges)
 
     @cached_property
     def adjacency(self) -> sp.csr_matrix:
         """Symmetric weighted adjacency ``A`` (CSR, ``n x n``)."""
         i, j = self.edges[:, 0], self.edges[:, 1]
         A = sp.coo_matrix(
-            (np.concatenate([self.weights, self.weights]), (np.concatenate([i, j]), np.concatenate([j, i]))),
+            (
+                np.concatenate([self.weights, self.weights]),
+                (np.concatenate([i, j]), np.concatenate([j, i])),
+            ),
             shape=(self.n, self.n),
         ).tocsr()
         A.sort_indices()
@@ -257,7 +266,9 @@ def parse_graph(spec: str, n: int | None = None, *, seed: int = 0) -> Graph:
             return Graph.random_connected(n, p=p, seed=seed)
         if arg:
             raise GraphError("graph", spec, f"'{kind}' takes no argument")
-        ctor = {"complete": Graph.complete, "line": Graph.line, "ring": Graph.ring, "star": Graph.star}
+        ctor = {
+            "complete": Graph.complete, "line": Graph.line, "ring": Graph.ring, "star": Graph.star
+        }
         return ctor[kind](n)
     edges: list[tuple[int, int]] = []
     weights: list[float] = []
