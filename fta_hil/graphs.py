@@ -142,7 +142,7 @@ class Graph:
         """A random spanning tree (uniform random attachment over a shuffled order) plus
         each other pair with probability ``p``; reproducible from ``seed``."""
         cls._check_n(n, "random")
-        if not (isinstance(p, (int, float)) and 0.0 <= p <= 1.0 and math.isfinite(p)):
+        if not (isinstance(p, (int, float, np.floating)) and 0.0 <= p <= 1.0 and math.isfinite(p)):
             raise GraphError("graph.p", p, "a probability in [0, 1]")
         rng = np.random.default_rng(seed)
         perm = rng.permutation(n)

@@ -299,6 +299,15 @@ def rotmat_to_quat(R: ArrayLike, *, field: str = "R") -> Array:
     if not np.all(fin):
         idx = tuple(int(i) for i in np.argwhere(~fin)[0])
         raise ConfigError(_indexed(field, idx), m[idx].tolist(), "finite rotation matrix")
+    # a rotation: R^T R = I and det R = +1 (to 1e-6, generous for accumulated rounding)
+    gram = np.swapaxes(m, -1, -2) @ m - np.eye(3)
+    orth_err = np.max(np.abs(gram), axis=(-2, -1))
+    bad = (orth_err > 1e-6) | (np.linalg.det(m) <= 0)
+    if np.any(bad):
+        idx = tuple(int(i) for i in np.argwhere(bad)[0])
+        raise ConfigError(
+            _indexed(field, idx), m[idx].tolist(), "a rotation matrix (R^T R = I to 1e-6, det R = +1)"
+        )
     tr = m[..., 0, 0] + m[..., 1, 1] + m[..., 2, 2]
     diag = np.stack([tr, m[..., 0, 0], m[..., 1, 1], m[..., 2, 2]], -1)
     choice = np.argmax(diag, axis=-1)
