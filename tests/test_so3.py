@@ -744,11 +744,8 @@ def test_vectorised_shapes_match_per_element() -> None:
 
 
 def test_log_refuses_matrices_that_are_not_rotations() -> None:
-    from fta_hil import so3 as _so3
-    from fta_hil.errors import ConfigError as _CE
-
     for bad in (np.zeros((3, 3)), np.diag([1.0, 1.0, -1.0]), 2.0 * np.eye(3)):
-        with pytest.raises(_CE, match="a rotation matrix"):
-            _so3.log_so3(bad)
-    ok = _so3.exp_so3(np.array([0.3, -0.2, 0.1]))
-    np.testing.assert_allclose(_so3.log_so3(ok), [0.3, -0.2, 0.1], atol=1e-15)
+        with pytest.raises(ConfigError, match="a rotation matrix"):
+            so3.log_so3(bad)
+    ok = so3.exp_so3(np.array([0.3, -0.2, 0.1]))
+    assert_allclose(so3.log_so3(ok), [0.3, -0.2, 0.1], atol=1e-15)
