@@ -36,9 +36,10 @@ import math
 from dataclasses import asdict, dataclass
 
 import numpy as np
-from numpy.typing import ArrayLike
+from numpy.typing import ArrayLike, NDArray
 
 from . import so3
+from .errors import ConfigError
 from .graphs import Graph
 from .protocols import Protocol
 
@@ -86,11 +87,23 @@ class Verdict:
         return d
 
 
+def _states(graph: Graph, x0: ArrayLike) -> NDArray[np.float64]:
+    """``x0`` validated as rotation vectors of shape ``(n, 3)`` for this graph."""
+    x = so3.validate_rotvecs(x0, field="x0")
+    if x.shape != (graph.n, 3):
+        raise ConfigError("x0", f"array of shape {x.shape}", f"shape ({graph.n}, 3)")
+    return x
+
+
 def finite_time_bound(
     graph: Graph, x0: ArrayLike, *, gain: float, n_lipschitz: int
 ) -> tuple[float, float, float]:
     """``(bound, c1, kappa)`` of Theorem 1 for sign gain ``gain`` (rad/s); see module docstring."""
-    x = so3.validate_rotvecs(x0, field="x0")
+    x = _states(graph, x0)
+    if isinstance(gain, bool) or not isinstance(gain, (int, float)) or not 0 < gain < math.inf:
+        raise ConfigError("gain", gain, "a finite number of rad/s > 0")
+    if not (n_lipschitz == 1 or (n_lipschitz == 0 and graph.n == 2)):
+        raise ConfigError("n_lipschitz", n_lipschitz, "1, or 0 when n = 2 (Theorem 1)")
     theta = float(np.max(np.linalg.norm(x, axis=1)))
     c1 = float(so3.c1_coefficient(theta))
     kappa = 0.5 if n_lipschitz == 1 else 1.0
@@ -102,7 +115,7 @@ def finite_time_bound(
 def assess(graph: Graph, protocol: Protocol, x0: ArrayLike) -> Verdict:
     """Check Lemma 1, Theorem 1 and Theorem 2 for this graph, protocol and initial condition."""
     protocol.validate_for(graph)
-    x = so3.validate_rotvecs(x0, field="x0")
+    x = _states(graph, x0)
     n = graph.n
     norms = np.linalg.norm(x, axis=1)
     theta = float(np.max(norms))
