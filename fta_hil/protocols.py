@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Literal
 
 import numpy as np
@@ -34,9 +34,14 @@ from .errors import ConfigError
 from .graphs import Graph
 
 __all__ = [
+    "DISC_KINDS",
     "LAW_KINDS",
+    "QUANT_KINDS",
+    "Actuator",
     "AgentLaw",
+    "Discretisation",
     "Protocol",
+    "apply_actuator",
     "compute_rates",
     "neighbour_sums",
 ]
@@ -80,6 +85,62 @@ class AgentLaw:
         return self.kind != "sign"
 
 
+DiscKind = Literal["plain", "boundary", "implicit"]
+QuantKind = Literal["none", "int16", "levels", "float32"]
+DISC_KINDS: tuple[DiscKind, ...] = ("plain", "boundary", "implicit")
+QUANT_KINDS: tuple[QuantKind, ...] = ("none", "int16", "levels", "float32")
+
+
+@dataclass(frozen=True)
+class Discretisation:
+    """How a sign agent's law is run at a fixed period ``h`` (see ``firmware_model.controller``).
+
+    ``plain``: the paper's law held over the period (chatters with amplitude ~ ``g h``).
+    ``boundary``: ``g u / max(|u|, width)`` (linear inside the layer: only asymptotic there).
+    ``implicit``: inside the capture zone ``|u|/d <= capture_k g h`` the agent targets
+    ``y = x + relax u/d`` on SO(3): lands on it when within ``g h``, else heads along the
+    geodesic at rate ``g``; outside the zone it is the paper's law.
+    """
+
+    kind: DiscKind = "plain"
+    width: float = 0.01
+    capture_k: float = 20.0
+    relax: float = 0.5
+
+    def __post_init__(self) -> None:
+        if self.kind not in DISC_KINDS:
+            raise ConfigError("discretisation", self.kind, " | ".join(DISC_KINDS))
+        _pos("discretisation.width", self.width)
+        if not (math.isfinite(self.capture_k) and self.capture_k >= 0):
+            raise ConfigError("discretisation.capture_k", self.capture_k, "a finite number >= 0")
+        if not (math.isfinite(self.relax) and 0 < self.relax <= 1):
+            raise ConfigError("discretisation.relax", self.relax, "a number in (0, 1]")
+
+
+_PLAIN = Discretisation()
+
+
+@dataclass(frozen=True)
+class Actuator:
+    """Output stage of every controller: saturation to ``rate_max`` (rad/s, per axis, direction
+    kept by scaling) and quantisation (``int16`` counts of ``rate_max``, ``levels`` per axis,
+    or ``float32`` as carried by MAVLink)."""
+
+    rate_max: float = math.inf
+    quantiser: QuantKind = "none"
+    levels: int = 7
+
+    def __post_init__(self) -> None:
+        if not (self.rate_max == math.inf or (math.isfinite(self.rate_max) and self.rate_max > 0)):
+            raise ConfigError("actuator.rate_max", self.rate_max, "a finite number > 0 (rad/s) or inf")
+        if self.quantiser not in QUANT_KINDS:
+            raise ConfigError("actuator.quantiser", self.quantiser, " | ".join(QUANT_KINDS))
+        if self.quantiser in ("int16", "levels") and self.rate_max == math.inf:
+            raise ConfigError("actuator.rate_max", self.rate_max, "finite: it is the quantiser's full scale")
+        if isinstance(self.levels, bool) or not isinstance(self.levels, int) or self.levels < 3:
+            raise ConfigError("actuator.levels", self.levels, "an integer >= 3")
+
+
 @dataclass(frozen=True)
 class Protocol:
     """A complete control configuration for ``n`` agents.
@@ -95,6 +156,8 @@ class Protocol:
     gains: tuple[float, ...] = ()
     sign_zero: Literal["zero", "radial"] = "zero"
     zero_tol: float = 0.0
+    discs: tuple[Discretisation, ...] = ()
+    actuator: Actuator = Actuator()
     _arrays: dict[str, Array] = field(default_factory=dict, repr=False, compare=False)
 
     def __post_init__(self) -> None:
@@ -111,6 +174,24 @@ class Protocol:
             raise ConfigError("sign_zero", self.sign_zero, "zero | radial")
         if not (math.isfinite(self.zero_tol) and self.zero_tol >= 0):
             raise ConfigError("zero_tol", self.zero_tol, "a finite number >= 0")
+        if self.discs and len(self.discs) != self.n:
+            raise ConfigError("protocol.discs", len(self.discs), f"{self.n} (one per agent) or none")
+
+    def with_discretisation(self, disc: Discretisation | Sequence[Discretisation]) -> Protocol:
+        """The same protocol with one discretisation for every agent (or one per agent)."""
+        discs = (disc,) * self.n if isinstance(disc, Discretisation) else tuple(disc)
+        return replace(self, discs=discs, _arrays={})
+
+    def with_actuator(self, actuator: Actuator) -> Protocol:
+        return replace(self, actuator=actuator, _arrays={})
+
+    def disc_of(self, i: int) -> Discretisation:
+        return self.discs[i] if self.discs else _PLAIN
+
+    @property
+    def is_plain(self) -> bool:
+        """Paper's law as is: plain discretisation everywhere and an ideal actuator."""
+        return all(d.kind == "plain" for d in self.discs) and self.actuator == Actuator()
 
     # ---------------------------------------------------------------- constructors
     @classmethod
@@ -166,7 +247,14 @@ class Protocol:
                 code = np.zeros(self.n)
                 gain = np.array(self.gains, dtype=np.float64)
                 lim = np.full(self.n, math.inf)
-            self._arrays.update(code=code, gain=gain, limit=lim)
+            discs = [self.disc_of(i) for i in range(self.n)]
+            self._arrays.update(
+                code=code, gain=gain, limit=lim,
+                disc=np.array([DISC_KINDS.index(d.kind) for d in discs]),
+                width=np.array([d.width for d in discs]),
+                capk=np.array([d.capture_k for d in discs]),
+                relax=np.array([d.relax for d in discs]),
+            )
         return self._arrays["code"].astype(np.int8), self._arrays["gain"], self._arrays["limit"]
 
     def rate_bound(self, graph: Graph) -> Array:
@@ -195,8 +283,24 @@ class Protocol:
 
 
 def neighbour_sums(graph: Graph, x: Array) -> Array:
-    """``u_i = sum_j a_ij (x_j - x_i) = -(L x)_i`` for ``x`` of shape ``(n, 3)``."""
-    return np.asarray(-(graph.laplacian @ x))
+    """``u_i = sum_j a_ij (x_j - x_i)`` for ``x`` of shape ``(n, 3)``.
+
+    Summed per agent over its neighbours in increasing index order, term by term exactly as the
+    firmware's neighbour table does, so both give the same bits."""
+    A = graph.adjacency
+    rows = graph._cache.get("_rows")
+    if rows is None:
+        rows = np.repeat(np.arange(graph.n), np.diff(A.indptr))
+        graph._cache["_rows"] = rows
+    assert isinstance(rows, np.ndarray)
+    terms = A.data[:, None] * (x[A.indices] - x[rows])
+    deg = np.diff(A.indptr)
+    out = np.zeros_like(x)
+    # sequential accumulation in neighbour order (0.0 + t1 + t2 + ...), like the firmware
+    for k in range(int(deg.max()) if deg.size else 0):
+        has = deg > k
+        out[has] += terms[A.indptr[:-1][has] + k]
+    return out
 
 
 def _incidence_sparse(graph: Graph) -> sp.csr_matrix:
@@ -209,41 +313,138 @@ def _incidence_sparse(graph: Graph) -> sp.csr_matrix:
     return B
 
 
-def compute_rates(protocol: Protocol, graph: Graph, x: Array) -> Array:
+def _component_sums(graph: Graph, x: Array) -> Array:
+    """``sum_j a_ij sign_c(x_j - x_i)`` accumulated in neighbour order like the firmware."""
+    A = graph.adjacency
+    rows = np.repeat(np.arange(graph.n), np.diff(A.indptr))
+    terms = A.data[:, None] * np.sign(x[A.indices] - x[rows])
+    deg = np.diff(A.indptr)
+    out = np.zeros_like(x)
+    for k in range(int(deg.max())):
+        has = deg > k
+        out[has] += terms[A.indptr[:-1][has] + k]
+    return out
+
+
+def _round_half_away(s: Array) -> Array:
+    a = np.abs(s) + 0.5
+    r = a - np.fmod(a, 1.0)
+    return np.where(s >= 0.0, r, -r)
+
+
+def apply_actuator(actuator: Actuator, omega: Array) -> Array:
+    """Saturate (per axis, by scaling the whole vector) and quantise rate commands, as the
+    firmware's output stage does; non-finite rows become zero."""
+    out = np.where(np.isfinite(omega).all(axis=1, keepdims=True), omega, 0.0)
+    rmax = actuator.rate_max
+    if rmax != math.inf:
+        m = np.max(np.abs(out), axis=1)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            sc = np.where(m > rmax, rmax / m, 1.0)
+        out = np.where((m > rmax)[:, None], out * sc[:, None], out)
+    if actuator.quantiser == "int16":
+        f = 32767.0 / rmax
+        out = _round_half_away(out * f) / f
+    elif actuator.quantiser == "levels":
+        f = float((actuator.levels - 1) // 2) / rmax
+        out = _round_half_away(out * f) / f
+    elif actuator.quantiser == "float32":
+        out = out.astype(np.float32).astype(np.float64)
+    return np.asarray(out)
+
+
+def compute_rates(
+    protocol: Protocol,
+    graph: Graph,
+    x: Array,
+    *,
+    q: Array | None = None,
+    dt: float | None = None,
+) -> Array:
     """Body-rate commands ``omega`` (rad/s, body frame), shape ``(n, 3)``, for states ``x`` (rad).
 
-    Pure function of the current states: the discrete-time simulator applies it as a
-    zero-order hold over each step, as a fixed-rate controller would.
+    Pure function of the current states (and, for the implicit discretisation, the attitude
+    quaternions ``q`` and the period ``dt``): the simulator holds it over each step, as a
+    fixed-rate controller would. Mirrors ``firmware_model.controller`` operation by operation.
     """
     code, gain, limit = protocol.arrays()
+    dk = protocol._arrays["disc"]
+    implicit = dk == 2
+    if np.any(implicit) and dt is None:
+        raise ConfigError("dt", dt, "the control period (s): the implicit step needs it")
     if protocol.number == 2:
-        B = _incidence_sparse(graph)
-        # d_k = x_tail - x_head for edge k=(i, j); agent i gets w*sign(x_j - x_i) = -w*sign(d),
-        # agent j gets +w*sign(d): omega = -B diag(w) sign(B^T x).
-        d = np.asarray(B.T @ x)
-        s = np.sign(d) * graph.weights[:, None]
-        return np.asarray(-(B @ s)) * gain[:, None]
+        omega = gain[:, None] * _component_sums(graph, x)
+        if np.any(implicit):
+            speed = gain * graph.degree * math.sqrt(3.0)
+            _implicit(protocol, graph, x, q, dt, implicit, speed, neighbour_sums(graph, x), omega)
+        return apply_actuator(protocol.actuator, omega)
     u = neighbour_sums(graph, x)
-    nu = np.linalg.norm(u, axis=1)
+    nu = np.sqrt(u[:, 0] * u[:, 0] + u[:, 1] * u[:, 1] + u[:, 2] * u[:, 2])
     omega = np.empty_like(u)
     sgn = code == 0
     if np.any(sgn):
+        width = protocol._arrays["width"]
         with np.errstate(invalid="ignore", divide="ignore"):
-            unit = u / nu[:, None]
-        at_zero = nu <= protocol.zero_tol
+            s_plain = np.where((nu > protocol.zero_tol) & (nu > 0.0), gain / nu, 0.0)
+            s_bl = gain / np.where(nu > width, nu, width)
+        s = np.where(dk == 1, s_bl, s_plain)
+        unit_scaled = s[:, None] * u
         if protocol.sign_zero == "radial":
+            at_zero = (nu <= protocol.zero_tol) & (dk == 0)
             nx = np.linalg.norm(x, axis=1)
             with np.errstate(invalid="ignore", divide="ignore"):
-                radial = np.where(nx[:, None] > 0, x / nx[:, None], 0.0)
-            unit = np.where(at_zero[:, None], radial, unit)
-        else:
-            unit = np.where(at_zero[:, None], 0.0, unit)
-        omega[sgn] = gain[sgn, None] * unit[sgn]
+                radial = np.where(nx[:, None] > 0, gain[:, None] * x / nx[:, None], 0.0)
+            unit_scaled = np.where(at_zero[:, None], radial, unit_scaled)
+        omega[sgn] = unit_scaled[sgn]
+        if np.any(implicit & sgn):
+            _implicit(protocol, graph, x, q, dt, implicit & sgn, gain, u, omega)
     lin = ~sgn
     if np.any(lin):
         v = gain[lin, None] * u[lin]
-        nv = np.linalg.norm(v, axis=1)
+        nv = np.sqrt(v[:, 0] * v[:, 0] + v[:, 1] * v[:, 1] + v[:, 2] * v[:, 2])
         with np.errstate(invalid="ignore", divide="ignore"):
-            scale = np.where(nv > limit[lin], limit[lin] / nv, 1.0)
-        omega[lin] = v * scale[:, None]
-    return omega
+            scale = limit[lin] / nv
+        big = nv > limit[lin]
+        v[big] = v[big] * scale[big, None]
+        omega[lin] = v
+    return apply_actuator(protocol.actuator, omega)
+
+
+def _implicit(
+    protocol: Protocol,
+    graph: Graph,
+    x: Array,
+    q: Array | None,
+    dt: float | None,
+    which: NDArray[np.bool_],
+    speed: Array,
+    v: Array,
+    omega: Array,
+) -> None:
+    """Overwrite ``omega`` of the agents in ``which`` that are inside their capture zone with the
+    implicit SO(3) step (see :class:`Discretisation`)."""
+    from . import so3
+
+    assert dt is not None
+    h = float(dt)
+    _, gain, _ = protocol.arrays()
+    d = graph.degree
+    capk = protocol._arrays["capk"]
+    relax = protocol._arrays["relax"]
+    nv = np.sqrt(v[:, 0] * v[:, 0] + v[:, 1] * v[:, 1] + v[:, 2] * v[:, 2])
+    zone = which & ~(nv > capk * gain * h * d)
+    if not np.any(zone):
+        return
+    qq = so3.quat_exp(x, libm=True) if q is None else q
+    qq = so3.quat_normalize(qq)  # the firmware renormalises the attitude it receives
+    qq = np.where(qq[:, :1] < 0.0, -qq, qq)
+    r = relax[zone] / d[zone]
+    y = x[zone] + r[:, None] * v[zone]
+    qy = so3.quat_exp(y, libm=True)
+    qrel = so3.quat_mul(so3.quat_conj(qq[zone]), qy)
+    e = so3.quat_log(qrel, field="implicit step", max_angle=4.0, libm=True)
+    ne = np.sqrt(e[:, 0] * e[:, 0] + e[:, 1] * e[:, 1] + e[:, 2] * e[:, 2])
+    sp_ = speed[zone]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        s = np.where(ne <= sp_ * h, 1.0 / h, sp_ / ne)
+    omega[zone] = s[:, None] * e

@@ -138,20 +138,28 @@ class NumpyEngine:
         self.protocol = protocol
         self.q = q0.copy()
         self.integrator = integrator
-        self.x = so3.quat_log(self.q, field="x")
-        self.omega = compute_rates(protocol, graph, self.x)
+        self.h = 0.0
+        self.x = so3.quat_log(self.q, field="x", libm=True)
+        self.omega = np.zeros_like(self.x)
+
+    def start(self, h: float) -> None:
+        """Compute the first command (at t = 0) for period ``h``."""
+        self.h = h
+        self.omega = self._rates()
+
+    def _rates(self) -> Array:
+        return compute_rates(self.protocol, self.graph, self.x, q=self.q, dt=self.h)
 
     def advance(self, h: float, nsteps: int) -> tuple[int, int] | None:
         """Advance ``nsteps`` steps; return ``(step, agent)`` of a ball exit, else ``None``."""
         for k in range(nsteps):
             if self.integrator == "so3":
-                qn = so3.quat_mul(self.q, so3.quat_exp(h * self.omega))
-                qn /= np.linalg.norm(qn, axis=1, keepdims=True)
+                qn = _plant_step(self.q, self.omega, h)
                 bad = qn[:, 0] <= 0.0
                 if np.any(bad):
                     return k, int(np.argmax(bad))
                 self.q = qn
-                self.x = so3.quat_log(qn, field="x")
+                self.x = so3.quat_log(qn, field="x", libm=True)
             else:
                 xn = _rk4_xdot(self.x, self.omega, h)
                 nrm = np.linalg.norm(xn, axis=1)
@@ -160,8 +168,16 @@ class NumpyEngine:
                     return k, int(np.argmax(bad))
                 self.x = xn
                 self.q = so3.quat_exp(xn)
-            self.omega = compute_rates(self.protocol, self.graph, self.x)
+            self.omega = self._rates()
         return None
+
+
+def _plant_step(q: Array, omega: Array, h: float) -> Array:
+    """Exact zero-order hold on SO(3): ``q * exp_q(h omega)``, renormalised. Transcendentals come
+    from the C library (``libm=True``) so every engine and the reference fleet agree bit for bit."""
+    qn = so3.quat_mul(q, so3.quat_exp(h * omega, libm=True))
+    w, x, y, z = qn[:, 0], qn[:, 1], qn[:, 2], qn[:, 3]
+    return np.asarray(qn / np.sqrt(w * w + x * x + y * y + z * z)[:, None])
 
 
 def _xdot(x: Array, omega: Array) -> Array:
@@ -180,10 +196,17 @@ def _make_engine(graph: Graph, protocol: Protocol, q0: Array, cfg: SimConfig) ->
     if cfg.engine == "numba":
         if cfg.integrator != "so3":
             raise ConfigError("integrator", cfg.integrator, "so3 with engine=numba")
+        if not protocol.is_plain:
+            raise ConfigError("engine", "numba", "numpy for discretisations other than plain "
+                              "and for a saturating or quantising actuator")
         from .kernels import NumbaEngine
 
-        return NumbaEngine(graph, protocol, q0)  # type: ignore[return-value]
-    return NumpyEngine(graph, protocol, q0, cfg.integrator)
+        eng: NumpyEngine = NumbaEngine(graph, protocol, q0)  # type: ignore[assignment]
+    else:
+        eng = NumpyEngine(graph, protocol, q0, cfg.integrator)
+    if hasattr(eng, "start"):
+        eng.start(cfg.dt)
+    return eng
 
 
 def simulate(
@@ -214,7 +237,7 @@ def simulate(
     xs = np.empty((nrec, graph.n, 3)) if keep else None
     ws = np.empty((nrec, graph.n, 3)) if keep else None
 
-    q0 = so3.quat_exp(x_init)
+    q0 = so3.quat_exp(x_init, libm=True)
     engine = _make_engine(graph, protocol, q0, cfg)
     tol = cfg.tol if cfg.tol is not None else default_tolerance(
         graph, protocol, cfg.dt, max_pairwise_disagreement(x_init)

@@ -94,12 +94,34 @@ def angle_of(v: ArrayLike) -> Array:
     return np.asarray(np.linalg.norm(np.asarray(v, dtype=np.float64), axis=-1))
 
 
-def _sinc(t: Array) -> Array:
+_LIBM = {
+    "sin": np.frompyfunc(math.sin, 1, 1),
+    "cos": np.frompyfunc(math.cos, 1, 1),
+    "atan2": np.frompyfunc(math.atan2, 2, 1),
+}
+
+
+def _fn(name: str, libm: bool, *args: Array) -> Array:
+    """``np.<name>`` or, with ``libm``, the C library's function element by element (what
+    ``math``, MicroPython and numba call), so results match the firmware bit for bit."""
+    if libm:
+        return np.asarray(_LIBM[name](*args), dtype=np.float64)
+    f = {"sin": np.sin, "cos": np.cos, "atan2": np.arctan2}[name]
+    return np.asarray(f(*args))
+
+
+def _norm3(a: Array) -> Array:
+    """``sqrt(x*x + y*y + z*z)`` over the last axis, in that order (bitwise like the firmware)."""
+    x, y, z = a[..., 0], a[..., 1], a[..., 2]
+    return np.asarray(np.sqrt(x * x + y * y + z * z))
+
+
+def _sinc(t: Array, libm: bool = False) -> Array:
     """sin(t)/t with its series below ``_SMALL``."""
     t2 = t * t
     series = 1.0 - t2 / 6.0 + t2 * t2 / 120.0 - t2 * t2 * t2 / 5040.0
     with np.errstate(invalid="ignore", divide="ignore"):
-        closed = np.sin(t) / t
+        closed = _fn("sin", libm, t) / t
     return np.where(t < _SMALL, series, closed)
 
 
@@ -188,7 +210,8 @@ def _indexed(field: str, idx: tuple[int, ...]) -> str:
 def quat_normalize(q: ArrayLike, *, field: str = "q") -> Array:
     """Unit quaternions; a zero or non-finite quaternion raises naming ``field[index]``."""
     a = _as4(q, field)
-    n = np.linalg.norm(a, axis=-1, keepdims=True)
+    w, x, y, z = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
+    n = np.sqrt(w * w + x * x + y * y + z * z)[..., None]
     bad = ~np.isfinite(n[..., 0]) | (n[..., 0] < 1e-12)
     if np.any(bad):
         idx = tuple(int(i) for i in np.argwhere(bad)[0])
@@ -219,27 +242,30 @@ def quat_mul(q: ArrayLike, p: ArrayLike) -> Array:
     )
 
 
-def quat_exp(v: ArrayLike) -> Array:
-    """Unit quaternion of rotation vector ``v``: ``(cos(t/2), sin(t/2)/t * v)``."""
+def quat_exp(v: ArrayLike, *, libm: bool = False) -> Array:
+    """Unit quaternion of rotation vector ``v``: ``(cos(t/2), sin(t/2)/t * v)``.
+
+    ``libm=True`` evaluates sin/cos with the C library (bitwise like ``firmware_model``)."""
     a = _as3(v, "v")
-    t = angle_of(a)
+    t = _norm3(a)
     half = 0.5 * t
-    k = 0.5 * _sinc(half)  # sin(t/2)/t
-    return np.concatenate([np.cos(half)[..., None], k[..., None] * a], -1)
+    k = 0.5 * _sinc(half, libm)  # sin(t/2)/t
+    return np.concatenate([_fn("cos", libm, half)[..., None], k[..., None] * a], -1)
 
 
-def quat_log(q: ArrayLike, *, field: str = "q", max_angle: float = PI) -> Array:
+def quat_log(q: ArrayLike, *, field: str = "q", max_angle: float = PI, libm: bool = False) -> Array:
     """Principal rotation vector of (not necessarily unit) quaternions ``q``.
 
     The sign of ``q`` is chosen with ``w >= 0`` so the angle lies in ``[0, pi]``; an angle
     ``>= max_angle`` (default pi) raises :class:`AttitudeDomainError` naming ``field[index]``.
+    ``libm=True`` evaluates atan2 with the C library (bitwise like ``firmware_model``).
     """
     a = quat_normalize(q, field=field)
     a = np.where(a[..., :1] < 0.0, -a, a)
     w = a[..., 0]
     v = a[..., 1:]
-    s = np.linalg.norm(v, axis=-1)
-    theta = 2.0 * np.arctan2(s, w)
+    s = _norm3(v)
+    theta = 2.0 * _fn("atan2", libm, s, w)
     check_angles(theta, field=field, max_angle=max_angle)
     with np.errstate(invalid="ignore", divide="ignore"):
         k = np.where(s > 0.0, theta / s, 2.0 / w)
