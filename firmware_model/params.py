@@ -42,8 +42,9 @@ PARAMS = (
      "Boundary-layer width: g*u/max(|u|, width) (asymptotic inside the layer)"),
     ("FTA_CAPTURE_K", "f", 20.0, 0.0, 1000.0, "",
      "Implicit step: capture zone |u|/d <= K*g*h, where the agent heads along the geodesic"),
-    ("FTA_RELAX", "f", 0.5, 0.01, 1.0, "",
-     "Implicit step: fraction of the way to the neighbour average targeted in one period"),
+    ("FTA_RELAX", "f", 1.0, 0.01, 1.0, "",
+     "Implicit step: fraction of the way to the neighbour average targeted in one period "
+     "(1 with a Lipschitz agent in the graph; 0.5 when every agent is on sign)"),
     ("FTA_ZERO_TOL", "f", 0.0, 0.0, 1.0, "rad", "Plain sign: sign(u) = 0 for |u| <= this"),
     ("FTA_RATE_MAX", "f", 8.0, 1e-3, 100.0, "rad/s",
      "Actuator full scale: commands are saturated (direction preserved) to this norm per axis"),

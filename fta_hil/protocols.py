@@ -100,12 +100,17 @@ class Discretisation:
     ``implicit``: inside the capture zone ``|u|/d <= capture_k g h`` the agent targets
     ``y = x + relax u/d`` on SO(3): lands on it when within ``g h``, else heads along the
     geodesic at rate ``g``; outside the zone it is the paper's law.
+
+    ``relax = None`` (automatic) is 1 when some agent is Lipschitz (it pins the sign agents, whose
+    jumps to the neighbour average then contract like a Jacobi sweep, ~0.71 per step on
+    Example 2) and 1/2 otherwise (with every agent jumping all the way, a bipartite graph
+    would swap its two halves for ever).
     """
 
     kind: DiscKind = "plain"
     width: float = 0.01
     capture_k: float = 20.0
-    relax: float = 0.5
+    relax: float | None = None
 
     def __post_init__(self) -> None:
         if self.kind not in DISC_KINDS:
@@ -113,7 +118,7 @@ class Discretisation:
         _pos("discretisation.width", self.width)
         if not (math.isfinite(self.capture_k) and self.capture_k >= 0):
             raise ConfigError("discretisation.capture_k", self.capture_k, "a finite number >= 0")
-        if not (math.isfinite(self.relax) and 0 < self.relax <= 1):
+        if self.relax is not None and not (math.isfinite(self.relax) and 0 < self.relax <= 1):
             raise ConfigError("discretisation.relax", self.relax, "a number in (0, 1]")
 
 
@@ -188,6 +193,14 @@ class Protocol:
     def disc_of(self, i: int) -> Discretisation:
         return self.discs[i] if self.discs else _PLAIN
 
+    def relax_of(self, i: int) -> float:
+        """Agent ``i``'s implicit-step relaxation, with the automatic choice resolved."""
+        r = self.disc_of(i).relax
+        if r is not None:
+            return r
+        pinned = self.number == 1 and any(law.lipschitz for law in self.laws)
+        return 1.0 if pinned else 0.5
+
     @property
     def is_plain(self) -> bool:
         """Paper's law as is: plain discretisation everywhere and an ideal actuator."""
@@ -253,7 +266,7 @@ class Protocol:
                 disc=np.array([DISC_KINDS.index(d.kind) for d in discs]),
                 width=np.array([d.width for d in discs]),
                 capk=np.array([d.capture_k for d in discs]),
-                relax=np.array([d.relax for d in discs]),
+                relax=np.array([self.relax_of(i) for i in range(self.n)]),
             )
         return self._arrays["code"].astype(np.int8), self._arrays["gain"], self._arrays["limit"]
 

@@ -51,7 +51,7 @@ def params_for_agent(protocol: Protocol, i: int, *, base_hz: float, rate_div: in
         "FTA_DISC": _DISC[d.kind],
         "FTA_BL_WIDTH": d.width,
         "FTA_CAPTURE_K": d.capture_k,
-        "FTA_RELAX": d.relax,
+        "FTA_RELAX": protocol.relax_of(i),
         "FTA_ZERO_TOL": protocol.zero_tol,
         "FTA_RATE_MAX": min(a.rate_max, 100.0),
         "FTA_QUANT": _QUANT[a.quantiser],
