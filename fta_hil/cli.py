@@ -102,6 +102,9 @@ def build_parser() -> argparse.ArgumentParser:
     bs = bsub.add_parser("sim", help="vectorised simulator vs a Python loop, solve_ivp, memcpy")
     bs.add_argument("--quick", action="store_true", help="tiny sizes (seconds)")
     bs.add_argument("--json", action="store_true")
+    bd = bsub.add_parser("discrete", help="chattering of the sign at a fixed rate, the remedies "
+                         "(boundary layer, implicit SO(3) step) and the command quantisers")
+    bd.add_argument("--quick", action="store_true", help="two periods, two attitudes")
     return p
 
 
@@ -173,8 +176,22 @@ def _cmd_check(a: argparse.Namespace) -> int:
 
 
 def _cmd_bench(a: argparse.Namespace) -> int:
+    if a.what == "discrete":
+        from .discrete import discretisation_table, format_disc, format_quant, quantiser_table
+
+        if a.quick:
+            rows = discretisation_table(periods=(1e-2, 1e-3), consensus=(None, 2.9))
+        else:
+            rows = discretisation_table()
+        print("Example 2 (g = 1 rad/s) at a fixed period: residual = max disagreement over the "
+              "last second; boundary layer width 10 g h")
+        print(format_disc(rows))
+        print()
+        print("Command quantisers (Example 2, h = 1 ms, full scale 2 rad/s)")
+        print(format_quant(quantiser_table(levels=(7,) if a.quick else (7, 15, 255))))
+        return 0 if all(r.meets_target for r in rows if r.kind == "implicit") else 1
     if a.what != "sim":
-        raise ConfigError("bench", a.what, "sim")
+        raise ConfigError("bench", a.what, "sim | discrete")
     from .bench import run_bench_sim
 
     figures = run_bench_sim(quick=a.quick)
