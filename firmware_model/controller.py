@@ -116,23 +116,34 @@ class Controller:
         norm is off by more than 1e-3, or a rotation angle at pi is rejected (counted) and
         the controller holds zero rates until a valid one arrives. Returns acceptance."""
         n2 = qw * qw + qx * qx + qy * qy + qz * qz
-        if not math.isfinite(n2) or abs(n2 - 1.0) > 2e-3:
-            self.attitude_rejected += 1
-            self.own_valid = False
-            return False
-        theta = quat_to_rotvec(qw, qx, qy, qz, self.x, 0)
-        if theta < 0.0 or theta >= _PI:
+        if n2 - n2 != 0.0 or abs(n2 - 1.0) > 2e-3:  # non-finite (NaN - NaN, inf - inf) or not unit
             self.attitude_rejected += 1
             self.own_valid = False
             return False
         n = math.sqrt(n2)
         if qw < 0.0:
             n = -n
+        w = qw / n
+        x = qx / n
+        y = qy / n
+        z = qz / n
+        # principal rotation vector, as so3lite.quat_to_rotvec (inlined: this runs every tick)
+        s = math.sqrt(x * x + y * y + z * z)
+        theta = 2.0 * math.atan2(s, w)
+        if theta >= _PI:
+            self.attitude_rejected += 1
+            self.own_valid = False
+            return False
+        k = theta / s if s > 0.0 else 2.0 / w
+        xv = self.x
+        xv[0] = k * x
+        xv[1] = k * y
+        xv[2] = k * z
         q = self.q
-        q[0] = qw / n
-        q[1] = qx / n
-        q[2] = qy / n
-        q[3] = qz / n
+        q[0] = w
+        q[1] = x
+        q[2] = y
+        q[3] = z
         self.own_valid = True
         return True
 
@@ -199,15 +210,22 @@ class Controller:
         u1 = 0.0
         u2 = 0.0
         d = 0.0
+        rx = tb.rx_tick
+        stale = self._stale
+        wt = tb.weight
+        x0 = x[0]
+        x1 = x[1]
+        x2 = x[2]
         for k in range(tb.n):
-            if not tb.is_fresh(k, t, self._stale):
+            r = rx[k]
+            if r < 0.0 or t - r > stale:
                 self.stale_excluded += 1
                 continue
-            w = tb.weight[k]
+            w = wt[k]
             j = 3 * k
-            u0 += w * (xs[j] - x[0])
-            u1 += w * (xs[j + 1] - x[1])
-            u2 += w * (xs[j + 2] - x[2])
+            u0 += w * (xs[j] - x0)
+            u1 += w * (xs[j + 1] - x1)
+            u2 += w * (xs[j + 2] - x2)
             d += w
         u[0] = u0
         u[1] = u1
@@ -227,15 +245,22 @@ class Controller:
         v1 = 0.0
         v2 = 0.0
         d = 0.0
+        rx = tb.rx_tick
+        stale = self._stale
+        wt = tb.weight
+        x0 = x[0]
+        x1 = x[1]
+        x2 = x[2]
         for k in range(tb.n):
-            if not tb.is_fresh(k, t, self._stale):
+            r = rx[k]
+            if r < 0.0 or t - r > stale:
                 self.stale_excluded += 1
                 continue
-            w = tb.weight[k]
+            w = wt[k]
             j = 3 * k
-            a = xs[j] - x[0]
-            b = xs[j + 1] - x[1]
-            c = xs[j + 2] - x[2]
+            a = xs[j] - x0
+            b = xs[j + 1] - x1
+            c = xs[j + 2] - x2
             v0 += w * a
             v1 += w * b
             v2 += w * c

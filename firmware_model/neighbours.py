@@ -18,7 +18,7 @@ REJECT_NONFINITE = 2  # NaN or infinite component
 REJECT_RANGE = 3  # rotation angle >= pi: no principal axis-angle
 REJECT_OLD = 4  # receive tick earlier than the stored one
 
-_PI = math.pi
+_PI2 = math.pi * math.pi  # |x| >= pi  <=>  |x|^2 >= pi^2
 
 
 class NeighbourTable:
@@ -67,23 +67,29 @@ class NeighbourTable:
     def update(self, agent_id: int, x0: float, x1: float, x2: float, tick: float) -> int:
         """Store neighbour ``agent_id``'s state received at base tick ``tick``; return a status
         code (``ACCEPTED`` or one of the ``REJECT_*`` kinds, each counted)."""
-        k = self.find(agent_id)
-        if k < 0:
+        ids = self.ids
+        k = 0
+        n = self.n
+        while k < n and ids[k] != agent_id:
+            k += 1
+        if k == n:
             self.rejected_unknown += 1
             return REJECT_UNKNOWN
-        if not (math.isfinite(x0) and math.isfinite(x1) and math.isfinite(x2)):
+        s = x0 * x0 + x1 * x1 + x2 * x2
+        if s - s != 0.0:  # NaN or inf in any component (inf - inf is NaN)
             self.rejected_nonfinite += 1
             return REJECT_NONFINITE
-        if math.sqrt(x0 * x0 + x1 * x1 + x2 * x2) >= _PI:
+        if s >= _PI2:
             self.rejected_range += 1
             return REJECT_RANGE
         if tick < self.rx_tick[k]:
             self.rejected_old += 1
             return REJECT_OLD
+        xs = self.x
         j = 3 * k
-        self.x[j] = x0
-        self.x[j + 1] = x1
-        self.x[j + 2] = x2
+        xs[j] = x0
+        xs[j + 1] = x1
+        xs[j + 2] = x2
         self.rx_tick[k] = tick
         self.accepted += 1
         return ACCEPTED

@@ -105,6 +105,10 @@ def build_parser() -> argparse.ArgumentParser:
     bd = bsub.add_parser("discrete", help="chattering of the sign at a fixed rate, the remedies "
                          "(boundary layer, implicit SO(3) step) and the command quantisers")
     bd.add_argument("--quick", action="store_true", help="two periods, two attitudes")
+    bf = bsub.add_parser("firmware", help="controller step cost on CPython and MicroPython, "
+                         "allocations per tick")
+    bf.add_argument("--quick", action="store_true")
+    bf.add_argument("--json", action="store_true")
     return p
 
 
@@ -190,8 +194,15 @@ def _cmd_bench(a: argparse.Namespace) -> int:
         print("Command quantisers (Example 2, h = 1 ms, full scale 2 rad/s)")
         print(format_quant(quantiser_table(levels=(7,) if a.quick else (7, 15, 255))))
         return 0 if all(r.meets_target for r in rows if r.kind == "implicit") else 1
+    if a.what == "firmware":
+        from .bench_firmware import run_bench_firmware
+
+        figs = run_bench_firmware(quick=a.quick)
+        if a.json:
+            print(json.dumps(figs, indent=2))
+        return 0
     if a.what != "sim":
-        raise ConfigError("bench", a.what, "sim | discrete")
+        raise ConfigError("bench", a.what, "sim | discrete | firmware")
     from .bench import run_bench_sim
 
     figures = run_bench_sim(quick=a.quick)
