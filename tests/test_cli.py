@@ -88,7 +88,8 @@ def test_version_and_help() -> None:
 
 
 def _readme_commands() -> list[str]:
-    text = (ROOT / "README.md").read_text()
+    """Every ``fta-hil ...`` command shown in README.md and docs/*.md."""
+    text = "\n".join(p.read_text() for p in [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))])
     cmds = re.findall(r"`(fta-hil [^`]+)`", text)
     for block in re.findall(r"```bash\n(.*?)```", text, re.S):
         for line in block.splitlines():
@@ -120,3 +121,11 @@ def test_every_readme_command_runs(cmd: str, tmp_path: Path) -> None:
         p = fta(*a, cwd=tmp_path)
         assert p.returncode == 0, f"{cmd}: {p.stderr[-2000:]}"
         assert p.stdout.strip()
+
+
+def test_parameter_reference_is_generated_from_the_table() -> None:
+    from fta_hil.cli import params_markdown
+
+    assert (ROOT / "docs" / "parameters.md").read_text() == params_markdown()
+    p = fta("params")
+    assert p.returncode == 0 and "FTA_GAIN" in p.stdout and "rad/s" in p.stdout
