@@ -311,9 +311,15 @@ class Controller:
             return False
         x = self.x
         r = self._relax / d
+        y0 = x[0] + r * e[0]
+        y1 = x[1] + r * e[1]
+        y2 = x[2] + r * e[2]
+        ny = y0 * y0 + y1 * y1 + y2 * y2
+        if ny - ny != 0.0:  # overflowed sums (huge weights): sin/cos of inf would raise
+            return False  # the paper's law then, whose non-finite result _output zeroes
         qa = self._qa
         qb = self._qb
-        rotvec_to_quat(x[0] + r * e[0], x[1] + r * e[1], x[2] + r * e[2], qa, 0)
+        rotvec_to_quat(y0, y1, y2, qa, 0)
         q = self.q
         # relative rotation R^T exp(y) = conj(q) * q_y
         quat_mul(q[0], -q[1], -q[2], -q[3], qa[0], qa[1], qa[2], qa[3], qb, 0)

@@ -76,7 +76,10 @@ class NeighbourTable:
             self.rejected_unknown += 1
             return REJECT_UNKNOWN
         s = x0 * x0 + x1 * x1 + x2 * x2
-        if s - s != 0.0:  # NaN or inf in any component (inf - inf is NaN)
+        if s - s != 0.0:  # NaN or inf in any component (inf - inf is NaN), or s overflowed
+            if x0 - x0 == 0.0 and x1 - x1 == 0.0 and x2 - x2 == 0.0:  # finite but huge
+                self.rejected_range += 1
+                return REJECT_RANGE
             self.rejected_nonfinite += 1
             return REJECT_NONFINITE
         if s >= _PI2:

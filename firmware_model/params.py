@@ -77,7 +77,7 @@ def check_value(name: str, value: object) -> float:
         raise KeyError("unknown parameter " + repr(name) + "; known: " + ", ".join(p[0] for p in PARAMS))
     row = PARAMS[k]
     if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise ValueError(name + " = " + repr(value) + " is not a number")
+        raise ValueError(name + " = " + repr(value) + " is not a number; allowed: " + _range_text(row))
     v = float(value)
     if not math.isfinite(v):
         raise ValueError(name + " = " + repr(value) + " is not finite; allowed: "
