@@ -117,8 +117,7 @@ class Controller:
         the controller holds zero rates until a valid one arrives. Returns acceptance."""
         n2 = qw * qw + qx * qx + qy * qy + qz * qz
         if n2 - n2 != 0.0 or abs(n2 - 1.0) > 2e-3:  # non-finite (NaN - NaN, inf - inf) or not unit
-            self.attitude_rejected += 1
-            self.own_valid = False
+            self._reject_attitude()
             return False
         n = math.sqrt(n2)
         if qw < 0.0:
@@ -131,8 +130,7 @@ class Controller:
         s = math.sqrt(x * x + y * y + z * z)
         theta = 2.0 * math.atan2(s, w)
         if theta >= _PI:
-            self.attitude_rejected += 1
-            self.own_valid = False
+            self._reject_attitude()
             return False
         k = theta / s if s > 0.0 else 2.0 / w
         xv = self.x
@@ -146,6 +144,16 @@ class Controller:
         q[3] = z
         self.own_valid = True
         return True
+
+    def _reject_attitude(self) -> None:
+        """Invalid own attitude: count it and hold zero rates from now on (also between control
+        ticks) until a valid one arrives."""
+        self.attitude_rejected += 1
+        self.own_valid = False
+        cmd = self.cmd
+        cmd[0] = 0.0
+        cmd[1] = 0.0
+        cmd[2] = 0.0
 
     # ------------------------------------------------------------------ the step
     def step(self, tick: int) -> "array.array[float]":
@@ -216,7 +224,10 @@ class Controller:
         x0 = x[0]
         x1 = x[1]
         x2 = x[2]
-        for k in range(tb.n):
+        n = tb.n
+        k = -1
+        while k + 1 < n:  # a while loop: no range object per step
+            k += 1
             r = rx[k]
             if r < 0.0 or t - r > stale:
                 self.stale_excluded += 1
@@ -251,7 +262,10 @@ class Controller:
         x0 = x[0]
         x1 = x[1]
         x2 = x[2]
-        for k in range(tb.n):
+        n = tb.n
+        k = -1
+        while k + 1 < n:  # a while loop: no range object per step
+            k += 1
             r = rx[k]
             if r < 0.0 or t - r > stale:
                 self.stale_excluded += 1

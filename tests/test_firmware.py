@@ -801,15 +801,14 @@ def test_step_allocates_nothing_after_warm_up(protocol: int, law: int, disc: int
     # inside the window would show as one int, 28-32 B: CPython caches only small ints; the
     # warm-up of 2000 steps carries every counter that moves past that.)
     assert net == 0
-    # Transient (peak above the level before and after): measured 96 B on CPython 3.11 in
-    # every case, the same for 1 step as for 2000: the ``range`` object and its iterator
-    # (64 B) of ``for k in range(tb.n)`` in the neighbour sums, and one ``int`` counter
-    # (runs, accepted, ... > 256; 32 B) made before the one it replaces is freed. Floats come
-    # from CPython's float freelist. Zero is not reachable on CPython with int counters (on
-    # MicroPython ``for k in range(n)`` compiles to a counter loop and small ints are not
-    # objects, but floats are boxed heap objects there). On 3.11 the bound is tight enough that
-    # an array built and dropped each step (measured: 128 B) fails; other versions get room.
-    limit = 112 if sys.version_info[:2] == (3, 11) else 256
+    # Transient (peak above the level before and after): measured 32 B on CPython 3.11 in
+    # every case, the same for 1 step as for 2000: one ``int`` counter (runs, accepted, ...
+    # > 256) made before the one it replaces is freed. Floats come from CPython's float
+    # freelist and the loops are ``while`` loops (no range object). Zero is not reachable on
+    # CPython with int counters (on MicroPython small ints are not objects, but floats are boxed
+    # heap objects there). On 3.11 the bound is tight enough that a range object (64 B) or an
+    # array built and dropped each step (128 B) fails; other versions get room.
+    limit = 32 if sys.version_info[:2] == (3, 11) else 256
     assert 0 <= peak <= limit, peak
 
 
