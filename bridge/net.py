@@ -1,0 +1,132 @@
+"""Loopback-only UDP endpoints.
+
+Every socket this project opens binds and sends to the loopback interface (127.0.0.0/8 or ::1);
+anything else is refused here, before a socket exists, with the field and value named.
+"""
+
+from __future__ import annotations
+
+import ipaddress
+import socket
+from dataclasses import dataclass
+
+__all__ = ["Endpoint", "UdpLink", "free_udp_port", "require_loopback"]
+
+
+def require_loopback(field: str, host: str) -> str:
+    """Return ``host`` if it is a loopback address, else raise ``ValueError`` naming ``field``."""
+    h = "127.0.0.1" if host == "localhost" else host
+    try:
+        ip = ipaddress.ip_address(h)
+    except ValueError:
+        raise ValueError(f"{field} = {host!r} is not an IP address; allowed: 127.0.0.1 or ::1 "
+                         "(loopback only)") from None
+    if not ip.is_loopback:
+        raise ValueError(f"{field} = {host!r} is not a loopback address; allowed: 127.0.0.0/8 or "
+                         "::1 (this project never binds or sends anywhere else)")
+    return h
+
+
+@dataclass(frozen=True)
+class Endpoint:
+    """A validated loopback ``host:port``."""
+
+    host: str
+    port: int
+
+    def __post_init__(self) -> None:
+        require_loopback("host", self.host)
+        if isinstance(self.port, bool) or not isinstance(self.port, int) or not 0 <= self.port <= 65535:
+            raise ValueError(f"port = {self.port!r}; allowed: integer in [0, 65535]")
+
+    @classmethod
+    def parse(cls, text: str, *, field: str = "endpoint") -> Endpoint:
+        """``"127.0.0.1:14550"`` or ``"[::1]:14550"``."""
+        t = text.strip()
+        if t.startswith("["):
+            host, _, rest = t[1:].partition("]")
+            port_s = rest.lstrip(":")
+        else:
+            host, _, port_s = t.rpartition(":")
+        try:
+            port = int(port_s)
+        except ValueError:
+            raise ValueError(f"{field} = {text!r}; allowed: HOST:PORT with a loopback HOST") from None
+        require_loopback(field, host)
+        return cls(host, port)
+
+    @property
+    def family(self) -> int:
+        return socket.AF_INET6 if ":" in self.host else socket.AF_INET
+
+    def __str__(self) -> str:
+        return f"[{self.host}]:{self.port}" if ":" in self.host else f"{self.host}:{self.port}"
+
+
+def free_udp_port(host: str = "127.0.0.1") -> int:
+    """A UDP port on ``host`` that was free a moment ago (bind to port 0 and release)."""
+    require_loopback("host", host)
+    fam = socket.AF_INET6 if ":" in host else socket.AF_INET
+    with socket.socket(fam, socket.SOCK_DGRAM) as s:
+        s.bind((host, 0))
+        return int(s.getsockname()[1])
+
+
+class UdpLink:
+    """A non-blocking UDP socket bound to ``local``; sends to ``remote`` or, when ``remote`` is
+    None, to whoever last sent to it (the way a ground station answers a vehicle)."""
+
+    def __init__(self, local: Endpoint, remote: Endpoint | None = None) -> None:
+        if remote is not None and remote.family != local.family:
+            raise ValueError(f"remote = {remote} and local = {local} are of different IP families")
+        self.local = local
+        self.remote = remote
+        self._peer: tuple[str, int] | None = (remote.host, remote.port) if remote else None
+        self.sock = socket.socket(local.family, socket.SOCK_DGRAM)
+        try:
+            self.sock.bind((local.host, local.port))
+        except OSError as e:
+            self.sock.close()
+            raise ValueError(f"cannot bind UDP {local}: {e.strerror}") from None
+        self.sock.setblocking(False)
+        self.sent = 0
+        self.received = 0
+        self.send_errors = 0
+
+    @property
+    def port(self) -> int:
+        return int(self.sock.getsockname()[1])
+
+    def send(self, data: bytes) -> None:
+        if self._peer is None:
+            return
+        try:
+            self.sock.sendto(data, self._peer)
+            self.sent += 1
+        except OSError:  # e.g. ECONNREFUSED reported for an earlier datagram: nobody listening yet
+            self.send_errors += 1
+
+    def recv_all(self, limit: int = 256) -> list[bytes]:
+        """Every datagram waiting (at most ``limit``), without blocking."""
+        out = []
+        for _ in range(limit):
+            try:
+                data, addr = self.sock.recvfrom(65535)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError:  # ICMP port unreachable surfaced on a later recv
+                continue
+            if self.remote is None:
+                self._peer = (addr[0], addr[1])  # bound to loopback: peers are loopback too
+            out.append(data)
+            self.received += 1
+        return out
+
+    def close(self) -> None:
+        self.sock.close()
+
+    def __enter__(self) -> UdpLink:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

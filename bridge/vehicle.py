@@ -1,0 +1,481 @@
+"""The MAVLink face of one simulated vehicle (a plant), in the manner of PX4 SITL.
+
+A :class:`MavlinkVehicle` speaks MAVLink 2 as system ``sysid`` (component 1) on two UDP links,
+like a PX4 SITL instance: an *offboard* link (local ``14580+i`` <-> remote ``14540+i``) where the
+controller reads the attitude and sends ``SET_ATTITUDE_TARGET``, and a *ground-station* link
+(local ``18570+i`` -> ``14550``) where QGroundControl, MAVProxy or MAVSDK see it. Both links carry
+the same telemetry and accept the same commands.
+
+It serves HEARTBEAT (1 Hz), SYS_STATUS (1 Hz), ATTITUDE, ATTITUDE_QUATERNION and ATTITUDE_TARGET
+(rates changeable by MAV_CMD_SET_MESSAGE_INTERVAL), the PARAM protocol over the controller's
+parameter table (:mod:`firmware_model.params`), COMMAND_LONG with COMMAND_ACK
+(SET_MESSAGE_INTERVAL, REQUEST_MESSAGE incl. AUTOPILOT_VERSION, UNSUPPORTED otherwise), and
+answers MAVLink FTP with a NAK so clients fall back to the PARAM protocol at once.
+
+Frames: the plant's world frame is NED and its body frame FRD, so the attitude quaternion (body
+to NED, w first) and body rates go on the wire as they are.
+
+The vehicle holds the last body-rate setpoint. When setpoints stop for longer than
+``offboard_timeout`` (PX4's COM_OF_LOSS_T, 1 s) it holds zero rates and says so in a
+STATUSTEXT; it says so again when they come back. Everything that arrives malformed, unsigned
+(when signing is on) or addressed elsewhere is counted and dropped, never raised.
+
+The vehicle is driven by its owner: ``poll()`` handles what arrived, ``service(t)`` sends what
+is due at time ``t`` (simulated or wall-clock seconds; the vehicle has no clock of its own).
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, BinaryIO, ClassVar, Protocol
+
+from pymavlink.dialects.v20 import common as mav2
+
+from firmware_model.params import PARAMS, ParamStore, check_value, param_index
+
+from .net import Endpoint, UdpLink
+
+__all__ = [
+    "TYPE_MASK_BODY_RATES",
+    "MavlinkVehicle",
+    "RateSetpoint",
+    "VehiclePorts",
+    "VehicleState",
+    "euler_zyx",
+]
+
+#: SET_ATTITUDE_TARGET type_mask for "body rates only": ignore thrust (64) and attitude (128).
+TYPE_MASK_BODY_RATES = 64 | 128
+_IGNORE_RATES = 1 | 2 | 4
+_COMP = mav2.MAV_COMP_ID_AUTOPILOT1
+_CAPS = (mav2.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mav2.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
+         | mav2.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE)
+_STREAMS = {
+    mav2.MAVLINK_MSG_ID_HEARTBEAT: 1.0,
+    mav2.MAVLINK_MSG_ID_SYS_STATUS: 1.0,
+    mav2.MAVLINK_MSG_ID_ATTITUDE: 50.0,
+    mav2.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: 50.0,
+    mav2.MAVLINK_MSG_ID_ATTITUDE_TARGET: 10.0,
+}
+
+
+@dataclass(frozen=True)
+class VehiclePorts:
+    """UDP ports of vehicle ``i`` (all on 127.0.0.1 by default), after PX4 SITL."""
+
+    offboard_local: Endpoint
+    offboard_remote: Endpoint
+    gcs_local: Endpoint
+    gcs_remote: Endpoint
+
+    @classmethod
+    def px4(cls, i: int, *, host: str = "127.0.0.1", offboard_base: int = 14580,
+            offboard_remote_base: int = 14540, gcs_local_base: int = 18570,
+            gcs_port: int = 14550) -> VehiclePorts:
+        return cls(Endpoint(host, offboard_base + i), Endpoint(host, offboard_remote_base + i),
+                   Endpoint(host, gcs_local_base + i), Endpoint(host, gcs_port))
+
+
+class VehicleState(Protocol):
+    """What the vehicle reads from its plant."""
+
+    def attitude(self) -> tuple[float, float, float, float]:
+        """Unit quaternion body (FRD) to world (NED), w first."""
+
+    def body_rates(self) -> tuple[float, float, float]:
+        """Body rates being applied, rad/s (FRD)."""
+
+
+@dataclass
+class RateSetpoint:
+    """The body-rate setpoint the plant applies (rad/s, FRD) and when it arrived."""
+
+    omega: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    received_at: float = -math.inf
+    time_boot_ms: int = -1  # the sender's stamp (lockstep: the tick it answers)
+    count: int = 0
+
+
+@dataclass
+class Counters:
+    received: int = 0
+    sent: int = 0
+    bad_frames: int = 0
+    unsigned_rejected: int = 0
+    wrong_target: int = 0
+    setpoints: int = 0
+    setpoints_rejected: int = 0
+    params_set: int = 0
+    params_rejected: int = 0
+    commands: int = 0
+    unsupported_commands: int = 0
+    ftp_nak: int = 0
+    offboard_losses: int = 0
+    by_type: dict[str, int] = field(default_factory=dict)
+
+
+class _Link:
+    def __init__(self, name: str, udp: UdpLink, mav: Any) -> None:
+        self.name = name
+        self.udp = udp
+        self.mav = mav
+
+
+class MavlinkVehicle:
+    """MAVLink 2 vehicle ``sysid`` over two loopback UDP links (see module docstring)."""
+
+    def __init__(
+        self,
+        sysid: int,
+        ports: VehiclePorts,
+        params: ParamStore,
+        state: VehicleState,
+        *,
+        offboard_timeout: float = 1.0,
+        signing_key: bytes | None = None,
+        tlog: BinaryIO | None = None,
+        wall_clock_us: Callable[[], int] | None = None,
+        on_param_set: Callable[[str, float], None] | None = None,
+    ) -> None:
+        if isinstance(sysid, bool) or not isinstance(sysid, int) or not 1 <= sysid <= 255:
+            raise ValueError(f"sysid = {sysid!r}; allowed: integer in [1, 255]")
+        if not (math.isfinite(offboard_timeout) and offboard_timeout > 0):
+            raise ValueError(f"offboard_timeout = {offboard_timeout!r}; allowed: seconds > 0")
+        if signing_key is not None and len(signing_key) != 32:
+            raise ValueError(f"signing key of {len(signing_key)} bytes; allowed: exactly 32 bytes")
+        self.sysid = sysid
+        self.params = params
+        self.state = state
+        self.offboard_timeout = offboard_timeout
+        self.setpoint = RateSetpoint()
+        self.counters = Counters()
+        self.tlog = tlog
+        self._wall_us = wall_clock_us
+        self._param_hook = on_param_set
+        self._signing_key = signing_key
+        self.links: list[_Link] = []
+        self.offboard_lost = True  # no setpoint yet
+        self.time_s = 0.0
+        self._interval = dict(_STREAMS)
+        self._next_due = {mid: 0.0 for mid in _STREAMS}
+        try:
+            for name, local, remote in (("offboard", ports.offboard_local, ports.offboard_remote),
+                                        ("gcs", ports.gcs_local, ports.gcs_remote)):
+                udp = UdpLink(local, remote)
+                self.links.append(_Link(name, udp, self._new_mav()))
+        except Exception:
+            self.close()
+            raise
+
+    def _new_mav(self) -> Any:
+        m = mav2.MAVLink(None, srcSystem=self.sysid, srcComponent=_COMP)
+        m.robust_parsing = True
+        if self._signing_key is not None:
+            m.signing.secret_key = self._signing_key
+            m.signing.link_id = 0
+            m.signing.sign_outgoing = True
+            m.signing.allow_unsigned_callback = _allow_unsigned
+        return m
+
+    # ----------------------------------------------------------------- outgoing
+    def _send(self, msg: Any, *, only: str | None = None) -> None:
+        for link in self.links:
+            if only is not None and link.name != only:
+                continue
+            buf = msg.pack(link.mav)
+            link.mav.seq = (link.mav.seq + 1) % 256
+            link.udp.send(buf)
+            self.counters.sent += 1
+            if self.tlog is not None:
+                self._log(buf)
+
+    def _log(self, buf: bytes) -> None:
+        assert self.tlog is not None
+        us = self._wall_us() if self._wall_us is not None else int(self.time_s * 1e6)
+        self.tlog.write(struct.pack(">Q", us) + buf)
+
+    def _time_boot_ms(self) -> int:
+        return round(self.time_s * 1000.0) & 0xFFFFFFFF
+
+    def send_heartbeat(self) -> None:
+        base = mav2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mav2.MAV_MODE_FLAG_GUIDED_ENABLED
+        if not self.offboard_lost:
+            base |= mav2.MAV_MODE_FLAG_SAFETY_ARMED
+        m = self.links[0].mav.heartbeat_encode(
+            mav2.MAV_TYPE_QUADROTOR, mav2.MAV_AUTOPILOT_GENERIC, base, 0,
+            mav2.MAV_STATE_ACTIVE if not self.offboard_lost else mav2.MAV_STATE_STANDBY)
+        self._send(m)
+
+    def send_sys_status(self) -> None:
+        sensors = mav2.MAV_SYS_STATUS_SENSOR_3D_GYRO | mav2.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL
+        m = self.links[0].mav.sys_status_encode(sensors, sensors, sensors, 0, 0, -1, -1, 0,
+                                                self.counters.bad_frames % 65536, 0, 0, 0, 0)
+        self._send(m)
+
+    def send_attitude_quaternion(self, *, only: str | None = None) -> None:
+        w, x, y, z = self.state.attitude()
+        p, q, r = self.state.body_rates()
+        m = self.links[0].mav.attitude_quaternion_encode(self._time_boot_ms(), w, x, y, z, p, q, r)
+        self._send(m, only=only)
+
+    def send_attitude(self) -> None:
+        w, x, y, z = self.state.attitude()
+        roll, pitch, yaw = euler_zyx(w, x, y, z)
+        p, q, r = self.state.body_rates()
+        m = self.links[0].mav.attitude_encode(self._time_boot_ms(), roll, pitch, yaw, p, q, r)
+        self._send(m)
+
+    def send_attitude_target(self) -> None:
+        w, x, y, z = self.state.attitude()
+        p, q, r = self.applied_rates()
+        m = self.links[0].mav.attitude_target_encode(
+            self._time_boot_ms(), TYPE_MASK_BODY_RATES, [w, x, y, z], p, q, r, 0.0)
+        self._send(m)
+
+    def statustext(self, severity: int, text: str) -> None:
+        m = self.links[0].mav.statustext_encode(severity, text.encode()[:50])
+        self._send(m)
+
+    _SENDERS: ClassVar[dict[int, str]] = {
+        mav2.MAVLINK_MSG_ID_HEARTBEAT: "send_heartbeat",
+        mav2.MAVLINK_MSG_ID_SYS_STATUS: "send_sys_status",
+        mav2.MAVLINK_MSG_ID_ATTITUDE: "send_attitude",
+        mav2.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: "send_attitude_quaternion",
+        mav2.MAVLINK_MSG_ID_ATTITUDE_TARGET: "send_attitude_target",
+    }
+
+    def service(self, t: float) -> None:
+        """Advance the vehicle's notion of time to ``t`` (s): offboard-loss check, then every
+        stream that is due."""
+        self.time_s = t
+        self._check_offboard(t)
+        for mid, interval_hz in self._interval.items():
+            if interval_hz <= 0 or t + 1e-9 < self._next_due[mid]:
+                continue
+            getattr(self, self._SENDERS[mid])()
+            period = 1.0 / interval_hz
+            nxt = self._next_due[mid] + period
+            self._next_due[mid] = nxt if nxt > t else t + period
+
+    def _check_offboard(self, t: float) -> None:
+        lost = t - self.setpoint.received_at > self.offboard_timeout
+        if lost and not self.offboard_lost:
+            self.offboard_lost = True
+            self.counters.offboard_losses += 1
+            self.statustext(mav2.MAV_SEVERITY_WARNING,
+                            f"offboard lost > {self.offboard_timeout:g} s: holding zero rates")
+        elif not lost and self.offboard_lost:
+            self.offboard_lost = False
+            self.statustext(mav2.MAV_SEVERITY_INFO, "offboard setpoints resumed")
+
+    def applied_rates(self) -> tuple[float, float, float]:
+        """The rates the plant must apply now: the last setpoint, or zero after offboard loss."""
+        return (0.0, 0.0, 0.0) if self.offboard_lost else self.setpoint.omega
+
+    # ----------------------------------------------------------------- incoming
+    def poll(self, t: float | None = None) -> int:
+        """Handle every datagram waiting on both links; return how many messages were handled.
+        ``t`` stamps setpoints (defaults to the last ``service`` time)."""
+        now = self.time_s if t is None else t
+        n = 0
+        for link in self.links:
+            for data in link.udp.recv_all():
+                if self.tlog is not None:
+                    self._log(data)
+                try:
+                    msgs = link.mav.parse_buffer(data) or []
+                except Exception:  # pymavlink raises on some malformed input
+                    self.counters.bad_frames += 1
+                    continue
+                for msg in msgs:
+                    n += 1
+                    self._handle(link, msg, now)
+        return n
+
+    def _handle(self, link: _Link, msg: Any, now: float) -> None:
+        c = self.counters
+        typ = msg.get_type()
+        if typ == "BAD_DATA" or typ.startswith("UNKNOWN"):  # bad CRC/length, or unknown id
+            c.bad_frames += 1
+            return
+        if self._signing_key is not None and not getattr(msg, "_signed", False):
+            c.unsigned_rejected += 1
+            return
+        c.received += 1
+        c.by_type[typ] = c.by_type.get(typ, 0) + 1
+        target = getattr(msg, "target_system", None)
+        if target is not None and target not in (0, self.sysid):
+            c.wrong_target += 1
+            return
+        handler = _HANDLERS.get(typ)
+        if handler is not None:
+            handler(self, link, msg, now)
+
+    def _on_set_attitude_target(self, link: _Link, msg: Any, now: float) -> None:
+        rates = (float(msg.body_roll_rate), float(msg.body_pitch_rate), float(msg.body_yaw_rate))
+        if msg.type_mask & _IGNORE_RATES or not all(math.isfinite(v) for v in rates):
+            self.counters.setpoints_rejected += 1
+            self.statustext(mav2.MAV_SEVERITY_WARNING,
+                            f"SET_ATTITUDE_TARGET type_mask={msg.type_mask} or rates rejected")
+            return
+        self.setpoint = RateSetpoint(rates, now, int(msg.time_boot_ms), self.setpoint.count + 1)
+        self.counters.setpoints += 1
+        if self.offboard_lost:
+            self._check_offboard(now)
+
+    def _param_value(self, k: int) -> Any:
+        name, typ = PARAMS[k][0], PARAMS[k][1]
+        v = self.params.values[k]
+        if typ == "i":
+            ptype = mav2.MAV_PARAM_TYPE_INT32
+            wire = struct.unpack("<f", struct.pack("<i", int(v)))[0]  # bytewise, as PX4
+        else:
+            ptype = mav2.MAV_PARAM_TYPE_REAL32
+            wire = v
+        return self.links[0].mav.param_value_encode(name.encode(), wire, ptype, len(PARAMS), k)
+
+    def _on_param_request_list(self, link: _Link, msg: Any, now: float) -> None:
+        for k in range(len(PARAMS)):
+            self._send(self._param_value(k), only=link.name)
+
+    def _on_param_request_read(self, link: _Link, msg: Any, now: float) -> None:
+        k = int(msg.param_index)
+        if k < 0:
+            k = param_index(_param_id(msg.param_id))
+        if 0 <= k < len(PARAMS):
+            self._send(self._param_value(k), only=link.name)
+
+    def _on_param_set(self, link: _Link, msg: Any, now: float) -> None:
+        name = _param_id(msg.param_id)
+        k = param_index(name)
+        if k < 0:
+            self.counters.params_rejected += 1
+            self.statustext(mav2.MAV_SEVERITY_WARNING, f"unknown parameter {name[:30]}")
+            return
+        raw = float(msg.param_value)
+        if PARAMS[k][1] == "i":
+            value: float = float(struct.unpack("<i", struct.pack("<f", raw))[0])
+            if msg.param_type not in (mav2.MAV_PARAM_TYPE_INT32, mav2.MAV_PARAM_TYPE_INT16,
+                                      mav2.MAV_PARAM_TYPE_INT8, mav2.MAV_PARAM_TYPE_UINT8,
+                                      mav2.MAV_PARAM_TYPE_UINT16, mav2.MAV_PARAM_TYPE_UINT32):
+                value = raw  # a client that sent the value as a plain float
+        else:
+            value = raw
+        try:
+            check_value(name, value)
+            self.params.set(name, value)
+            self.counters.params_set += 1
+            if self._param_hook is not None:
+                self._param_hook(name, value)
+        except (KeyError, ValueError) as e:
+            self.counters.params_rejected += 1
+            self.statustext(mav2.MAV_SEVERITY_WARNING, str(e)[:50])
+        # PARAM_SET is always answered with the value now in force (unchanged on rejection)
+        self._send(self._param_value(k))
+
+    def _ack(self, link: _Link, msg: Any, result: int) -> None:
+        m = link.mav.command_ack_encode(msg.command, result, 0, 0, msg.get_srcSystem(),
+                                        msg.get_srcComponent())
+        self._send(m, only=link.name)
+
+    def _on_command_long(self, link: _Link, msg: Any, now: float) -> None:
+        c = self.counters
+        c.commands += 1
+        if msg.target_component not in (0, _COMP):
+            c.wrong_target += 1
+            return
+        cmd = int(msg.command)
+        if cmd == mav2.MAV_CMD_SET_MESSAGE_INTERVAL:
+            mid = int(msg.param1)
+            interval_us = float(msg.param2)
+            if mid not in self._interval or not math.isfinite(interval_us):
+                self._ack(link, msg, mav2.MAV_RESULT_DENIED)
+                return
+            if interval_us == -1:
+                self._interval[mid] = 0.0
+            elif interval_us == 0:
+                self._interval[mid] = _STREAMS[mid]
+            elif interval_us > 0:
+                self._interval[mid] = min(1e6 / interval_us, 1000.0)
+            else:
+                self._ack(link, msg, mav2.MAV_RESULT_DENIED)
+                return
+            self._next_due[mid] = self.time_s
+            self._ack(link, msg, mav2.MAV_RESULT_ACCEPTED)
+        elif cmd == mav2.MAV_CMD_REQUEST_MESSAGE:
+            mid = int(msg.param1)
+            if mid == mav2.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
+                self._ack(link, msg, mav2.MAV_RESULT_ACCEPTED)
+                self._send(self._autopilot_version(link), only=link.name)
+            elif mid in self._SENDERS:
+                self._ack(link, msg, mav2.MAV_RESULT_ACCEPTED)
+                getattr(self, self._SENDERS[mid])()
+            else:
+                self._ack(link, msg, mav2.MAV_RESULT_UNSUPPORTED)
+        elif cmd == mav2.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
+            self._ack(link, msg, mav2.MAV_RESULT_ACCEPTED)
+            self._send(self._autopilot_version(link), only=link.name)
+        else:
+            c.unsupported_commands += 1
+            self._ack(link, msg, mav2.MAV_RESULT_UNSUPPORTED)
+
+    def _autopilot_version(self, link: _Link) -> Any:
+        return link.mav.autopilot_version_encode(
+            _CAPS, 0x00010000, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, self.sysid)
+
+    def _on_ftp(self, link: _Link, msg: Any, now: float) -> None:
+        req = bytes(msg.payload)
+        seq = struct.unpack_from("<H", req, 0)[0] if len(req) >= 2 else 0
+        session = req[2] if len(req) > 2 else 0
+        opcode = req[3] if len(req) > 3 else 0
+        # NAK (129) with FileNotFound (10) for opens, UnknownCommand (9) otherwise: no MAVFTP
+        err = 10 if opcode in (4, 6, 7) else 9
+        payload = bytearray(251)
+        struct.pack_into("<HBBBBBB", payload, 0, (seq + 1) % 65536, session, 129, 1, opcode, 0, 0)
+        payload[12] = err
+        m = link.mav.file_transfer_protocol_encode(0, msg.get_srcSystem(), msg.get_srcComponent(),
+                                                   list(payload))
+        self.counters.ftp_nak += 1
+        self._send(m, only=link.name)
+
+    def close(self) -> None:
+        for link in self.links:
+            link.udp.close()
+
+    def __enter__(self) -> MavlinkVehicle:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def _allow_unsigned(mav: Any, msgid: int) -> bool:
+    # with signing on, unsigned frames are rejected by the vehicle itself (counted), except none
+    return False
+
+
+def _param_id(raw: Any) -> str:
+    s = raw.decode(errors="replace") if isinstance(raw, bytes) else str(raw)
+    return s.split("\x00", 1)[0]
+
+
+def euler_zyx(w: float, x: float, y: float, z: float) -> tuple[float, float, float]:
+    """Roll, pitch, yaw (rad; ZYX, as MAVLink ATTITUDE) of a unit quaternion body -> NED."""
+    roll = math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
+    s = 2.0 * (w * y - z * x)
+    pitch = math.copysign(math.pi / 2, s) if abs(s) >= 1.0 else math.asin(s)
+    yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+    return roll, pitch, yaw
+
+
+_HANDLERS: dict[str, Callable[[MavlinkVehicle, _Link, Any, float], None]] = {
+    "SET_ATTITUDE_TARGET": MavlinkVehicle._on_set_attitude_target,
+    "PARAM_REQUEST_LIST": MavlinkVehicle._on_param_request_list,
+    "PARAM_REQUEST_READ": MavlinkVehicle._on_param_request_read,
+    "PARAM_SET": MavlinkVehicle._on_param_set,
+    "COMMAND_LONG": MavlinkVehicle._on_command_long,
+    "FILE_TRANSFER_PROTOCOL": MavlinkVehicle._on_ftp,
+}
