@@ -37,7 +37,12 @@ started from a quaternion perturbed by one ulp departs from itself exactly as mu
 a property of the discontinuous law, not an error of either engine. Before the agents chatter the
 two modes agree to ~1e-15; through chattering only ``exact=True`` reproduces the numpy run.
 
-Fleets from :data:`PARALLEL_MIN_AGENTS` agents on use all of numba's threads, smaller ones one.
+Fleets from :data:`PARALLEL_MIN_AGENTS` agents on use all of numba's threads, smaller ones one;
+below :data:`SMALL_MAX_AGENTS` the fast mode runs a plain loop instead of the blocked kernel
+(starting the thread pool costs ~1 us per step, more than such a fleet's whole step). Measured
+here (2 cores, OpenMP layer): ~0.6 us + 33 ns/agent (plain loop), ~1.4 us + 20 ns/agent
+(blocked, one thread), ~11 ns/agent (blocked, two threads, 1e5 agents). With numba's
+``workqueue`` threading layer a parallel region costs tens of microseconds instead.
 """
 
 from __future__ import annotations
@@ -53,12 +58,14 @@ from .errors import ConfigError
 from .graphs import Graph
 from .protocols import Protocol
 
-__all__ = ["BLOCK", "PARALLEL_MIN_AGENTS", "NumbaEngine"]
+__all__ = ["BLOCK", "PARALLEL_MIN_AGENTS", "SMALL_MAX_AGENTS", "NumbaEngine"]
 
 Array = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 #: Fleets at least this large run on all of numba's threads (smaller ones on one thread).
-PARALLEL_MIN_AGENTS = 4096
+PARALLEL_MIN_AGENTS = 512
+#: Fleets smaller than this (on one thread) use the plain-loop kernel in the fast mode.
+SMALL_MAX_AGENTS = 64
 #: Agents per block of the fast step (its scratch, 3 floats per agent, stays in L1).
 BLOCK = 512
 # Same switch point as fta_hil.so3._SMALL for the series of sin(t)/t.
@@ -272,8 +279,8 @@ def _step_fast(
 ) -> int:  # pragma: no cover - compiled
     """One fast step from buffer ``a`` into buffer ``b``; returns how many agents left the ball.
 
-    The agents are cut into blocks of ``U0s.shape[1]``; chunk ``t`` of ``U0s.shape[0]`` (one per
-    thread) runs its share of the blocks with its own scratch rows ``U*s[t]``. Per block:
+    Chunk ``t`` of ``U0s.shape[0]`` (one per thread) takes an equal share of the agents, in
+    blocks of ``U0s.shape[1]``, with its own scratch rows ``U*s[t]``. Per block:
     (1) gather the neighbour sums; (2) protocol 1: one branch-free loop gives every agent the
     sign law's ``exp_q(h omega)`` from ``ch``/``sh`` and updates its quaternion and rotation
     vector; (3) the ``general`` agents (sorted: the Lipschitz ones, or every agent under
@@ -282,13 +289,12 @@ def _step_fast(
     n = xa0.shape[0]
     nchunk = U0s.shape[0]
     block = U0s.shape[1]
-    nblk = (n + block - 1) // block
     nbad = 0
     for t in numba.prange(nchunk):
         bad = 0
-        for blk in range(t * nblk // nchunk, (t + 1) * nblk // nchunk):
-            lo = blk * block
-            hi = min(n, lo + block)
+        hi_t = (t + 1) * n // nchunk
+        for lo in range(t * n // nchunk, hi_t, block):
+            hi = min(hi_t, lo + block)
             for i in range(lo, hi):
                 xi0 = xa0[i]
                 xi1 = xa1[i]
@@ -363,6 +369,118 @@ def _step_fast(
     return nbad
 
 
+@numba.njit(cache=True, error_model="numpy")
+def _fast_sign_exp(
+    u0: float, u1: float, u2: float, x0: float, x1: float, x2: float, radial: bool,
+    zero_tol: float, ch: float, sh: float,
+) -> tuple[float, float, float, float]:  # pragma: no cover - compiled
+    """Fast mode, sign agent: ``exp_q(h omega)`` (the formulas of :func:`_step_fast` (2))."""
+    nu = math.sqrt(u0 * u0 + u1 * u1 + u2 * u2)
+    nx = math.sqrt(x0 * x0 + x1 * x1 + x2 * x2)
+    at_zero = nu <= zero_tol
+    use_x = at_zero & radial & (nx > 0.0)
+    zero = at_zero & ~use_x
+    den = nx if use_x else (1.0 if zero else nu)
+    s = 0.0 if zero else sh
+    return (
+        1.0 if zero else ch,
+        s * ((x0 if use_x else u0) / den),
+        s * ((x1 if use_x else u1) / den),
+        s * ((x2 if use_x else u2) / den),
+    )
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _fast_general_exp(
+    u0: float, u1: float, u2: float, number: int, gi: float, lim: float, h: float,
+) -> tuple[float, float, float, float]:  # pragma: no cover - compiled
+    """Fast mode, Lipschitz agent or protocol 2: ``exp_q(h omega)`` (:func:`_step_fast` (3))."""
+    v0 = gi * u0
+    v1 = gi * u1
+    v2 = gi * u2
+    if number == 1:
+        nv = math.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
+        if nv > lim:
+            sc = lim / nv
+            v0 = v0 * sc
+            v1 = v1 * sc
+            v2 = v2 * sc
+    a0 = h * v0
+    a1 = h * v1
+    a2 = h * v2
+    half = 0.5 * math.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
+    k = 0.5 * _sinc(half)
+    return math.cos(half), k * a0, k * a1, k * a2
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _compose_scalar(
+    w1: float, x1: float, y1: float, z1: float, ew: float, e0: float, e1: float, e2: float,
+) -> tuple[float, float, float, float, float]:  # pragma: no cover - compiled
+    """:func:`_compose` on scalars: ``(q_b, kx)`` with ``x_b = kx * (qx, qy, qz)``."""
+    qw = w1 * ew - x1 * e0 - y1 * e1 - z1 * e2
+    qx = w1 * e0 + x1 * ew + y1 * e2 - z1 * e1
+    qy = w1 * e1 - x1 * e2 + y1 * ew + z1 * e0
+    qz = w1 * e2 + x1 * e1 - y1 * e0 + z1 * ew
+    nq = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+    qw /= nq
+    qx /= nq
+    qy /= nq
+    qz /= nq
+    return qw, qx, qy, qz, _log_coefficient(math.sqrt(qx * qx + qy * qy + qz * qz), qw)
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _step_small(
+    xa0: Array, xa1: Array, xa2: Array, qa0: Array, qa1: Array, qa2: Array, qa3: Array,
+    xb0: Array, xb1: Array, xb2: Array, qb0: Array, qb1: Array, qb2: Array, qb3: Array,
+    indptr: NDArray[np.int32], indices: NDArray[np.int32], data: Array, number: int,
+    is_general: NDArray[np.int8], gain: Array, limit: Array, radial: bool, zero_tol: float,
+    ch: Array, sh: Array, h: float,
+) -> int:  # pragma: no cover - compiled
+    """:func:`_step_fast` for small fleets: one plain loop, no thread pool (whose start costs
+    about a microsecond per step), the same arithmetic (a test checks bit equality). No
+    array is passed to a helper, so no reference counting happens per agent."""
+    bad = 0
+    for i in range(xa0.shape[0]):
+        xi0 = xa0[i]
+        xi1 = xa1[i]
+        xi2 = xa2[i]
+        u0 = 0.0
+        u1 = 0.0
+        u2 = 0.0
+        if number == 1:
+            for p in range(indptr[i], indptr[i + 1]):
+                j = indices[p]
+                w = data[p]
+                u0 += w * (xa0[j] - xi0)
+                u1 += w * (xa1[j] - xi1)
+                u2 += w * (xa2[j] - xi2)
+        else:
+            for p in range(indptr[i], indptr[i + 1]):
+                j = indices[p]
+                w = data[p]
+                u0 += w * _sign(xa0[j] - xi0)
+                u1 += w * _sign(xa1[j] - xi1)
+                u2 += w * _sign(xa2[j] - xi2)
+        if is_general[i]:
+            ew, e0, e1, e2 = _fast_general_exp(u0, u1, u2, number, gain[i], limit[i], h)
+        else:
+            ew, e0, e1, e2 = _fast_sign_exp(
+                u0, u1, u2, xi0, xi1, xi2, radial, zero_tol, ch[i], sh[i]
+            )
+        qw, qx, qy, qz, kx = _compose_scalar(qa0[i], qa1[i], qa2[i], qa3[i], ew, e0, e1, e2)
+        qb0[i] = qw
+        qb1[i] = qx
+        qb2[i] = qy
+        qb3[i] = qz
+        xb0[i] = kx * qx
+        xb1[i] = kx * qy
+        xb2[i] = kx * qz
+        bad += 1 if qw <= 0.0 else 0
+    return bad
+
+
 @numba.njit(parallel=True, cache=True, error_model="numpy")
 def _step_exact(
     xa0: Array, xa1: Array, xa2: Array, qa0: Array, qa1: Array, qa2: Array, qa3: Array,
@@ -396,25 +514,34 @@ def _step_exact(
 
 
 @numba.njit(cache=True, error_model="numpy")
-def _advance(
-    nsteps: int, cur: int, Q: Array, X: Array, exact: bool,
+def _first_exit(Q: Array, b: int) -> int:  # pragma: no cover - compiled
+    """First agent whose quaternion in buffer ``b`` has ``w <= 0``."""
+    for i in range(Q.shape[2]):
+        if Q[b, 0, i] <= 0.0:
+            return i
+    return -1
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _advance_fast(
+    nsteps: int, cur: int, Q: Array, X: Array,
     indptr: NDArray[np.int32], indices: NDArray[np.int32], data: Array, number: int,
-    code: NDArray[np.int8], general: IntArray, is_general: NDArray[np.int8], gain: Array,
-    limit: Array, radial: bool, zero_tol: float, ch: Array, sh: Array, h: float,
-    U0s: Array, U1s: Array, U2s: Array,
+    general: IntArray, is_general: NDArray[np.int8], gain: Array, limit: Array,
+    radial: bool, zero_tol: float, ch: Array, sh: Array, h: float,
+    U0s: Array, U1s: Array, U2s: Array, small: bool,
 ) -> tuple[int, int, int]:  # pragma: no cover - compiled
-    """``nsteps`` steps from buffer ``cur``; returns ``(step, agent, cur)`` with ``step = -1``
-    when no agent left the ball, else the state stays in the returned ``cur`` as it was before
-    step ``step``, and ``agent`` is the first agent whose new ``w`` was ``<= 0``."""
-    n = Q.shape[2]
+    """``nsteps`` fast steps from buffer ``cur`` (``small``: the plain-loop kernel); returns
+    ``(step, agent, cur)`` with ``step = -1`` when no agent left the ball, else the state stays
+    in the returned ``cur`` as it was before step ``step``, and ``agent`` is the first agent
+    whose new ``w`` was ``<= 0``."""
     for k in range(nsteps):
         b = 1 - cur
-        if exact:
-            nbad = _step_exact(
+        if small:
+            nbad = _step_small(
                 X[cur, 0], X[cur, 1], X[cur, 2], Q[cur, 0], Q[cur, 1], Q[cur, 2], Q[cur, 3],
                 X[b, 0], X[b, 1], X[b, 2], Q[b, 0], Q[b, 1], Q[b, 2], Q[b, 3],
-                indptr, indices, data, number, code, gain, limit, radial, zero_tol, h,
-                U0s.shape[0],
+                indptr, indices, data, number, is_general, gain, limit, radial, zero_tol,
+                ch, sh, h,
             )
         else:
             nbad = _step_fast(
@@ -424,9 +551,28 @@ def _advance(
                 zero_tol, ch, sh, h, U0s, U1s, U2s,
             )
         if nbad > 0:
-            for i in range(n):
-                if Q[b, 0, i] <= 0.0:
-                    return k, i, cur
+            return k, _first_exit(Q, b), cur
+        cur = b
+    return -1, -1, cur
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _advance_exact(
+    nsteps: int, cur: int, Q: Array, X: Array,
+    indptr: NDArray[np.int32], indices: NDArray[np.int32], data: Array, number: int,
+    code: NDArray[np.int8], gain: Array, limit: Array, radial: bool, zero_tol: float,
+    h: float, nchunk: int,
+) -> tuple[int, int, int]:  # pragma: no cover - compiled
+    """:func:`_advance_fast` with the bit-exact step."""
+    for k in range(nsteps):
+        b = 1 - cur
+        nbad = _step_exact(
+            X[cur, 0], X[cur, 1], X[cur, 2], Q[cur, 0], Q[cur, 1], Q[cur, 2], Q[cur, 3],
+            X[b, 0], X[b, 1], X[b, 2], Q[b, 0], Q[b, 1], Q[b, 2], Q[b, 3],
+            indptr, indices, data, number, code, gain, limit, radial, zero_tol, h, nchunk,
+        )
+        if nbad > 0:
+            return k, _first_exit(Q, b), cur
         cur = b
     return -1, -1, cur
 
@@ -459,8 +605,11 @@ class NumbaEngine:
     law at the current ``x``) are assembled on access (copies); the state itself lives in the
     struct-of-arrays buffers ``Q`` and ``X`` (see the module docstring).
 
-    ``exact``: bit for bit the numpy engine (slower) instead of the fast kernel.
+    ``exact``: bit for bit the numpy engine (slower) instead of the fast kernels.
     ``parallel``: ``None`` uses all of numba's threads from :data:`PARALLEL_MIN_AGENTS` agents on.
+    ``kernel`` (fast mode): ``"small"`` plain loop, ``"blocked"`` vectorised blocks on the thread
+    pool, ``"auto"`` the first below :data:`SMALL_MAX_AGENTS` agents on one thread. All give
+    the same bits.
     Only plain protocols (paper's law, ideal actuator) are supported.
     """
 
@@ -474,6 +623,7 @@ class NumbaEngine:
         *,
         exact: bool = False,
         parallel: bool | None = None,
+        kernel: str = "auto",
     ) -> None:
         protocol.validate_for(graph)
         if not protocol.is_plain:
@@ -491,6 +641,14 @@ class NumbaEngine:
         self.n = n
         self.exact = bool(exact)
         self.parallel = n >= PARALLEL_MIN_AGENTS if parallel is None else bool(parallel)
+        if kernel not in ("auto", "small", "blocked"):
+            raise ConfigError("kernel", kernel, "auto | small | blocked")
+        if kernel == "small" and self.parallel:
+            raise ConfigError("kernel", kernel, "blocked (or auto) with parallel=True")
+        if kernel == "auto":
+            kernel = "small" if n < SMALL_MAX_AGENTS and not self.parallel else "blocked"
+        #: fast-mode kernel: "small" (plain loop) or "blocked" (vectorised, thread pool)
+        self.kernel = kernel
         self.block = BLOCK
         self.h = 0.0
         self.Q = np.empty((2, 4, n))
@@ -580,7 +738,7 @@ class NumbaEngine:
         self._half_angles(h)
         saved = numba.get_num_threads()
         threads = saved if self.parallel else 1
-        if self._scratch[0].shape != (threads, self.block):
+        if not self.exact and self._scratch[0].shape != (threads, self.block):
             self._scratch = (
                 np.empty((threads, self.block)),
                 np.empty((threads, self.block)),
@@ -588,12 +746,19 @@ class NumbaEngine:
             )
         numba.set_num_threads(threads)
         try:
-            k, agent, cur = _advance(
-                int(nsteps), self.cur, self.Q, self.X, self.exact, self._indptr,
-                self._indices, self._data, self._number, self._code, self._general,
-                self._is_general, self._gain, self._limit, self._radial, self._zero_tol,
-                self._ch, self._sh, h, *self._scratch,
-            )
+            if self.exact:
+                k, agent, cur = _advance_exact(
+                    int(nsteps), self.cur, self.Q, self.X, self._indptr, self._indices,
+                    self._data, self._number, self._code, self._gain, self._limit,
+                    self._radial, self._zero_tol, h, threads,
+                )
+            else:
+                k, agent, cur = _advance_fast(
+                    int(nsteps), self.cur, self.Q, self.X, self._indptr, self._indices,
+                    self._data, self._number, self._general, self._is_general, self._gain,
+                    self._limit, self._radial, self._zero_tol, self._ch, self._sh, h,
+                    *self._scratch, self.kernel == "small",
+                )
         finally:
             numba.set_num_threads(saved)
         self.cur = int(cur)

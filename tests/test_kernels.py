@@ -96,13 +96,14 @@ def _min_sign_drive(g: Graph, pr: Protocol, x: Array) -> float:
     return float(np.min(np.linalg.norm(u[code == 0], axis=1))) if np.any(code == 0) else math.inf
 
 
+@pytest.mark.parametrize("kernel", ["small", "blocked"])
 @pytest.mark.parametrize("name", CASES)
-def test_fast_mode_matches_numpy_to_1e12_over_2000_steps(name: str) -> None:
+def test_fast_mode_matches_numpy_to_1e12_over_2000_steps(name: str, kernel: str) -> None:
     g, pr, x0 = _case(name)
     # protocol 1: a step where no sign agent reaches its local consensus within 2000 steps;
     # protocol 2 and the radial triangle are insensitive and run right through chattering
     h = 1e-4 if pr.number == 1 and name != "radial-triangle" else 1e-3
-    ref, eng = _engines(g, pr, x0, h)
+    ref, eng = _engines(g, pr, x0, h, kernel=kernel)
     np.testing.assert_allclose(eng.omega, ref.omega, rtol=0, atol=1e-14)
     for _ in range(4):
         assert ref.advance(h, 500) is None
@@ -134,7 +135,8 @@ def test_fast_mode_through_chattering_stays_within_the_chattering_envelope() -> 
     assert d_twin <= 20 * gmax * h
 
 
-def test_one_step_matches_numpy_at_rounding_including_zero_drive() -> None:
+@pytest.mark.parametrize("kernel", ["small", "blocked"])
+def test_one_step_matches_numpy_at_rounding_including_zero_drive(kernel: str) -> None:
     rng = np.random.default_rng(11)
     n = 30
     g = Graph.complete(n)
@@ -146,7 +148,7 @@ def test_one_step_matches_numpy_at_rounding_including_zero_drive() -> None:
             AgentLaw("sign", 1.3) if i % 3 else AgentLaw("saturated", 2.0, 0.4) for i in range(n)
         )
         pr = Protocol(1, laws=laws, sign_zero="radial" if radial else "zero", zero_tol=0.0)
-        ref, eng = _engines(g, pr, x0, 0.02)
+        ref, eng = _engines(g, pr, x0, 0.02, kernel=kernel)
         assert np.array_equal(eng.omega, compute_rates(pr, g, ref.x))
         ref.advance(0.02, 1)
         eng.advance(0.02, 1)
@@ -177,16 +179,27 @@ def test_ball_exit_reports_the_same_step_and_agent(exact: bool, parallel: bool) 
     assert np.array_equal(eng.x, after)
 
 
-def test_parallel_kernel_equals_serial_kernel_bitwise() -> None:
-    n = 5000
+@pytest.mark.parametrize("number", [1, 2])
+def test_every_fast_kernel_gives_the_same_bits(number: int) -> None:
+    n = 3001  # blocks of 512 do not divide it, nor do two threads' shares
     rng = np.random.default_rng(3)
     g = Graph.ring(n)
-    pr = Protocol.protocol1(n, lipschitz_agents=[0, 17, 2500], lipschitz_kind="saturated", limit=0.5)
+    if number == 1:
+        pr = Protocol.protocol1(
+            n, lipschitz_agents=[0, 17, 511, 512, 2500], lipschitz_kind="saturated", limit=0.5
+        )
+    else:
+        pr = Protocol.protocol2(n, gain=0.7)
     q0 = so3.quat_exp(rng.uniform(-1.0, 1.0, (n, 3)))
-    a = NumbaEngine(g, pr, q0, parallel=False)
-    b = NumbaEngine(g, pr, q0, parallel=True)
-    assert a.advance(1e-3, 50) is None and b.advance(1e-3, 50) is None
-    assert np.array_equal(a.x, b.x) and np.array_equal(a.q, b.q)
+    engines = [
+        NumbaEngine(g, pr, q0, parallel=False, kernel="small"),
+        NumbaEngine(g, pr, q0, parallel=False, kernel="blocked"),
+        NumbaEngine(g, pr, q0, parallel=True),
+    ]
+    for e in engines:
+        assert e.advance(1e-3, 50) is None
+    for e in engines[1:]:
+        assert np.array_equal(e.x, engines[0].x) and np.array_equal(e.q, engines[0].q)
 
 
 def test_log_coefficient_matches_atan2_to_rounding() -> None:
@@ -228,7 +241,12 @@ def test_bad_input_is_refused() -> None:
         NumbaEngine(g, pr.with_discretisation(Discretisation("boundary")), q0)
     with pytest.raises(ConfigError, match="protocol agents"):
         NumbaEngine(g, Protocol.protocol1(5), q0)
+    with pytest.raises(ConfigError, match="kernel"):
+        NumbaEngine(g, pr, q0, kernel="vector")
+    with pytest.raises(ConfigError, match="kernel"):
+        NumbaEngine(g, pr, q0, kernel="small", parallel=True)
     eng = NumbaEngine(g, pr, q0)
+    assert eng.kernel == "small" and not eng.parallel
     with pytest.raises(ConfigError, match="h"):
         eng.advance(float("nan"), 1)
     assert eng.advance(1e-3, 0) is None
