@@ -13,7 +13,7 @@ controller steps, and every plant advances one base period under the command it 
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -28,7 +28,7 @@ from .graphs import Graph
 from .protocols import Protocol
 from .sim import _plant_step
 
-__all__ = ["ReferenceFleet", "params_for_agent", "run_reference"]
+__all__ = ["ReferenceFleet", "WireModel", "params_for_agent", "run_reference"]
 
 Array = NDArray[np.float64]
 _DISC = {"plain": fwp.DISC_PLAIN, "boundary": fwp.DISC_BOUNDARY, "implicit": fwp.DISC_IMPLICIT}
@@ -77,6 +77,26 @@ def params_for_agent(protocol: Protocol, i: int, *, base_hz: float, rate_div: in
         raise ConfigError(f"agent {i} firmware parameter", str(e), "the firmware's ranges") from None
 
 
+@dataclass(frozen=True)
+class WireModel:
+    """What the links between plant, controller and neighbours do to the numbers, so the
+    reference can reproduce a networked fleet bit for bit: MAVLink carries attitudes and rate
+    setpoints as float32; a mesh may quantise neighbour states (CAN: int16 counts)."""
+
+    attitude_f32: bool = False
+    command_f32: bool = False
+    state_roundtrip: Callable[[float, float, float], tuple[float, float, float]] | None = None
+
+    @classmethod
+    def mavlink(cls, state_roundtrip: Callable[[float, float, float], tuple[float, float, float]]
+                | None = None) -> WireModel:
+        return cls(True, True, state_roundtrip)
+
+
+def _f32(v: float) -> float:
+    return float(np.float32(v))
+
+
 @dataclass
 class ReferenceFleet:
     """Plants (quaternions, exact SO(3) zero-order hold) and firmware controllers."""
@@ -86,10 +106,12 @@ class ReferenceFleet:
     q: Array
     base_dt: float
     tick: int = 0
+    wire: WireModel = WireModel()
 
     @classmethod
     def build(cls, graph: Graph, protocol: Protocol, x0: Array, *, dt: float,
-              rate_div: int = 1, stores: Sequence[fwp.ParamStore] | None = None) -> ReferenceFleet:
+              rate_div: int = 1, stores: Sequence[fwp.ParamStore] | None = None,
+              wire: WireModel | None = None) -> ReferenceFleet:
         """Fleet whose controllers run every ``rate_div`` base ticks of ``dt / rate_div`` s."""
         protocol.validate_for(graph)
         x = so3.validate_rotvecs(x0, field="x0")
@@ -106,21 +128,28 @@ class ReferenceFleet:
             for k in range(A.indptr[i], A.indptr[i + 1]):
                 c.add_neighbour(int(A.indices[k]), float(A.data[k]))
             ctrls.append(c)
-        return cls(graph, ctrls, so3.quat_exp(x, libm=True), base_dt)
+        return cls(graph, ctrls, so3.quat_exp(x, libm=True), base_dt, wire=wire or WireModel())
 
     def step(self) -> Array:
         """One lockstep base tick; returns the commands applied over it, ``(n, 3)`` rad/s."""
         k = self.tick
         ctrls = self.controllers
+        wire = self.wire
+        qin = self.q.astype(np.float32).astype(np.float64) if wire.attitude_f32 else self.q
         for i, c in enumerate(ctrls):
-            q = self.q[i]
+            q = qin[i]
             c.set_attitude(float(q[0]), float(q[1]), float(q[2]), float(q[3]))
         A = self.graph.adjacency
+        rt = wire.state_roundtrip
         for i, c in enumerate(ctrls):
-            xi = c.x
+            x0, x1, x2 = c.x[0], c.x[1], c.x[2]
+            if rt is not None:
+                x0, x1, x2 = rt(x0, x1, x2)
             for j in A.indices[A.indptr[i] : A.indptr[i + 1]]:
-                ctrls[int(j)].table.update(i, xi[0], xi[1], xi[2], k)
+                ctrls[int(j)].table.update(i, x0, x1, x2, k)
         omega = np.array([list(c.step(k)) for c in ctrls])
+        if wire.command_f32:
+            omega = omega.astype(np.float32).astype(np.float64)
         self.q = _plant_step(self.q, omega, self.base_dt)
         self.tick = k + 1
         return omega
@@ -131,9 +160,9 @@ class ReferenceFleet:
 
 
 def run_reference(graph: Graph, protocol: Protocol, x0: Array, *, dt: float, steps: int,
-                  rate_div: int = 1) -> tuple[Array, Array]:
+                  rate_div: int = 1, wire: WireModel | None = None) -> tuple[Array, Array]:
     """States ``x`` (``(steps+1, n, 3)``) and commands (``(steps, n, 3)``) of a reference run."""
-    fleet = ReferenceFleet.build(graph, protocol, x0, dt=dt, rate_div=rate_div)
+    fleet = ReferenceFleet.build(graph, protocol, x0, dt=dt, rate_div=rate_div, wire=wire)
     xs = np.empty((steps + 1, graph.n, 3))
     ws = np.empty((steps, graph.n, 3))
     xs[0] = fleet.x

@@ -1,0 +1,89 @@
+"""The offboard side of one vehicle: what a companion computer (or MAVSDK) would be.
+
+An :class:`OffboardLink` listens where the vehicle's offboard link sends (PX4 SITL: 14540+i),
+takes the vehicle's ATTITUDE_QUATERNION and HEARTBEAT, and sends SET_ATTITUDE_TARGET with body
+rates (type_mask ignoring attitude and thrust) back to the vehicle (14580+i). It is transport
+only: the control law lives in :mod:`firmware_model`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+from pymavlink.dialects.v20 import common as mav2
+
+from .net import Endpoint, UdpLink
+from .vehicle import TYPE_MASK_BODY_RATES
+
+__all__ = ["AttitudeSample", "OffboardLink"]
+
+
+@dataclass(frozen=True)
+class AttitudeSample:
+    """One ATTITUDE_QUATERNION as received (float32 values widened to float)."""
+
+    time_boot_ms: int
+    q: tuple[float, float, float, float]
+    rates: tuple[float, float, float]
+
+
+class OffboardLink:
+    """MAVLink 2 offboard client of vehicle ``target_sysid`` (our own sysid/compid: the
+    onboard computer of that vehicle, component MAV_COMP_ID_ONBOARD_COMPUTER)."""
+
+    def __init__(self, target_sysid: int, local: Endpoint, vehicle: Endpoint, *,
+                 signing_key: bytes | None = None) -> None:
+        self.target = target_sysid
+        self.udp = UdpLink(local, vehicle)
+        self.mav = mav2.MAVLink(None, srcSystem=target_sysid, srcComponent=mav2.MAV_COMP_ID_ONBOARD_COMPUTER)
+        self.mav.robust_parsing = True
+        if signing_key is not None:
+            self.mav.signing.secret_key = signing_key
+            self.mav.signing.sign_outgoing = True
+        self.latest: AttitudeSample | None = None
+        self.samples = 0
+        self.bad = 0
+        self.heartbeats = 0
+
+    def poll(self) -> list[AttitudeSample]:
+        """Every attitude sample that arrived since the last poll, oldest first."""
+        out: list[AttitudeSample] = []
+        for data in self.udp.recv_all():
+            try:
+                msgs = self.mav.parse_buffer(data) or []
+            except Exception:
+                self.bad += 1
+                continue
+            for m in msgs:
+                self._take(m, out)
+        return out
+
+    def _take(self, m: Any, out: list[AttitudeSample]) -> None:
+        typ = m.get_type()
+        if m.get_srcSystem() != self.target:
+            return
+        if typ == "ATTITUDE_QUATERNION":
+            s = AttitudeSample(int(m.time_boot_ms), (m.q1, m.q2, m.q3, m.q4),
+                               (m.rollspeed, m.pitchspeed, m.yawspeed))
+            self.latest = s
+            self.samples += 1
+            out.append(s)
+        elif typ == "HEARTBEAT":
+            self.heartbeats += 1
+        elif typ == "BAD_DATA":
+            self.bad += 1
+
+    def send_rates(self, time_boot_ms: int, omega: tuple[float, float, float] | Any) -> None:
+        """SET_ATTITUDE_TARGET with body rates ``omega`` (rad/s, FRD); non-finite is refused."""
+        p, q, r = float(omega[0]), float(omega[1]), float(omega[2])
+        if not (math.isfinite(p) and math.isfinite(q) and math.isfinite(r)):
+            raise ValueError(f"rate command {omega!r} is not finite")
+        msg = self.mav.set_attitude_target_encode(
+            time_boot_ms & 0xFFFFFFFF, self.target, mav2.MAV_COMP_ID_AUTOPILOT1,
+            TYPE_MASK_BODY_RATES, [1.0, 0.0, 0.0, 0.0], p, q, r, 0.0)
+        self.udp.send(msg.pack(self.mav))
+
+    def close(self) -> None:
+        self.udp.close()
