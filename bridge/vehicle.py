@@ -139,6 +139,7 @@ class MavlinkVehicle:
         tlog: BinaryIO | None = None,
         wall_clock_us: Callable[[], int] | None = None,
         on_param_set: Callable[[str, float], None] | None = None,
+        stream_links: tuple[str, ...] = ("offboard", "gcs"),
     ) -> None:
         if isinstance(sysid, bool) or not isinstance(sysid, int) or not 1 <= sysid <= 255:
             raise ValueError(f"sysid = {sysid!r}; allowed: integer in [1, 255]")
@@ -156,6 +157,10 @@ class MavlinkVehicle:
         self._wall_us = wall_clock_us
         self._param_hook = on_param_set
         self._signing_key = signing_key
+        bad_links = set(stream_links) - {"offboard", "gcs"}
+        if bad_links:
+            raise ValueError(f"stream_links = {stream_links!r}; allowed: 'offboard' and/or 'gcs'")
+        self._stream_links = stream_links
         self.links: list[_Link] = []
         self.offboard_lost = True  # no setpoint yet
         self.time_s = 0.0
@@ -181,9 +186,13 @@ class MavlinkVehicle:
         return m
 
     # ----------------------------------------------------------------- outgoing
+    _streaming = False
+
     def _send(self, msg: Any, *, only: str | None = None) -> None:
         for link in self.links:
             if only is not None and link.name != only:
+                continue
+            if self._streaming and link.name not in self._stream_links:
                 continue
             buf = msg.pack(link.mav)
             link.mav.seq = (link.mav.seq + 1) % 256
@@ -249,13 +258,18 @@ class MavlinkVehicle:
 
     def service(self, t: float) -> None:
         """Advance the vehicle's notion of time to ``t`` (s): offboard-loss check, then every
-        stream that is due."""
+        stream that is due (on the ``stream_links``; in lockstep the offboard link instead gets
+        exactly one ATTITUDE_QUATERNION per tick from :meth:`send_attitude_quaternion`)."""
         self.time_s = t
         self._check_offboard(t)
         for mid, interval_hz in self._interval.items():
             if interval_hz <= 0 or t + 1e-9 < self._next_due[mid]:
                 continue
-            getattr(self, self._SENDERS[mid])()
+            self._streaming = True
+            try:
+                getattr(self, self._SENDERS[mid])()
+            finally:
+                self._streaming = False
             period = 1.0 / interval_hz
             nxt = self._next_due[mid] + period
             self._next_due[mid] = nxt if nxt > t else t + period
