@@ -1,0 +1,306 @@
+"""A virtual fleet: per agent a plant that speaks MAVLink, a firmware controller behind an
+offboard MAVLink link, and neighbour states over a mesh (loopback, Zenoh or CAN).
+
+Lockstep (the mode implemented here first): simulated time advances only once every controller
+has answered tick ``k``. One tick, for the agents of one worker:
+
+1. each vehicle services its ground-station streams at ``t = k h`` and sends one
+   ATTITUDE_QUATERNION (``time_boot_ms = k h`` in ms) on its offboard link;
+2. each controller takes that sample (``set_attitude``) and publishes its ``x_i`` on the mesh;
+3. each controller waits for every neighbour's tick-``k`` state, steps, and sends
+   SET_ATTITUDE_TARGET stamped with the same ``time_boot_ms``;
+4. each vehicle waits for the setpoint answering tick ``k`` and its plant holds it for ``h``.
+
+Everything crosses real sockets (MAVLink 2 over loopback UDP; the mesh), so the trajectory is
+that of :class:`fta_hil.reference.ReferenceFleet` with the matching :class:`WireModel`
+(float32 MAVLink fields, the mesh's quantisation) — bit for bit.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, BinaryIO, Literal, Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+from bridge.offboard import OffboardLink
+from bridge.vehicle import MavlinkVehicle, VehiclePorts
+from firmware_model.controller import Controller
+from firmware_model.params import ParamStore
+
+from .errors import ConfigError, FtaHilError
+from .graphs import Graph
+from .plant import Plant
+
+__all__ = ["FleetError", "FleetSpec", "LockstepWorker", "MeshBus", "PortPlan"]
+
+Array = NDArray[np.float64]
+
+
+class FleetError(FtaHilError, RuntimeError):
+    """A fleet could not proceed (a peer did not answer in time, a child process died)."""
+
+
+class MeshBus(Protocol):
+    """What the fleet needs of a :mod:`bridge.mesh` neighbour bus."""
+
+    def attach(self, agent: int, neighbours: Sequence[int]) -> None: ...
+
+    def publish(self, agent: int, tick: int, x: Sequence[float]) -> None: ...
+
+    def wait(self, agent: int, tick: int, timeout: float) -> dict[int, Any]: ...
+
+    def close(self) -> None: ...
+
+
+@dataclass(frozen=True)
+class PortPlan:
+    """UDP ports after PX4 SITL (vehicle ``i``): offboard ``base_offboard + i`` (vehicle side) and
+    ``base_offboard_remote + i`` (controller side); ground station: from ``base_gcs_local + i``
+    to ``gcs_port``. All on ``host`` (loopback)."""
+
+    host: str = "127.0.0.1"
+    base_offboard: int = 14580
+    base_offboard_remote: int = 14540
+    base_gcs_local: int = 18570
+    gcs_port: int = 14550
+
+    def vehicle(self, i: int) -> VehiclePorts:
+        return VehiclePorts.px4(i, host=self.host, offboard_base=self.base_offboard,
+                                offboard_remote_base=self.base_offboard_remote,
+                                gcs_local_base=self.base_gcs_local, gcs_port=self.gcs_port)
+
+    def check(self, n: int) -> None:
+        for name, base in (("base_offboard", self.base_offboard),
+                           ("base_offboard_remote", self.base_offboard_remote),
+                           ("base_gcs_local", self.base_gcs_local)):
+            if not (1024 <= base and base + n - 1 <= 65535):
+                raise ConfigError(f"ports.{name}", base, f"1024 .. {65535 - n + 1} for {n} agents")
+        ranges = sorted([(self.base_offboard, "base_offboard"),
+                         (self.base_offboard_remote, "base_offboard_remote"),
+                         (self.base_gcs_local, "base_gcs_local")])
+        for (a, na), (b, nb) in itertools.pairwise(ranges):
+            if a + n > b:
+                raise ConfigError(f"ports.{nb}", b, f">= {a + n} ({na} + {n} agents overlap it)")
+        for base, nm in ranges:
+            if base <= self.gcs_port < base + n:
+                raise ConfigError("ports.gcs_port", self.gcs_port, f"outside {nm} .. {base + n - 1}")
+
+
+@dataclass(frozen=True)
+class FleetSpec:
+    """Everything a worker needs to rebuild its agents (JSON-serialisable)."""
+
+    n: int
+    edges: list[tuple[int, int]]
+    weights: list[float]
+    x0: list[list[float]]
+    params: list[dict[str, float]]  # firmware parameter overrides per agent
+    dt: float
+    steps: int
+    mode: Literal["lockstep", "realtime"] = "lockstep"
+    transport: Literal["loopback", "zenoh", "can"] = "loopback"
+    ports: PortPlan = field(default_factory=PortPlan)
+    fleet: str = "fta"
+    offboard_timeout: float = 1.0
+    peer_timeout: float = 10.0
+    tlog: bool = True
+
+    def graph(self) -> Graph:
+        return Graph.from_edges(self.n, self.edges, self.weights)
+
+    def to_json(self) -> str:
+        d = self.__dict__.copy()
+        d["ports"] = self.ports.__dict__
+        return json.dumps(d)
+
+    @classmethod
+    def from_json(cls, text: str) -> FleetSpec:
+        d = json.loads(text)
+        d["ports"] = PortPlan(**d["ports"])
+        d["edges"] = [tuple(e) for e in d["edges"]]
+        return cls(**d)
+
+
+class LocalAgent:
+    """Plant + MAVLink vehicle + offboard link + firmware controller of agent ``i``."""
+
+    def __init__(self, i: int, spec: FleetSpec, graph: Graph, tlog: BinaryIO | None) -> None:
+        self.i = i
+        self.plant = Plant(tuple(spec.x0[i]))  # type: ignore[arg-type]
+        self.store = ParamStore(spec.params[i])
+        A = graph.adjacency
+        nbrs = A.indices[A.indptr[i] : A.indptr[i + 1]]
+        self.neighbours = [int(j) for j in nbrs]
+        self.ctrl = Controller(i, self.store, capacity=max(1, len(self.neighbours)))
+        for j, w in zip(self.neighbours, A.data[A.indptr[i] : A.indptr[i + 1]], strict=True):
+            self.ctrl.add_neighbour(j, float(w))
+        ports = spec.ports.vehicle(i)
+        streams = ("gcs",) if spec.mode == "lockstep" else ("offboard", "gcs")
+        self.vehicle = MavlinkVehicle(i + 1, ports, self.store, self.plant, tlog=tlog,
+                                      offboard_timeout=spec.offboard_timeout,
+                                      stream_links=streams)
+        try:
+            self.offboard = OffboardLink(i + 1, ports.offboard_remote, ports.offboard_local)
+        except Exception:
+            self.vehicle.close()
+            raise
+
+    def close(self) -> None:
+        self.offboard.close()
+        self.vehicle.close()
+
+
+class LockstepWorker:
+    """Runs agents ``agent_ids`` of ``spec`` in lockstep over ``bus``."""
+
+    def __init__(self, spec: FleetSpec, agent_ids: Sequence[int], bus: MeshBus,
+                 tlog_dir: Path | None = None) -> None:
+        if spec.mode != "lockstep":
+            raise ConfigError("mode", spec.mode, "lockstep for LockstepWorker")
+        if spec.dt < 1e-3:
+            raise ConfigError("dt", spec.dt, ">= 0.001 s in lockstep (ticks travel as "
+                              "MAVLink time_boot_ms)")
+        self.spec = spec
+        self.graph = spec.graph()
+        self.bus = bus
+        self.agents: list[LocalAgent] = []
+        self._tlogs: list[BinaryIO] = []
+        try:
+            for i in agent_ids:
+                tl = None
+                if tlog_dir is not None and spec.tlog:
+                    tlog_dir.mkdir(parents=True, exist_ok=True)
+                    tl = open(tlog_dir / f"agent{i + 1}.tlog", "wb")  # noqa: SIM115 (closed in close())
+                    self._tlogs.append(tl)
+                a = LocalAgent(i, spec, self.graph, tl)
+                self.agents.append(a)
+                bus.attach(i, a.neighbours)
+        except Exception:
+            self.close()
+            raise
+        self.tick = 0
+        self.q = np.empty((spec.steps + 1, len(self.agents), 4))
+        self.omega = np.zeros((spec.steps, len(self.agents), 3))
+        self.t_wait_mesh = 0.0
+        self.t_wait_mav = 0.0
+
+    def _ms(self, k: int) -> int:
+        return round(k * self.spec.dt * 1000.0)
+
+    def run(self) -> None:
+        for r, a in enumerate(self.agents):
+            self.q[0, r] = a.plant.q
+        for _ in range(self.spec.steps):
+            self.step()
+
+    def step(self) -> None:
+        k = self.tick
+        h = self.spec.dt
+        t = k * h
+        ms = self._ms(k)
+        timeout = self.spec.peer_timeout
+        for a in self.agents:
+            a.vehicle.service(t)
+            a.vehicle.send_attitude_quaternion(only="offboard")
+        # 2. controllers take their sample and publish x_i
+        pending = list(self.agents)
+        deadline = time.monotonic() + timeout
+        while pending:
+            rest = []
+            for a in pending:
+                got = [s for s in a.offboard.poll() if s.time_boot_ms == ms]
+                if got:
+                    s = got[-1]
+                    a.ctrl.set_attitude(*s.q)
+                    x = a.ctrl.x
+                    self.bus.publish(a.i, k, (x[0], x[1], x[2]))
+                else:
+                    rest.append(a)
+            pending = rest
+            if pending and time.monotonic() > deadline:
+                raise FleetError(f"tick {k}: no ATTITUDE_QUATERNION from vehicles "
+                                 f"{[a.i + 1 for a in pending]} within {timeout} s")
+        # 3. controllers wait for their neighbours, step, answer
+        t0 = time.perf_counter()
+        for a in self.agents:
+            states = self.bus.wait(a.i, k, timeout)
+            missing = set(a.neighbours) - set(states)
+            if missing:
+                raise FleetError(f"tick {k}: agent {a.i} heard nothing from neighbours "
+                                 f"{sorted(missing)} within {timeout} s")
+            for j, m in states.items():
+                a.ctrl.table.update(j, m.x[0], m.x[1], m.x[2], k)
+            cmd = a.ctrl.step(k)
+            a.offboard.send_rates(ms, cmd)
+        self.t_wait_mesh += time.perf_counter() - t0
+        # 4. vehicles apply the answer to tick k
+        t0 = time.perf_counter()
+        waiting = list(enumerate(self.agents))
+        deadline = time.monotonic() + timeout
+        while waiting:
+            still: list[tuple[int, LocalAgent]] = []
+            for r, ag in waiting:
+                ag.vehicle.poll(t)
+                if ag.vehicle.setpoint.time_boot_ms == ms:
+                    w = ag.vehicle.applied_rates()
+                    self.omega[k, r] = w
+                    ag.plant.step(h, w)
+                    self.q[k + 1, r] = ag.plant.q
+                else:
+                    still.append((r, ag))
+            waiting = still
+            if waiting and time.monotonic() > deadline:
+                raise FleetError(f"tick {k}: vehicles {[ag.i + 1 for _, ag in waiting]} got no "
+                                 f"setpoint within {timeout} s")
+        self.t_wait_mav += time.perf_counter() - t0
+        self.tick = k + 1
+
+    def close(self) -> None:
+        for a in self.agents:
+            a.close()
+        self.agents = []
+        for f in self._tlogs:
+            f.close()
+        self._tlogs = []
+
+    def __enter__(self) -> LockstepWorker:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def spec_from_scenario(sc: Any, *, duration: float | None = None, dt: float | None = None,
+                       mode: Literal["lockstep", "realtime"] = "lockstep",
+                       transport: Literal["loopback", "zenoh", "can"] = "loopback",
+                       ports: PortPlan | None = None, protocol: Any = None,
+                       tlog: bool = True) -> FleetSpec:
+    """A :class:`FleetSpec` for a :class:`fta_hil.scenarios.Scenario` (firmware parameters from
+    :func:`fta_hil.reference.params_for_agent`)."""
+    from .reference import params_for_agent
+
+    h = dt if dt is not None else sc.dt
+    dur = duration if duration is not None else sc.duration
+    proto = protocol if protocol is not None else sc.protocol
+    g = sc.graph
+    steps = round(dur / h)
+    if steps < 1:
+        raise ConfigError("duration", dur, f">= dt ({h} s)")
+    stores = [params_for_agent(proto, i, base_hz=1.0 / h) for i in range(g.n)]
+    from firmware_model.params import PARAMS
+
+    params = [{p[0]: st.values[k] for k, p in enumerate(PARAMS)} for st in stores]
+    pp = ports or PortPlan()
+    pp.check(g.n)
+    return FleetSpec(n=g.n, edges=[(int(a), int(b)) for a, b in g.edges],
+                     weights=[float(w) for w in g.weights],
+                     x0=[[float(v) for v in row] for row in sc.x0], params=params, dt=h,
+                     steps=steps, mode=mode, transport=transport, ports=pp, tlog=tlog)
+

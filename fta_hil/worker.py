@@ -1,0 +1,78 @@
+"""One fleet worker process: ``python -m fta_hil.worker --spec SPEC --agents A-B --result R``.
+
+Runs agents ``A..B`` of the fleet spec in lockstep over the spec's transport and writes their
+trajectory (``q``, ``omega``) and timing to ``R`` (``.npz``). Exits 0 on success, 2 on bad
+input, 3 when the fleet cannot proceed (a peer never answered).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .errors import FtaHilError
+from .fleet import FleetError, FleetSpec, LockstepWorker
+
+
+def _bus(spec: FleetSpec, router: str | None) -> object:
+    if spec.transport == "loopback":
+        from bridge.mesh.loopback import LoopbackBus, LoopbackHub
+
+        return LoopbackBus(LoopbackHub())
+    if spec.transport == "can":
+        from bridge.mesh.can_bus import CanBus, CanConfig
+
+        return CanBus(CanConfig(interface="virtual", channel=f"fta-{spec.fleet}"))
+    from bridge.mesh.zenoh_bus import ZenohBus, ZenohConfig
+
+    if router is None:
+        raise FtaHilError("transport zenoh needs --zenoh-router tcp/127.0.0.1:PORT")
+    return ZenohBus(spec.fleet, ZenohConfig(mode="client", listen=(), connect=(router,)))
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="fta_hil.worker")
+    ap.add_argument("--spec", type=Path, required=True)
+    ap.add_argument("--agents", required=True, help="A-B (inclusive, 0-based)")
+    ap.add_argument("--result", type=Path, required=True)
+    ap.add_argument("--tlog-dir", type=Path)
+    ap.add_argument("--zenoh-router")
+    a = ap.parse_args(argv)
+    try:
+        spec = FleetSpec.from_json(a.spec.read_text())
+        lo, _, hi = a.agents.partition("-")
+        ids = list(range(int(lo), int(hi or lo) + 1))
+        bus = _bus(spec, a.zenoh_router)
+        t0 = time.perf_counter()
+        try:
+            with LockstepWorker(spec, ids, bus, tlog_dir=a.tlog_dir) as w:  # type: ignore[arg-type]
+                # every neighbour outside this worker must be reachable before tick 0
+                wait_alive = getattr(bus, "wait_alive", None)
+                if wait_alive is not None:
+                    for ag in w.agents:
+                        wait_alive(ag.i, spec.peer_timeout)
+                t_run = time.perf_counter()
+                w.run()
+                t_end = time.perf_counter()
+                stats = {"agents": ids, "setup_s": t_run - t0, "run_s": t_end - t_run,
+                         "mesh_wait_s": w.t_wait_mesh, "mavlink_wait_s": w.t_wait_mav,
+                         "mesh": getattr(bus, "counters", {})}
+                np.savez(a.result, q=w.q, omega=w.omega, stats=json.dumps(stats, default=str))
+        finally:
+            bus.close()  # type: ignore[attr-defined]
+    except FleetError as e:
+        print(f"fta_hil.worker: {e}", file=sys.stderr)
+        return 3
+    except (FtaHilError, ValueError) as e:
+        print(f"fta_hil.worker: error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
