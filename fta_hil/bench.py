@@ -422,7 +422,7 @@ def _bench_throughput(quick: bool, out: Out) -> dict[str, float]:
     big = _engine(gb, pb, xb)
     big.advance(h, 1)
     big_steps = 5
-    t_big = _best(lambda: big.advance(h, big_steps), 1) / big_steps
+    t_big = _best(lambda: big.advance(h, big_steps), 3) / big_steps
     x_big = big.x
     assert np.all(np.isfinite(x_big)) and float(np.max(np.linalg.norm(x_big, axis=1))) < math.pi
     Qb, Xb = big.Q, big.X
