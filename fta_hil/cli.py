@@ -87,6 +87,39 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     s.add_argument("--json", action="store_true", help="print summary.json instead of the table")
 
+    f = sub.add_parser("fleet", help="launch a virtual fleet: MAVLink vehicles, firmware "
+                       "controllers, a Zenoh/CAN/loopback mesh",
+                       description="Launch a virtual fleet (default: the paper's Example 2, 3 "
+                       "agents, lockstep, implicit discretisation). Each agent is a simulated plant "
+                       "speaking MAVLink 2 on loopback UDP (PX4 SITL ports: offboard 14580+i <-> "
+                       "14540+i, ground station 14550) and a firmware controller behind its "
+                       "offboard link; neighbour states travel over the chosen mesh. Writes "
+                       "summary.json, trajectory.npz, plots and a .tlog per vehicle.")
+    f.add_argument("--scenario", choices=sorted(SCENARIOS), help="default paper-global")
+    f.add_argument("--graph", help="custom fleet graph (as for simulate)")
+    f.add_argument("--agents", type=int, help="custom fleet size")
+    f.add_argument("--lipschitz-agents", type=_agent_list, default=[0])
+    f.add_argument("--gain", type=_positive_float("--gain"))
+    f.add_argument("--seed", type=int)
+    f.add_argument("--init-angle", type=_positive_float("--init-angle"), default=0.8 * math.pi)
+    f.add_argument("--transport", choices=("loopback", "zenoh", "can"), default="loopback")
+    f.add_argument("--mode", choices=("lockstep",), default="lockstep",
+                   help="lockstep: time advances when every controller answered (real-time mode "
+                   "is the next step of this project)")
+    f.add_argument("--rate", type=_positive_float("--rate"), default=100.0,
+                   help="control rate, Hz (lockstep: at most 1000)")
+    f.add_argument("--duration", type=_positive_float("--duration"), help="simulated s (default 4)")
+    f.add_argument("--workers", type=int, default=1, help="worker processes (zenoh for > 1)")
+    f.add_argument("--discretisation", choices=("plain", "boundary", "implicit"),
+                   default="implicit", help="of the sign law in the firmware (default implicit)")
+    f.add_argument("--gcs-port", type=int, default=14550, help="ground-station UDP port")
+    f.add_argument("--port-offset", type=int, default=0,
+                   help="added to every vehicle port base (run two fleets side by side)")
+    f.add_argument("--no-tlog", action="store_true")
+    f.add_argument("--no-plots", action="store_true")
+    f.add_argument("--out", type=Path, default=Path("runs/fleet"))
+    f.add_argument("--json", action="store_true", help="print summary.json")
+
     pp = sub.add_parser("params", help="the firmware parameter table (name, type, default, "
                         "range, unit, description)")
     pp.add_argument("--markdown", action="store_true", help="as the Markdown of docs/parameters.md")
@@ -161,6 +194,54 @@ def _cmd_simulate(a: argparse.Namespace) -> int:
         print(format_table(run))
         print(f"wrote {', '.join(p.name for p in paths)} to {a.out}")
     return 0
+
+
+def _cmd_fleet(a: argparse.Namespace) -> int:
+    from .fleet import PortPlan, spec_from_scenario
+    from .fleet_run import run_fleet
+    from .protocols import Discretisation
+
+    if a.rate > 1000.0:
+        raise ConfigError("--rate", a.rate, "<= 1000 Hz in lockstep (ticks travel as time_boot_ms)")
+    dt = 1.0 / a.rate
+    if a.graph is None and a.scenario is None:
+        a.scenario = "paper-global"
+    ns = argparse.Namespace(**vars(a))
+    ns.dt, ns.tol, ns.integrator, ns.engine, ns.protocol = dt, None, "so3", "numpy", 1
+    ns.lipschitz_kind, ns.lipschitz_gain, ns.limit = "linear", 1.0, math.inf
+    sc, _ = _scenario_from_args(ns)
+    proto = sc.protocol.with_discretisation(Discretisation(a.discretisation))
+    off = a.port_offset
+    ports = PortPlan(base_offboard=14580 + off, base_offboard_remote=14540 + off,
+                     base_gcs_local=18570 + off, gcs_port=a.gcs_port)
+    duration = a.duration if a.duration is not None else 4.0
+    spec = spec_from_scenario(sc, duration=duration, dt=dt, transport=a.transport, ports=ports,
+                              protocol=proto, tlog=not a.no_tlog)
+    res = run_fleet(spec, a.out, workers=a.workers)
+    s = res.summary
+    if not a.no_plots:
+        from .plots import write_fleet_plots
+
+        write_fleet_plots(res, a.out)
+    if a.json:
+        print(json.dumps(s, indent=2))
+    else:
+        T = s["convergence_time"]
+        rows = [
+            ("fleet", f"{spec.n} agents, {sc.graph.describe()}"),
+            ("transport", f"{spec.transport}, {a.workers} worker(s), {spec.mode}, "
+                          f"{a.rate:g} Hz, {a.discretisation}"),
+            ("theorem", s["theory"]["summary"]),
+            ("measured T", "not within tol" if T is None else f"{T:.4g} s (tol {s['tol']:.3g} rad)"),
+            ("final disagreement", f"{s['final_disagreement']:.3e} rad"),
+            ("equals reference", f"{s['equal_to_reference']} (max |diff| "
+                                 f"{s['max_abs_diff_to_reference']:.3g})"),
+            ("throughput", f"{s['agent_ticks_per_s']:.0f} agent-ticks/s (wall {s['wall_time_s']:.2f} s)"),
+        ]
+        w = max(len(k) for k, _ in rows)
+        print("\n".join(f"{k:<{w}}  {v}" for k, v in rows))
+        print(f"wrote summary.json, trajectory.npz{'' if a.no_tlog else ', tlog/'} to {a.out}")
+    return 0 if s["equal_to_reference"] else 1
 
 
 def params_markdown() -> str:
@@ -252,6 +333,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         if a.command == "simulate":
             return _cmd_simulate(a)
+        if a.command == "fleet":
+            return _cmd_fleet(a)
         if a.command == "params":
             return _cmd_params(a)
         if a.command == "check":

@@ -71,6 +71,32 @@ class PortPlan:
     base_gcs_local: int = 18570
     gcs_port: int = 14550
 
+    @classmethod
+    def free(cls, n: int, *, seed: int | None = None) -> PortPlan:
+        """A plan whose ``3 n + 1`` UDP ports were all free a moment ago (for tests and for
+        fleets run side by side): random bases in 20000..60000, each range probed by binding."""
+        import random
+        import socket
+
+        rng = random.Random(seed)
+        for _ in range(200):
+            base = rng.randrange(20000, 60000 - 4 * n - 10)
+            ports = list(range(base, base + 3 * n + 1))
+            socks = []
+            try:
+                for p in ports:
+                    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                    socks.append(s)
+                    s.bind(("127.0.0.1", p))
+            except OSError:
+                continue
+            finally:
+                for s in socks:
+                    s.close()
+            return cls(base_offboard=base, base_offboard_remote=base + n,
+                       base_gcs_local=base + 2 * n, gcs_port=base + 3 * n)
+        raise FleetError(f"no free range of {3 * n + 1} UDP ports found on 127.0.0.1")
+
     def vehicle(self, i: int) -> VehiclePorts:
         return VehiclePorts.px4(i, host=self.host, offboard_base=self.base_offboard,
                                 offboard_remote_base=self.base_offboard_remote,

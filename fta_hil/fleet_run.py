@@ -131,7 +131,7 @@ def run_fleet(spec: FleetSpec, out: Path, *, workers: int = 1, timeout: float | 
                 if time.monotonic() > deadline:
                     raise FleetError(f"fleet did not finish within {limit:.0f} s")
                 time.sleep(0.02)
-            bad = [(w, p.returncode) for w, p in enumerate(procs) if p.poll() != 0]
+            bad = [(w, p.returncode) for w, p in enumerate(procs) if p.poll() not in (None, 0)]
             if bad:
                 w, rc = bad[0]
                 tail = (out / f"worker{w}.log").read_text(errors="replace")[-1500:]

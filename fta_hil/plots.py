@@ -85,3 +85,32 @@ def _save(fig: Figure, path: Path) -> Path:
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def write_fleet_plots(res: object, out: Path) -> list[Path]:
+    """``fleet_norms.png`` and ``fleet_disagreement.png`` of a fleet run."""
+    from . import so3
+    from .metrics import max_pairwise_disagreement
+
+    q = res.q  # type: ignore[attr-defined]
+    dt = res.spec.dt  # type: ignore[attr-defined]
+    x = so3.quat_log(q, libm=True)
+    t = np.arange(len(x)) * dt
+    paths = []
+    fig, ax = plt.subplots(figsize=(7, 4))
+    norms = np.linalg.norm(x, axis=2)
+    for i in range(min(norms.shape[1], 12)):
+        ax.plot(t, norms[:, i], lw=1, label=f"vehicle {i + 1}")
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("|x_i| [rad]")
+    ax.set_title("fleet: attitude angle per vehicle")
+    ax.legend(loc="best", fontsize=8)
+    paths.append(_save(fig, out / "fleet_norms.png"))
+    fig, ax = plt.subplots(figsize=(7, 4))
+    dis = np.array([max_pairwise_disagreement(xk) for xk in x])
+    ax.semilogy(t, np.maximum(dis, 1e-17), lw=1.2)
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("max_ij |x_i - x_j| [rad]")
+    ax.set_title("fleet: disagreement")
+    paths.append(_save(fig, out / "fleet_disagreement.png"))
+    return paths

@@ -1,0 +1,130 @@
+"""The virtual fleet: worker processes, real MAVLink over loopback UDP, a real mesh."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+from pymavlink.dialects.v20 import common as mav2
+
+from bridge.net import Endpoint, UdpLink
+from fta_hil.errors import ConfigError
+from fta_hil.fleet import FleetError, PortPlan, spec_from_scenario
+from fta_hil.fleet_run import run_fleet, split_agents
+from fta_hil.protocols import Discretisation
+from fta_hil.scenarios import build_scenario
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _spec(transport: str, duration: float = 0.5, n_name: str = "paper-global", **kw: object):  # type: ignore[no-untyped-def]
+    sc = build_scenario(n_name)
+    proto = sc.protocol.with_discretisation(Discretisation("implicit"))
+    return spec_from_scenario(sc, duration=duration, dt=0.01, transport=transport,  # type: ignore[arg-type]
+                              ports=PortPlan.free(sc.graph.n), protocol=proto, **kw)
+
+
+@pytest.mark.parametrize(("transport", "workers"), [("loopback", 1), ("can", 1), ("zenoh", 2)])
+def test_lockstep_fleet_equals_reference_bit_for_bit(transport: str, workers: int, tmp_path: Path) -> None:
+    spec = _spec(transport)
+    res = run_fleet(spec, tmp_path, workers=workers)
+    assert res.equal_to_reference is True and res.max_diff_to_reference == 0.0
+    assert res.q.shape == (spec.steps + 1, 3, 4)
+    assert res.summary["initial_disagreement"] > res.summary["final_disagreement"]
+    assert (tmp_path / "summary.json").exists() and (tmp_path / "trajectory.npz").exists()
+
+
+def test_ground_station_sees_every_vehicle_and_the_tlog_is_readable(tmp_path: Path) -> None:
+    spec = _spec("loopback", duration=2.5)
+    gcs = UdpLink(Endpoint("127.0.0.1", spec.ports.gcs_port))
+    mav = mav2.MAVLink(None, srcSystem=255, srcComponent=190)
+    mav.robust_parsing = True
+    seen: dict[int, int] = {}
+    stop = threading.Event()
+
+    def listen() -> None:  # a ground station reads as it goes (its socket buffer is finite)
+        while not stop.is_set():
+            for d in gcs.recv_all(limit=1000):
+                for m in mav.parse_buffer(d) or []:
+                    if m.get_type() == "HEARTBEAT":
+                        seen[m.get_srcSystem()] = seen.get(m.get_srcSystem(), 0) + 1
+            stop.wait(0.005)
+
+    th = threading.Thread(target=listen, daemon=True)
+    th.start()
+    try:
+        run_fleet(spec, tmp_path)
+    finally:
+        stop.set()
+        th.join(timeout=5)
+        gcs.close()
+    assert set(seen) == {1, 2, 3} and all(c >= 2 for c in seen.values()), seen  # 1 Hz, 2.5 s
+    tlog = tmp_path / "tlog" / "agent2.tlog"
+    dump = subprocess.run([sys.executable, "-m", "pymavlink.tools.mavlogdump", "--types",
+                           "ATTITUDE_QUATERNION", str(tlog)], capture_output=True, text=True,
+                          timeout=120, check=False)
+    if dump.returncode != 0 or not dump.stdout:  # older pymavlink: the script, not a module
+        script = Path(sys.executable).with_name("mavlogdump.py")
+        dump = subprocess.run([sys.executable, str(script), "--types", "ATTITUDE_QUATERNION",
+                               str(tlog)], capture_output=True, text=True, timeout=120, check=False)
+    assert dump.returncode == 0, dump.stderr
+    assert dump.stdout.count("ATTITUDE_QUATERNION") >= spec.steps
+
+
+def test_a_failing_worker_stops_the_fleet_and_no_child_survives(tmp_path: Path) -> None:
+    spec = _spec("zenoh", duration=5.0)
+    # occupy vehicle 2's offboard port: its worker cannot bind and must fail
+    blocker = UdpLink(Endpoint("127.0.0.1", spec.ports.base_offboard + 2))
+    before = set(_children())
+    try:
+        with pytest.raises(FleetError, match="worker 1 exited"):
+            run_fleet(spec, tmp_path, workers=2)
+    finally:
+        blocker.close()
+    assert set(_children()) <= before  # every worker was reaped
+
+
+def _children() -> list[int]:
+    me = os.getpid()
+    out = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                stat = (d / "stat").read_text().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            if int(stat[1]) == me:
+                out.append(int(d.name))
+    return out
+
+
+def test_fleet_configuration_errors() -> None:
+    with pytest.raises(ConfigError, match="workers = 2"):
+        run_fleet(_spec("loopback"), Path("/tmp/unused-fleet"), workers=2)
+    with pytest.raises(ConfigError, match="workers = 5"):
+        split_agents(3, 5)
+    assert split_agents(7, 3) == [[0, 1, 2], [3, 4], [5, 6]]
+    with pytest.raises(ConfigError, match="ports.base_offboard_remote"):
+        PortPlan(base_offboard=14580, base_offboard_remote=14581).check(3)
+
+
+def test_fleet_cli_default_run(tmp_path: Path) -> None:
+    p = subprocess.run([sys.executable, "-m", "fta_hil.cli", "fleet", "--duration", "3",
+                        "--port-offset", "7000", "--gcs-port", str(PortPlan.free(3).gcs_port),
+                        "--out", str(tmp_path), "--json"],
+                       capture_output=True, text=True, timeout=300, check=False, cwd=ROOT)
+    assert p.returncode == 0, p.stderr
+    import json
+
+    s = json.loads(p.stdout)
+    assert s["equal_to_reference"] is True and s["agents"] == 3
+    assert s["convergence_time"] is not None and s["within_bound"] is True
+    assert s["final_disagreement"] < 1e-6  # implicit step; float32 attitudes on the wire
+    assert (tmp_path / "fleet_disagreement.png").read_bytes()[:4] == b"\x89PNG"
+    z = np.load(tmp_path / "trajectory.npz")
+    assert z["x"].shape == (301, 3, 3)
