@@ -109,7 +109,7 @@ def test_fleet_configuration_errors() -> None:
     with pytest.raises(ConfigError, match="workers = 5"):
         split_agents(3, 5)
     assert split_agents(7, 3) == [[0, 1, 2], [3, 4], [5, 6]]
-    with pytest.raises(ConfigError, match="ports.base_offboard_remote"):
+    with pytest.raises(ConfigError, match=r"ports\.base_offboard_remote"):
         PortPlan(base_offboard=14580, base_offboard_remote=14581).check(3)
 
 
