@@ -166,6 +166,8 @@ class Protocol:
     _arrays: dict[str, Array] = field(default_factory=dict, repr=False, compare=False)
 
     def __post_init__(self) -> None:
+        # a fresh cache per instance (dataclasses.replace would otherwise share the old one)
+        object.__setattr__(self, "_arrays", {})
         if self.number not in (1, 2):
             raise ConfigError("protocol", self.number, "1 or 2")
         if self.number == 1 and not self.laws:
@@ -300,19 +302,43 @@ def neighbour_sums(graph: Graph, x: Array) -> Array:
 
     Summed per agent over its neighbours in increasing index order, term by term exactly as the
     firmware's neighbour table does, so both give the same bits."""
+    return _accumulate(graph, graph.adjacency.data[:, None] * _edge_diffs(graph, x), x)
+
+
+def _edge_diffs(graph: Graph, x: Array) -> Array:
     A = graph.adjacency
     rows = graph._cache.get("_rows")
     if rows is None:
         rows = np.repeat(np.arange(graph.n), np.diff(A.indptr))
         graph._cache["_rows"] = rows
     assert isinstance(rows, np.ndarray)
-    terms = A.data[:, None] * (x[A.indices] - x[rows])
-    deg = np.diff(A.indptr)
-    out = np.zeros_like(x)
-    # sequential accumulation in neighbour order (0.0 + t1 + t2 + ...), like the firmware
-    for k in range(int(deg.max()) if deg.size else 0):
-        has = deg > k
-        out[has] += terms[A.indptr[:-1][has] + k]
+    return np.asarray(x[A.indices] - x[rows])
+
+
+def _accumulate(graph: Graph, terms: Array, x: Array) -> Array:
+    """Per agent, ``0.0 + t_1 + t_2 + ...`` over its CSR terms in order (as the firmware sums).
+
+    Agents are visited in decreasing degree, so the ``k``-th terms of all agents of degree
+    ``> k`` are a prefix of that order: total work O(edges), ``max degree`` numpy calls."""
+    cache = graph._cache.get("_acc")
+    if cache is None:
+        A = graph.adjacency
+        deg = np.diff(A.indptr)
+        order = np.argsort(-deg, kind="stable")
+        sdeg = deg[order]
+        # counts[k] = number of agents with degree > k
+        counts = np.searchsorted(-sdeg, -np.arange(int(sdeg[0]) if sdeg.size else 0), side="left")
+        cache = (order, A.indptr[:-1][order], counts)
+        graph._cache["_acc"] = cache
+    assert isinstance(cache, tuple)
+    order: NDArray[np.intp] = cache[0]
+    start: NDArray[np.intp] = cache[1]
+    counts: NDArray[np.intp] = cache[2]
+    acc = np.zeros((len(order), x.shape[1]))
+    for k, c in enumerate(counts):
+        acc[:c] += terms[start[:c] + k]
+    out = np.empty_like(acc)
+    out[order] = acc
     return out
 
 
@@ -328,15 +354,7 @@ def _incidence_sparse(graph: Graph) -> sp.csr_matrix:
 
 def _component_sums(graph: Graph, x: Array) -> Array:
     """``sum_j a_ij sign_c(x_j - x_i)`` accumulated in neighbour order like the firmware."""
-    A = graph.adjacency
-    rows = np.repeat(np.arange(graph.n), np.diff(A.indptr))
-    terms = A.data[:, None] * np.sign(x[A.indices] - x[rows])
-    deg = np.diff(A.indptr)
-    out = np.zeros_like(x)
-    for k in range(int(deg.max())):
-        has = deg > k
-        out[has] += terms[A.indptr[:-1][has] + k]
-    return out
+    return _accumulate(graph, graph.adjacency.data[:, None] * np.sign(_edge_diffs(graph, x)), x)
 
 
 def _round_half_away(s: Array) -> Array:

@@ -28,7 +28,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from . import so3
-from .errors import ConfigError
+from .errors import AttitudeDomainError, ConfigError
 from .graphs import Graph
 from .metrics import convergence_time, lyapunov_v, max_pairwise_disagreement
 from .protocols import Protocol, compute_rates
@@ -158,8 +158,14 @@ class NumpyEngine:
                 bad = qn[:, 0] <= 0.0
                 if np.any(bad):
                     return k, int(np.argmax(bad))
+                try:
+                    xn = so3.quat_log(qn, field="x", libm=True)
+                except AttitudeDomainError:  # w > 0 but the angle rounds to pi: an exit too
+                    w, v = qn[:, 0], qn[:, 1:]
+                    theta = 2.0 * np.arctan2(np.linalg.norm(v, axis=1), w)
+                    return k, int(np.argmax(theta))
                 self.q = qn
-                self.x = so3.quat_log(qn, field="x", libm=True)
+                self.x = xn
             else:
                 xn = _rk4_xdot(self.x, self.omega, h)
                 nrm = np.linalg.norm(xn, axis=1)
@@ -227,7 +233,7 @@ def simulate(
         raise ConfigError("x0", f"array of shape {x_init.shape}", f"shape ({graph.n}, 3)")
     steps = cfg.steps
     every = cfg.record_every or max(1, math.ceil(steps / _MAX_RECORDS))
-    nrec = steps // every + 1
+    nrec = -(-steps // every) + 1  # a trailing partial chunk is recorded too
     keep = cfg.record_states and nrec * graph.n * 6 <= _MAX_STATE_FLOATS
     ts = np.empty(nrec)
     dis = np.empty(nrec)
@@ -265,11 +271,15 @@ def simulate(
         exit_ = engine.advance(cfg.dt, n)
         if exit_ is not None:
             k, agent = exit_
-            step += k + 1
-            left = {"t": step * cfg.dt, "agent": float(agent)}
+            # steps k+1 would have taken the agent out; the state stays at step + k
+            left = {"t": (step + k + 1) * cfg.dt, "agent": float(agent)}
+            step += k
+            if k > 0:
+                record(r, step)
+                r += 1
             break
         step += n
-        if n == every:
+        if n == every or step == steps:
             record(r, step)
             r += 1
             if dis[r - 1] > tol:
