@@ -324,11 +324,11 @@ def _accumulate(graph: Graph, terms: Array, x: Array) -> Array:
     if cache is None:
         A = graph.adjacency
         deg = np.diff(A.indptr)
-        order = np.argsort(-deg, kind="stable")
-        sdeg = deg[order]
-        # counts[k] = number of agents with degree > k
-        counts = np.searchsorted(-sdeg, -np.arange(int(sdeg[0]) if sdeg.size else 0), side="left")
-        cache = (order, A.indptr[:-1][order], counts)
+        by_deg = np.argsort(-deg, kind="stable")
+        sdeg = deg[by_deg]
+        # n_above[k] = number of agents with degree > k
+        n_above = np.searchsorted(-sdeg, -np.arange(int(sdeg[0]) if sdeg.size else 0), side="left")
+        cache = (by_deg, A.indptr[:-1][by_deg], n_above)
         graph._cache["_acc"] = cache
     assert isinstance(cache, tuple)
     order: NDArray[np.intp] = cache[0]
