@@ -104,7 +104,7 @@ def test_readme_test_command_is_what_ci_runs() -> None:
     ci = (ROOT / ".ci" / "run").read_text()
     assert 'pip install -e ".[test]" && pytest' in text
     assert 'pip install -e ".[test]"' in ci and "pytest" in ci
-    assert "fta-hil simulate --scenario paper-global" in text
+    assert "pip install -e . && fta-hil fleet" in text
 
 
 @pytest.mark.parametrize("cmd", _readme_commands())
@@ -116,7 +116,7 @@ def test_every_readme_command_runs(cmd: str, tmp_path: Path) -> None:
     else:
         runs = [args]
     for a in runs:
-        if a[0] == "simulate":
+        if a[0] in ("simulate", "fleet") and "--help" not in a:
             a = [*a, "--out", str(tmp_path / "out"), "--no-plots"]
         p = fta(*a, cwd=tmp_path)
         assert p.returncode == 0, f"{cmd}: {p.stderr[-2000:]}"
