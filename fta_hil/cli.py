@@ -109,6 +109,9 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--rate", type=_positive_float("--rate"), default=100.0,
                    help="control rate, Hz (lockstep: at most 1000)")
     f.add_argument("--duration", type=_positive_float("--duration"), help="simulated s (default 4)")
+    f.add_argument("--speed-factor", type=float, default=0.0,
+                   help="lockstep pacing: simulated seconds per wall second (1 = real time, for "
+                   "ground stations; 0 = as fast as possible, the default)")
     f.add_argument("--workers", type=int, default=1, help="worker processes (zenoh for > 1)")
     f.add_argument("--discretisation", choices=("plain", "boundary", "implicit"),
                    default="implicit", help="of the sign law in the firmware (default implicit)")
@@ -216,7 +219,7 @@ def _cmd_fleet(a: argparse.Namespace) -> int:
                      base_gcs_local=18570 + off, gcs_port=a.gcs_port)
     duration = a.duration if a.duration is not None else 4.0
     spec = spec_from_scenario(sc, duration=duration, dt=dt, transport=a.transport, ports=ports,
-                              protocol=proto, tlog=not a.no_tlog)
+                              protocol=proto, tlog=not a.no_tlog, speed_factor=a.speed_factor)
     res = run_fleet(spec, a.out, workers=a.workers)
     s = res.summary
     if not a.no_plots:

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import itertools
 import json
+import math
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -137,6 +138,7 @@ class FleetSpec:
     offboard_timeout: float = 1.0
     peer_timeout: float = 10.0
     tlog: bool = True
+    speed_factor: float = 0.0  # lockstep pacing: simulated s per wall s (0: as fast as possible)
 
     def graph(self) -> Graph:
         return Graph.from_edges(self.n, self.edges, self.weights)
@@ -190,6 +192,8 @@ class LockstepWorker:
                  tlog_dir: Path | None = None) -> None:
         if spec.mode != "lockstep":
             raise ConfigError("mode", spec.mode, "lockstep for LockstepWorker")
+        if not (math.isfinite(spec.speed_factor) and spec.speed_factor >= 0):
+            raise ConfigError("speed_factor", spec.speed_factor, "a finite number >= 0")
         if spec.dt < 1e-3:
             raise ConfigError("dt", spec.dt, ">= 0.001 s in lockstep (ticks travel as "
                               "MAVLink time_boot_ms)")
@@ -221,9 +225,18 @@ class LockstepWorker:
         return round(k * self.spec.dt * 1000.0)
 
     def run(self) -> None:
+        """All ticks; with ``speed_factor > 0`` tick ``k`` starts no earlier than
+        ``k h / speed_factor`` wall seconds after the first (PX4 SITL's lockstep speed factor:
+        1 keeps ground stations' 1 Hz heartbeat timing real)."""
         for r, a in enumerate(self.agents):
             self.q[0, r] = a.plant.q
-        for _ in range(self.spec.steps):
+        sf = self.spec.speed_factor
+        t0 = time.monotonic()
+        for k in range(self.spec.steps):
+            if sf > 0:
+                delay = t0 + k * self.spec.dt / sf - time.monotonic()
+                if delay > 0:
+                    time.sleep(delay)
             self.step()
 
     def step(self) -> None:
@@ -307,7 +320,7 @@ def spec_from_scenario(sc: Any, *, duration: float | None = None, dt: float | No
                        mode: Literal["lockstep", "realtime"] = "lockstep",
                        transport: Literal["loopback", "zenoh", "can"] = "loopback",
                        ports: PortPlan | None = None, protocol: Any = None,
-                       tlog: bool = True) -> FleetSpec:
+                       tlog: bool = True, speed_factor: float = 0.0) -> FleetSpec:
     """A :class:`FleetSpec` for a :class:`fta_hil.scenarios.Scenario` (firmware parameters from
     :func:`fta_hil.reference.params_for_agent`)."""
     from .reference import params_for_agent
@@ -328,5 +341,6 @@ def spec_from_scenario(sc: Any, *, duration: float | None = None, dt: float | No
     return FleetSpec(n=g.n, edges=[(int(a), int(b)) for a, b in g.edges],
                      weights=[float(w) for w in g.weights],
                      x0=[[float(v) for v in row] for row in sc.x0], params=params, dt=h,
-                     steps=steps, mode=mode, transport=transport, ports=pp, tlog=tlog)
+                     steps=steps, mode=mode, transport=transport, ports=pp, tlog=tlog,
+                     speed_factor=speed_factor)
 
