@@ -14,6 +14,7 @@ from typing import Any
 
 from pymavlink.dialects.v20 import common as mav2
 
+from .mavcodec import AttitudeQuaternion, FastParser, Heartbeat, encode_set_attitude_target
 from .net import Endpoint, UdpLink
 from .vehicle import TYPE_MASK_BODY_RATES
 
@@ -39,9 +40,12 @@ class OffboardLink:
         self.udp = UdpLink(local, vehicle)
         self.mav = mav2.MAVLink(None, srcSystem=target_sysid, srcComponent=mav2.MAV_COMP_ID_ONBOARD_COMPUTER)
         self.mav.robust_parsing = True
+        self._signed = signing_key is not None
         if signing_key is not None:
             self.mav.signing.secret_key = signing_key
             self.mav.signing.sign_outgoing = True
+        self._parser = FastParser()
+        self._seq = 0
         self.latest: AttitudeSample | None = None
         self.samples = 0
         self.bad = 0
@@ -51,13 +55,28 @@ class OffboardLink:
         """Every attitude sample that arrived since the last poll, oldest first."""
         out: list[AttitudeSample] = []
         for data in self.udp.recv_all():
-            try:
-                msgs = self.mav.parse_buffer(data) or []
-            except Exception:
-                self.bad += 1
+            if self._signed:
+                try:
+                    msgs = self.mav.parse_buffer(data) or []
+                except Exception:
+                    self.bad += 1
+                    continue
+                for m in msgs:
+                    self._take(m, out)
                 continue
-            for m in msgs:
-                self._take(m, out)
+            before = self._parser.stats.rejects
+            for f in self._parser.feed(data):
+                if f.sysid != self.target:
+                    continue
+                if type(f) is AttitudeQuaternion:
+                    s = AttitudeSample(f.time_boot_ms, (f.q1, f.q2, f.q3, f.q4),
+                                       (f.rollspeed, f.pitchspeed, f.yawspeed))
+                    self.latest = s
+                    self.samples += 1
+                    out.append(s)
+                elif type(f) is Heartbeat:
+                    self.heartbeats += 1
+            self.bad += self._parser.stats.rejects - before
         return out
 
     def _take(self, m: Any, out: list[AttitudeSample]) -> None:
@@ -80,10 +99,19 @@ class OffboardLink:
         p, q, r = float(omega[0]), float(omega[1]), float(omega[2])
         if not (math.isfinite(p) and math.isfinite(q) and math.isfinite(r)):
             raise ValueError(f"rate command {omega!r} is not finite")
-        msg = self.mav.set_attitude_target_encode(
-            time_boot_ms & 0xFFFFFFFF, self.target, mav2.MAV_COMP_ID_AUTOPILOT1,
-            TYPE_MASK_BODY_RATES, [1.0, 0.0, 0.0, 0.0], p, q, r, 0.0)
-        self.udp.send(msg.pack(self.mav))
+        if self._signed:
+            msg = self.mav.set_attitude_target_encode(
+                time_boot_ms & 0xFFFFFFFF, self.target, mav2.MAV_COMP_ID_AUTOPILOT1,
+                TYPE_MASK_BODY_RATES, [1.0, 0.0, 0.0, 0.0], p, q, r, 0.0)
+            self.udp.send(msg.pack(self.mav))
+            self.mav.seq = (self.mav.seq + 1) % 256
+            return
+        buf = encode_set_attitude_target(
+            self._seq, self.target, mav2.MAV_COMP_ID_ONBOARD_COMPUTER, time_boot_ms & 0xFFFFFFFF,
+            self.target, mav2.MAV_COMP_ID_AUTOPILOT1, TYPE_MASK_BODY_RATES, (1.0, 0.0, 0.0, 0.0),
+            p, q, r, 0.0)
+        self._seq = (self._seq + 1) % 256
+        self.udp.send(buf)
 
     def close(self) -> None:
         self.udp.close()

@@ -36,6 +36,7 @@ from pymavlink.dialects.v20 import common as mav2
 
 from firmware_model.params import PARAMS, ParamStore, check_value, param_index
 
+from .mavcodec import FastParser, RawFrame, SetAttitudeTarget, encode_attitude_quaternion
 from .net import Endpoint, UdpLink
 
 __all__ = [
@@ -122,6 +123,7 @@ class _Link:
         self.name = name
         self.udp = udp
         self.mav = mav
+        self.parser = FastParser()  # hot path (unsigned links); the rest goes to pymavlink
 
 
 class MavlinkVehicle:
@@ -227,8 +229,21 @@ class MavlinkVehicle:
     def send_attitude_quaternion(self, *, only: str | None = None) -> None:
         w, x, y, z = self.state.attitude()
         p, q, r = self.state.body_rates()
-        m = self.links[0].mav.attitude_quaternion_encode(self._time_boot_ms(), w, x, y, z, p, q, r)
-        self._send(m, only=only)
+        if self._signing_key is not None:
+            m = self.links[0].mav.attitude_quaternion_encode(self._time_boot_ms(), w, x, y, z, p, q, r)
+            self._send(m, only=only)
+            return
+        ms = self._time_boot_ms()
+        for link in self.links:  # the hot-path codec: byte-identical to pymavlink (tested)
+            if (only is not None and link.name != only) or (
+                    self._streaming and link.name not in self._stream_links):
+                continue
+            buf = encode_attitude_quaternion(link.mav.seq, self.sysid, _COMP, ms, w, x, y, z, p, q, r)
+            link.mav.seq = (link.mav.seq + 1) % 256
+            link.udp.send(buf)
+            self.counters.sent += 1
+            if self.tlog is not None:
+                self._log(buf)
 
     def send_attitude(self) -> None:
         w, x, y, z = self.state.attitude()
@@ -295,19 +310,43 @@ class MavlinkVehicle:
         ``t`` stamps setpoints (defaults to the last ``service`` time)."""
         now = self.time_s if t is None else t
         n = 0
+        c = self.counters
         for link in self.links:
             for data in link.udp.recv_all():
                 if self.tlog is not None:
                     self._log(data)
-                try:
-                    msgs = link.mav.parse_buffer(data) or []
-                except Exception:  # pymavlink raises on some malformed input
-                    self.counters.bad_frames += 1
+                if self._signing_key is not None:  # pymavlink verifies signatures
+                    n += self._pymavlink(link, data, now)
                     continue
-                for msg in msgs:
-                    n += 1
-                    self._handle(link, msg, now)
+                parser = link.parser
+                before = parser.stats.rejects
+                frames = parser.feed(data)
+                c.bad_frames += parser.stats.rejects - before
+                for f in frames:
+                    if type(f) is SetAttitudeTarget:
+                        n += 1
+                        c.received += 1
+                        c.by_type["SET_ATTITUDE_TARGET"] = c.by_type.get("SET_ATTITUDE_TARGET", 0) + 1
+                        if f.target_system not in (0, self.sysid):
+                            c.wrong_target += 1
+                        else:
+                            self._on_set_attitude_target(link, f, now)
+                    elif type(f) is RawFrame:
+                        n += self._pymavlink(link, f.data, now)
+                    else:  # a decoded message the vehicle does not act on (e.g. a GCS heartbeat)
+                        n += 1
+                        c.received += 1
         return n
+
+    def _pymavlink(self, link: _Link, data: bytes, now: float) -> int:
+        try:
+            msgs = link.mav.parse_buffer(data) or []
+        except Exception:  # pymavlink raises on some malformed input
+            self.counters.bad_frames += 1
+            return 0
+        for msg in msgs:
+            self._handle(link, msg, now)
+        return len(msgs)
 
     def _handle(self, link: _Link, msg: Any, now: float) -> None:
         c = self.counters
