@@ -103,9 +103,10 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--seed", type=int)
     f.add_argument("--init-angle", type=_positive_float("--init-angle"), default=0.8 * math.pi)
     f.add_argument("--transport", choices=("loopback", "zenoh", "can"), default="loopback")
-    f.add_argument("--mode", choices=("lockstep",), default="lockstep",
-                   help="lockstep: time advances when every controller answered (real-time mode "
-                   "is the next step of this project)")
+    f.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep",
+                   help="lockstep: time advances when every controller answered (deterministic, "
+                   "equals the reference bit for bit); realtime: wall-clock loops at --rate, "
+                   "deadline misses, jitter and latency measured")
     f.add_argument("--rate", type=_positive_float("--rate"), default=100.0,
                    help="control rate, Hz (lockstep: at most 1000)")
     f.add_argument("--duration", type=_positive_float("--duration"), help="simulated s (default 4)")
@@ -219,7 +220,8 @@ def _cmd_fleet(a: argparse.Namespace) -> int:
                      base_gcs_local=18570 + off, gcs_port=a.gcs_port)
     duration = a.duration if a.duration is not None else 4.0
     spec = spec_from_scenario(sc, duration=duration, dt=dt, transport=a.transport, ports=ports,
-                              protocol=proto, tlog=not a.no_tlog, speed_factor=a.speed_factor)
+                              protocol=proto, tlog=not a.no_tlog, speed_factor=a.speed_factor,
+                              mode=a.mode)
     res = run_fleet(spec, a.out, workers=a.workers)
     s = res.summary
     if not a.no_plots:
@@ -241,10 +243,19 @@ def _cmd_fleet(a: argparse.Namespace) -> int:
                                  f"{s['max_abs_diff_to_reference']:.3g})"),
             ("throughput", f"{s['agent_ticks_per_s']:.0f} agent-ticks/s (wall {s['wall_time_s']:.2f} s)"),
         ]
+        rt = s.get("realtime")
+        if rt:
+            rows[5] = ("vs lockstep reference", f"max |q - q_ref| {s['max_abs_diff_to_reference']:.3g}")
+            miss = f"{rt['deadline_misses']} ({100 * rt['miss_fraction']:.2f} %)"
+            rows.append(("deadline misses", miss))
+            jit = f"{rt['jitter_p50_s'] * 1e3:.3f} / {rt['jitter_p99_s'] * 1e3:.3f} ms"
+            rows.append(("jitter p50/p99", jit))
+            rows.append(("att->cmd latency p50/p99",
+                         f"{rt['latency_p50_s'] * 1e3:.3f} / {rt['latency_p99_s'] * 1e3:.3f} ms"))
         w = max(len(k) for k, _ in rows)
         print("\n".join(f"{k:<{w}}  {v}" for k, v in rows))
         print(f"wrote summary.json, trajectory.npz{'' if a.no_tlog else ', tlog/'} to {a.out}")
-    return 0 if s["equal_to_reference"] else 1
+    return 0 if s["equal_to_reference"] or a.mode == "realtime" else 1
 
 
 def params_markdown() -> str:

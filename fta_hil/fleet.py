@@ -57,6 +57,8 @@ class MeshBus(Protocol):
 
     def wait(self, agent: int, tick: int, timeout: float) -> dict[int, Any]: ...
 
+    def poll(self, agent: int) -> list[Any]: ...
+
     def close(self) -> None: ...
 
 
@@ -314,6 +316,117 @@ class LockstepWorker:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+class RealtimeWorker(LockstepWorker):
+    """Runs agents in real time: a wall-clock loop at the control rate, nothing waits for anyone.
+
+    Tick ``k`` is scheduled at ``t0 + k h`` (sleep, then a short spin). In it, for each local
+    agent: the vehicle applies the newest setpoint it has received, its plant advances ``h``,
+    it sends ATTITUDE_QUATERNION on the offboard link; the controller takes the newest sample,
+    publishes ``x_i``, takes the newest neighbour states the mesh has (stamped with the
+    receiving tick: older than ``FTA_STALE_TCK`` ticks they are left out), steps and answers.
+    Measured per tick: start jitter (actual - scheduled), overrun (a tick that ends after the
+    next one should start is a deadline miss), and per sample the attitude -> command latency
+    (ATTITUDE_QUATERNION sent -> its SET_ATTITUDE_TARGET received by the vehicle).
+    """
+
+    def __init__(self, spec: FleetSpec, agent_ids: Sequence[int], bus: MeshBus,
+                 tlog_dir: Path | None = None) -> None:
+        super().__init__(_as_lockstep(spec), agent_ids, bus, tlog_dir)
+        self.spec = spec
+        n = spec.steps
+        self.jitter = np.zeros(n)
+        self.busy = np.zeros(n)
+        self.misses = 0
+        self.latency: list[float] = []
+        self._sent: dict[tuple[int, int], float] = {}
+
+    def run(self) -> None:
+        for r, a in enumerate(self.agents):
+            self.q[0, r] = a.plant.q
+        h = self.spec.dt
+        t0 = time.perf_counter() + 0.05
+        for k in range(self.spec.steps):
+            due = t0 + k * h
+            wait = due - time.perf_counter()
+            if wait > 3e-4:
+                time.sleep(wait - 3e-4)
+            while time.perf_counter() < due:
+                pass
+            start = time.perf_counter()
+            self.jitter[k] = start - due
+            self.step_rt(k)
+            end = time.perf_counter()
+            self.busy[k] = end - start
+            if end > due + h:
+                self.misses += 1
+
+    def step_rt(self, k: int) -> None:
+        h = self.spec.dt
+        t = k * h
+        now = time.perf_counter
+        for r, a in enumerate(self.agents):
+            v = a.vehicle
+            self._take_setpoints(a)
+            w = v.applied_rates()
+            self.omega[k, r] = w
+            a.plant.step(h, w)
+            self.q[k + 1, r] = a.plant.q
+            v.time_s = t + h
+            v.service(t + h)
+            v.send_attitude_quaternion(only="offboard")
+            self._sent[(a.i, round((t + h) * 1000.0))] = now()
+        for a in self.agents:
+            samples = a.offboard.poll()
+            if samples:
+                s = samples[-1]
+                a.ctrl.set_attitude(*s.q)
+                x = a.ctrl.x
+                self.bus.publish(a.i, k, (x[0], x[1], x[2]))
+        for a in self.agents:
+            for m in self.bus.poll(a.i):
+                a.ctrl.table.update(m.sender, m.x[0], m.x[1], m.x[2], k)
+            cmd = a.ctrl.step(k)
+            if a.offboard.latest is not None:
+                a.offboard.send_rates(a.offboard.latest.time_boot_ms, cmd)
+        for a in self.agents:  # stamp arrivals now; the plants apply them next tick
+            self._take_setpoints(a)
+        if len(self._sent) > 4 * len(self.agents):  # answers that never came (lost/late)
+            for key in sorted(self._sent, key=lambda kk: kk[1])[: len(self._sent) // 2]:
+                del self._sent[key]
+
+    def _take_setpoints(self, a: LocalAgent) -> None:
+        v = a.vehicle
+        before = v.setpoint.count
+        v.poll(v.time_s)
+        if v.setpoint.count != before:
+            sent = self._sent.pop((a.i, v.setpoint.time_boot_ms), None)
+            if sent is not None:
+                self.latency.append(time.perf_counter() - sent)
+
+    def timing(self) -> dict[str, float]:
+        """Jitter, busy time and latency statistics (s)."""
+        lat = np.asarray(self.latency) if self.latency else np.array([math.nan])
+        return {
+            "ticks": float(self.spec.steps),
+            "deadline_misses": float(self.misses),
+            "miss_fraction": self.misses / max(1, self.spec.steps),
+            "jitter_p50_s": float(np.percentile(self.jitter, 50)),
+            "jitter_p99_s": float(np.percentile(self.jitter, 99)),
+            "jitter_max_s": float(np.max(self.jitter)),
+            "busy_p50_s": float(np.percentile(self.busy, 50)),
+            "busy_p99_s": float(np.percentile(self.busy, 99)),
+            "latency_p50_s": float(np.nanpercentile(lat, 50)),
+            "latency_p99_s": float(np.nanpercentile(lat, 99)),
+            "latency_samples": float(len(self.latency)),
+        }
+
+
+def _as_lockstep(spec: FleetSpec) -> FleetSpec:
+    from dataclasses import replace
+
+    return replace(spec, mode="lockstep")
 
 
 def spec_from_scenario(sc: Any, *, duration: float | None = None, dt: float | None = None,

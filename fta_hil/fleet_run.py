@@ -152,7 +152,9 @@ def run_fleet(spec: FleetSpec, out: Path, *, workers: int = 1, timeout: float | 
     eq = diff = None
     if compare:
         ref = reference_for(spec)
-        diff = float(np.max(np.abs(ref - q)))
+        # the same quaternion up to sign (a real-time run may differ by more than rounding)
+        sgn = np.where(np.sum(ref * q, axis=-1, keepdims=True) < 0, -1.0, 1.0)
+        diff = float(np.max(np.abs(ref - sgn * q)))
         eq = bool(np.array_equal(ref, q))
     summary = _summary(spec, q, wall, stats, eq, diff, workers)
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
@@ -212,6 +214,21 @@ def _summary(spec: FleetSpec, q: Array, wall: float, stats: list[dict[str, Any]]
     tol = 20.0 * spec.dt * gmax
     T = convergence_time(t, dis, tol)
     agent_ticks = spec.n * spec.steps
+    timing = [st["timing"] for st in stats if "timing" in st]
+    rt: dict[str, Any] | None = None
+    if timing:
+        rt = {
+            "deadline_misses": int(sum(t_["deadline_misses"] for t_ in timing)),
+            "miss_fraction": float(sum(t_["deadline_misses"] for t_ in timing)
+                                   / sum(t_["ticks"] for t_ in timing)),
+            "jitter_p50_s": float(max(t_["jitter_p50_s"] for t_ in timing)),
+            "jitter_p99_s": float(max(t_["jitter_p99_s"] for t_ in timing)),
+            "busy_p99_s": float(max(t_["busy_p99_s"] for t_ in timing)),
+            "latency_p50_s": float(max(t_["latency_p50_s"] for t_ in timing)),
+            "latency_p99_s": float(max(t_["latency_p99_s"] for t_ in timing)),
+            "note": "worst worker per statistic; latency = ATTITUDE_QUATERNION sent -> its "
+                    "SET_ATTITUDE_TARGET received by the vehicle (same worker)",
+        }
     return {
         "mode": spec.mode,
         "transport": spec.transport,
@@ -231,5 +248,6 @@ def _summary(spec: FleetSpec, q: Array, wall: float, stats: list[dict[str, Any]]
         "max_abs_diff_to_reference": diff,
         "wall_time_s": wall,
         "agent_ticks_per_s": agent_ticks / wall if wall > 0 else math.nan,
+        "realtime": rt,
         "workers_stats": stats,
     }

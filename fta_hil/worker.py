@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import FtaHilError
-from .fleet import FleetError, FleetSpec, LockstepWorker
+from .fleet import FleetError, FleetSpec, LockstepWorker, RealtimeWorker
 
 
 def _bus(spec: FleetSpec, router: str | None) -> object:
@@ -50,7 +50,8 @@ def main(argv: list[str] | None = None) -> int:
         bus = _bus(spec, a.zenoh_router)
         t0 = time.perf_counter()
         try:
-            with LockstepWorker(spec, ids, bus, tlog_dir=a.tlog_dir) as w:  # type: ignore[arg-type]
+            cls = RealtimeWorker if spec.mode == "realtime" else LockstepWorker
+            with cls(spec, ids, bus, tlog_dir=a.tlog_dir) as w:  # type: ignore[arg-type]
                 # every neighbour outside this worker must be reachable before tick 0
                 wait_alive = getattr(bus, "wait_alive", None)
                 if wait_alive is not None:
@@ -62,6 +63,8 @@ def main(argv: list[str] | None = None) -> int:
                 stats = {"agents": ids, "setup_s": t_run - t0, "run_s": t_end - t_run,
                          "mesh_wait_s": w.t_wait_mesh, "mavlink_wait_s": w.t_wait_mav,
                          "mesh": getattr(bus, "counters", {})}
+                if isinstance(w, RealtimeWorker):
+                    stats["timing"] = w.timing()
                 np.savez(a.result, q=w.q, omega=w.omega, stats=json.dumps(stats, default=str))
         finally:
             bus.close()  # type: ignore[attr-defined]
