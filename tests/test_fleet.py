@@ -128,3 +128,19 @@ def test_fleet_cli_default_run(tmp_path: Path) -> None:
     assert (tmp_path / "fleet_disagreement.png").read_bytes()[:4] == b"\x89PNG"
     z = np.load(tmp_path / "trajectory.npz")
     assert z["x"].shape == (301, 3, 3)
+
+
+def test_realtime_fleet_converges_and_reports_timing(tmp_path: Path) -> None:
+    spec = _spec("loopback", duration=3.0, mode="realtime")
+    res = run_fleet(spec, tmp_path)
+    s = res.summary
+    rt = s["realtime"]
+    assert rt is not None and s["mode"] == "realtime"
+    assert res.equal_to_reference is False  # commands apply one period late: not the lockstep run
+    assert 0.0 < res.max_diff_to_reference < 0.1  # ... but close to it
+    assert s["final_disagreement"] < 1e-3 and s["within_bound"] is True
+    st = s["workers_stats"][0]["timing"]
+    assert st["ticks"] == spec.steps and st["latency_samples"] > 0.9 * spec.steps * 3
+    # sanity only (speed targets live in `fta-hil bench fleet`): an answer arrives within a period
+    assert 0.0 < rt["latency_p50_s"] < spec.dt
+    assert 0 <= rt["deadline_misses"] <= spec.steps
