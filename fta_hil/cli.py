@@ -146,6 +146,10 @@ def build_parser() -> argparse.ArgumentParser:
     bd = bsub.add_parser("discrete", help="chattering of the sign at a fixed rate, the remedies "
                          "(boundary layer, implicit SO(3) step) and the command quantisers")
     bd.add_argument("--quick", action="store_true", help="two periods, two attitudes")
+    bfl = bsub.add_parser("fleet", help="lockstep throughput and real-time deadline misses, "
+                          "jitter and latency of launched fleets")
+    bfl.add_argument("--quick", action="store_true")
+    bfl.add_argument("--json", action="store_true")
     bf = bsub.add_parser("firmware", help="controller step cost on CPython and MicroPython, "
                          "allocations per tick")
     bf.add_argument("--quick", action="store_true")
@@ -324,6 +328,13 @@ def _cmd_bench(a: argparse.Namespace) -> int:
         print("Command quantisers (Example 2, h = 1 ms, full scale 2 rad/s)")
         print(format_quant(quantiser_table(levels=(7,) if a.quick else (7, 15, 255))))
         return 0 if all(r.meets_target for r in rows if r.kind == "implicit") else 1
+    if a.what == "fleet":
+        from .bench_fleet import run_bench_fleet
+
+        ff = run_bench_fleet(quick=a.quick)
+        if a.json:
+            print(json.dumps(ff, indent=2, default=str))
+        return 0
     if a.what == "firmware":
         from .bench_firmware import run_bench_firmware
 
@@ -332,7 +343,7 @@ def _cmd_bench(a: argparse.Namespace) -> int:
             print(json.dumps(figs, indent=2))
         return 0
     if a.what != "sim":
-        raise ConfigError("bench", a.what, "sim | discrete | firmware")
+        raise ConfigError("bench", a.what, "sim | discrete | firmware | fleet")
     from .bench import run_bench_sim
 
     figures = run_bench_sim(quick=a.quick)

@@ -1,0 +1,78 @@
+"""``fta-hil bench fleet``: what a virtual fleet sustains on this machine.
+
+* Lockstep throughput (agent-ticks per wall second) over MAVLink + the mesh: one worker on the
+  in-process loopback mesh, and two workers on Zenoh (a router in the launcher);
+* real time at 100 Hz for growing fleets on two workers: deadline misses, start jitter p50/p99,
+  attitude -> command latency p50/p99 (in-worker), and the largest fleet with < 1 % misses.
+
+Fleets are rings with one Lipschitz agent, initial angles up to 0.8 pi, implicit discretisation.
+Every run is a real launch (worker processes, sockets); the figures are one run each.
+"""
+
+from __future__ import annotations
+
+import math
+import tempfile
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .fleet import PortPlan, spec_from_scenario
+from .fleet_run import run_fleet
+from .graphs import Graph
+from .protocols import Discretisation, Protocol
+from .scenarios import Scenario, random_rotvecs
+
+__all__ = ["run_bench_fleet"]
+
+
+def _scenario(n: int, seed: int = 0) -> Scenario:
+    g = Graph.ring(n)
+    p = Protocol.protocol1(n, lipschitz_agents=[0]).with_discretisation(Discretisation("implicit"))
+    x0 = random_rotvecs(n, 0.8 * math.pi, np.random.default_rng(seed))
+    return Scenario("bench", f"ring of {n}", g, p, x0, 0.01, 1.0, "finite-time")
+
+
+def _run(n: int, transport: str, workers: int, mode: str, duration: float) -> dict[str, Any]:
+    sc = _scenario(n)
+    spec = spec_from_scenario(sc, duration=duration, dt=0.01, transport=transport,  # type: ignore[arg-type]
+                              mode=mode, ports=PortPlan.free(n), protocol=sc.protocol,  # type: ignore[arg-type]
+                              tlog=False)
+    with tempfile.TemporaryDirectory() as d:
+        res = run_fleet(spec, Path(d), workers=workers, compare=(mode == "lockstep"))
+    s = res.summary
+    run_s = max(st["run_s"] for st in s["workers_stats"])
+    return {"n": n, "transport": transport, "workers": workers, "mode": mode,
+            "agent_ticks_per_s": n * spec.steps / run_s, "equal": res.equal_to_reference,
+            "realtime": s["realtime"]}
+
+
+def run_bench_fleet(*, quick: bool = False, out: Callable[[str], None] = print,
+                    sizes: Sequence[int] | None = None) -> dict[str, Any]:
+    figs: dict[str, Any] = {"lockstep": [], "realtime": []}
+    out("lockstep throughput (agent-ticks per wall second of the run phase; 100 Hz ticks)")
+    cases = [(8, "loopback", 1), (8, "zenoh", 2)] if quick else [
+        (16, "loopback", 1), (64, "loopback", 1), (16, "zenoh", 2), (64, "zenoh", 2)]
+    for n, tr, w in cases:
+        r = _run(n, tr, w, "lockstep", 0.3 if quick else 2.0)
+        figs["lockstep"].append(r)
+        out(f"  {n:4d} agents  {tr:8s} {w} worker(s)  {r['agent_ticks_per_s']:9.0f} agent-ticks/s"
+            f"  equal to reference: {r['equal']}")
+    out("real time at 100 Hz on 2 workers (zenoh)")
+    out(f"  {'agents':>6} {'misses':>8} {'jitter p50/p99 ms':>18} {'latency p50/p99 ms':>19}")
+    ns = list(sizes) if sizes is not None else ([8] if quick else [16, 32, 64, 128, 256])
+    best = 0
+    for n in ns:
+        r = _run(n, "zenoh", 2, "realtime", 1.0 if quick else 4.0)
+        rt = r["realtime"]
+        figs["realtime"].append(r)
+        out(f"  {n:6d} {100 * rt['miss_fraction']:7.2f}% {rt['jitter_p50_s'] * 1e3:8.3f} / "
+            f"{rt['jitter_p99_s'] * 1e3:7.3f} {rt['latency_p50_s'] * 1e3:8.3f} / "
+            f"{rt['latency_p99_s'] * 1e3:7.3f}")
+        if rt["miss_fraction"] < 0.01:
+            best = max(best, n)
+    figs["largest_realtime_fleet_under_1pct_misses"] = best
+    out(f"largest real-time fleet with < 1 % deadline misses: {best} agents")
+    return figs
