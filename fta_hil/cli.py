@@ -95,6 +95,11 @@ def build_parser() -> argparse.ArgumentParser:
                        "14540+i, ground station 14550) and a firmware controller behind its "
                        "offboard link; neighbour states travel over the chosen mesh. Writes "
                        "summary.json, trajectory.npz, plots and a .tlog per vehicle.")
+    f.add_argument("--spec", type=Path, help="a TOML fleet spec: keys are these options' long "
+                   "names with '_' for '-' (e.g. agents = 8, graph = \"ring\"); flags given on "
+                   "the command line override it")
+    f.add_argument("--write-spec", type=Path, help="write the worker spec (JSON) and exit: "
+                   "for `fta-hil agent` processes started by hand or on other hosts")
     f.add_argument("--scenario", choices=sorted(SCENARIOS), help="default paper-global")
     f.add_argument("--graph", help="custom fleet graph (as for simulate)")
     f.add_argument("--agents", type=int, help="custom fleet size")
@@ -123,6 +128,22 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--no-plots", action="store_true")
     f.add_argument("--out", type=Path, default=Path("runs/fleet"))
     f.add_argument("--json", action="store_true", help="print summary.json")
+
+    ag = sub.add_parser("agent", help="run agents of a fleet spec in this process (joins the "
+                        "others through a Zenoh router)",
+                        description="Run agents A..B of a spec written by `fta-hil fleet "
+                        "--write-spec`, connecting to a Zenoh router, so one fleet can span "
+                        "processes and hosts. Lockstep: it waits for its neighbours at every tick.")
+    ag.add_argument("--spec", type=Path, required=True)
+    ag.add_argument("--agents", required=True, help="A or A-B (0-based, inclusive)")
+    ag.add_argument("--router", required=True, help="tcp/127.0.0.1:PORT of the Zenoh router")
+    ag.add_argument("--out", type=Path, default=Path("runs/agent"))
+
+    ro = sub.add_parser("router", help="run a Zenoh router for fleets spanning processes",
+                        description="A Zenoh router (a Python session in router mode; "
+                        "multicast scouting off) until Ctrl-C.")
+    ro.add_argument("--listen", default="tcp/127.0.0.1:7447", help="endpoint (loopback only)")
+    ro.add_argument("--lease-ms", type=int, default=500)
 
     pp = sub.add_parser("params", help="the firmware parameter table (name, type, default, "
                         "range, unit, description)")
@@ -204,6 +225,41 @@ def _cmd_simulate(a: argparse.Namespace) -> int:
     return 0
 
 
+_FLEET_KEYS = {
+    "scenario", "graph", "agents", "lipschitz_agents", "gain", "seed", "init_angle", "transport",
+    "mode", "rate", "duration", "speed_factor", "workers", "discretisation", "gcs_port",
+    "port_offset", "no_tlog", "no_plots", "out",
+}
+
+
+def load_fleet_toml(path: Path) -> dict[str, object]:
+    """A TOML fleet spec as option values; unknown keys are refused by name."""
+    try:
+        import tomllib
+    except ModuleNotFoundError:  # Python 3.10
+        import tomli as tomllib  # type: ignore[no-redef,import-not-found,unused-ignore]
+    try:
+        data = tomllib.loads(path.read_text())
+    except OSError as e:
+        raise ConfigError("--spec", str(path), "a readable TOML file", e.strerror or "") from None
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError("--spec", str(path), "valid TOML", str(e)) from None
+    data = data.get("fleet", data)
+    if not isinstance(data, dict):
+        raise ConfigError("--spec [fleet]", data, "a table of options")
+    out: dict[str, object] = {}
+    for k, v in data.items():
+        key = k.replace("-", "_")
+        if key not in _FLEET_KEYS:
+            raise ConfigError(f"--spec key {k!r}", v, ", ".join(sorted(_FLEET_KEYS)))
+        if key == "out":
+            v = Path(str(v))
+        if key == "lipschitz_agents" and isinstance(v, list):
+            v = [int(t) for t in v]
+        out[key] = v
+    return out
+
+
 def _cmd_fleet(a: argparse.Namespace) -> int:
     from .fleet import PortPlan, spec_from_scenario
     from .fleet_run import run_fleet
@@ -226,6 +282,11 @@ def _cmd_fleet(a: argparse.Namespace) -> int:
     spec = spec_from_scenario(sc, duration=duration, dt=dt, transport=a.transport, ports=ports,
                               protocol=proto, tlog=not a.no_tlog, speed_factor=a.speed_factor,
                               mode=a.mode)
+    if a.write_spec is not None:
+        a.write_spec.parent.mkdir(parents=True, exist_ok=True)
+        a.write_spec.write_text(spec.to_json())
+        print(f"wrote the spec of {spec.n} agents to {a.write_spec}")
+        return 0
     res = run_fleet(spec, a.out, workers=a.workers)
     s = res.summary
     if not a.no_plots:
@@ -260,6 +321,26 @@ def _cmd_fleet(a: argparse.Namespace) -> int:
         print("\n".join(f"{k:<{w}}  {v}" for k, v in rows))
         print(f"wrote summary.json, trajectory.npz{'' if a.no_tlog else ', tlog/'} to {a.out}")
     return 0 if s["equal_to_reference"] or a.mode == "realtime" else 1
+
+
+def _cmd_agent(a: argparse.Namespace) -> int:
+    from .worker import main as worker_main
+
+    lo, _, hi = a.agents.partition("-")
+    try:
+        ids = (int(lo), int(hi or lo))
+    except ValueError:
+        raise ConfigError("--agents", a.agents, "A or A-B (0-based agent indices)") from None
+    a.out.mkdir(parents=True, exist_ok=True)
+    return worker_main(["--spec", str(a.spec), "--agents", f"{ids[0]}-{ids[1]}",
+                        "--result", str(a.out / f"agents{ids[0]}-{ids[1]}.npz"),
+                        "--tlog-dir", str(a.out / "tlog"), "--zenoh-router", a.router])
+
+
+def _cmd_router(a: argparse.Namespace) -> int:
+    from bridge.mesh.zenoh_bus import main as router_main
+
+    return router_main(["router", "--listen", a.listen, "--lease-ms", str(a.lease_ms)])
 
 
 def params_markdown() -> str:
@@ -352,6 +433,15 @@ def _cmd_bench(a: argparse.Namespace) -> int:
     return 0
 
 
+def _subparser(parser: argparse.ArgumentParser, name: str) -> argparse.ArgumentParser:
+    for act in parser._actions:
+        if isinstance(act, argparse._SubParsersAction):
+            sp = act.choices[name]
+            assert isinstance(sp, argparse.ArgumentParser)
+            return sp
+    raise KeyError(name)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     a = parser.parse_args(argv)
@@ -359,7 +449,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         if a.command == "simulate":
             return _cmd_simulate(a)
         if a.command == "fleet":
+            if a.spec is not None:
+                _subparser(parser, "fleet").set_defaults(**load_fleet_toml(a.spec))
+                a = parser.parse_args(argv)
             return _cmd_fleet(a)
+        if a.command == "agent":
+            return _cmd_agent(a)
+        if a.command == "router":
+            return _cmd_router(a)
         if a.command == "params":
             return _cmd_params(a)
         if a.command == "check":

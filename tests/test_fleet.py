@@ -144,3 +144,58 @@ def test_realtime_fleet_converges_and_reports_timing(tmp_path: Path) -> None:
     # sanity only (speed targets live in `fta-hil bench fleet`): an answer arrives within a period
     assert 0.0 < rt["latency_p50_s"] < spec.dt
     assert 0 <= rt["deadline_misses"] <= spec.steps
+
+
+def test_agents_started_by_hand_join_through_a_router(tmp_path: Path) -> None:
+    """`fta-hil router` + one `fta-hil agent` process per agent: the lockstep fleet of the
+    written spec, equal to the reference bit for bit."""
+    from fta_hil.fleet_run import _free_tcp_port, reference_for
+
+    ports = PortPlan.free(3)
+    spec_file = tmp_path / "spec.json"
+    cli = [sys.executable, "-m", "fta_hil.cli"]
+    w = subprocess.run([*cli, "fleet", "--transport", "zenoh", "--duration", "0.5",
+                        "--gcs-port", str(ports.gcs_port),
+                        "--port-offset", str(ports.base_offboard - 14580),
+                        "--write-spec", str(spec_file)],
+                       capture_output=True, text=True, timeout=120, check=False, cwd=ROOT)
+    assert w.returncode == 0, w.stderr
+    from fta_hil.fleet import FleetSpec
+
+    spec = FleetSpec.from_json(spec_file.read_text())
+    router_ep = f"tcp/127.0.0.1:{_free_tcp_port()}"
+    procs: list[subprocess.Popen[str]] = []
+    try:
+        router = subprocess.Popen([*cli, "router", "--listen", router_ep], stdout=subprocess.PIPE,
+                                  stderr=subprocess.STDOUT, text=True, cwd=ROOT)
+        procs.append(router)
+        assert router.stdout is not None
+        assert "ready" in router.stdout.readline()
+        for i in range(3):
+            procs.append(subprocess.Popen([*cli, "agent", "--spec", str(spec_file), "--agents",
+                                           str(i), "--router", router_ep, "--out",
+                                           str(tmp_path / "out")], cwd=ROOT))
+        for p in procs[1:]:
+            assert p.wait(timeout=120) == 0
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.terminate()
+                p.wait(timeout=10)
+    q = np.concatenate([np.load(tmp_path / "out" / f"agents{i}-{i}.npz")["q"] for i in range(3)],
+                       axis=1)
+    assert np.array_equal(q, reference_for(spec))
+
+
+def test_toml_fleet_spec(tmp_path: Path) -> None:
+    from fta_hil.cli import load_fleet_toml
+
+    f = tmp_path / "fleet.toml"
+    f.write_text('[fleet]\nagents = 4\ngraph = "ring"\nrate = 50\nlipschitz_agents = [1]\n')
+    assert load_fleet_toml(f) == {"agents": 4, "graph": "ring", "rate": 50, "lipschitz_agents": [1]}
+    f.write_text('[fleet]\nagentz = 4\n')
+    with pytest.raises(ConfigError, match=r"key 'agentz'.*allowed: agents"):
+        load_fleet_toml(f)
+    f.write_text('[fleet\n')
+    with pytest.raises(ConfigError, match="valid TOML"):
+        load_fleet_toml(f)
