@@ -62,7 +62,7 @@ def run_bench_fleet(*, quick: bool = False, out: Callable[[str], None] = print,
             f"  equal to reference: {r['equal']}")
     out("real time at 100 Hz on 2 workers (zenoh)")
     out(f"  {'agents':>6} {'misses':>8} {'jitter p50/p99 ms':>18} {'latency p50/p99 ms':>19}")
-    ns = list(sizes) if sizes is not None else ([8] if quick else [16, 32, 64, 128, 256])
+    ns = list(sizes) if sizes is not None else ([8] if quick else [16, 32, 64, 128, 192, 254])
     best = 0
     for n in ns:
         r = _run(n, "zenoh", 2, "realtime", 1.0 if quick else 4.0)

@@ -363,11 +363,15 @@ class RealtimeWorker(LockstepWorker):
                 self.misses += 1
 
     def step_rt(self, k: int) -> None:
+        """One real-time tick, agent by agent (each agent's attitude -> command chain runs
+        back to back, so its latency is that chain's, not the whole worker's)."""
         h = self.spec.dt
         t = k * h
         now = time.perf_counter
+        bus = self.bus
         for r, a in enumerate(self.agents):
             v = a.vehicle
+            # the plant: newest setpoint, one period, then the attitude goes out
             self._take_setpoints(a)
             w = v.applied_rates()
             self.omega[k, r] = w
@@ -377,21 +381,19 @@ class RealtimeWorker(LockstepWorker):
             v.service(t + h)
             v.send_attitude_quaternion(only="offboard")
             self._sent[(a.i, round((t + h) * 1000.0))] = now()
-        for a in self.agents:
+            # the controller: newest sample and neighbour states, a step, the answer
             samples = a.offboard.poll()
             if samples:
                 s = samples[-1]
                 a.ctrl.set_attitude(*s.q)
                 x = a.ctrl.x
-                self.bus.publish(a.i, k, (x[0], x[1], x[2]))
-        for a in self.agents:
-            for m in self.bus.poll(a.i):
+                bus.publish(a.i, k, (x[0], x[1], x[2]))
+            for m in bus.poll(a.i):
                 a.ctrl.table.update(m.sender, m.x[0], m.x[1], m.x[2], k)
             cmd = a.ctrl.step(k)
             if a.offboard.latest is not None:
                 a.offboard.send_rates(a.offboard.latest.time_boot_ms, cmd)
-        for a in self.agents:  # stamp arrivals now; the plants apply them next tick
-            self._take_setpoints(a)
+            self._take_setpoints(a)  # stamp the arrival now; the plant applies it next tick
         if len(self._sent) > 4 * len(self.agents):  # answers that never came (lost/late)
             for key in sorted(self._sent, key=lambda kk: kk[1])[: len(self._sent) // 2]:
                 del self._sent[key]
@@ -442,6 +444,9 @@ def spec_from_scenario(sc: Any, *, duration: float | None = None, dt: float | No
     dur = duration if duration is not None else sc.duration
     proto = protocol if protocol is not None else sc.protocol
     g = sc.graph
+    if g.n > 254:
+        raise ConfigError("agents", g.n, "at most 254 (MAVLink system ids 1..254; 255 is the "
+                          "ground station's)")
     steps = round(dur / h)
     if steps < 1:
         raise ConfigError("duration", dur, f">= dt ({h} s)")
