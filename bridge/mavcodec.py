@@ -881,6 +881,12 @@ class FastParser:
         self._resync = False
 
     @property
+    def rejects(self) -> int:
+        """Rejected frame candidates so far, all reasons (cheap: no snapshot object)."""
+        c = self._counts
+        return c[_BAD_CRC] + c[_TRUNCATED] + c[_BAD_MAGIC] + c[_BAD_INCOMPAT] + c[_UNVERIFIED]
+
+    @property
     def stats(self) -> ParseStats:
         """A snapshot of the counters."""
         c = self._counts

@@ -64,7 +64,7 @@ class OffboardLink:
                 for m in msgs:
                     self._take(m, out)
                 continue
-            before = self._parser.stats.rejects
+            before = self._parser.rejects
             for f in self._parser.feed(data):
                 if f.sysid != self.target:
                     continue
@@ -76,7 +76,7 @@ class OffboardLink:
                     out.append(s)
                 elif type(f) is Heartbeat:
                     self.heartbeats += 1
-            self.bad += self._parser.stats.rejects - before
+            self.bad += self._parser.rejects - before
         return out
 
     def _take(self, m: Any, out: list[AttitudeSample]) -> None:

@@ -36,7 +36,15 @@ from pymavlink.dialects.v20 import common as mav2
 
 from firmware_model.params import PARAMS, ParamStore, check_value, param_index
 
-from .mavcodec import FastParser, RawFrame, SetAttitudeTarget, encode_attitude_quaternion
+from .mavcodec import (
+    FastParser,
+    RawFrame,
+    SetAttitudeTarget,
+    encode_attitude,
+    encode_attitude_quaternion,
+    encode_attitude_target,
+    encode_heartbeat,
+)
 from .net import Endpoint, UdpLink
 
 __all__ = [
@@ -203,6 +211,20 @@ class MavlinkVehicle:
             if self.tlog is not None:
                 self._log(buf)
 
+    def _send_encoded(self, encode: Callable[[int], bytes], only: str | None = None) -> None:
+        """Send a frame built by ``encode(seq)`` (the fast codec) on the links it is due on; a
+        signed vehicle goes through pymavlink instead (see the callers)."""
+        for link in self.links:
+            if (only is not None and link.name != only) or (
+                    self._streaming and link.name not in self._stream_links):
+                continue
+            buf = encode(link.mav.seq)
+            link.mav.seq = (link.mav.seq + 1) % 256
+            link.udp.send(buf)
+            self.counters.sent += 1
+            if self.tlog is not None:
+                self._log(buf)
+
     def _log(self, buf: bytes) -> None:
         assert self.tlog is not None
         us = self._wall_us() if self._wall_us is not None else int(self.time_s * 1e6)
@@ -215,10 +237,14 @@ class MavlinkVehicle:
         base = mav2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mav2.MAV_MODE_FLAG_GUIDED_ENABLED
         if not self.offboard_lost:
             base |= mav2.MAV_MODE_FLAG_SAFETY_ARMED
-        m = self.links[0].mav.heartbeat_encode(
-            mav2.MAV_TYPE_QUADROTOR, mav2.MAV_AUTOPILOT_GENERIC, base, 0,
-            mav2.MAV_STATE_ACTIVE if not self.offboard_lost else mav2.MAV_STATE_STANDBY)
-        self._send(m)
+        status = mav2.MAV_STATE_ACTIVE if not self.offboard_lost else mav2.MAV_STATE_STANDBY
+        if self._signing_key is not None:
+            self._send(self.links[0].mav.heartbeat_encode(
+                mav2.MAV_TYPE_QUADROTOR, mav2.MAV_AUTOPILOT_GENERIC, base, 0, status))
+            return
+        sysid = self.sysid
+        self._send_encoded(lambda seq: encode_heartbeat(
+            seq, sysid, _COMP, mav2.MAV_TYPE_QUADROTOR, mav2.MAV_AUTOPILOT_GENERIC, base, 0, status))
 
     def send_sys_status(self) -> None:
         sensors = mav2.MAV_SYS_STATUS_SENSOR_3D_GYRO | mav2.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL
@@ -234,30 +260,33 @@ class MavlinkVehicle:
             self._send(m, only=only)
             return
         ms = self._time_boot_ms()
-        for link in self.links:  # the hot-path codec: byte-identical to pymavlink (tested)
-            if (only is not None and link.name != only) or (
-                    self._streaming and link.name not in self._stream_links):
-                continue
-            buf = encode_attitude_quaternion(link.mav.seq, self.sysid, _COMP, ms, w, x, y, z, p, q, r)
-            link.mav.seq = (link.mav.seq + 1) % 256
-            link.udp.send(buf)
-            self.counters.sent += 1
-            if self.tlog is not None:
-                self._log(buf)
+        sysid = self.sysid  # the hot-path codec: byte-identical to pymavlink (tested)
+        self._send_encoded(lambda seq: encode_attitude_quaternion(
+            seq, sysid, _COMP, ms, w, x, y, z, p, q, r), only)
 
     def send_attitude(self) -> None:
         w, x, y, z = self.state.attitude()
         roll, pitch, yaw = euler_zyx(w, x, y, z)
         p, q, r = self.state.body_rates()
-        m = self.links[0].mav.attitude_encode(self._time_boot_ms(), roll, pitch, yaw, p, q, r)
-        self._send(m)
+        ms = self._time_boot_ms()
+        if self._signing_key is not None:
+            self._send(self.links[0].mav.attitude_encode(ms, roll, pitch, yaw, p, q, r))
+            return
+        sysid = self.sysid
+        self._send_encoded(lambda seq: encode_attitude(seq, sysid, _COMP, ms, roll, pitch, yaw,
+                                                       p, q, r))
 
     def send_attitude_target(self) -> None:
         w, x, y, z = self.state.attitude()
         p, q, r = self.applied_rates()
-        m = self.links[0].mav.attitude_target_encode(
-            self._time_boot_ms(), TYPE_MASK_BODY_RATES, [w, x, y, z], p, q, r, 0.0)
-        self._send(m)
+        ms = self._time_boot_ms()
+        if self._signing_key is not None:
+            self._send(self.links[0].mav.attitude_target_encode(
+                ms, TYPE_MASK_BODY_RATES, [w, x, y, z], p, q, r, 0.0))
+            return
+        sysid = self.sysid
+        self._send_encoded(lambda seq: encode_attitude_target(
+            seq, sysid, _COMP, ms, TYPE_MASK_BODY_RATES, (w, x, y, z), p, q, r, 0.0))
 
     def statustext(self, severity: int, text: str) -> None:
         m = self.links[0].mav.statustext_encode(severity, text.encode()[:50])
@@ -305,13 +334,15 @@ class MavlinkVehicle:
         return (0.0, 0.0, 0.0) if self.offboard_lost else self.setpoint.omega
 
     # ----------------------------------------------------------------- incoming
-    def poll(self, t: float | None = None) -> int:
-        """Handle every datagram waiting on both links; return how many messages were handled.
-        ``t`` stamps setpoints (defaults to the last ``service`` time)."""
+    def poll(self, t: float | None = None, *, only: str | None = None) -> int:
+        """Handle every datagram waiting on both links (or the link ``only``); return how many
+        messages were handled. ``t`` stamps setpoints (defaults to the last ``service`` time)."""
         now = self.time_s if t is None else t
         n = 0
         c = self.counters
         for link in self.links:
+            if only is not None and link.name != only:
+                continue
             for data in link.udp.recv_all():
                 if self.tlog is not None:
                     self._log(data)
@@ -319,9 +350,9 @@ class MavlinkVehicle:
                     n += self._pymavlink(link, data, now)
                     continue
                 parser = link.parser
-                before = parser.stats.rejects
+                before = parser.rejects
                 frames = parser.feed(data)
-                c.bad_frames += parser.stats.rejects - before
+                c.bad_frames += parser.rejects - before
                 for f in frames:
                     if type(f) is SetAttitudeTarget:
                         n += 1

@@ -371,8 +371,9 @@ class RealtimeWorker(LockstepWorker):
         bus = self.bus
         for r, a in enumerate(self.agents):
             v = a.vehicle
-            # the plant: newest setpoint, one period, then the attitude goes out
-            self._take_setpoints(a)
+            # the plant: the setpoint taken at the end of the last tick (and anything the ground
+            # station sent), one period, then the attitude goes out
+            v.poll(t, only="gcs")
             w = v.applied_rates()
             self.omega[k, r] = w
             a.plant.step(h, w)
@@ -401,7 +402,7 @@ class RealtimeWorker(LockstepWorker):
     def _take_setpoints(self, a: LocalAgent) -> None:
         v = a.vehicle
         before = v.setpoint.count
-        v.poll(v.time_s)
+        v.poll(v.time_s, only="offboard")
         if v.setpoint.count != before:
             sent = self._sent.pop((a.i, v.setpoint.time_boot_ms), None)
             if sent is not None:
