@@ -248,17 +248,18 @@ class LockstepWorker:
         ms = self._ms(k)
         timeout = self.spec.peer_timeout
         for a in self.agents:
+            a.vehicle.poll(t, only="gcs")  # ground-station commands and parameter edits
             a.vehicle.service(t)
             a.vehicle.send_attitude_quaternion(only="offboard")
         # 2. controllers take their sample and publish x_i
-        pending = list(self.agents)
+        pending = self.agents
         deadline = time.monotonic() + timeout
         while pending:
             rest = []
             for a in pending:
-                got = [s for s in a.offboard.poll() if s.time_boot_ms == ms]
-                if got:
-                    s = got[-1]
+                a.offboard.poll()
+                s = a.offboard.latest
+                if s is not None and s.time_boot_ms == ms:
                     a.ctrl.set_attitude(*s.q)
                     x = a.ctrl.x
                     self.bus.publish(a.i, k, (x[0], x[1], x[2]))
@@ -288,7 +289,7 @@ class LockstepWorker:
         while waiting:
             still: list[tuple[int, LocalAgent]] = []
             for r, ag in waiting:
-                ag.vehicle.poll(t)
+                ag.vehicle.poll(t, only="offboard")
                 if ag.vehicle.setpoint.time_boot_ms == ms:
                     w = ag.vehicle.applied_rates()
                     self.omega[k, r] = w
