@@ -35,6 +35,22 @@ def _bus(spec: FleetSpec, router: str | None) -> object:
     return ZenohBus(spec.fleet, ZenohConfig(mode="client", listen=(), connect=(router,)))
 
 
+def _die_with_parent() -> None:
+    """Linux: ask the kernel to SIGTERM this worker if its launcher dies (even by SIGKILL), so
+    no worker outlives the fleet that started it."""
+    if not sys.platform.startswith("linux"):
+        return
+    try:
+        import ctypes
+        import signal
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        pr_set_pdeathsig = 1
+        libc.prctl(pr_set_pdeathsig, int(signal.SIGTERM), 0, 0, 0)
+    except (OSError, AttributeError):  # not available: the launcher still reaps by PID
+        pass
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="fta_hil.worker")
     ap.add_argument("--spec", type=Path, required=True)
@@ -42,7 +58,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--result", type=Path, required=True)
     ap.add_argument("--tlog-dir", type=Path)
     ap.add_argument("--zenoh-router")
+    ap.add_argument("--die-with-parent", action="store_true",
+                    help="terminate when the launching process dies (set by fta-hil fleet)")
     a = ap.parse_args(argv)
+    if a.die_with_parent:
+        _die_with_parent()
     try:
         spec = FleetSpec.from_json(a.spec.read_text())
         lo, _, hi = a.agents.partition("-")

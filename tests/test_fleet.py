@@ -199,3 +199,58 @@ def test_toml_fleet_spec(tmp_path: Path) -> None:
     f.write_text('[fleet\n')
     with pytest.raises(ConfigError, match="valid TOML"):
         load_fleet_toml(f)
+
+
+@pytest.mark.parametrize("sig", ["SIGINT", "SIGKILL"])
+def test_stopping_the_launcher_stops_every_worker(sig: str, tmp_path: Path) -> None:
+    """Ctrl-C: the launcher stops its workers and exits 130. SIGKILL: the kernel stops them
+    (PR_SET_PDEATHSIG), so nothing outlives the fleet."""
+    import signal
+    import time
+
+    ports = PortPlan.free(3)
+    p = subprocess.Popen([sys.executable, "-m", "fta_hil.cli", "fleet", "--transport", "zenoh",
+                          "--workers", "2", "--speed-factor", "1", "--duration", "60",
+                          "--gcs-port", str(ports.gcs_port),
+                          "--port-offset", str(ports.base_offboard - 14580),
+                          "--out", str(tmp_path)], cwd=ROOT, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 60
+        workers: list[int] = []
+        while time.monotonic() < deadline and len(workers) < 2:
+            workers = _children_of(p.pid)
+            time.sleep(0.05)
+        assert len(workers) == 2
+        os.kill(p.pid, getattr(signal, sig))
+        rc = p.wait(timeout=30)
+        assert rc == (130 if sig == "SIGINT" else -9)
+        deadline = time.monotonic() + 15
+        while time.monotonic() < deadline and any(_alive(w) for w in workers):
+            time.sleep(0.05)
+        assert not any(_alive(w) for w in workers)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+
+
+def _children_of(pid: int) -> list[int]:
+    out = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                stat = (d / "stat").read_text().rsplit(")", 1)[1].split()
+                cmd = (d / "cmdline").read_bytes()
+            except OSError:
+                continue
+            if int(stat[1]) == pid and b"fta_hil.worker" in cmd:
+                out.append(int(d.name))
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = (Path("/proc") / str(pid) / "stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
