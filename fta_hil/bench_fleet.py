@@ -35,16 +35,19 @@ def _scenario(n: int, seed: int = 0) -> Scenario:
     return Scenario("bench", f"ring of {n}", g, p, x0, 0.01, 1.0, "finite-time")
 
 
-def _run(n: int, transport: str, workers: int, mode: str, duration: float) -> dict[str, Any]:
+def _run(n: int, transport: str, workers: int, mode: str, duration: float,
+         zenoh_mode: str = "peer") -> dict[str, Any]:
     sc = _scenario(n)
     spec = spec_from_scenario(sc, duration=duration, dt=0.01, transport=transport,  # type: ignore[arg-type]
                               mode=mode, ports=PortPlan.free(n), protocol=sc.protocol,  # type: ignore[arg-type]
                               tlog=False)
     with tempfile.TemporaryDirectory() as d:
-        res = run_fleet(spec, Path(d), workers=workers, compare=(mode == "lockstep"))
+        res = run_fleet(spec, Path(d), workers=workers, compare=(mode == "lockstep"),
+                        zenoh_mode=zenoh_mode)
     s = res.summary
     run_s = max(st["run_s"] for st in s["workers_stats"])
     return {"n": n, "transport": transport, "workers": workers, "mode": mode,
+            "zenoh_mode": zenoh_mode,
             "agent_ticks_per_s": n * spec.steps / run_s, "equal": res.equal_to_reference,
             "realtime": s["realtime"]}
 
@@ -53,14 +56,16 @@ def run_bench_fleet(*, quick: bool = False, out: Callable[[str], None] = print,
                     sizes: Sequence[int] | None = None) -> dict[str, Any]:
     figs: dict[str, Any] = {"lockstep": [], "realtime": []}
     out("lockstep throughput (agent-ticks per wall second of the run phase; 100 Hz ticks)")
-    cases = [(8, "loopback", 1), (8, "zenoh", 2)] if quick else [
-        (16, "loopback", 1), (64, "loopback", 1), (16, "zenoh", 2), (64, "zenoh", 2)]
-    for n, tr, w in cases:
-        r = _run(n, tr, w, "lockstep", 0.3 if quick else 2.0)
+    cases = [(8, "loopback", 1, "peer"), (8, "zenoh", 2, "peer")] if quick else [
+        (16, "loopback", 1, "peer"), (64, "loopback", 1, "peer"), (64, "zenoh", 2, "peer"),
+        (64, "zenoh", 2, "router")]
+    for n, tr, w, zm in cases:
+        r = _run(n, tr, w, "lockstep", 0.3 if quick else 2.0, zm)
         figs["lockstep"].append(r)
-        out(f"  {n:4d} agents  {tr:8s} {w} worker(s)  {r['agent_ticks_per_s']:9.0f} agent-ticks/s"
-            f"  equal to reference: {r['equal']}")
-    out("real time at 100 Hz on 2 workers (zenoh)")
+        how = f"{tr} ({zm})" if tr == "zenoh" else tr
+        out(f"  {n:4d} agents  {how:15s} {w} worker(s)  {r['agent_ticks_per_s']:9.0f} "
+            f"agent-ticks/s  equal to reference: {r['equal']}")
+    out("real time at 100 Hz on 2 workers (zenoh peers)")
     out(f"  {'agents':>6} {'misses':>8} {'jitter p50/p99 ms':>18} {'latency p50/p99 ms':>19}")
     ns = list(sizes) if sizes is not None else ([8] if quick else [16, 32, 64, 128, 192, 254])
     best = 0

@@ -119,6 +119,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="lockstep pacing: simulated seconds per wall second (1 = real time, for "
                    "ground stations; 0 = as fast as possible, the default)")
     f.add_argument("--workers", type=int, default=1, help="worker processes (zenoh for > 1)")
+    f.add_argument("--zenoh-mode", choices=("peer", "router"), default="peer",
+                   help="peer: workers connect to the workers of their neighbours; router: "
+                   "one router session in the launcher (default peer)")
     f.add_argument("--discretisation", choices=("plain", "boundary", "implicit"),
                    default="implicit", help="of the sign law in the firmware (default implicit)")
     f.add_argument("--gcs-port", type=int, default=14550, help="ground-station UDP port")
@@ -228,7 +231,7 @@ def _cmd_simulate(a: argparse.Namespace) -> int:
 _FLEET_KEYS = {
     "scenario", "graph", "agents", "lipschitz_agents", "gain", "seed", "init_angle", "transport",
     "mode", "rate", "duration", "speed_factor", "workers", "discretisation", "gcs_port",
-    "port_offset", "no_tlog", "no_plots", "out",
+    "port_offset", "no_tlog", "no_plots", "out", "zenoh_mode",
 }
 
 
@@ -287,7 +290,7 @@ def _cmd_fleet(a: argparse.Namespace) -> int:
         a.write_spec.write_text(spec.to_json())
         print(f"wrote the spec of {spec.n} agents to {a.write_spec}")
         return 0
-    res = run_fleet(spec, a.out, workers=a.workers)
+    res = run_fleet(spec, a.out, workers=a.workers, zenoh_mode=a.zenoh_mode)
     s = res.summary
     if not a.no_plots:
         from .plots import write_fleet_plots

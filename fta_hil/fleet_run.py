@@ -94,8 +94,15 @@ def _stop(procs: list[subprocess.Popen[bytes]]) -> None:
 
 
 def run_fleet(spec: FleetSpec, out: Path, *, workers: int = 1, timeout: float | None = None,
-              compare: bool = True) -> FleetResult:
-    """Run the fleet; raise :class:`FleetError` (after stopping everything) if a worker fails."""
+              compare: bool = True, zenoh_mode: str = "peer") -> FleetResult:
+    """Run the fleet; raise :class:`FleetError` (after stopping everything) if a worker fails.
+
+    Zenoh: ``zenoh_mode="peer"`` (each worker listens on its own port and connects to the
+    workers that host its agents' graph neighbours: Zenoh 1.x peers do not relay, so this is
+    what lets neighbours hear each other) or ``"router"`` (one router session in the launcher,
+    the workers its clients)."""
+    if zenoh_mode not in ("peer", "router"):
+        raise ConfigError("zenoh_mode", zenoh_mode, "peer | router")
     if spec.transport in ("loopback", "can") and workers != 1:
         raise ConfigError("workers", workers, f"1 for transport {spec.transport!r} (its bus is "
                           "in-process: python-can 'virtual' / loopback); use zenoh for more")
@@ -103,11 +110,22 @@ def run_fleet(spec: FleetSpec, out: Path, *, workers: int = 1, timeout: float | 
     out.mkdir(parents=True, exist_ok=True)
     spec_path = out / "spec.json"
     spec_path.write_text(spec.to_json())
-    extra: list[str] = []
+    extra_of: list[list[str]] = [[] for _ in blocks]
     router_port = None
-    if spec.transport == "zenoh":
+    if spec.transport == "zenoh" and zenoh_mode == "router":
         router_port = _free_tcp_port()
-        extra = ["--zenoh-router", f"tcp/127.0.0.1:{router_port}"]
+        extra_of = [["--zenoh-router", f"tcp/127.0.0.1:{router_port}"] for _ in blocks]
+    elif spec.transport == "zenoh":
+        wports = [_free_tcp_port() for _ in blocks]
+        owner = {i: w for w, b in enumerate(blocks) for i in b}
+        A = spec.graph().adjacency
+        for w, b in enumerate(blocks):
+            peers = sorted({owner[int(j)] for i in b
+                            for j in A.indices[A.indptr[i]:A.indptr[i + 1]]} - {w})
+            # connect from the higher-numbered worker only: one link per pair
+            conn = [f"127.0.0.1:{wports[p]}" for p in peers if p < w]
+            extra_of[w] = ["--zenoh-listen", f"127.0.0.1:{wports[w]}"] + (
+                ["--zenoh-connect", ",".join(conn)] if conn else [])
     limit = timeout if timeout is not None else 120.0 + spec.steps * spec.n * 2e-3
     procs: list[subprocess.Popen[bytes]] = []
     logs = []
@@ -121,7 +139,7 @@ def run_fleet(spec: FleetSpec, out: Path, *, workers: int = 1, timeout: float | 
                 logs.append(log)
                 cmd = [sys.executable, "-m", "fta_hil.worker", "--spec", str(spec_path),
                        "--agents", f"{block[0]}-{block[-1]}", "--result", str(out / f"worker{w}.npz"),
-                       "--tlog-dir", str(out / "tlog"), "--die-with-parent", *extra]
+                       "--tlog-dir", str(out / "tlog"), "--die-with-parent", *extra_of[w]]
                 procs.append(subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT))
             deadline = time.monotonic() + limit
             while any(p.poll() is None for p in procs):

@@ -19,7 +19,8 @@ from .errors import FtaHilError
 from .fleet import FleetError, FleetSpec, LockstepWorker, RealtimeWorker
 
 
-def _bus(spec: FleetSpec, router: str | None) -> object:
+def _bus(spec: FleetSpec, router: str | None, listen: str | None = None,
+         connect: str | None = None) -> object:
     if spec.transport == "loopback":
         from bridge.mesh.loopback import LoopbackBus, LoopbackHub
 
@@ -30,8 +31,13 @@ def _bus(spec: FleetSpec, router: str | None) -> object:
         return CanBus(CanConfig(interface="virtual", channel=f"fta-{spec.fleet}"))
     from bridge.mesh.zenoh_bus import ZenohBus, ZenohConfig
 
+    if listen is not None:  # peer mode: listen here, connect to the neighbour workers
+        peers = tuple(f"tcp/{p}" for p in (connect or "").split(",") if p)
+        return ZenohBus(spec.fleet, ZenohConfig(mode="peer", listen=(f"tcp/{listen}",),
+                                                 connect=peers))
     if router is None:
-        raise FtaHilError("transport zenoh needs --zenoh-router tcp/127.0.0.1:PORT")
+        raise FtaHilError("transport zenoh needs --zenoh-router tcp/127.0.0.1:PORT or "
+                          "--zenoh-listen 127.0.0.1:PORT")
     return ZenohBus(spec.fleet, ZenohConfig(mode="client", listen=(), connect=(router,)))
 
 
@@ -58,6 +64,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--result", type=Path, required=True)
     ap.add_argument("--tlog-dir", type=Path)
     ap.add_argument("--zenoh-router")
+    ap.add_argument("--zenoh-listen", help="peer mode: HOST:PORT to listen on (loopback)")
+    ap.add_argument("--zenoh-connect", help="peer mode: HOST:PORT,... of the neighbour workers")
     ap.add_argument("--die-with-parent", action="store_true",
                     help="terminate when the launching process dies (set by fta-hil fleet)")
     a = ap.parse_args(argv)
@@ -67,7 +75,7 @@ def main(argv: list[str] | None = None) -> int:
         spec = FleetSpec.from_json(a.spec.read_text())
         lo, _, hi = a.agents.partition("-")
         ids = list(range(int(lo), int(hi or lo) + 1))
-        bus = _bus(spec, a.zenoh_router)
+        bus = _bus(spec, a.zenoh_router, a.zenoh_listen, a.zenoh_connect)
         t0 = time.perf_counter()
         try:
             cls = RealtimeWorker if spec.mode == "realtime" else LockstepWorker

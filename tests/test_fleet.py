@@ -29,10 +29,13 @@ def _spec(transport: str, duration: float = 0.5, n_name: str = "paper-global", *
                               ports=PortPlan.free(sc.graph.n), protocol=proto, **kw)
 
 
-@pytest.mark.parametrize(("transport", "workers"), [("loopback", 1), ("can", 1), ("zenoh", 2)])
-def test_lockstep_fleet_equals_reference_bit_for_bit(transport: str, workers: int, tmp_path: Path) -> None:
+@pytest.mark.parametrize(("transport", "workers", "zmode"),
+                         [("loopback", 1, "peer"), ("can", 1, "peer"), ("zenoh", 2, "peer"),
+                          ("zenoh", 3, "peer"), ("zenoh", 2, "router")])
+def test_lockstep_fleet_equals_reference_bit_for_bit(transport: str, workers: int, zmode: str,
+                                                     tmp_path: Path) -> None:
     spec = _spec(transport)
-    res = run_fleet(spec, tmp_path, workers=workers)
+    res = run_fleet(spec, tmp_path, workers=workers, zenoh_mode=zmode)
     assert res.equal_to_reference is True and res.max_diff_to_reference == 0.0
     assert res.q.shape == (spec.steps + 1, 3, 4)
     assert res.summary["initial_disagreement"] > res.summary["final_disagreement"]
