@@ -9,8 +9,9 @@ the same telemetry and accept the same commands.
 It serves HEARTBEAT (1 Hz), SYS_STATUS (1 Hz), ATTITUDE, ATTITUDE_QUATERNION and ATTITUDE_TARGET
 (rates changeable by MAV_CMD_SET_MESSAGE_INTERVAL), the PARAM protocol over the controller's
 parameter table (:mod:`firmware_model.params`), COMMAND_LONG with COMMAND_ACK
-(SET_MESSAGE_INTERVAL, REQUEST_MESSAGE incl. AUTOPILOT_VERSION, UNSUPPORTED otherwise), and
-answers MAVLink FTP with a NAK so clients fall back to the PARAM protocol at once.
+(SET_MESSAGE_INTERVAL, REQUEST_MESSAGE incl. AUTOPILOT_VERSION and PROTOCOL_VERSION, UNSUPPORTED
+otherwise), an empty mission (MISSION_COUNT 0) to MISSION_REQUEST_LIST, and answers MAVLink FTP
+with a NAK so clients fall back to the PARAM protocol at once.
 
 Frames: the plant's world frame is NED and its body frame FRD, so the attitude quaternion (body
 to NED, w first) and body rates go on the wire as they are.
@@ -460,6 +461,13 @@ class MavlinkVehicle:
         # PARAM_SET is always answered with the value now in force (unchanged on rejection)
         self._send(self._param_value(k))
 
+    def _on_mission_request_list(self, link: _Link, msg: Any, now: float) -> None:
+        # no mission storage: answer "empty" (QGroundControl asks on connect, and without an
+        # answer retries, then reports "Mission transfer failed")
+        m = link.mav.mission_count_encode(msg.get_srcSystem(), msg.get_srcComponent(), 0,
+                                          int(msg.mission_type))
+        self._send(m, only=link.name)
+
     def _ack(self, link: _Link, msg: Any, result: int) -> None:
         m = link.mav.command_ack_encode(msg.command, result, 0, 0, msg.get_srcSystem(),
                                         msg.get_srcComponent())
@@ -494,6 +502,9 @@ class MavlinkVehicle:
             if mid == mav2.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
                 self._ack(link, msg, mav2.MAV_RESULT_ACCEPTED)
                 self._send(self._autopilot_version(link), only=link.name)
+            elif mid == _ProtocolVersion.id:  # QGroundControl's handshake (else: MAVLink 1)
+                self._ack(link, msg, mav2.MAV_RESULT_ACCEPTED)
+                self._send(_ProtocolVersion(), only=link.name)
             elif mid in self._SENDERS:
                 self._ack(link, msg, mav2.MAV_RESULT_ACCEPTED)
                 getattr(self, self._SENDERS[mid])()
@@ -536,6 +547,24 @@ class MavlinkVehicle:
         self.close()
 
 
+class _ProtocolVersion(mav2.MAVLink_message):  # type: ignore[misc]
+    """PROTOCOL_VERSION (300): MAVLink 2.0, versions 1.0 to 2.0, no hashes. Recent pymavlink
+    no longer defines it (deprecated upstream), but QGroundControl asks for it on connect and,
+    unanswered, treats the link as MAVLink 1."""
+
+    id = 300
+    msgname = "PROTOCOL_VERSION"
+    crc_extra = 217
+    unpacker = struct.Struct("<HHH8B8B")
+
+    def __init__(self) -> None:
+        super().__init__(self.id, self.msgname)
+
+    def pack(self, mav: Any, force_mavlink1: bool = False) -> bytes:
+        payload = self.unpacker.pack(200, 100, 200, *([0] * 16))
+        return bytes(self._pack(mav, self.crc_extra, payload, force_mavlink1=force_mavlink1))
+
+
 def _allow_unsigned(mav: Any, msgid: int) -> bool:
     # with signing on, unsigned frames are rejected by the vehicle itself (counted), except none
     return False
@@ -562,4 +591,5 @@ _HANDLERS: dict[str, Callable[[MavlinkVehicle, _Link, Any, float], None]] = {
     "PARAM_SET": MavlinkVehicle._on_param_set,
     "COMMAND_LONG": MavlinkVehicle._on_command_long,
     "FILE_TRANSFER_PROTOCOL": MavlinkVehicle._on_ftp,
+    "MISSION_REQUEST_LIST": MavlinkVehicle._on_mission_request_list,
 }
