@@ -455,9 +455,12 @@ class MavlinkVehicle:
             self.counters.params_set += 1
             if self._param_hook is not None:
                 self._param_hook(name, value)
-        except (KeyError, ValueError) as e:
+        except (KeyError, ValueError):
             self.counters.params_rejected += 1
-            self.statustext(mav2.MAV_SEVERITY_WARNING, str(e)[:50])
+            row = PARAMS[k]
+            # STATUSTEXT holds 50 characters: name, value and the allowed range, tersely
+            self.statustext(mav2.MAV_SEVERITY_WARNING,
+                            f"{name}={value:.6g} refused: [{row[3]:g},{row[4]:g}]"[:50])
         # PARAM_SET is always answered with the value now in force (unchanged on rejection)
         self._send(self._param_value(k))
 

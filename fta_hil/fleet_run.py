@@ -139,7 +139,8 @@ def run_fleet(spec: FleetSpec, out: Path, *, workers: int = 1, timeout: float | 
                 logs.append(log)
                 cmd = [sys.executable, "-m", "fta_hil.worker", "--spec", str(spec_path),
                        "--agents", f"{block[0]}-{block[-1]}", "--result", str(out / f"worker{w}.npz"),
-                       "--tlog-dir", str(out / "tlog"), "--die-with-parent", *extra_of[w]]
+                       "--tlog-dir", str(out / "tlog"), "--die-with-parent", str(os.getpid()),
+                       *extra_of[w]]
                 procs.append(subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT))
             deadline = time.monotonic() + limit
             while any(p.poll() is None for p in procs):

@@ -41,9 +41,12 @@ def _bus(spec: FleetSpec, router: str | None, listen: str | None = None,
     return ZenohBus(spec.fleet, ZenohConfig(mode="client", listen=(), connect=(router,)))
 
 
-def _die_with_parent() -> None:
-    """Linux: ask the kernel to SIGTERM this worker if its launcher dies (even by SIGKILL), so
-    no worker outlives the fleet that started it."""
+def _die_with_parent(parent: int) -> None:
+    """Linux: ask the kernel to SIGTERM this worker if its launcher ``parent`` dies (even by
+    SIGKILL), so no worker outlives the fleet that started it. A launcher that died before this
+    call (the race PR_SET_PDEATHSIG cannot see) is caught by comparing the parent pid."""
+    import os
+
     if not sys.platform.startswith("linux"):
         return
     try:
@@ -54,7 +57,9 @@ def _die_with_parent() -> None:
         pr_set_pdeathsig = 1
         libc.prctl(pr_set_pdeathsig, int(signal.SIGTERM), 0, 0, 0)
     except (OSError, AttributeError):  # not available: the launcher still reaps by PID
-        pass
+        return
+    if os.getppid() != parent:
+        raise SystemExit(4)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -66,11 +71,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--zenoh-router")
     ap.add_argument("--zenoh-listen", help="peer mode: HOST:PORT to listen on (loopback)")
     ap.add_argument("--zenoh-connect", help="peer mode: HOST:PORT,... of the neighbour workers")
-    ap.add_argument("--die-with-parent", action="store_true",
-                    help="terminate when the launching process dies (set by fta-hil fleet)")
+    ap.add_argument("--die-with-parent", type=int, metavar="PID",
+                    help="terminate when process PID (the launcher) dies (set by fta-hil fleet)")
     a = ap.parse_args(argv)
-    if a.die_with_parent:
-        _die_with_parent()
+    if a.die_with_parent is not None:
+        _die_with_parent(a.die_with_parent)
     try:
         spec = FleetSpec.from_json(a.spec.read_text())
         lo, _, hi = a.agents.partition("-")

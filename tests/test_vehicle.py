@@ -141,7 +141,7 @@ def test_param_protocol(rig: Rig) -> None:
     gcs.send(gcs.mav.param_set_encode(3, 1, b"FTA_GAIN", 1000.0, mav2.MAV_PARAM_TYPE_REAL32), port)
     msgs = gcs.recv(v)
     assert _of(msgs, "PARAM_VALUE")[0].param_value == 2.5  # unchanged value echoed
-    assert "out of range" in _of(msgs, "STATUSTEXT")[0].text
+    assert _of(msgs, "STATUSTEXT")[0].text == "FTA_GAIN=1000 refused: [1e-06,100]"
     assert store.get("FTA_GAIN") == 2.5 and v.counters.params_rejected == 1
 
     four = struct.unpack("<f", struct.pack("<i", 4))[0]
