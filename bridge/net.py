@@ -106,12 +106,16 @@ class UdpLink:
         except OSError:  # e.g. ECONNREFUSED reported for an earlier datagram: nobody listening yet
             self.send_errors += 1
 
+    #: Largest datagram read whole (MAVLink frames are at most 280 bytes; ground stations send
+    #: one per datagram). A larger one is cut, and its frames then fail their CRC (counted).
+    MAX_DATAGRAM = 8192
+
     def recv_all(self, limit: int = 256) -> list[bytes]:
         """Every datagram waiting (at most ``limit``), without blocking."""
         out = []
         for _ in range(limit):
             try:
-                data, addr = self.sock.recvfrom(65535)
+                data, addr = self.sock.recvfrom(self.MAX_DATAGRAM)
             except (BlockingIOError, InterruptedError):
                 break
             except OSError:  # ICMP port unreachable surfaced on a later recv

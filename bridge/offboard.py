@@ -51,10 +51,11 @@ class OffboardLink:
         self.bad = 0
         self.heartbeats = 0
 
-    def poll(self) -> list[AttitudeSample]:
-        """Every attitude sample that arrived since the last poll, oldest first."""
+    def poll(self, limit: int = 256) -> list[AttitudeSample]:
+        """Every attitude sample that arrived since the last poll (reading at most ``limit``
+        datagrams), oldest first."""
         out: list[AttitudeSample] = []
-        for data in self.udp.recv_all():
+        for data in self.udp.recv_all(limit):
             if self._signed:
                 try:
                     msgs = self.mav.parse_buffer(data) or []

@@ -335,7 +335,7 @@ class MavlinkVehicle:
         return (0.0, 0.0, 0.0) if self.offboard_lost else self.setpoint.omega
 
     # ----------------------------------------------------------------- incoming
-    def poll(self, t: float | None = None, *, only: str | None = None) -> int:
+    def poll(self, t: float | None = None, *, only: str | None = None, limit: int = 256) -> int:
         """Handle every datagram waiting on both links (or the link ``only``); return how many
         messages were handled. ``t`` stamps setpoints (defaults to the last ``service`` time)."""
         now = self.time_s if t is None else t
@@ -344,7 +344,7 @@ class MavlinkVehicle:
         for link in self.links:
             if only is not None and link.name != only:
                 continue
-            for data in link.udp.recv_all():
+            for data in link.udp.recv_all(limit):
                 if self.tlog is not None:
                     self._log(data)
                 if self._signing_key is not None:  # pymavlink verifies signatures

@@ -21,6 +21,7 @@ from __future__ import annotations
 import itertools
 import json
 import math
+import select
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -218,10 +219,20 @@ class LockstepWorker:
             self.close()
             raise
         self.tick = 0
+        # one poll(2) call per tick tells which ground-station sockets have anything waiting
+        self._gcs_poller = select.poll()
+        self._gcs_of: dict[int, LocalAgent] = {}
+        for a in self.agents:
+            fd = a.vehicle.links[1].udp.sock.fileno()
+            self._gcs_poller.register(fd, select.POLLIN)
+            self._gcs_of[fd] = a
         self.q = np.empty((spec.steps + 1, len(self.agents), 4))
         self.omega = np.zeros((spec.steps, len(self.agents), 3))
         self.t_wait_mesh = 0.0
         self.t_wait_mav = 0.0
+
+    def _gcs_ready(self) -> list[LocalAgent]:
+        return [self._gcs_of[fd] for fd, _ in self._gcs_poller.poll(0)]
 
     def _ms(self, k: int) -> int:
         return round(k * self.spec.dt * 1000.0)
@@ -247,8 +258,9 @@ class LockstepWorker:
         t = k * h
         ms = self._ms(k)
         timeout = self.spec.peer_timeout
-        for a in self.agents:
+        for a in self._gcs_ready():
             a.vehicle.poll(t, only="gcs")  # ground-station commands and parameter edits
+        for a in self.agents:
             a.vehicle.service(t)
             a.vehicle.send_attitude_quaternion(only="offboard")
         # 2. controllers take their sample and publish x_i
@@ -257,7 +269,7 @@ class LockstepWorker:
         while pending:
             rest = []
             for a in pending:
-                a.offboard.poll()
+                a.offboard.poll(limit=1)  # lockstep: exactly one sample is on its way
                 s = a.offboard.latest
                 if s is not None and s.time_boot_ms == ms:
                     a.ctrl.set_attitude(*s.q)
@@ -289,7 +301,7 @@ class LockstepWorker:
         while waiting:
             still: list[tuple[int, LocalAgent]] = []
             for r, ag in waiting:
-                ag.vehicle.poll(t, only="offboard")
+                ag.vehicle.poll(t, only="offboard", limit=1)
                 if ag.vehicle.setpoint.time_boot_ms == ms:
                     w = ag.vehicle.applied_rates()
                     self.omega[k, r] = w
@@ -370,11 +382,12 @@ class RealtimeWorker(LockstepWorker):
         t = k * h
         now = time.perf_counter
         bus = self.bus
+        for a in self._gcs_ready():  # ground-station commands and parameter edits
+            a.vehicle.poll(t, only="gcs")
         for r, a in enumerate(self.agents):
             v = a.vehicle
-            # the plant: the setpoint taken at the end of the last tick (and anything the ground
-            # station sent), one period, then the attitude goes out
-            v.poll(t, only="gcs")
+            # the plant: the setpoint taken at the end of the last tick, one period, then the
+            # attitude goes out
             w = v.applied_rates()
             self.omega[k, r] = w
             a.plant.step(h, w)
