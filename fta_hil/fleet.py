@@ -219,6 +219,8 @@ class LockstepWorker:
             self.close()
             raise
         self.tick = 0
+        self._published: dict[int, tuple[float, float, float]] = {}
+        self.republished = 0
         # one poll(2) call per tick tells which ground-station sockets have anything waiting
         self._gcs_poller = select.poll()
         self._gcs_of: dict[int, LocalAgent] = {}
@@ -230,6 +232,31 @@ class LockstepWorker:
         self.omega = np.zeros((spec.steps, len(self.agents), 3))
         self.t_wait_mesh = 0.0
         self.t_wait_mav = 0.0
+
+    def _wait_neighbours(self, a: LocalAgent, k: int, timeout: float) -> dict[int, Any]:
+        """Every neighbour's tick-``k`` state. A state can be lost in flight (e.g. a mesh link
+        re-established, a liveliness flap that drops a sender's data), and then both sides would
+        wait for ever: after a short wait this worker says its own tick-``k`` states again (a
+        duplicate for the same tick is harmless: the receiver keeps the earliest)."""
+        deadline = time.monotonic() + timeout
+        pause = 0.02
+        while True:
+            remaining = deadline - time.monotonic()
+            states = self.bus.wait(a.i, k, max(0.0, min(pause, remaining)))
+            # a neighbour the mesh thinks gone (a liveliness flap under load) comes back with an
+            # older state or none: only a tick-k state will do
+            missing = {j for j in a.neighbours if j not in states or states[j].tick != k}
+            if not missing:
+                return states
+            if remaining <= 0:
+                raise FleetError(f"tick {k}: agent {a.i} heard nothing from neighbours "
+                                 f"{sorted(missing)} within {timeout} s")
+            self.republished += 1
+            for b in self.agents:
+                if b.i in self._published:
+                    self.bus.publish(b.i, k, self._published[b.i])
+            time.sleep(0.002)
+            pause = min(2 * pause, 0.5)
 
     def _gcs_ready(self) -> list[LocalAgent]:
         return [self._gcs_of[fd] for fd, _ in self._gcs_poller.poll(0)]
@@ -274,7 +301,9 @@ class LockstepWorker:
                 if s is not None and s.time_boot_ms == ms:
                     a.ctrl.set_attitude(*s.q)
                     x = a.ctrl.x
-                    self.bus.publish(a.i, k, (x[0], x[1], x[2]))
+                    xi = (x[0], x[1], x[2])
+                    self._published[a.i] = xi
+                    self.bus.publish(a.i, k, xi)
                 else:
                     rest.append(a)
             pending = rest
@@ -284,11 +313,7 @@ class LockstepWorker:
         # 3. controllers wait for their neighbours, step, answer
         t0 = time.perf_counter()
         for a in self.agents:
-            states = self.bus.wait(a.i, k, timeout)
-            missing = set(a.neighbours) - set(states)
-            if missing:
-                raise FleetError(f"tick {k}: agent {a.i} heard nothing from neighbours "
-                                 f"{sorted(missing)} within {timeout} s")
+            states = self._wait_neighbours(a, k, timeout)
             for j, m in states.items():
                 a.ctrl.table.update(j, m.x[0], m.x[1], m.x[2], k)
             cmd = a.ctrl.step(k)

@@ -31,14 +31,18 @@ def _bus(spec: FleetSpec, router: str | None, listen: str | None = None,
         return CanBus(CanConfig(interface="virtual", channel=f"fta-{spec.fleet}"))
     from bridge.mesh.zenoh_bus import ZenohBus, ZenohConfig
 
+    # lockstep must not lose a state (a lost one stalls the fleet): block on congestion;
+    # real time prefers the newest state to an old one: drop
+    cc = "block" if spec.mode == "lockstep" else "drop"
     if listen is not None:  # peer mode: listen here, connect to the neighbour workers
         peers = tuple(f"tcp/{p}" for p in (connect or "").split(",") if p)
         return ZenohBus(spec.fleet, ZenohConfig(mode="peer", listen=(f"tcp/{listen}",),
-                                                 connect=peers))
+                                                 connect=peers, congestion=cc))
     if router is None:
         raise FtaHilError("transport zenoh needs --zenoh-router tcp/127.0.0.1:PORT or "
                           "--zenoh-listen 127.0.0.1:PORT")
-    return ZenohBus(spec.fleet, ZenohConfig(mode="client", listen=(), connect=(router,)))
+    return ZenohBus(spec.fleet, ZenohConfig(mode="client", listen=(), connect=(router,),
+                                            congestion=cc))
 
 
 def _die_with_parent(parent: int) -> None:
@@ -95,6 +99,7 @@ def main(argv: list[str] | None = None) -> int:
                 t_end = time.perf_counter()
                 stats = {"agents": ids, "setup_s": t_run - t0, "run_s": t_end - t_run,
                          "mesh_wait_s": w.t_wait_mesh, "mavlink_wait_s": w.t_wait_mav,
+                         "republished": w.republished,
                          "mesh": getattr(bus, "counters", {})}
                 if isinstance(w, RealtimeWorker):
                     stats["timing"] = w.timing()

@@ -498,7 +498,10 @@ class TestContract:
         print(f"\n{backend.name}: closed bus gone from alive() after {dt * 1e3:.2f} ms")
         assert dt < backend.gone_bound
         assert b.alive(1) == {0}
-        assert 2 not in b.wait(1, 0, 0.0)  # what it sent is dropped with it
+        # what it sent before leaving stays readable by wait() (a lockstep peer that sent its
+        # last state and left at once is not lost), and poll() does not return it again
+        assert b.wait(1, 0, 0.0)[2].x == backend.codec.roundtrip((0.0, 0.0, 0.1))
+        assert [m for m in b.poll(1) if m.sender == 2] == []
         with pytest.raises(MeshError):
             c.publish(2, 1, (0.0, 0.0, 0.0))
         c.close()  # idempotent

@@ -523,6 +523,11 @@ class NeighbourBus(abc.ABC):
     def _accept(self, sender: int, seq: int, tick: int, x: Vec3) -> None:
         st = self._senders.get(sender)
         if st is None:
+            # a new incarnation of the sender (first message, after a departure or a resync):
+            # what was held from an earlier one goes now
+            for loc in self._listeners[sender]:
+                loc.history.pop(sender, None)
+                loc.returned.pop(sender, None)
             self._senders[sender] = _Sender(seq, tick)
         else:
             st.last_seq = seq
@@ -542,13 +547,15 @@ class NeighbourBus(abc.ABC):
         self._counters[kind] += 1
 
     def _set_alive(self, sender: int, alive: bool) -> None:
-        """Liveliness of a remote agent changed. On departure everything held from it is
-        dropped (a restarted sender starts a new sequence)."""
+        """Liveliness of a remote agent changed. On departure its sequence tracking ends (a
+        restarted sender starts a new sequence), but what it sent before leaving stays readable
+        by :meth:`wait`, so a lockstep peer that sent its last state and left at once is not
+        lost; :meth:`poll` never returns it again. A new incarnation's first message replaces it."""
         if alive:
             self._remote_alive.add(sender)
         elif sender in self._remote_alive:
             self._remote_alive.discard(sender)
-            self._forget(sender)
+            self._senders.pop(sender, None)
 
     def _forget(self, sender: int) -> None:
         self._senders.pop(sender, None)
