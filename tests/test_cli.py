@@ -20,7 +20,7 @@ _SCRIPT = Path(sys.executable).with_name("fta-hil")
 _CMD = [str(_SCRIPT)] if _SCRIPT.exists() else [sys.executable, "-m", "fta_hil.cli"]
 
 
-def fta(*args: str, cwd: Path | None = None, timeout: float = 600) -> subprocess.CompletedProcess[str]:
+def fta(*args: str, cwd: Path | None = None, timeout: float = 300) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
         [*_CMD, *args],
         cwd=cwd or ROOT, capture_output=True, text=True, timeout=timeout, check=False,
