@@ -1,7 +1,7 @@
 """A virtual fleet: per agent a plant that speaks MAVLink, a firmware controller behind an
 offboard MAVLink link, and neighbour states over a mesh (loopback, Zenoh or CAN).
 
-Lockstep (the mode implemented here first): simulated time advances only once every controller
+Lockstep (:class:`LockstepWorker`): simulated time advances only once every controller
 has answered tick ``k``. One tick, for the agents of one worker:
 
 1. each vehicle services its ground-station streams at ``t = k h`` and sends one
@@ -14,6 +14,9 @@ has answered tick ``k``. One tick, for the agents of one worker:
 Everything crosses real sockets (MAVLink 2 over loopback UDP; the mesh), so the trajectory is
 that of :class:`fta_hil.reference.ReferenceFleet` with the matching :class:`WireModel`
 (float32 MAVLink fields, the mesh's quantisation) — bit for bit.
+
+Real time (:class:`RealtimeWorker`): wall-clock loops at the control rate; nothing waits, a
+command reaches its plant at the next tick, and misses, jitter and latency are measured.
 """
 
 from __future__ import annotations
