@@ -611,9 +611,9 @@ def test_zenoh_payload_layout() -> None:
 @pytest.mark.parametrize("field,value,match", [
     ("listen", ("tcp/0.0.0.0:7447",), r"listen\[0\].*0\.0\.0\.0 is not loopback"),
     ("listen", ("tcp/[::]:7447",), r"listen\[0\].*not loopback"),
-    ("connect", ("tcp/127.0.0.1:7447", "tcp/10.0.0.1:7447"), r"connect\[1\].*10\.0\.0\.1"),
-    ("connect", ("tcp/192.168.1.2:7447",), r"connect\[0\].*not loopback"),
-    ("connect", ("tcp/224.0.0.224:7446",), r"not loopback"),
+    ("connect", ("tcp/127.0.0.1:7447", "tcp/192.0.2.1:7447"), r"connect\[1\].*192\.0\.2\.1"),
+    ("connect", ("tcp/198.51.100.2:7447",), r"connect\[0\].*not loopback"),
+    ("connect", ("tcp/[ff02::1]:7446",), r"not loopback"),  # multicast
     ("connect", ("udp/127.0.0.1:7447",), r"connect\[0\].*expected 'tcp/127\.0\.0\.1:PORT'"),
     ("connect", ("tcp/localhost:7447",), r"literal loopback address"),
     ("connect", ("tcp/127.0.0.1:7447#iface=eth0",), r"no options"),

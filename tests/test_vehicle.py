@@ -239,7 +239,7 @@ def test_ports_follow_px4_and_refuse_non_loopback() -> None:
     assert (p.offboard_local.port, p.offboard_remote.port, p.gcs_local.port, p.gcs_remote.port) == (
         14582, 14542, 18572, 14550)
     with pytest.raises(ValueError, match="not a loopback address"):
-        VehiclePorts.px4(0, host="10.0.0.5")
+        VehiclePorts.px4(0, host="192.0.2.5")  # TEST-NET-1, never contacted
     with pytest.raises(ValueError, match="port = 70000"):
         Endpoint("127.0.0.1", 70000)
     assert str(Endpoint.parse("[::1]:14550")) == "[::1]:14550"
