@@ -198,10 +198,7 @@ def reference_for(spec: FleetSpec) -> Array:
         return rt((a, b, c))
 
     wire = WireModel.mavlink(roundtrip if rt is not None else None)
-    from .protocols import Protocol
-
-    dummy = Protocol.protocol1(g.n)  # only its size is used when explicit stores are given
-    fleet = ReferenceFleet.build(g, dummy, np.asarray(spec.x0), dt=spec.dt, stores=stores, wire=wire)
+    fleet = ReferenceFleet.build(g, None, np.asarray(spec.x0), dt=spec.dt, stores=stores, wire=wire)
     out = np.empty((spec.steps + 1, g.n, 4))
     out[0] = fleet.q
     for k in range(spec.steps):

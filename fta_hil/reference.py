@@ -109,11 +109,17 @@ class ReferenceFleet:
     wire: WireModel = WireModel()
 
     @classmethod
-    def build(cls, graph: Graph, protocol: Protocol, x0: Array, *, dt: float,
+    def build(cls, graph: Graph, protocol: Protocol | None, x0: Array, *, dt: float,
               rate_div: int = 1, stores: Sequence[fwp.ParamStore] | None = None,
               wire: WireModel | None = None) -> ReferenceFleet:
-        """Fleet whose controllers run every ``rate_div`` base ticks of ``dt / rate_div`` s."""
-        protocol.validate_for(graph)
+        """Fleet whose controllers run every ``rate_div`` base ticks of ``dt / rate_div`` s,
+        configured from ``protocol`` or, when given, from explicit parameter ``stores``."""
+        if stores is None:
+            if protocol is None:
+                raise ConfigError("protocol", None, "a Protocol, or explicit parameter stores")
+            protocol.validate_for(graph)
+        elif len(stores) != graph.n:
+            raise ConfigError("stores", len(stores), f"{graph.n} (one per agent)")
         x = so3.validate_rotvecs(x0, field="x0")
         if x.shape != (graph.n, 3):
             raise ConfigError("x0", f"array of shape {x.shape}", f"shape ({graph.n}, 3)")
@@ -122,8 +128,11 @@ class ReferenceFleet:
         A = graph.adjacency
         cap = int(np.max(np.diff(A.indptr)))
         for i in range(graph.n):
-            st = stores[i] if stores is not None else params_for_agent(
-                protocol, i, base_hz=1.0 / base_dt, rate_div=rate_div)
+            if stores is not None:
+                st = stores[i]
+            else:
+                assert protocol is not None
+                st = params_for_agent(protocol, i, base_hz=1.0 / base_dt, rate_div=rate_div)
             c = Controller(i, st, capacity=cap)
             for k in range(A.indptr[i], A.indptr[i + 1]):
                 c.add_neighbour(int(A.indices[k]), float(A.data[k]))
