@@ -102,8 +102,3 @@ class NeighbourTable:
         k = self.find(agent_id)
         if k >= 0:
             self.rx_tick[k] = -1.0
-
-    def is_fresh(self, k: int, tick: float, stale_ticks: float) -> bool:
-        """Slot ``k`` holds a state received at most ``stale_ticks`` base ticks before ``tick``."""
-        r = self.rx_tick[k]
-        return r >= 0.0 and tick - r <= stale_ticks
