@@ -849,13 +849,28 @@ class FastParser:
         self._counts = [0] * 7
         self._frames = 0
         self._resync = False
+        #: Rejected frame candidates so far, all reasons (a plain attribute: read it per datagram)
+        self.reject_total = 0
 
     def feed(self, datagram: bytes | bytearray | memoryview) -> list[Frame]:
         """Decode one datagram (complete frames only); the stream buffer is not touched."""
         data = datagram if isinstance(datagram, bytes) else bytes(datagram)
+        # the common case first: the datagram is one unsigned frame of a hot message
+        n = len(data)
+        if n >= 12 and data[0] == 0xFD and data[2] == 0 and n == 12 + data[1]:
+            dec = _DECODERS.get(data[7] | (data[8] << 8) | (data[9] << 16))
+            if dec is not None:
+                extra = self._extras[data[7] | (data[8] << 8) | (data[9] << 16)]
+                body = data[1 : n - 2]
+                if (crc_hqx(_REV8_ONE[extra], crc_hqx(body.translate(_REV8), 0xFFFF))
+                        == (_REV8[data[n - 2]] << 8) | _REV8[data[n - 1]]):
+                    self._frames += 1
+                    return [dec(body + _ZEROS, 9, data[4], data[5], data[6])]
         out: list[Frame] = []
-        _scan(data, True, self._extras, out, self._counts)
+        c = self._counts
+        _scan(data, True, self._extras, out, c)
         self._frames += len(out)
+        self.reject_total = c[_BAD_CRC] + c[_TRUNCATED] + c[_BAD_MAGIC] + c[_BAD_INCOMPAT] + c[_UNVERIFIED]
         return out
 
     def feed_stream(self, chunk: bytes | bytearray | memoryview) -> list[Frame]:
@@ -865,8 +880,10 @@ class FastParser:
         if self._pending:
             data = self._pending + data
         out: list[Frame] = []
-        i, self._resync = _scan(data, False, self._extras, out, self._counts, self._resync)
+        c = self._counts
+        i, self._resync = _scan(data, False, self._extras, out, c, self._resync)
         self._frames += len(out)
+        self.reject_total = c[_BAD_CRC] + c[_TRUNCATED] + c[_BAD_MAGIC] + c[_BAD_INCOMPAT] + c[_UNVERIFIED]
         self._pending = data[i:]
         return out
 
@@ -883,8 +900,7 @@ class FastParser:
     @property
     def rejects(self) -> int:
         """Rejected frame candidates so far, all reasons (cheap: no snapshot object)."""
-        c = self._counts
-        return c[_BAD_CRC] + c[_TRUNCATED] + c[_BAD_MAGIC] + c[_BAD_INCOMPAT] + c[_UNVERIFIED]
+        return self.reject_total
 
     @property
     def stats(self) -> ParseStats:

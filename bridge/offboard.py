@@ -9,8 +9,7 @@ only: the control law lives in :mod:`firmware_model`.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 from pymavlink.dialects.v20 import common as mav2
 
@@ -20,9 +19,12 @@ from .vehicle import TYPE_MASK_BODY_RATES
 
 __all__ = ["AttitudeSample", "OffboardLink"]
 
+_ONBOARD = mav2.MAV_COMP_ID_ONBOARD_COMPUTER
+_AUTOPILOT = mav2.MAV_COMP_ID_AUTOPILOT1
+_NO_ATTITUDE = (1.0, 0.0, 0.0, 0.0)  # ignored (type_mask), sent as the identity
 
-@dataclass(frozen=True)
-class AttitudeSample:
+
+class AttitudeSample(NamedTuple):
     """One ATTITUDE_QUATERNION as received (float32 values widened to float)."""
 
     time_boot_ms: int
@@ -65,7 +67,7 @@ class OffboardLink:
                 for m in msgs:
                     self._take(m, out)
                 continue
-            before = self._parser.rejects
+            before = self._parser.reject_total
             for f in self._parser.feed(data):
                 if f.sysid != self.target:
                     continue
@@ -77,7 +79,7 @@ class OffboardLink:
                     out.append(s)
                 elif type(f) is Heartbeat:
                     self.heartbeats += 1
-            self.bad += self._parser.rejects - before
+            self.bad += self._parser.reject_total - before
         return out
 
     def _take(self, m: Any, out: list[AttitudeSample]) -> None:
@@ -97,9 +99,13 @@ class OffboardLink:
 
     def send_rates(self, time_boot_ms: int, omega: tuple[float, float, float] | Any) -> None:
         """SET_ATTITUDE_TARGET with body rates ``omega`` (rad/s, FRD); non-finite is refused."""
-        p, q, r = float(omega[0]), float(omega[1]), float(omega[2])
-        if not (math.isfinite(p) and math.isfinite(q) and math.isfinite(r)):
-            raise ValueError(f"rate command {omega!r} is not finite")
+        try:
+            p, q, r = omega
+            finite = math.isfinite(p) and math.isfinite(q) and math.isfinite(r)
+        except (TypeError, ValueError):
+            finite = False
+        if not finite:
+            raise ValueError(f"rate command = {omega!r}; allowed: three finite numbers (rad/s)")
         if self._signed:
             msg = self.mav.set_attitude_target_encode(
                 time_boot_ms & 0xFFFFFFFF, self.target, mav2.MAV_COMP_ID_AUTOPILOT1,
@@ -107,12 +113,11 @@ class OffboardLink:
             self.udp.send(msg.pack(self.mav))
             self.mav.seq = (self.mav.seq + 1) % 256
             return
-        buf = encode_set_attitude_target(
-            self._seq, self.target, mav2.MAV_COMP_ID_ONBOARD_COMPUTER, time_boot_ms & 0xFFFFFFFF,
-            self.target, mav2.MAV_COMP_ID_AUTOPILOT1, TYPE_MASK_BODY_RATES, (1.0, 0.0, 0.0, 0.0),
-            p, q, r, 0.0)
-        self._seq = (self._seq + 1) % 256
-        self.udp.send(buf)
+        seq = self._seq
+        self._seq = (seq + 1) & 0xFF
+        self.udp.send(encode_set_attitude_target(
+            seq, self.target, _ONBOARD, time_boot_ms & 0xFFFFFFFF, self.target, _AUTOPILOT,
+            TYPE_MASK_BODY_RATES, _NO_ATTITUDE, p, q, r, 0.0))
 
     def close(self) -> None:
         self.udp.close()

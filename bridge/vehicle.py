@@ -63,12 +63,14 @@ _IGNORE_RATES = 1 | 2 | 4
 _COMP = mav2.MAV_COMP_ID_AUTOPILOT1
 _CAPS = (mav2.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mav2.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
          | mav2.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE)
+#: Default stream rates (Hz): PX4's "normal" MAVLink mode, the one its SITL runs on the
+#: ground-station port (mavlink_main.cpp: ATTITUDE 15, ATTITUDE_QUATERNION 10, ATTITUDE_TARGET 2).
 _STREAMS = {
     mav2.MAVLINK_MSG_ID_HEARTBEAT: 1.0,
     mav2.MAVLINK_MSG_ID_SYS_STATUS: 1.0,
-    mav2.MAVLINK_MSG_ID_ATTITUDE: 50.0,
-    mav2.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: 50.0,
-    mav2.MAVLINK_MSG_ID_ATTITUDE_TARGET: 10.0,
+    mav2.MAVLINK_MSG_ID_ATTITUDE: 15.0,
+    mav2.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: 10.0,
+    mav2.MAVLINK_MSG_ID_ATTITUDE_TARGET: 2.0,
 }
 
 
@@ -99,7 +101,7 @@ class VehicleState(Protocol):
         """Body rates being applied, rad/s (FRD)."""
 
 
-@dataclass
+@dataclass(slots=True)
 class RateSetpoint:
     """The body-rate setpoint the plant applies (rad/s, FRD) and when it arrived."""
 
@@ -128,6 +130,8 @@ class Counters:
 
 
 class _Link:
+    __slots__ = ("mav", "name", "parser", "udp")
+
     def __init__(self, name: str, udp: UdpLink, mav: Any) -> None:
         self.name = name
         self.udp = udp
@@ -185,6 +189,14 @@ class MavlinkVehicle:
         except Exception:
             self.close()
             raise
+        # which links a frame goes out on: (only, streaming) -> links
+        self._route: dict[tuple[str | None, bool], tuple[_Link, ...]] = {}
+        for only in (None, "offboard", "gcs"):
+            for streaming in (False, True):
+                self._route[(only, streaming)] = tuple(
+                    lk for lk in self.links if (only is None or lk.name == only)
+                    and (not streaming or lk.name in stream_links))
+        self._due_min = 0.0  # earliest _next_due of any enabled stream
 
     def _new_mav(self) -> Any:
         m = mav2.MAVLink(None, srcSystem=self.sysid, srcComponent=_COMP)
@@ -200,31 +212,24 @@ class MavlinkVehicle:
     _streaming = False
 
     def _send(self, msg: Any, *, only: str | None = None) -> None:
-        for link in self.links:
-            if only is not None and link.name != only:
-                continue
-            if self._streaming and link.name not in self._stream_links:
-                continue
+        for link in self._route[(only, self._streaming)]:
             buf = msg.pack(link.mav)
             link.mav.seq = (link.mav.seq + 1) % 256
-            link.udp.send(buf)
-            self.counters.sent += 1
-            if self.tlog is not None:
-                self._log(buf)
+            self._put(link, buf)
+
+    def _put(self, link: _Link, buf: bytes) -> None:
+        link.udp.send(buf)
+        self.counters.sent += 1
+        if self.tlog is not None:
+            self._log(buf)
 
     def _send_encoded(self, encode: Callable[[int], bytes], only: str | None = None) -> None:
         """Send a frame built by ``encode(seq)`` (the fast codec) on the links it is due on; a
         signed vehicle goes through pymavlink instead (see the callers)."""
-        for link in self.links:
-            if (only is not None and link.name != only) or (
-                    self._streaming and link.name not in self._stream_links):
-                continue
-            buf = encode(link.mav.seq)
-            link.mav.seq = (link.mav.seq + 1) % 256
-            link.udp.send(buf)
-            self.counters.sent += 1
-            if self.tlog is not None:
-                self._log(buf)
+        for link in self._route[(only, self._streaming)]:
+            seq = link.mav.seq
+            link.mav.seq = (seq + 1) & 0xFF
+            self._put(link, encode(seq))
 
     def _log(self, buf: bytes) -> None:
         assert self.tlog is not None
@@ -260,10 +265,12 @@ class MavlinkVehicle:
             m = self.links[0].mav.attitude_quaternion_encode(self._time_boot_ms(), w, x, y, z, p, q, r)
             self._send(m, only=only)
             return
-        ms = self._time_boot_ms()
+        ms = round(self.time_s * 1000.0) & 0xFFFFFFFF
         sysid = self.sysid  # the hot-path codec: byte-identical to pymavlink (tested)
-        self._send_encoded(lambda seq: encode_attitude_quaternion(
-            seq, sysid, _COMP, ms, w, x, y, z, p, q, r), only)
+        for link in self._route[(only, self._streaming)]:
+            seq = link.mav.seq
+            link.mav.seq = (seq + 1) & 0xFF
+            self._put(link, encode_attitude_quaternion(seq, sysid, _COMP, ms, w, x, y, z, p, q, r))
 
     def send_attitude(self) -> None:
         w, x, y, z = self.state.attitude()
@@ -306,18 +313,25 @@ class MavlinkVehicle:
         stream that is due (on the ``stream_links``; in lockstep the offboard link instead gets
         exactly one ATTITUDE_QUATERNION per tick from :meth:`send_attitude_quaternion`)."""
         self.time_s = t
-        self._check_offboard(t)
+        if (t - self.setpoint.received_at > self.offboard_timeout) is not self.offboard_lost:
+            self._check_offboard(t)
+        if t + 1e-9 < self._due_min:
+            return  # nothing due (most ticks of a fast control loop)
+        due_min = math.inf
         for mid, interval_hz in self._interval.items():
-            if interval_hz <= 0 or t + 1e-9 < self._next_due[mid]:
+            if interval_hz <= 0:
                 continue
-            self._streaming = True
-            try:
-                getattr(self, self._SENDERS[mid])()
-            finally:
-                self._streaming = False
-            period = 1.0 / interval_hz
-            nxt = self._next_due[mid] + period
-            self._next_due[mid] = nxt if nxt > t else t + period
+            if t + 1e-9 >= self._next_due[mid]:
+                self._streaming = True
+                try:
+                    getattr(self, self._SENDERS[mid])()
+                finally:
+                    self._streaming = False
+                period = 1.0 / interval_hz
+                nxt = self._next_due[mid] + period
+                self._next_due[mid] = nxt if nxt > t else t + period
+            due_min = min(due_min, self._next_due[mid])
+        self._due_min = due_min
 
     def _check_offboard(self, t: float) -> None:
         lost = t - self.setpoint.received_at > self.offboard_timeout
@@ -341,9 +355,7 @@ class MavlinkVehicle:
         now = self.time_s if t is None else t
         n = 0
         c = self.counters
-        for link in self.links:
-            if only is not None and link.name != only:
-                continue
+        for link in self._route[(only, False)]:
             for data in link.udp.recv_all(limit):
                 if self.tlog is not None:
                     self._log(data)
@@ -351,15 +363,16 @@ class MavlinkVehicle:
                     n += self._pymavlink(link, data, now)
                     continue
                 parser = link.parser
-                before = parser.rejects
+                before = parser.reject_total
                 frames = parser.feed(data)
-                c.bad_frames += parser.rejects - before
+                c.bad_frames += parser.reject_total - before
                 for f in frames:
                     if type(f) is SetAttitudeTarget:
                         n += 1
                         c.received += 1
-                        c.by_type["SET_ATTITUDE_TARGET"] = c.by_type.get("SET_ATTITUDE_TARGET", 0) + 1
-                        if f.target_system not in (0, self.sysid):
+                        bt = c.by_type
+                        bt["SET_ATTITUDE_TARGET"] = bt.get("SET_ATTITUDE_TARGET", 0) + 1
+                        if f.target_system != self.sysid and f.target_system != 0:
                             c.wrong_target += 1
                         else:
                             self._on_set_attitude_target(link, f, now)
@@ -400,13 +413,19 @@ class MavlinkVehicle:
             handler(self, link, msg, now)
 
     def _on_set_attitude_target(self, link: _Link, msg: Any, now: float) -> None:
-        rates = (float(msg.body_roll_rate), float(msg.body_pitch_rate), float(msg.body_yaw_rate))
-        if msg.type_mask & _IGNORE_RATES or not all(math.isfinite(v) for v in rates):
+        p, q, r = float(msg.body_roll_rate), float(msg.body_pitch_rate), float(msg.body_yaw_rate)
+        rates = (p, q, r)
+        if msg.type_mask & _IGNORE_RATES or not (math.isfinite(p) and math.isfinite(q)
+                                                 and math.isfinite(r)):
             self.counters.setpoints_rejected += 1
             self.statustext(mav2.MAV_SEVERITY_WARNING,
                             f"SET_ATTITUDE_TARGET type_mask={msg.type_mask} or rates rejected")
             return
-        self.setpoint = RateSetpoint(rates, now, int(msg.time_boot_ms), self.setpoint.count + 1)
+        sp = self.setpoint  # updated in place (the plant reads it every tick)
+        sp.omega = rates
+        sp.received_at = now
+        sp.time_boot_ms = int(msg.time_boot_ms)
+        sp.count += 1
         self.counters.setpoints += 1
         if self.offboard_lost:
             self._check_offboard(now)
@@ -499,6 +518,7 @@ class MavlinkVehicle:
                 self._ack(link, msg, mav2.MAV_RESULT_DENIED)
                 return
             self._next_due[mid] = self.time_s
+            self._due_min = min(self._due_min, self.time_s)
             self._ack(link, msg, mav2.MAV_RESULT_ACCEPTED)
         elif cmd == mav2.MAV_CMD_REQUEST_MESSAGE:
             mid = int(msg.param1)

@@ -59,7 +59,12 @@ class MeshBus(Protocol):
 
     def publish(self, agent: int, tick: int, x: Sequence[float]) -> None: ...
 
+    def publish_many(self, tick: int, states: Sequence[tuple[int, Sequence[float]]]) -> None: ...
+
     def wait(self, agent: int, tick: int, timeout: float) -> dict[int, Any]: ...
+
+    def wait_many(self, tick: int, agents: Sequence[int], timeout: float
+                  ) -> dict[int, dict[int, Any]]: ...
 
     def poll(self, agent: int) -> list[Any]: ...
 
@@ -222,6 +227,7 @@ class LockstepWorker:
             self.close()
             raise
         self.tick = 0
+        self._ids = [a.i for a in self.agents]
         self._published: dict[int, tuple[float, float, float]] = {}
         self.republished = 0
         # one poll(2) call per tick tells which ground-station sockets have anything waiting
@@ -236,28 +242,33 @@ class LockstepWorker:
         self.t_wait_mesh = 0.0
         self.t_wait_mav = 0.0
 
-    def _wait_neighbours(self, a: LocalAgent, k: int, timeout: float) -> dict[int, Any]:
-        """Every neighbour's tick-``k`` state. A state can be lost in flight (e.g. a mesh link
-        re-established, a liveliness flap that drops a sender's data), and then both sides would
-        wait for ever: after a short wait this worker says its own tick-``k`` states again (a
-        duplicate for the same tick is harmless: the receiver keeps the earliest)."""
+    def _wait_neighbours(self, k: int, timeout: float) -> dict[int, dict[int, Any]]:
+        """Every local agent's neighbours' tick-``k`` states. A state can be lost in flight
+        (e.g. a mesh link re-established, a liveliness flap that drops a sender's data), and
+        then both sides would wait for ever: after a short wait this worker says its own
+        tick-``k`` states again (a duplicate for the same tick is harmless: the receiver keeps
+        the earliest)."""
         deadline = time.monotonic() + timeout
         pause = 0.02
         while True:
             remaining = deadline - time.monotonic()
-            states = self.bus.wait(a.i, k, max(0.0, min(pause, remaining)))
+            got = self.bus.wait_many(k, self._ids, max(0.0, min(pause, remaining)))
             # a neighbour the mesh thinks gone (a liveliness flap under load) comes back with an
             # older state or none: only a tick-k state will do
-            missing = {j for j in a.neighbours if j not in states or states[j].tick != k}
+            missing: dict[int, list[int]] = {}
+            for a in self.agents:
+                states = got[a.i]
+                for j in a.neighbours:
+                    m = states.get(j)
+                    if m is None or m.tick != k:
+                        missing.setdefault(a.i, []).append(j)
             if not missing:
-                return states
+                return got
             if remaining <= 0:
-                raise FleetError(f"tick {k}: agent {a.i} heard nothing from neighbours "
-                                 f"{sorted(missing)} within {timeout} s")
+                who = "; ".join(f"agent {i} from {js}" for i, js in sorted(missing.items())[:8])
+                raise FleetError(f"tick {k}: no tick-{k} state within {timeout} s: {who}")
             self.republished += 1
-            for b in self.agents:
-                if b.i in self._published:
-                    self.bus.publish(b.i, k, self._published[b.i])
+            self.bus.publish_many(k, list(self._published.items()))
             time.sleep(0.002)
             pause = min(2 * pause, 0.5)
 
@@ -293,8 +304,9 @@ class LockstepWorker:
         for a in self.agents:
             a.vehicle.service(t)
             a.vehicle.send_attitude_quaternion(only="offboard")
-        # 2. controllers take their sample and publish x_i
+        # 2. controllers take their sample and publish x_i (one batch for the worker)
         pending = self.agents
+        published = self._published
         deadline = time.monotonic() + timeout
         while pending:
             rest = []
@@ -302,45 +314,51 @@ class LockstepWorker:
                 a.offboard.poll(limit=1)  # lockstep: exactly one sample is on its way
                 s = a.offboard.latest
                 if s is not None and s.time_boot_ms == ms:
-                    a.ctrl.set_attitude(*s.q)
+                    q = s.q
+                    a.ctrl.set_attitude(q[0], q[1], q[2], q[3])
                     x = a.ctrl.x
-                    xi = (x[0], x[1], x[2])
-                    self._published[a.i] = xi
-                    self.bus.publish(a.i, k, xi)
+                    published[a.i] = (x[0], x[1], x[2])
                 else:
                     rest.append(a)
             pending = rest
             if pending and time.monotonic() > deadline:
                 raise FleetError(f"tick {k}: no ATTITUDE_QUATERNION from vehicles "
                                  f"{[a.i + 1 for a in pending]} within {timeout} s")
+        self.bus.publish_many(k, list(published.items()))
         # 3. controllers wait for their neighbours, step, answer
         t0 = time.perf_counter()
+        got = self._wait_neighbours(k, timeout)
         for a in self.agents:
-            states = self._wait_neighbours(a, k, timeout)
-            for j, m in states.items():
-                a.ctrl.table.update(j, m.x[0], m.x[1], m.x[2], k)
-            cmd = a.ctrl.step(k)
-            a.offboard.send_rates(ms, cmd)
+            update = a.ctrl.table.update
+            for j, m in got[a.i].items():
+                x = m.x
+                update(j, x[0], x[1], x[2], k)
+            a.offboard.send_rates(ms, a.ctrl.step(k))
         self.t_wait_mesh += time.perf_counter() - t0
         # 4. vehicles apply the answer to tick k
         t0 = time.perf_counter()
-        waiting = list(enumerate(self.agents))
+        waiting = self.agents
         deadline = time.monotonic() + timeout
         while waiting:
-            still: list[tuple[int, LocalAgent]] = []
-            for r, ag in waiting:
-                ag.vehicle.poll(t, only="offboard", limit=1)
-                if ag.vehicle.setpoint.time_boot_ms == ms:
-                    w = ag.vehicle.applied_rates()
-                    self.omega[k, r] = w
-                    ag.plant.step(h, w)
-                    self.q[k + 1, r] = ag.plant.q
-                else:
-                    still.append((r, ag))
+            still: list[LocalAgent] = []
+            for ag in waiting:
+                v = ag.vehicle
+                v.poll(t, only="offboard", limit=1)
+                if v.setpoint.time_boot_ms != ms:
+                    still.append(ag)
             waiting = still
             if waiting and time.monotonic() > deadline:
-                raise FleetError(f"tick {k}: vehicles {[ag.i + 1 for _, ag in waiting]} got no "
+                raise FleetError(f"tick {k}: vehicles {[ag.i + 1 for ag in waiting]} got no "
                                  f"setpoint within {timeout} s")
+        omegas = []
+        qs = []
+        for ag in self.agents:
+            w = ag.vehicle.applied_rates()
+            omegas.append(w)
+            ag.plant.step(h, w)
+            qs.append(ag.plant.q)
+        self.omega[k] = omegas
+        self.q[k + 1] = qs
         self.t_wait_mav += time.perf_counter() - t0
         self.tick = k + 1
 

@@ -276,12 +276,12 @@ def test_mavsdk_discovers_every_vehicle_streams_sets_a_rate_and_edits_params(fle
         assert min(_angle(last[a], last[b]) for a, b in ((1, 2), (1, 3), (2, 3))) > 0.05
 
         # a stream rate (MAV_CMD_SET_MESSAGE_INTERVAL, which raises unless ACKed) on vehicle 2 only
-        assert statistics.median(_steps_us(quats[2][-10:])) == 20_000  # 50 Hz of simulated time
+        assert statistics.median(_steps_us(quats[2][-10:])) == 100_000  # 10 Hz (PX4 normal mode)
         tel[2].set_rate_attitude_quaternion(5.0)
         k2, k1 = len(quats[2]), len(quats[1])
         _until(lambda: len(quats[2]) >= k2 + 8, 10, "8 attitudes at 5 Hz")
         assert statistics.median(_steps_us(quats[2][k2 + 2:])) == 200_000  # now 5 Hz
-        assert statistics.median(_steps_us(quats[1][k1:])) == 20_000  # vehicle 1 unchanged
+        assert statistics.median(_steps_us(quats[1][k1:])) == 100_000  # vehicle 1 unchanged
 
         # parameters over the plain PARAM protocol, per vehicle
         prm = {i: Param(s) for i, s in sys_.items()}

@@ -103,9 +103,12 @@ def test_stream_rates_and_set_message_interval(rig: Rig) -> None:
         v.service(k * 0.01)
     for m in gcs.recv(v):
         counts[m.get_type()] = counts.get(m.get_type(), 0) + 1
-    assert counts["HEARTBEAT"] == 1 and counts["ATTITUDE_QUATERNION"] == 50
+    # PX4's "normal" link rates: ATTITUDE 15 Hz, ATTITUDE_QUATERNION 10 Hz, ATTITUDE_TARGET 2 Hz
+    assert counts["HEARTBEAT"] == 1 and counts["SYS_STATUS"] == 1
+    assert counts["ATTITUDE_QUATERNION"] == 10 and counts["ATTITUDE_TARGET"] == 2
+    assert counts["ATTITUDE"] == 15
     cmd = gcs.mav.command_long_encode(3, 1, mav2.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
-                                      mav2.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, 100_000, 0, 0, 0, 0, 0)
+                                      mav2.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, 40_000, 0, 0, 0, 0, 0)
     gcs.send(cmd, v.links[1].udp.port)
     ack = _of(gcs.recv(v), "COMMAND_ACK")
     assert ack[0].command == mav2.MAV_CMD_SET_MESSAGE_INTERVAL and ack[0].result == mav2.MAV_RESULT_ACCEPTED
@@ -114,7 +117,8 @@ def test_stream_rates_and_set_message_interval(rig: Rig) -> None:
         v.service(k * 0.01)
     for m in gcs.recv(v):
         counts[m.get_type()] = counts.get(m.get_type(), 0) + 1
-    assert counts["ATTITUDE_QUATERNION"] in (30, 31)  # 10 Hz, phase set by the command
+    assert counts["ATTITUDE_QUATERNION"] in (75, 76)  # 25 Hz, phase set by the command
+    assert counts["ATTITUDE"] == 45  # unchanged
     assert counts["HEARTBEAT"] == 3
     bad = gcs.mav.command_long_encode(3, 1, mav2.MAV_CMD_SET_MESSAGE_INTERVAL, 0, 9999, 1000, 0, 0, 0, 0, 0)
     gcs.send(bad, v.links[1].udp.port)

@@ -112,6 +112,11 @@ def check_x(x: Iterable[float], field: str = "x") -> Vec3:
     Allowed: three finite numbers with Euclidean norm strictly below pi (the principal ball of
     the axis-angle map; at pi the axis is ambiguous).
     """
+    if type(x) is tuple and len(x) == 3:  # the hot path: a state as the fleet makes it
+        x0, x1, x2 = x
+        if (type(x0) is float and type(x1) is float and type(x2) is float
+                and x0 * x0 + x1 * x1 + x2 * x2 < _PI2):  # False for NaN/inf too
+            return x
     try:
         vals = tuple(float(v) for v in x)
     except (TypeError, ValueError) as exc:
@@ -332,6 +337,29 @@ class NeighbourBus(abc.ABC):
                 self._accept(loc.agent, seq, t, self.codec.roundtrip(xv))
             return seq
 
+    def publish_many(self, tick: int, states: Sequence[tuple[int, Iterable[float]]]) -> None:
+        """:meth:`publish` for several local agents at once (one lock, one batch on the wire):
+        ``states`` holds ``(agent, x)`` pairs. Every ``x`` is checked before anything is sent,
+        so a bad one raises and nothing of the batch goes out."""
+        t = check_int(tick, "tick", _TICK_MIN, _TICK_MAX)
+        checked = [(a, check_x(x, f"x of agent {a}")) for a, x in states]
+        with self._lock:
+            batch: list[tuple[int, int, int, Vec3]] = []
+            for a, xv in checked:
+                loc = self._local(a)
+                agent = loc.agent
+                seq = self._next_seq[agent]
+                self._next_seq[agent] = seq + 1
+                if loc.ref_tick is None or t > loc.ref_tick:
+                    loc.ref_tick = t
+                batch.append((agent, seq, t, xv))
+            self._transmit_many(batch)
+            listeners = self._listeners
+            roundtrip = self.codec.roundtrip
+            for agent, seq, _, xv in batch:
+                if agent in listeners:
+                    self._accept(agent, seq, t, roundtrip(xv))
+
     def poll(self, agent: int) -> list[StateMsg]:
         """Newest message per neighbour received since the last read; never blocks.
 
@@ -400,6 +428,66 @@ class NeighbourBus(abc.ABC):
                 if pick.seq > loc.returned.get(n, -1):
                     loc.returned[n] = pick.seq
             return result
+
+    def wait_many(self, tick: int, agents: Sequence[int], timeout: float
+                  ) -> dict[int, dict[int, StateMsg]]:
+        """:meth:`wait` for several local agents at once: blocks until every live neighbour of
+        every agent in ``agents`` has a message with ``msg.tick >= tick`` (or timeout), and
+        returns, per agent, what :meth:`wait` would."""
+        t = check_int(tick, "tick", _TICK_MIN, _TICK_MAX)
+        limit = check_seconds(timeout, "timeout")
+        deadline = time.monotonic() + limit
+        pause = 0.0
+        with self._lock:
+            locs = [self._local(a) for a in agents]
+            for loc in locs:
+                if loc.ref_tick is None or t > loc.ref_tick:
+                    loc.ref_tick = t
+        while True:
+            with self._lock:
+                self._check_open()
+                self._pump()
+                missing = False
+                local_ids = self._locals
+                alive = self._remote_alive
+                for loc in locs:
+                    hist = loc.history
+                    for n in loc.neighbours:
+                        if n in local_ids or n in alive:
+                            h = hist.get(n)
+                            if not h or h[-1].tick < t:
+                                missing = True
+                                break
+                    if missing:
+                        break
+                if not missing:
+                    break
+            remaining = deadline - time.monotonic()
+            if remaining <= 0.0:
+                break
+            self._idle(min(pause, remaining), remaining)
+            pause = _next_pause(pause, limit - remaining)
+        out: dict[int, dict[int, StateMsg]] = {}
+        with self._lock:
+            self._check_open()
+            for loc in locs:
+                result: dict[int, StateMsg] = {}
+                returned = loc.returned
+                for n in loc.neighbours:
+                    h = loc.history.get(n)
+                    if not h:
+                        continue
+                    pick = h[-1]
+                    if len(h) > 1:
+                        for m in h:
+                            if m.tick >= t:
+                                pick = m
+                                break
+                    result[n] = pick
+                    if pick.seq > returned.get(n, -1):
+                        returned[n] = pick.seq
+                out[loc.agent] = result
+        return out
 
     def alive(self, agent: int) -> set[int]:
         """Neighbours of ``agent`` currently alive (liveliness token / heartbeat / local)."""
@@ -588,6 +676,13 @@ class NeighbourBus(abc.ABC):
     @abc.abstractmethod
     def _transmit(self, agent: int, seq: int, tick: int, x: Vec3) -> None:
         """Put one state on the wire (``x`` checked, not yet encoded). Under the lock."""
+
+    def _transmit_many(self, batch: Sequence[tuple[int, int, int, Vec3]]) -> None:
+        """Put several ``(agent, seq, tick, x)`` states on the wire. Under the lock. Default:
+        one :meth:`_transmit` each; a backend that can batch (one datagram, one wake-up)
+        overrides it."""
+        for agent, seq, tick, x in batch:
+            self._transmit(agent, seq, tick, x)
 
     @abc.abstractmethod
     def _pump(self) -> None:

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import threading
 from collections import deque
+from collections.abc import Sequence
 
 from bridge.mesh.base import EXACT, IGNORED, Codec, ConfigError, NeighbourBus, Vec3
 
@@ -41,6 +42,13 @@ class LoopbackHub:
             for b in self._buses:
                 if b is not src:
                     b._inbox.append(ev)
+            self._cv.notify_all()
+
+    def _broadcast_many(self, src: LoopbackBus, evs: list[_Event]) -> None:
+        with self._cv:
+            for b in self._buses:
+                if b is not src:
+                    b._inbox.extend(evs)
             self._cv.notify_all()
 
     def _join(self, bus: LoopbackBus) -> None:
@@ -101,6 +109,10 @@ class LoopbackBus(NeighbourBus):
 
     def _transmit(self, agent: int, seq: int, tick: int, x: Vec3) -> None:
         self.hub._broadcast(self, (_STATE, agent, seq, tick, self.codec.roundtrip(x)))
+
+    def _transmit_many(self, batch: Sequence[tuple[int, int, int, Vec3]]) -> None:
+        rt = self.codec.roundtrip
+        self.hub._broadcast_many(self, [(_STATE, a, seq, tick, rt(x)) for a, seq, tick, x in batch])
 
     def _pump(self) -> None:
         inbox = self._inbox

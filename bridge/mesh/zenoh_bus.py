@@ -296,6 +296,8 @@ class ZenohBus(NeighbourBus):
         self._tokens: dict[int, zenoh.LivelinessToken] = {}
         self._subs: dict[int, Any] = {}
         self._lsubs: dict[int, Any] = {}
+        self._remote_subs: list[tuple[int, Any]] = []
+        self._remote_lsubs: list[tuple[int, Any]] = []
         cc = config.congestion
         self._cc = zenoh.CongestionControl.BLOCK if cc == "block" else zenoh.CongestionControl.DROP
 
@@ -316,6 +318,11 @@ class ZenohBus(NeighbourBus):
             self._tokens[agent] = s.liveliness().declare_token(alive_key(self.fleet, agent))
         except zenoh.ZError as exc:
             raise MeshError(f"cannot declare agent {agent} on Zenoh: {exc}") from exc
+        # a neighbour served by this bus never arrives over Zenoh (allowed_origin REMOTE): the
+        # pump reads only the others
+        local = set(self._locals) | {agent}
+        self._remote_subs = [(n, sub) for n, sub in self._subs.items() if n not in local]
+        self._remote_lsubs = [(n, ls) for n, ls in self._lsubs.items() if n not in local]
 
     def _transmit(self, agent: int, seq: int, tick: int, x: Vec3) -> None:
         try:
@@ -323,12 +330,20 @@ class ZenohBus(NeighbourBus):
         except zenoh.ZError as exc:
             raise MeshError(f"Zenoh put of agent {agent} failed: {exc}") from exc
 
+    def _transmit_many(self, batch: Sequence[tuple[int, int, int, Vec3]]) -> None:
+        pubs = self._pubs
+        try:
+            for agent, seq, tick, x in batch:
+                pubs[agent].put(encode_state(agent, seq, tick, x))
+        except zenoh.ZError as exc:
+            raise MeshError(f"Zenoh put failed: {exc}") from exc
+
     def _pump(self) -> None:
         put = zenoh.SampleKind.PUT
-        for n, ls in self._lsubs.items():
+        for n, ls in self._remote_lsubs:
             while (s := ls.try_recv()) is not None:
                 self._set_alive(n, s.kind == put)
-        for n, sub in self._subs.items():
+        for n, sub in self._remote_subs:
             while (s := sub.try_recv()) is not None:
                 if s.kind != put:
                     self._reject(DELETE)
