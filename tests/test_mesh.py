@@ -362,10 +362,12 @@ class TestContract:
         assert a.poll(0) == []  # a hears nothing from itself
         assert b.counters.get("accepted", 0) >= 1 and "out_of_order" not in b.counters
 
-    def test_lockstep_consensus_equals_reference(self, backend: Backend) -> None:
+    @pytest.mark.parametrize("batched", [False, True], ids=["per-agent", "batched"])
+    def test_lockstep_consensus_equals_reference(self, backend: Backend, batched: bool) -> None:
         """Five agents on a ring served by three buses (two of them serve two agents), each
-        bus driven by its own thread in lockstep through wait() alone; the trajectory equals an
-        in-process reference that applies the codec, bit for bit."""
+        bus driven by its own thread in lockstep through wait() alone (or publish_many and
+        wait_many, as a fleet worker does); the trajectory equals an in-process reference that
+        applies the codec, bit for bit."""
         n, ticks, gain = 5, 12, 0.2
         graph = ring(n)
         placement = [[0, 1], [2], [3, 4]]
@@ -390,10 +392,15 @@ class TestContract:
         def run(bus: NeighbourBus, agents: list[int]) -> None:
             try:
                 for k in range(ticks):
+                    if batched:
+                        bus.publish_many(k, [(i, traj[i][k]) for i in agents])
+                        many = bus.wait_many(k, agents, 10.0)
+                        assert sorted(many) == sorted(agents)
+                    else:
+                        for i in agents:
+                            bus.publish(i, k, traj[i][k])
                     for i in agents:
-                        bus.publish(i, k, traj[i][k])
-                    for i in agents:
-                        got = bus.wait(i, k, 10.0)
+                        got = many[i] if batched else bus.wait(i, k, 10.0)
                         assert sorted(got) == sorted(graph[i]), (i, k, got)
                         assert all(m.tick == k for m in got.values()), (i, k, got)
                         traj[i].append(step(traj[i][k], [got[j].x for j in graph[i]]))
@@ -411,6 +418,21 @@ class TestContract:
             assert traj[i] == [ref[k][i] for k in range(ticks + 1)], f"agent {i}"
         spread = max(abs(ref[-1][i][c] - ref[-1][0][c]) for i in range(n) for c in range(3))
         assert spread < 0.2 * max(abs(x0[i][c] - x0[0][c]) for i in range(n) for c in range(3))
+
+    def test_publish_many_checks_every_state_before_sending_any(self, backend: Backend) -> None:
+        a, b = backend.make(ring(3), [[0, 1], [2]])
+        with pytest.raises(ValueError, match=r"x of agent 1 .*\|x\| < pi"):
+            a.publish_many(0, [(0, (0.1, 0.0, 0.0)), (1, (3.2, 0.0, 0.0))])
+        with pytest.raises(ValueError, match="x of agent 0 .*finite"):
+            a.publish_many(0, [(0, (math.nan, 0.0, 0.0)), (1, (0.1, 0.0, 0.0))])
+        with pytest.raises(ConfigError, match="agent = 2 is not attached"):
+            a.publish_many(0, [(0, (0.1, 0.0, 0.0)), (2, (0.1, 0.0, 0.0))])
+        a.publish_many(1, [(0, (0.1, 0.0, 0.0)), (1, (0.0, 0.2, 0.0))])
+        got = b.wait(2, 1, 5.0)
+        # nothing of the refused batches went out: each sender's first message is seq 0
+        assert {j: (m.tick, m.seq, m.x) for j, m in got.items()} == {
+            0: (1, 0, backend.codec.roundtrip((0.1, 0.0, 0.0))),
+            1: (1, 0, backend.codec.roundtrip((0.0, 0.2, 0.0)))}
 
     def test_wait_returns_the_tick_asked_for_when_a_neighbour_runs_ahead(self, backend: Backend
                                                                         ) -> None:

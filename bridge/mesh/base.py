@@ -344,9 +344,9 @@ class NeighbourBus(abc.ABC):
         t = check_int(tick, "tick", _TICK_MIN, _TICK_MAX)
         checked = [(a, check_x(x, f"x of agent {a}")) for a, x in states]
         with self._lock:
+            locs = [self._local(a) for a, _ in checked]  # all known before anything changes
             batch: list[tuple[int, int, int, Vec3]] = []
-            for a, xv in checked:
-                loc = self._local(a)
+            for loc, (_, xv) in zip(locs, checked, strict=True):
                 agent = loc.agent
                 seq = self._next_seq[agent]
                 self._next_seq[agent] = seq + 1
