@@ -423,7 +423,7 @@ class TestContract:
         a, b = backend.make(ring(3), [[0, 1], [2]])
         with pytest.raises(ValueError, match=r"x of agent 1 .*\|x\| < pi"):
             a.publish_many(0, [(0, (0.1, 0.0, 0.0)), (1, (3.2, 0.0, 0.0))])
-        with pytest.raises(ValueError, match="x of agent 0 .*finite"):
+        with pytest.raises(ValueError, match=r"x of agent 0 .*finite"):
             a.publish_many(0, [(0, (math.nan, 0.0, 0.0)), (1, (0.1, 0.0, 0.0))])
         with pytest.raises(ConfigError, match="agent = 2 is not attached"):
             a.publish_many(0, [(0, (0.1, 0.0, 0.0)), (2, (0.1, 0.0, 0.0))])
