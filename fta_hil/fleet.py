@@ -68,6 +68,8 @@ class MeshBus(Protocol):
 
     def poll(self, agent: int) -> list[Any]: ...
 
+    def poll_many(self, agents: Sequence[int]) -> dict[int, list[Any]]: ...
+
     def close(self) -> None: ...
 
 
@@ -430,31 +432,39 @@ class RealtimeWorker(LockstepWorker):
         bus = self.bus
         for a in self._gcs_ready():  # ground-station commands and parameter edits
             a.vehicle.poll(t, only="gcs")
-        for r, a in enumerate(self.agents):
+        # neighbour states that arrived since the last tick, for every local agent at once (one
+        # drain of the transport; a local neighbour's state of this tick is taken next tick)
+        heard = bus.poll_many(self._ids)
+        omegas = []
+        qs = []
+        for a in self.agents:
             v = a.vehicle
             # the plant: the setpoint taken at the end of the last tick, one period, then the
             # attitude goes out
             w = v.applied_rates()
-            self.omega[k, r] = w
+            omegas.append(w)
             a.plant.step(h, w)
-            self.q[k + 1, r] = a.plant.q
-            v.time_s = t + h
+            qs.append(a.plant.q)
             v.service(t + h)
             v.send_attitude_quaternion(only="offboard")
             self._sent[(a.i, round((t + h) * 1000.0))] = now()
             # the controller: newest sample and neighbour states, a step, the answer
             samples = a.offboard.poll()
             if samples:
-                s = samples[-1]
-                a.ctrl.set_attitude(*s.q)
+                q = samples[-1].q
+                a.ctrl.set_attitude(q[0], q[1], q[2], q[3])
                 x = a.ctrl.x
                 bus.publish(a.i, k, (x[0], x[1], x[2]))
-            for m in bus.poll(a.i):
-                a.ctrl.table.update(m.sender, m.x[0], m.x[1], m.x[2], k)
+            update = a.ctrl.table.update
+            for m in heard[a.i]:
+                x = m.x
+                update(m.sender, x[0], x[1], x[2], k)
             cmd = a.ctrl.step(k)
             if a.offboard.latest is not None:
                 a.offboard.send_rates(a.offboard.latest.time_boot_ms, cmd)
             self._take_setpoints(a)  # stamp the arrival now; the plant applies it next tick
+        self.omega[k] = omegas
+        self.q[k + 1] = qs
         if len(self._sent) > 4 * len(self.agents):  # answers that never came (lost/late)
             for key in sorted(self._sent, key=lambda kk: kk[1])[: len(self._sent) // 2]:
                 del self._sent[key]

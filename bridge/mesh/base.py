@@ -379,6 +379,25 @@ class NeighbourBus(abc.ABC):
                         loc.returned[n] = m.seq
             return out
 
+    def poll_many(self, agents: Sequence[int]) -> dict[int, list[StateMsg]]:
+        """:meth:`poll` for several local agents at once (the transport is drained once)."""
+        with self._lock:
+            locs = [self._local(a) for a in agents]
+            self._pump()
+            out: dict[int, list[StateMsg]] = {}
+            for loc in locs:
+                got: list[StateMsg] = []
+                returned = loc.returned
+                for n in loc.neighbours:
+                    h = loc.history.get(n)
+                    if h:
+                        m = h[-1]
+                        if m.seq > returned.get(n, -1):
+                            got.append(m)
+                            returned[n] = m.seq
+                out[loc.agent] = got
+            return out
+
     def wait(self, agent: int, tick: int, timeout: float) -> dict[int, StateMsg]:
         """Block until every live neighbour has a message with ``msg.tick >= tick``, or timeout.
 
