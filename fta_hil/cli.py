@@ -127,6 +127,14 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--gcs-port", type=int, default=14550, help="ground-station UDP port")
     f.add_argument("--port-offset", type=int, default=0,
                    help="added to every vehicle port base (run two fleets side by side)")
+    f.add_argument("--fault-drop", type=float, default=0.0, metavar="P",
+                   help="real time: lose each mesh state message on each edge with probability P")
+    f.add_argument("--fault-delay", type=float, default=0.0, metavar="S",
+                   help="real time: deliver mesh state messages S seconds late")
+    f.add_argument("--fault-kill", action="append", default=None, metavar="K@T[:T2]",
+                   help="real time, zenoh: SIGKILL agent K's process at T s, restart it at T2 s "
+                   "(repeatable)")
+    f.add_argument("--fault-seed", type=int, default=0, help="seed of the message-loss draws")
     f.add_argument("--no-tlog", action="store_true")
     f.add_argument("--no-plots", action="store_true")
     f.add_argument("--out", type=Path, default=Path("runs/fleet"))
@@ -282,9 +290,14 @@ def _cmd_fleet(a: argparse.Namespace) -> int:
     ports = PortPlan(base_offboard=14580 + off, base_offboard_remote=14540 + off,
                      base_gcs_local=18570 + off, gcs_port=a.gcs_port)
     duration = a.duration if a.duration is not None else 4.0
+    from .faults import Faults, Kill
+
+    faults = Faults(a.fault_drop, a.fault_delay, a.fault_seed,
+                    tuple(Kill.parse(k) for k in (a.fault_kill or [])))
+    faults.check(n=sc.graph.n, duration=duration, mode=a.mode, transport=a.transport)
     spec = spec_from_scenario(sc, duration=duration, dt=dt, transport=a.transport, ports=ports,
                               protocol=proto, tlog=not a.no_tlog, speed_factor=a.speed_factor,
-                              mode=a.mode)
+                              mode=a.mode, faults=faults.to_dict() if faults.active else None)
     if a.write_spec is not None:
         a.write_spec.parent.mkdir(parents=True, exist_ok=True)
         a.write_spec.write_text(spec.to_json())
@@ -307,19 +320,34 @@ def _cmd_fleet(a: argparse.Namespace) -> int:
             ("theorem", s["theory"]["summary"]),
             ("measured T", "not within tol" if T is None else f"{T:.4g} s (tol {s['tol']:.3g} rad)"),
             ("final disagreement", f"{s['final_disagreement']:.3e} rad"),
-            ("equals reference", f"{s['equal_to_reference']} (max |diff| "
-                                 f"{s['max_abs_diff_to_reference']:.3g})"),
+            ("equals reference", "not compared" if s["max_abs_diff_to_reference"] is None else
+             f"{s['equal_to_reference']} (max |diff| {s['max_abs_diff_to_reference']:.3g})"),
             ("throughput", f"{s['agent_ticks_per_s']:.0f} agent-ticks/s (wall {s['wall_time_s']:.2f} s)"),
         ]
         rt = s.get("realtime")
         if rt:
-            rows[5] = ("vs lockstep reference", f"max |q - q_ref| {s['max_abs_diff_to_reference']:.3g}")
+            d = s["max_abs_diff_to_reference"]
+            rows[5] = ("vs lockstep reference", "not compared" if d is None else f"max |q - q_ref| {d:.3g}")
             miss = f"{rt['deadline_misses']} ({100 * rt['miss_fraction']:.2f} %)"
             rows.append(("deadline misses", miss))
             jit = f"{rt['jitter_p50_s'] * 1e3:.3f} / {rt['jitter_p99_s'] * 1e3:.3f} ms"
             rows.append(("jitter p50/p99", jit))
             rows.append(("att->cmd latency p50/p99",
                          f"{rt['latency_p50_s'] * 1e3:.3f} / {rt['latency_p99_s'] * 1e3:.3f} ms"))
+        fr = s.get("faults")
+        if fr:
+            rows[5] = ("faults", f"drop {fr['drop']:g}, delay {fr['delay_s'] * 1e3:g} ms: "
+                                 f"{fr['mesh_dropped']} states lost, {fr['mesh_delayed']} delayed")
+            for kr in fr["kills"]:
+                noticed = kr["max_noticed_after_periods"]
+                txt = (f"killed at {kr['killed_s']:.3f} s; neighbours {kr['neighbours']} noticed "
+                       + ("(not all)" if not kr["all_noticed"] or noticed is None
+                          else f"within {noticed:.2f} periods"))
+                if kr.get("restart") is not None:
+                    txt += f"; restarted at {kr['restart']:g} s, rejoined: {kr.get('rejoined')}"
+                if not kr["remaining_graph_connected"]:
+                    txt += f"; remaining graph DISCONNECTED: {kr['remaining_components']}"
+                rows.append((f"agent {kr['agent']}", txt))
         w = max(len(k) for k, _ in rows)
         print("\n".join(f"{k:<{w}}  {v}" for k, v in rows))
         print(f"wrote summary.json, trajectory.npz{'' if a.no_tlog else ', tlog/'} to {a.out}")

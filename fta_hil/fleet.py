@@ -57,7 +57,7 @@ class MeshBus(Protocol):
 
     def attach(self, agent: int, neighbours: Sequence[int]) -> None: ...
 
-    def publish(self, agent: int, tick: int, x: Sequence[float]) -> None: ...
+    def publish(self, agent: int, tick: int, x: Sequence[float]) -> object: ...
 
     def publish_many(self, tick: int, states: Sequence[tuple[int, Sequence[float]]]) -> None: ...
 
@@ -69,6 +69,8 @@ class MeshBus(Protocol):
     def poll(self, agent: int) -> list[Any]: ...
 
     def poll_many(self, agents: Sequence[int]) -> dict[int, list[Any]]: ...
+
+    def take_liveliness_events(self) -> list[tuple[float, int, bool]]: ...
 
     def close(self) -> None: ...
 
@@ -152,6 +154,7 @@ class FleetSpec:
     peer_timeout: float = 10.0
     tlog: bool = True
     speed_factor: float = 0.0  # lockstep pacing: simulated s per wall s (0: as fast as possible)
+    faults: dict[str, Any] = field(default_factory=dict)  # fta_hil.faults.Faults.to_dict()
 
     def graph(self) -> Graph:
         return Graph.from_edges(self.n, self.edges, self.weights)
@@ -393,35 +396,69 @@ class RealtimeWorker(LockstepWorker):
     """
 
     def __init__(self, spec: FleetSpec, agent_ids: Sequence[int], bus: MeshBus,
-                 tlog_dir: Path | None = None) -> None:
+                 tlog_dir: Path | None = None, *, first_tick: int = 0,
+                 traj_path: Path | None = None) -> None:
+        from .faults import Faults
+
+        faults = Faults.from_dict(spec.faults)
+        if faults.lossy:  # each worker loses and delays its own receptions (seeded per worker)
+            from bridge.mesh.faults import FaultyBus
+
+            bus = FaultyBus(bus, drop=faults.drop, delay=faults.delay,  # type: ignore[arg-type]
+                            seed=faults.seed * 100003 + min(agent_ids))
         super().__init__(_as_lockstep(spec), agent_ids, bus, tlog_dir)
         self.spec = spec
         n = spec.steps
+        if not 0 <= first_tick < n:
+            raise ConfigError("first_tick", first_tick, f"0 .. {n - 1}")
+        self.first_tick = first_tick
+        #: monotonic time (s) at which tick 0 of the fleet is (or would have been) due; None:
+        #: 50 ms after run() is called
+        self.start_at: float | None = None
+        if traj_path is not None:  # written row by row: survives a SIGKILL of this process
+            self.q = np.lib.format.open_memmap(traj_path, mode="w+", dtype=np.float64,
+                                               shape=(n + 1, len(self.agents), 4))
+            self.q[:] = np.nan
         self.jitter = np.zeros(n)
         self.busy = np.zeros(n)
         self.misses = 0
+        self.late_start_ticks = 0
         self.latency: list[float] = []
         self._sent: dict[tuple[int, int], float] = {}
+        self.liveliness: list[dict[str, Any]] = []
+        self._listeners_of: dict[int, list[LocalAgent]] = {}
+        for a in self.agents:
+            for j in a.neighbours:
+                self._listeners_of.setdefault(j, []).append(a)
 
     def run(self) -> None:
-        for r, a in enumerate(self.agents):
-            self.q[0, r] = a.plant.q
         h = self.spec.dt
-        t0 = time.perf_counter() + 0.05
-        for k in range(self.spec.steps):
+        now = time.monotonic
+        k0 = self.first_tick
+        t0 = (self.start_at if self.start_at is not None else now() + 0.05)
+        late = int((now() - (t0 + k0 * h)) // h)
+        if late > 0:  # came up after its first tick was due (a restart): join at the current one
+            k0 = min(self.spec.steps - 1, k0 + late)
+            self.late_start_ticks = k0 - self.first_tick
+            self.first_tick = k0
+        for r, a in enumerate(self.agents):
+            self.q[k0, r] = a.plant.q
+        for k in range(k0, self.spec.steps):
             due = t0 + k * h
-            wait = due - time.perf_counter()
+            wait = due - now()
             if wait > 3e-4:
                 time.sleep(wait - 3e-4)
-            while time.perf_counter() < due:
+            while now() < due:
                 pass
-            start = time.perf_counter()
+            start = now()
             self.jitter[k] = start - due
             self.step_rt(k)
-            end = time.perf_counter()
+            end = now()
             self.busy[k] = end - start
             if end > due + h:
                 self.misses += 1
+        if isinstance(self.q, np.memmap):
+            self.q.flush()
 
     def step_rt(self, k: int) -> None:
         """One real-time tick, agent by agent (each agent's attitude -> command chain runs
@@ -435,6 +472,11 @@ class RealtimeWorker(LockstepWorker):
         # neighbour states that arrived since the last tick, for every local agent at once (one
         # drain of the transport; a local neighbour's state of this tick is taken next tick)
         heard = bus.poll_many(self._ids)
+        for tm, j, alive in bus.take_liveliness_events():
+            self.liveliness.append({"t": tm, "tick": k, "agent": j, "alive": alive})
+            if not alive:  # gone (its token vanished): out of the neighbour sums at once
+                for a in self._listeners_of.get(j, ()):
+                    a.ctrl.table.forget(j)
         omegas = []
         qs = []
         for a in self.agents:
@@ -481,15 +523,20 @@ class RealtimeWorker(LockstepWorker):
     def timing(self) -> dict[str, float]:
         """Jitter, busy time and latency statistics (s)."""
         lat = np.asarray(self.latency) if self.latency else np.array([math.nan])
+        ran = self.spec.steps - self.first_tick
+        jit = self.jitter[self.first_tick:]
+        busy = self.busy[self.first_tick:]
         return {
-            "ticks": float(self.spec.steps),
+            "ticks": float(ran),
+            "first_tick": float(self.first_tick),
+            "late_start_ticks": float(self.late_start_ticks),
             "deadline_misses": float(self.misses),
-            "miss_fraction": self.misses / max(1, self.spec.steps),
-            "jitter_p50_s": float(np.percentile(self.jitter, 50)),
-            "jitter_p99_s": float(np.percentile(self.jitter, 99)),
-            "jitter_max_s": float(np.max(self.jitter)),
-            "busy_p50_s": float(np.percentile(self.busy, 50)),
-            "busy_p99_s": float(np.percentile(self.busy, 99)),
+            "miss_fraction": self.misses / max(1, ran),
+            "jitter_p50_s": float(np.percentile(jit, 50)),
+            "jitter_p99_s": float(np.percentile(jit, 99)),
+            "jitter_max_s": float(np.max(jit)),
+            "busy_p50_s": float(np.percentile(busy, 50)),
+            "busy_p99_s": float(np.percentile(busy, 99)),
             "latency_p50_s": float(np.nanpercentile(lat, 50)),
             "latency_p99_s": float(np.nanpercentile(lat, 99)),
             "latency_samples": float(len(self.latency)),
@@ -506,7 +553,8 @@ def spec_from_scenario(sc: Any, *, duration: float | None = None, dt: float | No
                        mode: Literal["lockstep", "realtime"] = "lockstep",
                        transport: Literal["loopback", "zenoh", "can"] = "loopback",
                        ports: PortPlan | None = None, protocol: Any = None,
-                       tlog: bool = True, speed_factor: float = 0.0) -> FleetSpec:
+                       tlog: bool = True, speed_factor: float = 0.0,
+                       faults: dict[str, Any] | None = None) -> FleetSpec:
     """A :class:`FleetSpec` for a :class:`fta_hil.scenarios.Scenario` (firmware parameters from
     :func:`fta_hil.reference.params_for_agent`)."""
     from .reference import params_for_agent
@@ -531,5 +579,5 @@ def spec_from_scenario(sc: Any, *, duration: float | None = None, dt: float | No
                      weights=[float(w) for w in g.weights],
                      x0=[[float(v) for v in row] for row in sc.x0], params=params, dt=h,
                      steps=steps, mode=mode, transport=transport, ports=pp, tlog=tlog,
-                     speed_factor=speed_factor)
+                     speed_factor=speed_factor, faults=dict(faults or {}))
 

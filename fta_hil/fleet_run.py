@@ -93,6 +93,35 @@ def _stop(procs: list[subprocess.Popen[bytes]]) -> None:
             p.wait()
 
 
+def _agents_arg(block: list[int]) -> str:
+    if block == list(range(block[0], block[-1] + 1)):
+        return f"{block[0]}-{block[-1]}"
+    return ",".join(str(i) for i in block)
+
+
+def plan_workers(spec: FleetSpec, workers: int) -> list[list[int]]:
+    """The agents of each worker process: ``workers`` blocks of the agents that are never killed,
+    then one process per agent that is (so its kill stops nothing else)."""
+    from .faults import Faults
+
+    faults = Faults.from_dict(spec.faults)
+    killed = [k.agent for k in faults.kills]
+    rest = [i for i in range(spec.n) if i not in killed]
+    blocks = [[rest[j] for j in b] for b in split_agents(len(rest), workers)]
+    return blocks + [[k] for k in killed]
+
+
+@dataclass
+class _Proc:
+    popen: subprocess.Popen[bytes]
+    agents: list[int]
+    result: Path
+    traj: Path | None
+    log: Any
+    role: str = "worker"  # or "restart"
+    killed_at: float | None = None
+
+
 def run_fleet(spec: FleetSpec, out: Path, *, workers: int = 1, timeout: float | None = None,
               compare: bool = True, zenoh_mode: str = "peer") -> FleetResult:
     """Run the fleet; raise :class:`FleetError` (after stopping everything) if a worker fails.
@@ -100,14 +129,28 @@ def run_fleet(spec: FleetSpec, out: Path, *, workers: int = 1, timeout: float | 
     Zenoh: ``zenoh_mode="peer"`` (each worker listens on its own port and connects to the
     workers that host its agents' graph neighbours: Zenoh 1.x peers do not relay, so this is
     what lets neighbours hear each other) or ``"router"`` (one router session in the launcher,
-    the workers its clients)."""
+    the workers its clients).
+
+    Real time: the workers set up, then start together (a start time the launcher hands out
+    once every worker is ready). Faults (``spec.faults``, :mod:`fta_hil.faults`): killed agents
+    run in processes of their own, SIGKILLed on schedule and restarted from the attitude they
+    had; the summary's ``faults`` section says who noticed, when, and whether the remaining graph
+    stayed connected."""
+    from .faults import Faults
+
     if zenoh_mode not in ("peer", "router"):
         raise ConfigError("zenoh_mode", zenoh_mode, "peer | router")
     if spec.transport in ("loopback", "can") and workers != 1:
         raise ConfigError("workers", workers, f"1 for transport {spec.transport!r} (its bus is "
                           "in-process: python-can 'virtual' / loopback); use zenoh for more")
-    blocks = split_agents(spec.n, workers)
+    faults = Faults.from_dict(spec.faults)
+    faults.check(n=spec.n, duration=spec.steps * spec.dt, mode=spec.mode, transport=spec.transport)
+    blocks = plan_workers(spec, workers)
+    realtime = spec.mode == "realtime"
     out.mkdir(parents=True, exist_ok=True)
+    for stale in [*out.glob("worker*.ready"), out / "go", *out.glob("worker*.traj.npy"),
+                  *out.glob("restart*.traj.npy")]:
+        stale.unlink(missing_ok=True)
     spec_path = out / "spec.json"
     spec_path.write_text(spec.to_json())
     extra_of: list[list[str]] = [[] for _ in blocks]
@@ -122,64 +165,198 @@ def run_fleet(spec: FleetSpec, out: Path, *, workers: int = 1, timeout: float | 
         for w, b in enumerate(blocks):
             peers = sorted({owner[int(j)] for i in b
                             for j in A.indices[A.indptr[i]:A.indptr[i + 1]]} - {w})
-            # connect from the higher-numbered worker only: one link per pair
+            # connect from the higher-numbered worker only: one link per pair (a killed agent's
+            # process comes last, so its restart connects to the others again)
             conn = [f"127.0.0.1:{wports[p]}" for p in peers if p < w]
             extra_of[w] = ["--zenoh-listen", f"127.0.0.1:{wports[w]}"] + (
                 ["--zenoh-connect", ",".join(conn)] if conn else [])
     limit = timeout if timeout is not None else 120.0 + spec.steps * spec.n * 2e-3
-    procs: list[subprocess.Popen[bytes]] = []
-    logs = []
+    procs: list[_Proc] = []
+    go = out / "go"
+    fleet_t0: float | None = None
+    kill_of = {k.agent: k for k in faults.kills}
+    kills_done: dict[int, dict[str, Any]] = {}
+
+    def launch(w: int, block: list[int], *, role: str = "worker",
+               extra: tuple[str, ...] = (), spec_file: Path = spec_path) -> _Proc:
+        name = f"worker{w}" if role == "worker" else f"restart{block[0]}"
+        log = open(out / f"{name}.log", "wb")  # noqa: SIM115 (closed below)
+        traj = out / f"{name}.traj.npy" if realtime else None
+        cmd = [sys.executable, "-m", "fta_hil.worker", "--spec", str(spec_file),
+               "--agents", _agents_arg(block), "--result", str(out / f"{name}.npz"),
+               "--tlog-dir", str(out / "tlog"), "--die-with-parent", str(os.getpid()),
+               *extra_of[w], *extra]
+        if traj is not None:
+            cmd += ["--traj", str(traj)]
+        if realtime and role == "worker":
+            cmd += ["--ready-file", str(out / f"{name}.ready"), "--go-file", str(go)]
+        pr = _Proc(subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT), block,
+                   out / f"{name}.npz", traj, log, role)
+        procs.append(pr)
+        return pr
+
     t0 = time.perf_counter()
     ctx: contextlib.AbstractContextManager[None] = (
         _router(router_port) if router_port is not None else contextlib.nullcontext())
     try:
         with ctx:
             for w, block in enumerate(blocks):
-                log = open(out / f"worker{w}.log", "wb")  # noqa: SIM115 (closed below)
-                logs.append(log)
-                cmd = [sys.executable, "-m", "fta_hil.worker", "--spec", str(spec_path),
-                       "--agents", f"{block[0]}-{block[-1]}", "--result", str(out / f"worker{w}.npz"),
-                       "--tlog-dir", str(out / "tlog"), "--die-with-parent", str(os.getpid()),
-                       *extra_of[w]]
-                procs.append(subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT))
+                launch(w, block)
             deadline = time.monotonic() + limit
-            while any(p.poll() is None for p in procs):
-                failed = [p for p in procs if p.poll() not in (None, 0)]
+            while True:
+                failed = [p for p in procs if p.killed_at is None and p.popen.poll() not in (None, 0)]
                 if failed:
+                    p = failed[0]
+                    tail = Path(p.log.name).read_text(errors="replace")[-1500:]
+                    who = (f"worker {procs.index(p)}" if p.role == "worker"
+                           else f"the restart of agent {p.agents[0]}")
+                    raise FleetError(f"{who} (agents {_agents_arg(p.agents)}) exited with "
+                                     f"{p.popen.returncode}:\n{tail}")
+                if all(p.killed_at is not None or p.popen.poll() == 0 for p in procs) and (
+                        len(kills_done) == len(kill_of)):
                     break
-                if time.monotonic() > deadline:
+                now = time.monotonic()
+                if now > deadline:
                     raise FleetError(f"fleet did not finish within {limit:.0f} s")
-                time.sleep(0.02)
-            bad = [(w, p.returncode) for w, p in enumerate(procs) if p.poll() not in (None, 0)]
-            if bad:
-                w, rc = bad[0]
-                tail = (out / f"worker{w}.log").read_text(errors="replace")[-1500:]
-                raise FleetError(f"worker {w} exited with {rc}:\n{tail}")
+                if realtime and fleet_t0 is None and all(
+                        (out / f"worker{w}.ready").exists() for w in range(len(blocks))):
+                    fleet_t0 = now + 0.2
+                    tmp = out / "go.tmp"
+                    tmp.write_text(repr(fleet_t0))
+                    tmp.replace(go)
+                if fleet_t0 is not None:
+                    for kl in faults.kills:
+                        if kl.agent not in kills_done and now >= fleet_t0 + kl.at:
+                            kills_done[kl.agent] = _kill_and_restart(
+                                spec, kl, procs, blocks, out, fleet_t0, launch)
+                time.sleep(0.001 if kill_of else 0.02)
     finally:
-        _stop(procs)
-        for log in logs:
-            log.close()
+        _stop([p.popen for p in procs])
+        for p in procs:
+            p.log.close()
     wall = time.perf_counter() - t0
-    qs, ws, stats = [], [], []
-    for w in range(len(blocks)):
-        z = np.load(out / f"worker{w}.npz")
-        qs.append(z["q"])
-        ws.append(z["omega"])
-        stats.append(json.loads(str(z["stats"])))
-    q = np.concatenate(qs, axis=1)
-    omega = np.concatenate(ws, axis=1)
+    q = np.full((spec.steps + 1, spec.n, 4), np.nan)
+    omega = np.zeros((spec.steps, spec.n, 3))
+    stats: list[dict[str, Any]] = []
+    for p in procs:
+        if p.killed_at is not None:
+            assert p.traj is not None
+            qk = np.load(p.traj)  # written row by row up to the kill
+            q[:, p.agents] = np.where(np.isnan(q[:, p.agents]), qk, q[:, p.agents])
+            continue
+        z = np.load(p.result)
+        st = json.loads(str(z["stats"]))
+        st["role"] = p.role
+        stats.append(st)
+        first = int(st.get("timing", {}).get("first_tick", 0))
+        q[first:, p.agents] = z["q"][first:]
+        omega[first:, p.agents] = z["omega"][first:]
+    # an agent that was down: its body kept the attitude it had (rates zero)
+    for row in range(1, spec.steps + 1):
+        gap = np.isnan(q[row, :, 0])
+        if gap.any():
+            q[row, gap] = q[row - 1, gap]
     eq = diff = None
-    if compare:
+    if compare and not faults.active:
         ref = reference_for(spec)
         # the same quaternion up to sign (a real-time run may differ by more than rounding)
         sgn = np.where(np.sum(ref * q, axis=-1, keepdims=True) < 0, -1.0, 1.0)
         diff = float(np.max(np.abs(ref - sgn * q)))
         eq = bool(np.array_equal(ref, q))
     summary = _summary(spec, q, wall, stats, eq, diff, workers)
+    if faults.active:
+        summary["faults"] = _fault_report(spec, faults, kills_done, stats, fleet_t0)
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     np.savez_compressed(out / "trajectory.npz", q=q, omega=omega,
                         x=so3.quat_log(q, libm=True), t=np.arange(spec.steps + 1) * spec.dt)
     return FleetResult(spec, q, omega, wall, eq, diff, summary)
+
+
+#: A restarted agent's process is started at the kill, loads its modules, and joins the mesh
+#: (sockets, Zenoh session, liveliness token) this long before its restart time.
+_RESTART_LEAD_S = 0.15
+
+
+def _kill_and_restart(spec: FleetSpec, kill: Any, procs: list[_Proc], blocks: list[list[int]],
+                      out: Path, fleet_t0: float, launch: Any) -> dict[str, Any]:
+    """SIGKILL the process of ``kill.agent``; start its replacement (which sleeps until shortly
+    before the restart time, then joins from the attitude the body kept)."""
+    from dataclasses import replace
+
+    p = next(pr for pr in procs if pr.agents == [kill.agent] and pr.role == "worker")
+    with contextlib.suppress(ProcessLookupError):
+        os.kill(p.popen.pid, signal.SIGKILL)
+    t_kill = time.monotonic()
+    p.popen.wait()
+    p.killed_at = t_kill
+    rep: dict[str, Any] = {"agent": kill.agent, "at": kill.at, "restart": kill.restart,
+                           "pid": p.popen.pid, "killed_s": t_kill - fleet_t0}
+    if kill.restart is None:
+        return rep
+    assert p.traj is not None
+    qk = np.load(p.traj)[:, 0]
+    done = np.flatnonzero(~np.isnan(qk[:, 0]))
+    last = qk[done[-1]]
+    rep["ticks_before_kill"] = int(done[-1])
+    x0 = [list(r) for r in spec.x0]
+    x0[kill.agent] = [float(v) for v in so3.quat_log(last[None, :], libm=True)[0]]
+    rspec = replace(spec, x0=x0)
+    rpath = out / f"spec_restart{kill.agent}.json"
+    rpath.write_text(rspec.to_json())
+    first = round(kill.restart / spec.dt)
+    w = next(i for i, b in enumerate(blocks) if b == [kill.agent])
+    launch(w, [kill.agent], role="restart", spec_file=rpath,
+           extra=("--start-at", repr(fleet_t0), "--first-tick", str(first),
+                  "--not-before", repr(fleet_t0 + kill.restart - _RESTART_LEAD_S)))
+    rep["restart_tick"] = first
+    return rep
+
+
+def _fault_report(spec: FleetSpec, faults: Any, kills: dict[int, dict[str, Any]],
+                  stats: list[dict[str, Any]], fleet_t0: float | None) -> dict[str, Any]:
+    """Who noticed each death and return, when (in control periods), and the remaining graph."""
+    from .faults import remaining_components
+
+    g = spec.graph()
+    A = g.adjacency
+    h = spec.dt
+    rep: dict[str, Any] = {"drop": faults.drop, "delay_s": faults.delay, "seed": faults.seed}
+    mesh = [st.get("mesh", {}) for st in stats]
+    rep["mesh_seen"] = int(sum(m.get("fault_seen", 0) for m in mesh))
+    rep["mesh_dropped"] = int(sum(m.get("fault_dropped", 0) for m in mesh))
+    rep["mesh_delayed"] = int(sum(m.get("fault_delayed", 0) for m in mesh))
+    out = []
+    for agent, kr in sorted(kills.items()):
+        nbrs = [int(j) for j in A.indices[A.indptr[agent]:A.indptr[agent + 1]]]
+        t_kill = (fleet_t0 or 0.0) + kr["killed_s"]
+        t_back = None if kr.get("restart") is None else (fleet_t0 or 0.0) + kr["restart"]
+        gone: dict[str, float | None] = {}
+        back: dict[str, float | None] = {}
+        for j in nbrs:
+            st = next((s for s in stats if j in s["agents"] and s.get("role") == "worker"), None)
+            evs = [] if st is None else [e for e in st.get("liveliness", []) if e["agent"] == agent]
+            dead = [e["t"] for e in evs if not e["alive"] and e["t"] >= t_kill - 0.05]
+            gone[str(j)] = (dead[0] - t_kill) / h if dead else None
+            if t_back is not None:
+                alive = [e["t"] for e in evs if e["alive"] and dead and e["t"] > dead[0]]
+                back[str(j)] = (alive[0] - t_back) / h if alive else None
+        comps = remaining_components(g, {agent})
+        item = dict(kr)
+        item.update({
+            "neighbours": nbrs,
+            "noticed_after_periods": gone,
+            "max_noticed_after_periods": max((v for v in gone.values() if v is not None),
+                                             default=None),
+            "all_noticed": all(v is not None for v in gone.values()),
+            "remaining_graph_connected": len(comps) == 1,
+            "remaining_components": comps,
+        })
+        if t_back is not None:
+            item["rejoin_seen_after_restart_periods"] = back
+            item["rejoined"] = all(v is not None for v in back.values())
+        out.append(item)
+    rep["kills"] = out
+    return rep
 
 
 def reference_for(spec: FleetSpec) -> Array:

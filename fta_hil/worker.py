@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -49,7 +50,6 @@ def _die_with_parent(parent: int) -> None:
     """Linux: ask the kernel to SIGTERM this worker if its launcher ``parent`` dies (even by
     SIGKILL), so no worker outlives the fleet that started it. A launcher that died before this
     call (the race PR_SET_PDEATHSIG cannot see) is caught by comparing the parent pid."""
-    import os
 
     if not sys.platform.startswith("linux"):
         return
@@ -66,6 +66,34 @@ def _die_with_parent(parent: int) -> None:
         raise SystemExit(4)
 
 
+def parse_agents(text: str) -> list[int]:
+    """``"A-B"``, ``"A"`` or a comma list of those (0-based, inclusive)."""
+    ids: list[int] = []
+    try:
+        for part in text.split(","):
+            lo, _, hi = part.partition("-")
+            ids.extend(range(int(lo), int(hi or lo) + 1))
+    except ValueError:
+        raise FtaHilError(f"--agents = {text!r}; allowed: A, A-B or a comma list of those "
+                          "(0-based agent indices)") from None
+    if not ids or len(set(ids)) != len(ids) or min(ids) < 0:
+        raise FtaHilError(f"--agents = {text!r}; allowed: distinct indices >= 0")
+    return ids
+
+
+def _wait_go(go: Path, timeout: float) -> float:
+    """Block until the launcher writes ``go`` (the fleet's start time, monotonic s)."""
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            return float(go.read_text())
+        except (FileNotFoundError, ValueError):
+            pass
+        if time.monotonic() > deadline:
+            raise FleetError(f"no start signal ({go}) within {timeout} s")
+        time.sleep(0.002)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="fta_hil.worker")
     ap.add_argument("--spec", type=Path, required=True)
@@ -77,32 +105,55 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--zenoh-connect", help="peer mode: HOST:PORT,... of the neighbour workers")
     ap.add_argument("--die-with-parent", type=int, metavar="PID",
                     help="terminate when process PID (the launcher) dies (set by fta-hil fleet)")
+    ap.add_argument("--ready-file", type=Path, help="real time: write this file when set up...")
+    ap.add_argument("--go-file", type=Path, help="...then start at the monotonic time it holds")
+    ap.add_argument("--start-at", type=float, help="real time: monotonic s of the fleet's tick 0")
+    ap.add_argument("--first-tick", type=int, default=0, help="real time: the first tick to run")
+    ap.add_argument("--not-before", type=float,
+                    help="sleep until this monotonic time before joining the mesh (a restart)")
+    ap.add_argument("--traj", type=Path, help="real time: write the trajectory here row by row")
     a = ap.parse_args(argv)
     if a.die_with_parent is not None:
         _die_with_parent(a.die_with_parent)
     try:
         spec = FleetSpec.from_json(a.spec.read_text())
-        lo, _, hi = a.agents.partition("-")
-        ids = list(range(int(lo), int(hi or lo) + 1))
+        ids = parse_agents(a.agents)
+        if a.not_before is not None:  # a restart: load everything, join the mesh just in time
+            if spec.transport == "zenoh":
+                import bridge.mesh.zenoh_bus  # noqa: F401
+            time.sleep(max(0.0, a.not_before - time.monotonic()))
         bus = _bus(spec, a.zenoh_router, a.zenoh_listen, a.zenoh_connect)
         t0 = time.perf_counter()
         try:
-            cls = RealtimeWorker if spec.mode == "realtime" else LockstepWorker
-            with cls(spec, ids, bus, tlog_dir=a.tlog_dir) as w:  # type: ignore[arg-type]
+            w: LockstepWorker
+            if spec.mode == "realtime":
+                w = RealtimeWorker(spec, ids, bus, tlog_dir=a.tlog_dir,  # type: ignore[arg-type]
+                                   first_tick=a.first_tick, traj_path=a.traj)
+            else:
+                w = LockstepWorker(spec, ids, bus, tlog_dir=a.tlog_dir)  # type: ignore[arg-type]
+            with w:
                 # every neighbour outside this worker must be reachable before tick 0
                 wait_alive = getattr(bus, "wait_alive", None)
                 if wait_alive is not None:
                     for ag in w.agents:
                         wait_alive(ag.i, spec.peer_timeout)
+                if isinstance(w, RealtimeWorker):
+                    if a.ready_file is not None and a.go_file is not None:
+                        a.ready_file.write_text(str(os.getpid()))
+                        w.start_at = _wait_go(a.go_file, spec.peer_timeout + 30.0)
+                    elif a.start_at is not None:
+                        w.start_at = a.start_at
                 t_run = time.perf_counter()
                 w.run()
                 t_end = time.perf_counter()
                 stats = {"agents": ids, "setup_s": t_run - t0, "run_s": t_end - t_run,
                          "mesh_wait_s": w.t_wait_mesh, "mavlink_wait_s": w.t_wait_mav,
                          "republished": w.republished,
-                         "mesh": getattr(bus, "counters", {})}
+                         "mesh": getattr(w.bus, "counters", {})}
                 if isinstance(w, RealtimeWorker):
                     stats["timing"] = w.timing()
+                    stats["liveliness"] = w.liveliness
+                    stats["start_at"] = w.start_at
                 np.savez(a.result, q=w.q, omega=w.omega, stats=json.dumps(stats, default=str))
         finally:
             bus.close()  # type: ignore[attr-defined]

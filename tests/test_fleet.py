@@ -85,7 +85,7 @@ def test_a_failing_worker_stops_the_fleet_and_no_child_survives(tmp_path: Path) 
     blocker = UdpLink(Endpoint("127.0.0.1", spec.ports.base_offboard + 2))
     before = set(_children())
     try:
-        with pytest.raises(FleetError, match="worker 1 exited"):
+        with pytest.raises(FleetError, match=r"(?s)worker 1 \(agents 2-2\) exited with 2:.*cannot bind UDP"):
             run_fleet(spec, tmp_path, workers=2)
     finally:
         blocker.close()

@@ -289,6 +289,7 @@ class NeighbourBus(abc.ABC):
         self._next_seq: dict[int, int] = {}
         self._counters: Counter[str] = Counter()
         self._closed = False
+        self._liveliness: list[tuple[float, int, bool]] = []  # (monotonic s, sender, alive)
 
     # ---- public API ------------------------------------------------------------------------
 
@@ -532,6 +533,16 @@ class NeighbourBus(abc.ABC):
             self._idle(min(pause, remaining), remaining)
             pause = _next_pause(pause, limit - remaining)
 
+    def take_liveliness_events(self) -> list[tuple[float, int, bool]]:
+        """Remote agents that came or went since the last call: ``(t, agent, alive)`` with
+        ``t`` the ``time.monotonic()`` at which this bus learnt it (the same clock in every
+        process of this machine). Drains the transport first."""
+        with self._lock:
+            self._check_open()
+            self._pump()
+            ev, self._liveliness = self._liveliness, []
+            return ev
+
     @property
     def agents(self) -> tuple[int, ...]:
         """Local agents, in attach order."""
@@ -659,10 +670,13 @@ class NeighbourBus(abc.ABC):
         by :meth:`wait`, so a lockstep peer that sent its last state and left at once is not
         lost; :meth:`poll` never returns it again. A new incarnation's first message replaces it."""
         if alive:
-            self._remote_alive.add(sender)
+            if sender not in self._remote_alive:
+                self._remote_alive.add(sender)
+                self._liveliness.append((time.monotonic(), sender, True))
         elif sender in self._remote_alive:
             self._remote_alive.discard(sender)
             self._senders.pop(sender, None)
+            self._liveliness.append((time.monotonic(), sender, False))
 
     def _forget(self, sender: int) -> None:
         self._senders.pop(sender, None)
