@@ -182,6 +182,11 @@ def build_parser() -> argparse.ArgumentParser:
                           "jitter and latency of launched fleets")
     bfl.add_argument("--quick", action="store_true")
     bfl.add_argument("--json", action="store_true")
+    bfa = bsub.add_parser("faults", help="convergence of a real-time fleet with mesh loss, "
+                          "delay and a killed-and-restarted agent, side by side with a clean run")
+    bfa.add_argument("--quick", action="store_true")
+    bfa.add_argument("--seed", type=int, default=0)
+    bfa.add_argument("--json", action="store_true")
     bf = bsub.add_parser("firmware", help="controller step cost on CPython and MicroPython, "
                          "allocations per tick")
     bf.add_argument("--quick", action="store_true")
@@ -447,6 +452,13 @@ def _cmd_bench(a: argparse.Namespace) -> int:
         if a.json:
             print(json.dumps(ff, indent=2, default=str))
         return 0
+    if a.what == "faults":
+        from .bench_faults import run_bench_faults
+
+        fa = run_bench_faults(quick=a.quick, seed=a.seed)
+        if a.json:
+            print(json.dumps(fa, indent=2, default=str))
+        return 0
     if a.what == "firmware":
         from .bench_firmware import run_bench_firmware
 
@@ -455,7 +467,7 @@ def _cmd_bench(a: argparse.Namespace) -> int:
             print(json.dumps(figs, indent=2))
         return 0
     if a.what != "sim":
-        raise ConfigError("bench", a.what, "sim | discrete | firmware | fleet")
+        raise ConfigError("bench", a.what, "sim | discrete | firmware | fleet | faults")
     from .bench import run_bench_sim
 
     figures = run_bench_sim(quick=a.quick)
