@@ -13,8 +13,9 @@ from typing import Any, NamedTuple
 
 from pymavlink.dialects.v20 import common as mav2
 
-from .mavcodec import AttitudeQuaternion, FastParser, Heartbeat, encode_set_attitude_target
+from .mavcodec import AttitudeQuaternion, FastParser, Heartbeat, RawFrame, encode_set_attitude_target
 from .net import Endpoint, UdpLink
+from .signing import SignatureVerifier, Verdict, WallClockSigning
 from .vehicle import TYPE_MASK_BODY_RATES
 
 __all__ = ["AttitudeSample", "OffboardLink"]
@@ -43,9 +44,16 @@ class OffboardLink:
         self.mav = mav2.MAVLink(None, srcSystem=target_sysid, srcComponent=mav2.MAV_COMP_ID_ONBOARD_COMPUTER)
         self.mav.robust_parsing = True
         self._signed = signing_key is not None
-        if signing_key is not None:
-            self.mav.signing.secret_key = signing_key
-            self.mav.signing.sign_outgoing = True
+        self._verifier: SignatureVerifier | None = None
+        if signing_key is not None:  # wall-clock timestamps; frames verified as the vehicle does
+            self.mav.signing = WallClockSigning(signing_key)
+            self._verifier = SignatureVerifier(signing_key)
+            self._rx = mav2.MAVLink(None, srcSystem=target_sysid, srcComponent=_ONBOARD)
+            self._rx.robust_parsing = True
+        # signing on: frames refused as unsigned, with a bad signature, or replayed
+        self.unsigned_rejected = 0
+        self.bad_signature = 0
+        self.replayed = 0
         self._parser = FastParser()
         self._seq = 0
         self.latest: AttitudeSample | None = None
@@ -59,13 +67,7 @@ class OffboardLink:
         out: list[AttitudeSample] = []
         for data in self.udp.recv_all(limit):
             if self._signed:
-                try:
-                    msgs = self.mav.parse_buffer(data) or []
-                except Exception:
-                    self.bad += 1
-                    continue
-                for m in msgs:
-                    self._take(m, out)
+                self._poll_signed(data, out)
                 continue
             before = self._parser.reject_total
             for f in self._parser.feed(data):
@@ -81,6 +83,29 @@ class OffboardLink:
                     self.heartbeats += 1
             self.bad += self._parser.reject_total - before
         return out
+
+    def _poll_signed(self, data: bytes, out: list[AttitudeSample]) -> None:
+        assert self._verifier is not None
+        before = self._parser.reject_total
+        frames = self._parser.feed(data)
+        self.bad += self._parser.reject_total - before
+        for f in frames:
+            if type(f) is not RawFrame or not f.signed:
+                self.unsigned_rejected += 1
+                continue
+            verdict = self._verifier.check(f.data, f.sysid, f.compid)
+            if verdict is Verdict.BAD_SIGNATURE:
+                self.bad_signature += 1
+            elif verdict is Verdict.REPLAYED:
+                self.replayed += 1
+            else:
+                try:
+                    msgs = self._rx.parse_buffer(f.data) or []
+                except Exception:
+                    self.bad += 1
+                    continue
+                for m in msgs:
+                    self._take(m, out)
 
     def _take(self, m: Any, out: list[AttitudeSample]) -> None:
         typ = m.get_type()

@@ -47,6 +47,7 @@ from .mavcodec import (
     encode_heartbeat,
 )
 from .net import Endpoint, UdpLink
+from .signing import SignatureVerifier, Verdict, WallClockSigning
 
 __all__ = [
     "TYPE_MASK_BODY_RATES",
@@ -116,7 +117,9 @@ class Counters:
     received: int = 0
     sent: int = 0
     bad_frames: int = 0
-    unsigned_rejected: int = 0
+    unsigned_rejected: int = 0  # signing on: an unsigned frame (MAVLink 1 included)
+    bad_signature: int = 0  # signing on: a signature that does not verify (wrong key, altered)
+    replayed: int = 0  # signing on: a stream's timestamp that did not increase (a replay)
     wrong_target: int = 0
     setpoints: int = 0
     setpoints_rejected: int = 0
@@ -172,6 +175,11 @@ class MavlinkVehicle:
         self._wall_us = wall_clock_us
         self._param_hook = on_param_set
         self._signing_key = signing_key
+        # signing on: one verifier (replay timestamps) for both links, and a keyless pymavlink
+        # that decodes frames once they are verified
+        self._verifier = SignatureVerifier(signing_key) if signing_key is not None else None
+        self._rx = mav2.MAVLink(None, srcSystem=sysid, srcComponent=_COMP)
+        self._rx.robust_parsing = True
         bad_links = set(stream_links) - {"offboard", "gcs"}
         if bad_links:
             raise ValueError(f"stream_links = {stream_links!r}; allowed: 'offboard' and/or 'gcs'")
@@ -185,7 +193,7 @@ class MavlinkVehicle:
             for name, local, remote in (("offboard", ports.offboard_local, ports.offboard_remote),
                                         ("gcs", ports.gcs_local, ports.gcs_remote)):
                 udp = UdpLink(local, remote)
-                self.links.append(_Link(name, udp, self._new_mav()))
+                self.links.append(_Link(name, udp, self._new_mav(len(self.links))))
         except Exception:
             self.close()
             raise
@@ -198,13 +206,13 @@ class MavlinkVehicle:
                     and (not streaming or lk.name in stream_links))
         self._due_min = 0.0  # earliest _next_due of any enabled stream
 
-    def _new_mav(self) -> Any:
+    def _new_mav(self, link_id: int) -> Any:
         m = mav2.MAVLink(None, srcSystem=self.sysid, srcComponent=_COMP)
         m.robust_parsing = True
         if self._signing_key is not None:
-            m.signing.secret_key = self._signing_key
-            m.signing.link_id = 0
-            m.signing.sign_outgoing = True
+            # wall-clock timestamps, strictly increasing per link; link id = the link's index
+            # (ArduPilot: the channel number)
+            m.signing = WallClockSigning(self._signing_key, link_id=link_id)
             m.signing.allow_unsigned_callback = _allow_unsigned
         return m
 
@@ -359,8 +367,8 @@ class MavlinkVehicle:
             for data in link.udp.recv_all(limit):
                 if self.tlog is not None:
                     self._log(data)
-                if self._signing_key is not None:  # pymavlink verifies signatures
-                    n += self._pymavlink(link, data, now)
+                if self._verifier is not None:
+                    n += self._poll_signed(link, data, now)
                     continue
                 parser = link.parser
                 before = parser.reject_total
@@ -393,14 +401,46 @@ class MavlinkVehicle:
             self._handle(link, msg, now)
         return len(msgs)
 
+    def _poll_signed(self, link: _Link, data: bytes, now: float) -> int:
+        """Signing on: every frame of ``data`` is verified (signature, then replay timestamp)
+        before it is decoded; unsigned, badly signed and replayed frames are counted apart."""
+        assert self._verifier is not None
+        c = self.counters
+        parser = link.parser
+        before = parser.reject_total
+        frames = parser.feed(data)
+        c.bad_frames += parser.reject_total - before
+        n = 0
+        for f in frames:
+            if type(f) is not RawFrame or not f.signed:  # the parser decodes unsigned hot frames
+                c.unsigned_rejected += 1
+                continue
+            verdict = self._verifier.check(f.data, f.sysid, f.compid)
+            if verdict is Verdict.BAD_SIGNATURE:
+                c.bad_signature += 1
+                continue
+            if verdict is Verdict.REPLAYED:
+                c.replayed += 1
+                continue
+            sig = link.mav.signing  # our next timestamp: at least the newest one received
+            ts = SignatureVerifier.timestamp_of(f.data)
+            if ts > sig.timestamp:
+                sig.timestamp = ts
+            try:
+                msgs = self._rx.parse_buffer(f.data) or []
+            except Exception:
+                c.bad_frames += 1
+                continue
+            for msg in msgs:
+                self._handle(link, msg, now)
+            n += len(msgs)
+        return n
+
     def _handle(self, link: _Link, msg: Any, now: float) -> None:
         c = self.counters
         typ = msg.get_type()
         if typ == "BAD_DATA" or typ.startswith("UNKNOWN"):  # bad CRC/length, or unknown id
             c.bad_frames += 1
-            return
-        if self._signing_key is not None and not getattr(msg, "_signed", False):
-            c.unsigned_rejected += 1
             return
         c.received += 1
         c.by_type[typ] = c.by_type.get(typ, 0) + 1

@@ -127,6 +127,11 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--gcs-port", type=int, default=14550, help="ground-station UDP port")
     f.add_argument("--port-offset", type=int, default=0,
                    help="added to every vehicle port base (run two fleets side by side)")
+    f.add_argument("--signing-key", type=Path, metavar="FILE",
+                   help="MAVLink 2 signing: every vehicle and offboard link signs what it sends "
+                   "and vehicles refuse unsigned, badly signed and replayed frames. FILE holds "
+                   "the 32-byte key: 32 raw bytes or 64 hex characters (a MAVProxy or "
+                   "QGroundControl passphrase's key is its SHA-256; see docs/ground-station.md)")
     f.add_argument("--no-tlog", action="store_true")
     f.add_argument("--no-plots", action="store_true")
     f.add_argument("--out", type=Path, default=Path("runs/fleet"))
@@ -141,6 +146,8 @@ def build_parser() -> argparse.ArgumentParser:
     ag.add_argument("--agents", required=True, help="A or A-B (0-based, inclusive)")
     ag.add_argument("--router", required=True, help="tcp/127.0.0.1:PORT of the Zenoh router")
     ag.add_argument("--out", type=Path, default=Path("runs/agent"))
+    ag.add_argument("--signing-key", type=Path, metavar="FILE",
+                    help="MAVLink 2 signing key file (as for fleet; overrides the spec's)")
 
     ro = sub.add_parser("router", help="run a Zenoh router for fleets spanning processes",
                         description="A Zenoh router (a Python session in router mode; "
@@ -231,7 +238,7 @@ def _cmd_simulate(a: argparse.Namespace) -> int:
 _FLEET_KEYS = {
     "scenario", "graph", "agents", "lipschitz_agents", "gain", "seed", "init_angle", "transport",
     "mode", "rate", "duration", "speed_factor", "workers", "discretisation", "gcs_port",
-    "port_offset", "no_tlog", "no_plots", "out", "zenoh_mode",
+    "port_offset", "no_tlog", "no_plots", "out", "zenoh_mode", "signing_key",
 }
 
 
@@ -255,7 +262,7 @@ def load_fleet_toml(path: Path) -> dict[str, object]:
         key = k.replace("-", "_")
         if key not in _FLEET_KEYS:
             raise ConfigError(f"--spec key {k!r}", v, ", ".join(sorted(_FLEET_KEYS)))
-        if key == "out":
+        if key in ("out", "signing_key"):  # relative paths: to the working directory
             v = Path(str(v))
         if key == "lipschitz_agents" and isinstance(v, list):
             v = [int(t) for t in v]
@@ -282,9 +289,10 @@ def _cmd_fleet(a: argparse.Namespace) -> int:
     ports = PortPlan(base_offboard=14580 + off, base_offboard_remote=14540 + off,
                      base_gcs_local=18570 + off, gcs_port=a.gcs_port)
     duration = a.duration if a.duration is not None else 4.0
+    key_file = _signing_key_file(a.signing_key)
     spec = spec_from_scenario(sc, duration=duration, dt=dt, transport=a.transport, ports=ports,
                               protocol=proto, tlog=not a.no_tlog, speed_factor=a.speed_factor,
-                              mode=a.mode)
+                              mode=a.mode, signing_key_file=key_file)
     if a.write_spec is not None:
         a.write_spec.parent.mkdir(parents=True, exist_ok=True)
         a.write_spec.write_text(spec.to_json())
@@ -311,6 +319,11 @@ def _cmd_fleet(a: argparse.Namespace) -> int:
                                  f"{s['max_abs_diff_to_reference']:.3g})"),
             ("throughput", f"{s['agent_ticks_per_s']:.0f} agent-ticks/s (wall {s['wall_time_s']:.2f} s)"),
         ]
+        sg = s["signing"]
+        if sg["enabled"]:
+            rej = sg["rejected_total"]
+            rows.append(("signing", f"on; refused: {rej['unsigned_rejected']} unsigned, "
+                                    f"{rej['bad_signature']} bad signature, {rej['replayed']} replayed"))
         rt = s.get("realtime")
         if rt:
             rows[5] = ("vs lockstep reference", f"max |q - q_ref| {s['max_abs_diff_to_reference']:.3g}")
@@ -326,6 +339,20 @@ def _cmd_fleet(a: argparse.Namespace) -> int:
     return 0 if s["equal_to_reference"] or a.mode == "realtime" else 1
 
 
+def _signing_key_file(path: Path | None) -> str | None:
+    """``--signing-key FILE`` checked now (a bad file is one clear error naming it, its size and
+    what is allowed), as the absolute path the workers read."""
+    if path is None:
+        return None
+    from bridge.signing import SigningKeyError, load_key_file
+
+    try:
+        load_key_file(path)
+    except SigningKeyError as e:
+        raise ConfigError("--signing-key", str(path), e.allowed, e.problem) from None
+    return str(path.resolve())
+
+
 def _cmd_agent(a: argparse.Namespace) -> int:
     from .worker import main as worker_main
 
@@ -334,10 +361,12 @@ def _cmd_agent(a: argparse.Namespace) -> int:
         ids = (int(lo), int(hi or lo))
     except ValueError:
         raise ConfigError("--agents", a.agents, "A or A-B (0-based agent indices)") from None
+    key_file = _signing_key_file(a.signing_key)
     a.out.mkdir(parents=True, exist_ok=True)
     return worker_main(["--spec", str(a.spec), "--agents", f"{ids[0]}-{ids[1]}",
                         "--result", str(a.out / f"agents{ids[0]}-{ids[1]}.npz"),
-                        "--tlog-dir", str(a.out / "tlog"), "--zenoh-router", a.router])
+                        "--tlog-dir", str(a.out / "tlog"), "--zenoh-router", a.router,
+                        *(["--signing-key", key_file] if key_file else [])])
 
 
 def _cmd_router(a: argparse.Namespace) -> int:

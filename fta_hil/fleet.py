@@ -150,6 +150,9 @@ class FleetSpec:
     peer_timeout: float = 10.0
     tlog: bool = True
     speed_factor: float = 0.0  # lockstep pacing: simulated s per wall s (0: as fast as possible)
+    #: MAVLink 2 signing: the key file (see :mod:`bridge.signing`; the key itself never goes
+    #: into the spec); None: unsigned
+    signing_key_file: str | None = None
 
     def graph(self) -> Graph:
         return Graph.from_edges(self.n, self.edges, self.weights)
@@ -170,7 +173,8 @@ class FleetSpec:
 class LocalAgent:
     """Plant + MAVLink vehicle + offboard link + firmware controller of agent ``i``."""
 
-    def __init__(self, i: int, spec: FleetSpec, graph: Graph, tlog: BinaryIO | None) -> None:
+    def __init__(self, i: int, spec: FleetSpec, graph: Graph, tlog: BinaryIO | None, *,
+                 signing_key: bytes | None = None) -> None:
         self.i = i
         self.plant = Plant(tuple(spec.x0[i]))  # type: ignore[arg-type]
         self.store = ParamStore(spec.params[i])
@@ -184,9 +188,10 @@ class LocalAgent:
         streams = ("gcs",) if spec.mode == "lockstep" else ("offboard", "gcs")
         self.vehicle = MavlinkVehicle(i + 1, ports, self.store, self.plant, tlog=tlog,
                                       offboard_timeout=spec.offboard_timeout,
-                                      stream_links=streams)
+                                      stream_links=streams, signing_key=signing_key)
         try:
-            self.offboard = OffboardLink(i + 1, ports.offboard_remote, ports.offboard_local)
+            self.offboard = OffboardLink(i + 1, ports.offboard_remote, ports.offboard_local,
+                                         signing_key=signing_key)
         except Exception:
             self.vehicle.close()
             raise
@@ -213,6 +218,7 @@ class LockstepWorker:
         self.bus = bus
         self.agents: list[LocalAgent] = []
         self._tlogs: list[BinaryIO] = []
+        key = load_signing_key(spec)
         try:
             for i in agent_ids:
                 tl = None
@@ -220,7 +226,7 @@ class LockstepWorker:
                     tlog_dir.mkdir(parents=True, exist_ok=True)
                     tl = open(tlog_dir / f"agent{i + 1}.tlog", "wb")  # noqa: SIM115 (closed in close())
                     self._tlogs.append(tl)
-                a = LocalAgent(i, spec, self.graph, tl)
+                a = LocalAgent(i, spec, self.graph, tl, signing_key=key)
                 self.agents.append(a)
                 bus.attach(i, a.neighbours)
         except Exception:
@@ -486,6 +492,37 @@ class RealtimeWorker(LockstepWorker):
         }
 
 
+def load_signing_key(spec: FleetSpec) -> bytes | None:
+    """The spec's signing key (None: signing off); a bad key file is a :class:`ConfigError`
+    naming the file, its size and what is allowed."""
+    if spec.signing_key_file is None:
+        return None
+    from bridge.signing import SigningKeyError, load_key_file
+
+    try:
+        return load_key_file(spec.signing_key_file)
+    except SigningKeyError as e:
+        raise ConfigError("signing_key_file", spec.signing_key_file, e.allowed,
+                          e.problem) from None
+
+
+def vehicle_counts(agents: Sequence[LocalAgent]) -> list[dict[str, Any]]:
+    """Per vehicle: what it received and refused (signing rejections apart), for the worker's
+    stats and the fleet summary."""
+    out = []
+    for a in agents:
+        c = a.vehicle.counters
+        o = a.offboard
+        out.append({"sysid": a.vehicle.sysid, "received": c.received, "sent": c.sent,
+                    "bad_frames": c.bad_frames, "unsigned_rejected": c.unsigned_rejected,
+                    "bad_signature": c.bad_signature, "replayed": c.replayed,
+                    "wrong_target": c.wrong_target, "setpoints": c.setpoints,
+                    "offboard": {"unsigned_rejected": o.unsigned_rejected,
+                                 "bad_signature": o.bad_signature, "replayed": o.replayed,
+                                 "bad_frames": o.bad}})
+    return out
+
+
 def _as_lockstep(spec: FleetSpec) -> FleetSpec:
     from dataclasses import replace
 
@@ -496,7 +533,8 @@ def spec_from_scenario(sc: Any, *, duration: float | None = None, dt: float | No
                        mode: Literal["lockstep", "realtime"] = "lockstep",
                        transport: Literal["loopback", "zenoh", "can"] = "loopback",
                        ports: PortPlan | None = None, protocol: Any = None,
-                       tlog: bool = True, speed_factor: float = 0.0) -> FleetSpec:
+                       tlog: bool = True, speed_factor: float = 0.0,
+                       signing_key_file: str | None = None) -> FleetSpec:
     """A :class:`FleetSpec` for a :class:`fta_hil.scenarios.Scenario` (firmware parameters from
     :func:`fta_hil.reference.params_for_agent`)."""
     from .reference import params_for_agent
@@ -521,5 +559,5 @@ def spec_from_scenario(sc: Any, *, duration: float | None = None, dt: float | No
                      weights=[float(w) for w in g.weights],
                      x0=[[float(v) for v in row] for row in sc.x0], params=params, dt=h,
                      steps=steps, mode=mode, transport=transport, ports=pp, tlog=tlog,
-                     speed_factor=speed_factor)
+                     speed_factor=speed_factor, signing_key_file=signing_key_file)
 

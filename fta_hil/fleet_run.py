@@ -207,6 +207,26 @@ def reference_for(spec: FleetSpec) -> Array:
     return out
 
 
+_REJECTIONS = ("unsigned_rejected", "bad_signature", "replayed")
+
+
+def signing_summary(spec: FleetSpec, stats: list[dict[str, Any]]) -> dict[str, Any]:
+    """Signing on/off and, per vehicle (by sysid), the frames its vehicle refused as unsigned,
+    badly signed or replayed (and the same for its offboard link), with totals."""
+    vehicles = sorted((v for st in stats for v in st.get("vehicles", [])),
+                      key=lambda v: int(v["sysid"]))
+    per: list[dict[str, Any]] = []
+    total = dict.fromkeys(_REJECTIONS, 0)
+    for v in vehicles:
+        own = {k: int(v.get(k, 0)) for k in _REJECTIONS}
+        off = {k: int(v.get("offboard", {}).get(k, 0)) for k in _REJECTIONS}
+        for k in _REJECTIONS:
+            total[k] += own[k] + off[k]
+        per.append({"sysid": int(v["sysid"]), **own, "offboard": off})
+    return {"enabled": spec.signing_key_file is not None, "key_file": spec.signing_key_file,
+            "rejected_total": total, "vehicles": per}
+
+
 def _summary(spec: FleetSpec, q: Array, wall: float, stats: list[dict[str, Any]],
              eq: bool | None, diff: float | None, workers: int) -> dict[str, Any]:
     from .protocols import Protocol
@@ -265,5 +285,6 @@ def _summary(spec: FleetSpec, q: Array, wall: float, stats: list[dict[str, Any]]
         "wall_time_s": wall,
         "agent_ticks_per_s": agent_ticks / wall if wall > 0 else math.nan,
         "realtime": rt,
+        "signing": signing_summary(spec, stats),
         "workers_stats": stats,
     }

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import FtaHilError
-from .fleet import FleetError, FleetSpec, LockstepWorker, RealtimeWorker
+from .fleet import FleetError, FleetSpec, LockstepWorker, RealtimeWorker, vehicle_counts
 
 
 def _bus(spec: FleetSpec, router: str | None, listen: str | None = None,
@@ -77,11 +77,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--zenoh-connect", help="peer mode: HOST:PORT,... of the neighbour workers")
     ap.add_argument("--die-with-parent", type=int, metavar="PID",
                     help="terminate when process PID (the launcher) dies (set by fta-hil fleet)")
+    ap.add_argument("--signing-key", type=Path, metavar="FILE",
+                    help="MAVLink 2 signing key file (overrides the spec's signing_key_file)")
     a = ap.parse_args(argv)
     if a.die_with_parent is not None:
         _die_with_parent(a.die_with_parent)
     try:
         spec = FleetSpec.from_json(a.spec.read_text())
+        if a.signing_key is not None:
+            from dataclasses import replace
+
+            spec = replace(spec, signing_key_file=str(a.signing_key.resolve()))
         lo, _, hi = a.agents.partition("-")
         ids = list(range(int(lo), int(hi or lo) + 1))
         bus = _bus(spec, a.zenoh_router, a.zenoh_listen, a.zenoh_connect)
@@ -100,7 +106,9 @@ def main(argv: list[str] | None = None) -> int:
                 stats = {"agents": ids, "setup_s": t_run - t0, "run_s": t_end - t_run,
                          "mesh_wait_s": w.t_wait_mesh, "mavlink_wait_s": w.t_wait_mav,
                          "republished": w.republished,
-                         "mesh": getattr(bus, "counters", {})}
+                         "mesh": getattr(bus, "counters", {}),
+                         "signing": spec.signing_key_file is not None,
+                         "vehicles": vehicle_counts(w.agents)}
                 if isinstance(w, RealtimeWorker):
                     stats["timing"] = w.timing()
                 np.savez(a.result, q=w.q, omega=w.omega, stats=json.dumps(stats, default=str))
