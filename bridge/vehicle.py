@@ -18,8 +18,9 @@ to NED, w first) and body rates go on the wire as they are.
 
 The vehicle holds the last body-rate setpoint. When setpoints stop for longer than
 ``offboard_timeout`` (PX4's COM_OF_LOSS_T, 1 s) it holds zero rates and says so in a
-STATUSTEXT; it says so again when they come back. Everything that arrives malformed, unsigned
-(when signing is on) or addressed elsewhere is counted and dropped, never raised.
+STATUSTEXT; it says so again when they come back. Everything that arrives malformed, addressed
+elsewhere or, when signing is on (``signing_key``), unsigned, badly signed or replayed is
+counted (each apart) and dropped, never raised; see :mod:`bridge.signing`.
 
 The vehicle is driven by its owner: ``poll()`` handles what arrived, ``service(t)`` sends what
 is due at time ``t`` (simulated or wall-clock seconds; the vehicle has no clock of its own).
