@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import FtaHilError
-from .fleet import FleetError, FleetSpec, LockstepWorker, RealtimeWorker
+from .fleet import FleetError, FleetSpec, LockstepWorker, RealtimeWorker, vehicle_counts
 
 
 def _bus(spec: FleetSpec, router: str | None, listen: str | None = None,
@@ -112,11 +112,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--not-before", type=float,
                     help="sleep until this monotonic time before joining the mesh (a restart)")
     ap.add_argument("--traj", type=Path, help="real time: write the trajectory here row by row")
+    ap.add_argument("--signing-key", type=Path, metavar="FILE",
+                    help="MAVLink 2 signing key file (overrides the spec's signing_key_file)")
     a = ap.parse_args(argv)
     if a.die_with_parent is not None:
         _die_with_parent(a.die_with_parent)
     try:
         spec = FleetSpec.from_json(a.spec.read_text())
+        if a.signing_key is not None:
+            from dataclasses import replace
+
+            spec = replace(spec, signing_key_file=str(a.signing_key.resolve()))
         ids = parse_agents(a.agents)
         if a.not_before is not None:  # a restart: load everything, join the mesh just in time
             if spec.transport == "zenoh":
@@ -149,7 +155,9 @@ def main(argv: list[str] | None = None) -> int:
                 stats = {"agents": ids, "setup_s": t_run - t0, "run_s": t_end - t_run,
                          "mesh_wait_s": w.t_wait_mesh, "mavlink_wait_s": w.t_wait_mav,
                          "republished": w.republished,
-                         "mesh": getattr(w.bus, "counters", {})}
+                         "mesh": getattr(w.bus, "counters", {}),
+                         "signing": spec.signing_key_file is not None,
+                         "vehicles": vehicle_counts(w.agents)}
                 if isinstance(w, RealtimeWorker):
                     stats["timing"] = w.timing()
                     stats["liveliness"] = w.liveliness
