@@ -503,7 +503,7 @@ class MavlinkVehicle:
             return
         cmd = int(msg.command)
         if cmd == mav2.MAV_CMD_SET_MESSAGE_INTERVAL:
-            mid = int(msg.param1)
+            mid = _msg_id(msg.param1)
             interval_us = float(msg.param2)
             if mid not in self._interval or not math.isfinite(interval_us):
                 self._ack(link, msg, mav2.MAV_RESULT_DENIED)
@@ -521,7 +521,7 @@ class MavlinkVehicle:
             self._due_min = min(self._due_min, self.time_s)
             self._ack(link, msg, mav2.MAV_RESULT_ACCEPTED)
         elif cmd == mav2.MAV_CMD_REQUEST_MESSAGE:
-            mid = int(msg.param1)
+            mid = _msg_id(msg.param1)
             if mid == mav2.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
                 self._ack(link, msg, mav2.MAV_RESULT_ACCEPTED)
                 self._send(self._autopilot_version(link), only=link.name)
@@ -591,6 +591,13 @@ class _ProtocolVersion(mav2.MAVLink_message):  # type: ignore[misc]
 def _allow_unsigned(mav: Any, msgid: int) -> bool:
     # with signing on, unsigned frames are rejected by the vehicle itself (counted), except none
     return False
+
+
+def _msg_id(param: float) -> int:
+    """A COMMAND_LONG parameter that names a message id, as an int; -1 (no such message) when
+    it is NaN or infinite, which ``int()`` would raise on."""
+    v = float(param)
+    return int(v) if math.isfinite(v) else -1
 
 
 def _param_id(raw: Any) -> str:
