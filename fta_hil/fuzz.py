@@ -1181,6 +1181,9 @@ def fuzz_zenoh(payloads: int, seed: int, *, batch: int = 128) -> TargetReport:
             probe += 1
             bus.poll(0)
             time.sleep(0.005)
+        while sum(bus.counters.values()) < probe and time.monotonic() < deadline:
+            bus.poll(0)  # the probes still in flight
+            time.sleep(0.001)
         base = bus.counters
         t0 = time.perf_counter()
         tick = 0

@@ -32,7 +32,9 @@ consecutive received frames of a sender are less than 128 ticks apart and a send
 is within 128 ticks of the receiver's own tick -- always the case in lockstep, where neighbours
 are at most one tick apart; the order check uses the 5-bit transfer id (window of 15 ahead).
 
-Rejected and counted, never raised: ``frame`` (not an extended data frame, or CAN FD),
+Frames of other protocols or fleets (a standard id, or another prefix or fleet id) are dropped
+uncounted, as an acceptance filter would (on SocketCAN the kernel's filter does it). Rejected and
+counted, never raised: ``frame`` (a remote or error frame, or CAN FD, with this fleet's id),
 ``kind`` (unknown kind), ``dlc`` (wrong data length), ``tail`` (not a single-frame transfer
 tail), ``status`` (unknown heartbeat status), plus the base checks (``range`` covers the count
 -32768, which the encoder never emits). Frames of fleet agents nobody here listens to are
@@ -183,7 +185,12 @@ class CanBus(NeighbourBus):
             raise ConfigError(f"config = {cfg!r}: expected a CanConfig")
         self.config = cfg
         self._fleet = cfg.fleet_id
-        filters = [{"can_id": can_id(0, cfg.fleet_id, 0), "can_mask": _ID_MASK, "extended": True}]
+        # SocketCAN filters in the kernel. python-can filters other interfaces in recv(), whose
+        # recv(timeout=0) then returns None for a frame filtered out although more are queued
+        # behind it (one foreign frame would stall a poll): there this bus drops foreign frames
+        # itself, uncounted, as the filter would.
+        filters = ([{"can_id": can_id(0, cfg.fleet_id, 0), "can_mask": _ID_MASK, "extended": True}]
+                   if cfg.interface == "socketcan" else None)
         try:
             self._bus = open_can(cfg.interface, cfg.channel, can_filters=filters,
                                  receive_own_messages=False)
@@ -281,12 +288,11 @@ class CanBus(NeighbourBus):
                 self._heartbeats_due(time.monotonic())
 
     def _on_frame(self, m: can.Message, now: float) -> None:
-        if not m.is_extended_id or m.is_remote_frame or m.is_error_frame or m.is_fd:
-            self._reject(FRAME)
-            return
         aid = m.arbitration_id
-        if aid & _ID_MASK != can_id(0, self._fleet, 0):
-            self._reject(FRAME)  # not ours (only without a kernel/software filter)
+        if not m.is_extended_id or aid & _ID_MASK != can_id(0, self._fleet, 0):
+            return  # another protocol's or fleet's traffic: what the acceptance filter drops
+        if m.is_remote_frame or m.is_error_frame or m.is_fd:
+            self._reject(FRAME)
             return
         kind = (aid >> 16) & 0xF
         sender = aid & 0xFF
