@@ -178,6 +178,13 @@ def build_parser() -> argparse.ArgumentParser:
                          "allocations per tick")
     bf.add_argument("--quick", action="store_true")
     bf.add_argument("--json", action="store_true")
+    bz = bsub.add_parser("fuzz", help="seeded fuzzing of the vehicle, offboard link, CAN and "
+                         "Zenoh inputs over their real transports, then a fuzzed lockstep fleet")
+    bz.add_argument("--quick", action="store_true", help="2*10^4 MAVLink frames (seconds)")
+    bz.add_argument("--seed", type=int, default=0, help="seed of every generator (default 0)")
+    bz.add_argument("--count", type=int, help="MAVLink frames (default 10^6); CAN frames and "
+                    "Zenoh payloads: a tenth of it, at most 10^5")
+    bz.add_argument("--json", action="store_true")
     return p
 
 
@@ -426,8 +433,17 @@ def _cmd_bench(a: argparse.Namespace) -> int:
         if a.json:
             print(json.dumps(figs, indent=2))
         return 0
+    if a.what == "fuzz":
+        from .fuzz import run_fuzz
+
+        if a.count is not None and a.count < 10:
+            raise ConfigError("--count", a.count, "an integer >= 10 (MAVLink frames)")
+        rep = run_fuzz(quick=a.quick, seed=a.seed, count=a.count,
+                       out=(lambda s: None) if a.json else print)
+        print(json.dumps(rep.as_dict(), indent=2) if a.json else rep.format())
+        return 0 if rep.ok else 1
     if a.what != "sim":
-        raise ConfigError("bench", a.what, "sim | discrete | firmware | fleet")
+        raise ConfigError("bench", a.what, "sim | discrete | firmware | fleet | fuzz")
     from .bench import run_bench_sim
 
     figures = run_bench_sim(quick=a.quick)
