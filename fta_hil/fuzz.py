@@ -37,6 +37,7 @@ timing, which the counts do not depend on).
 
 from __future__ import annotations
 
+import contextlib
 import math
 import random
 import socket
@@ -46,7 +47,7 @@ import uuid
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, cast
 
 from pymavlink.dialects.v20 import common as mav2
 
@@ -56,16 +57,19 @@ from firmware_model.params import PARAMS
 
 __all__ = [
     "FULL_COUNTS",
+    "HANDLED",
     "QUICK_COUNTS",
+    "Datagram",
     "FuzzReport",
     "MavFuzzer",
     "TargetReport",
-    "Datagram",
+    "accepted_end",
     "fuzz_can",
     "fuzz_fleet",
     "fuzz_offboard",
     "fuzz_vehicle",
     "fuzz_zenoh",
+    "fuzz_zenoh_decode",
     "mav1_frame",
     "mav2_frame",
     "run_fuzz",
@@ -605,10 +609,8 @@ class _StaticState:
 
 def _bigbuf(sock: socket.socket) -> None:
     for opt in (socket.SO_RCVBUF, socket.SO_SNDBUF):
-        try:
+        with contextlib.suppress(OSError):  # capped by net.core.rmem_max: best effort
             sock.setsockopt(socket.SOL_SOCKET, opt, 4 << 20)
-        except OSError:
-            pass
 
 
 class _Peer:
@@ -915,6 +917,11 @@ def fuzz_offboard(frames: int, seed: int, *, batch: int = 32, sysid: int = 2) ->
 # CAN
 
 
+def _rand_x(rng: random.Random) -> tuple[float, float, float]:
+    """A valid state (|x| < pi): components in [-1.7, 1.7]."""
+    return (rng.uniform(-1.7, 1.7), rng.uniform(-1.7, 1.7), rng.uniform(-1.7, 1.7))
+
+
 def _can_frames(rng: random.Random, fleet: int) -> tuple[Any, str]:
     """One CAN frame for a bus of ``fleet`` listening to agents 1 and 2 (agent 0 local)."""
     import can
@@ -924,13 +931,13 @@ def _can_frames(rng: random.Random, fleet: int) -> tuple[Any, str]:
     u = rng.random()
     sender = rng.choice((1, 2, 1, 2, 0, 3, rng.randrange(256)))
     if u < 0.3:
-        x = tuple(rng.uniform(-1.7, 1.7) for _ in range(3))
+        x = _rand_x(rng)
         return state_frame(sender, fleet, rng.randrange(32), rng.randrange(256), x), "state"
     if u < 0.4:
         return heartbeat_frame(sender, fleet, rng.choice((0, 1, 1, 1, rng.randrange(256))),
                                rng.randrange(32)), "heartbeat"
     if u < 0.7:  # mutated state frame
-        x = tuple(rng.uniform(-1.7, 1.7) for _ in range(3))
+        x = _rand_x(rng)
         m = state_frame(sender, fleet, rng.randrange(32), rng.randrange(256), x)
         data = bytearray(m.data)
         kind = rng.choice(("bitflip", "dlc", "tail", "counts", "kind", "fleet"))
@@ -1082,7 +1089,7 @@ def _zenoh_payload(rng: random.Random) -> tuple[bytes, str, int]:
 
     key = rng.choice((1, 2))
     u = rng.random()
-    x = tuple(rng.uniform(-1.7, 1.7) for _ in range(3))
+    x = _rand_x(rng)
     good = encode_state(key, rng.randrange(1 << 32), rng.randrange(-(1 << 63), 1 << 63), x)
     if u < 0.3:
         return good, "valid", key
@@ -1284,7 +1291,7 @@ def fuzz_fleet(ticks: int, seed: int, *, per_tick: int = 4) -> TargetReport:
     sender.bind(("127.0.0.1", 0))
     t0 = time.perf_counter()
     try:
-        with LockstepWorker(spec, [0, 1, 2], bus) as w:
+        with LockstepWorker(spec, [0, 1, 2], cast(Any, bus)) as w:
             fz = [MavFuzzer(rng, a.i + 1, safe=True, params=a.store) for a in w.agents]
             ports = [a.vehicle.links[1].udp.port for a in w.agents]
             for a in w.agents:
