@@ -154,6 +154,7 @@ class MavlinkVehicle:
         state: VehicleState,
         *,
         offboard_timeout: float = 1.0,
+        max_body_rate: float = 100.0,
         signing_key: bytes | None = None,
         tlog: BinaryIO | None = None,
         wall_clock_us: Callable[[], int] | None = None,
@@ -170,6 +171,11 @@ class MavlinkVehicle:
         self.params = params
         self.state = state
         self.offboard_timeout = offboard_timeout
+        if not (math.isfinite(max_body_rate) and max_body_rate > 0):
+            raise ValueError(f"max_body_rate = {max_body_rate!r}; allowed: rad/s > 0")
+        #: largest |body rate| per axis a setpoint may ask for (rad/s); beyond it the setpoint is
+        #: refused, like NaN (default: the firmware's largest FTA_RATE_MAX)
+        self.max_body_rate = max_body_rate
         self.setpoint = RateSetpoint()
         self.counters = Counters()
         self.tlog = tlog
@@ -456,11 +462,17 @@ class MavlinkVehicle:
     def _on_set_attitude_target(self, link: _Link, msg: Any, now: float) -> None:
         p, q, r = float(msg.body_roll_rate), float(msg.body_pitch_rate), float(msg.body_yaw_rate)
         rates = (p, q, r)
-        if msg.type_mask & _IGNORE_RATES or not (math.isfinite(p) and math.isfinite(q)
-                                                 and math.isfinite(r)):
+        lim = self.max_body_rate
+        if msg.type_mask & _IGNORE_RATES or not (-lim <= p <= lim and -lim <= q <= lim
+                                                 and -lim <= r <= lim):  # False for NaN too
             self.counters.setpoints_rejected += 1
-            self.statustext(mav2.MAV_SEVERITY_WARNING,
-                            f"SET_ATTITUDE_TARGET type_mask={msg.type_mask} or rates rejected")
+            # STATUSTEXT holds 50 characters: the field, the value and what is allowed
+            if msg.type_mask & _IGNORE_RATES:
+                why = f"type_mask={msg.type_mask}: rates ignored, bits 0-2"
+            else:
+                bad = next(v for v in rates if not -lim <= v <= lim)
+                why = f"rate {bad:.3g} rad/s refused: |w|<={lim:g}"
+            self.statustext(mav2.MAV_SEVERITY_WARNING, f"SET_ATT_TGT {why}"[:50])
             return
         sp = self.setpoint  # updated in place (the plant reads it every tick)
         sp.omega = rates

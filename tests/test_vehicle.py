@@ -202,6 +202,14 @@ def test_setpoints_offboard_loss_and_recovery(rig: Rig) -> None:
     assert v.counters.setpoints_rejected == 1 and v.applied_rates()[0] == pytest.approx(0.5)
     setpoint(0.3, (math.nan, 0.0, 0.0))
     assert v.counters.setpoints_rejected == 2
+    setpoint(0.35, (0.0, -3e38, 0.0))  # finite but beyond max_body_rate (100 rad/s): refused
+    setpoint(0.36, (0.0, 0.0, 100.5))
+    assert v.counters.setpoints_rejected == 4 and v.applied_rates()[1] == pytest.approx(-0.25)
+    texts = [m.text for m in _of(gcs.recv(v), "STATUSTEXT")]
+    assert "SET_ATT_TGT type_mask=193: rates ignored, bits 0-2" in texts
+    assert "SET_ATT_TGT rate nan rad/s refused: |w|<=100" in texts
+    assert "SET_ATT_TGT rate -3e+38 rad/s refused: |w|<=100" in texts
+    assert "SET_ATT_TGT rate 100 rad/s refused: |w|<=100" in texts  # 100.5 at 3 digits
     v.service(1.05)
     assert not v.offboard_lost
     v.service(1.2)  # 1.1 s since the last accepted setpoint at 0.1 s
