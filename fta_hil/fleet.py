@@ -239,6 +239,12 @@ class LockstepWorker:
             raise
         self.tick = 0
         self._ids = [a.i for a in self.agents]
+        # boundary agents (a neighbour in another worker) go first in every phase of a lockstep
+        # tick: their states leave early, and the interior's work hides the mesh's latency
+        here = set(self._ids)
+        self._boundary = [a for a in self.agents if any(j not in here for j in a.neighbours)]
+        self._interior = [a for a in self.agents if all(j in here for j in a.neighbours)]
+        self._order = self._boundary + self._interior
         self._published: dict[int, tuple[float, float, float]] = {}
         self.republished = 0
         # one poll(2) call per tick tells which ground-station sockets have anything waiting
@@ -253,7 +259,8 @@ class LockstepWorker:
         self.t_wait_mesh = 0.0
         self.t_wait_mav = 0.0
 
-    def _wait_neighbours(self, k: int, timeout: float) -> dict[int, dict[int, Any]]:
+    def _wait_neighbours(self, k: int, timeout: float, agents: Sequence[LocalAgent]
+                         ) -> dict[int, dict[int, Any]]:
         """Every local agent's neighbours' tick-``k`` states. A state can be lost in flight
         (e.g. a mesh link re-established, a liveliness flap that drops a sender's data), and
         then both sides would wait for ever: after a short wait this worker says its own
@@ -263,11 +270,11 @@ class LockstepWorker:
         pause = 0.02
         while True:
             remaining = deadline - time.monotonic()
-            got = self.bus.wait_many(k, self._ids, max(0.0, min(pause, remaining)))
+            got = self.bus.wait_many(k, [a.i for a in agents], max(0.0, min(pause, remaining)))
             # a neighbour the mesh thinks gone (a liveliness flap under load) comes back with an
             # older state or none: only a tick-k state will do
             missing: dict[int, list[int]] = {}
-            for a in self.agents:
+            for a in agents:
                 states = got[a.i]
                 for j in a.neighbours:
                     m = states.get(j)
@@ -312,43 +319,49 @@ class LockstepWorker:
         timeout = self.spec.peer_timeout
         for a in self._gcs_ready():
             a.vehicle.poll(t, only="gcs")  # ground-station commands and parameter edits
-        for a in self.agents:
+        for a in self._order:
             a.vehicle.service(t)
             a.vehicle.send_attitude_quaternion(only="offboard")
-        # 2. controllers take their sample and publish x_i (one batch for the worker)
-        pending = self.agents
+        # 2. controllers take their sample and publish x_i (a batch for the boundary agents,
+        # then one for the interior)
         published = self._published
-        deadline = time.monotonic() + timeout
-        while pending:
-            rest = []
-            for a in pending:
-                a.offboard.poll(limit=1)  # lockstep: exactly one sample is on its way
-                s = a.offboard.latest
-                if s is not None and s.time_boot_ms == ms:
-                    q = s.q
-                    a.ctrl.set_attitude(q[0], q[1], q[2], q[3])
-                    x = a.ctrl.x
-                    published[a.i] = (x[0], x[1], x[2])
-                else:
-                    rest.append(a)
-            pending = rest
-            if pending and time.monotonic() > deadline:
-                raise FleetError(f"tick {k}: no ATTITUDE_QUATERNION from vehicles "
-                                 f"{[a.i + 1 for a in pending]} within {timeout} s")
-        self.bus.publish_many(k, list(published.items()))
-        # 3. controllers wait for their neighbours, step, answer
+        for group in (self._boundary, self._interior):
+            pending = group
+            deadline = time.monotonic() + timeout
+            while pending:
+                rest = []
+                for a in pending:
+                    a.offboard.poll(limit=1)  # lockstep: exactly one sample is on its way
+                    s = a.offboard.latest
+                    if s is not None and s.time_boot_ms == ms:
+                        q = s.q
+                        a.ctrl.set_attitude(q[0], q[1], q[2], q[3])
+                        x = a.ctrl.x
+                        published[a.i] = (x[0], x[1], x[2])
+                    else:
+                        rest.append(a)
+                pending = rest
+                if pending and time.monotonic() > deadline:
+                    raise FleetError(f"tick {k}: no ATTITUDE_QUATERNION from vehicles "
+                                     f"{[a.i + 1 for a in pending]} within {timeout} s")
+            if group:
+                self.bus.publish_many(k, [(a.i, published[a.i]) for a in group])
+        # 3. controllers wait for their neighbours (the interior's are all here), step, answer
         t0 = time.perf_counter()
-        got = self._wait_neighbours(k, timeout)
-        for a in self.agents:
-            update = a.ctrl.table.update
-            for j, m in got[a.i].items():
-                x = m.x
-                update(j, x[0], x[1], x[2], k)
-            a.offboard.send_rates(ms, a.ctrl.step(k))
+        for group in (self._interior, self._boundary):
+            if not group:
+                continue
+            got = self._wait_neighbours(k, timeout, group)
+            for a in group:
+                update = a.ctrl.table.update
+                for j, m in got[a.i].items():
+                    x = m.x
+                    update(j, x[0], x[1], x[2], k)
+                a.offboard.send_rates(ms, a.ctrl.step(k))
         self.t_wait_mesh += time.perf_counter() - t0
         # 4. vehicles apply the answer to tick k
         t0 = time.perf_counter()
-        waiting = self.agents
+        waiting = self._order
         deadline = time.monotonic() + timeout
         while waiting:
             still: list[LocalAgent] = []
