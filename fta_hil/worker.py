@@ -29,6 +29,10 @@ def _bus(spec: FleetSpec, router: str | None, listen: str | None = None,
     if spec.transport == "can":
         from bridge.mesh.can_bus import CanBus, CanConfig
 
+        if spec.mode == "realtime":  # a silent neighbour is dead after 2.5 control periods
+            return CanBus(CanConfig(interface="virtual", channel=f"fta-{spec.fleet}",
+                                    heartbeat_s=spec.dt, timeout_s=2.5 * spec.dt))
+        # lockstep: ticks do not follow the wall clock, keep the default (0.5 s)
         return CanBus(CanConfig(interface="virtual", channel=f"fta-{spec.fleet}"))
     from bridge.mesh.zenoh_bus import ZenohBus, ZenohConfig
 
