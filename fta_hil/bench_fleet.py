@@ -53,21 +53,31 @@ def _run(n: int, transport: str, workers: int, mode: str, duration: float,
 
 
 def run_bench_fleet(*, quick: bool = False, out: Callable[[str], None] = print,
-                    sizes: Sequence[int] | None = None) -> dict[str, Any]:
-    figs: dict[str, Any] = {"lockstep": [], "realtime": []}
-    out("lockstep throughput (agent-ticks per wall second of the run phase; 100 Hz ticks)")
+                    sizes: Sequence[int] | None = None, repeats: int = 3) -> dict[str, Any]:
+    """Lockstep throughput (best and median of ``repeats`` launches per case: the machine is
+    shared, a single run can be 2x off), real-time fleets of growing size, and the attitude ->
+    command latency with plants and controllers in two processes (:mod:`fta_hil.split`)."""
+    from .split import measure_split_latency
+
+    figs: dict[str, Any] = {"lockstep": [], "realtime": [], "split": []}
+    reps = 1 if quick else repeats
+    out(f"lockstep throughput (agent-ticks per wall second of the run phase; 100 Hz ticks; "
+        f"best / median of {reps})")
     cases = [(8, "loopback", 1, "peer"), (8, "zenoh", 2, "peer")] if quick else [
-        (16, "loopback", 1, "peer"), (64, "loopback", 1, "peer"), (64, "zenoh", 2, "peer"),
-        (64, "zenoh", 2, "router")]
+        (64, "loopback", 1, "peer"), (128, "zenoh", 2, "peer"), (254, "zenoh", 2, "peer"),
+        (128, "zenoh", 2, "router")]
     for n, tr, w, zm in cases:
-        r = _run(n, tr, w, "lockstep", 0.3 if quick else 2.0, zm)
+        runs = [_run(n, tr, w, "lockstep", 0.3 if quick else 2.0, zm) for _ in range(reps)]
+        rates = sorted(r["agent_ticks_per_s"] for r in runs)
+        r = dict(runs[0], agent_ticks_per_s=rates[-1], median_agent_ticks_per_s=rates[len(rates) // 2],
+                 all_agent_ticks_per_s=rates, equal=all(x["equal"] for x in runs))
         figs["lockstep"].append(r)
         how = f"{tr} ({zm})" if tr == "zenoh" else tr
-        out(f"  {n:4d} agents  {how:15s} {w} worker(s)  {r['agent_ticks_per_s']:9.0f} "
-            f"agent-ticks/s  equal to reference: {r['equal']}")
-    out("real time at 100 Hz on 2 workers (zenoh peers)")
+        out(f"  {n:4d} agents  {how:15s} {w} worker(s)  {rates[-1]:9.0f} / "
+            f"{rates[len(rates) // 2]:9.0f} agent-ticks/s  equal to reference: {r['equal']}")
+    out("real time at 100 Hz on 2 workers (zenoh peers); latency in-worker")
     out(f"  {'agents':>6} {'misses':>8} {'jitter p50/p99 ms':>18} {'latency p50/p99 ms':>19}")
-    ns = list(sizes) if sizes is not None else ([8] if quick else [16, 32, 64, 128, 192, 254])
+    ns = list(sizes) if sizes is not None else ([8] if quick else [32, 64, 128, 192, 254])
     best = 0
     for n in ns:
         r = _run(n, "zenoh", 2, "realtime", 1.0 if quick else 4.0)
@@ -80,4 +90,15 @@ def run_bench_fleet(*, quick: bool = False, out: Callable[[str], None] = print,
             best = max(best, n)
     figs["largest_realtime_fleet_under_1pct_misses"] = best
     out(f"largest real-time fleet with < 1 % deadline misses: {best} agents")
+    out("plants and controllers in two processes, 100 Hz: attitude -> command latency across "
+        "processes")
+    out(f"  {'agents':>6} {'unanswered':>10} {'latency p50/p99 ms':>19}")
+    for n in ([4] if quick else [16, 32, 64, 128]):
+        sc = _scenario(n)
+        spec = spec_from_scenario(sc, duration=1.0, dt=0.01, mode="realtime",
+                                  ports=PortPlan.free(n), protocol=sc.protocol, tlog=False)
+        sp = measure_split_latency(spec, seconds=1.0 if quick else 3.0)
+        figs["split"].append(sp)
+        out(f"  {n:6d} {100 * sp['miss_fraction']:9.2f}% {sp['latency_p50_s'] * 1e3:8.3f} / "
+            f"{sp['latency_p99_s'] * 1e3:7.3f}")
     return figs

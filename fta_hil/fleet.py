@@ -443,7 +443,6 @@ class RealtimeWorker(LockstepWorker):
         self.misses = 0
         self.late_start_ticks = 0
         self.latency: list[float] = []
-        self._sent: dict[tuple[int, int], float] = {}
         self.liveliness: list[dict[str, Any]] = []
         self._listeners_of: dict[int, list[LocalAgent]] = {}
         for a in self.agents:
@@ -498,6 +497,9 @@ class RealtimeWorker(LockstepWorker):
                     a.ctrl.table.forget(j)
         omegas = []
         qs = []
+        states = []
+        latency = self.latency
+        ms = round((t + h) * 1000.0)
         for a in self.agents:
             v = a.vehicle
             # the plant: the setpoint taken at the end of the last tick, one period, then the
@@ -508,36 +510,34 @@ class RealtimeWorker(LockstepWorker):
             qs.append(a.plant.q)
             v.service(t + h)
             v.send_attitude_quaternion(only="offboard")
-            self._sent[(a.i, round((t + h) * 1000.0))] = now()
+            sent = now()
             # the controller: newest sample and neighbour states, a step, the answer
-            samples = a.offboard.poll()
+            off = a.offboard
+            samples = off.poll()
+            ctrl = a.ctrl
             if samples:
                 q = samples[-1].q
-                a.ctrl.set_attitude(q[0], q[1], q[2], q[3])
-                x = a.ctrl.x
-                bus.publish(a.i, k, (x[0], x[1], x[2]))
-            update = a.ctrl.table.update
+                ctrl.set_attitude(q[0], q[1], q[2], q[3])
+                x = ctrl.x
+                states.append((a.i, (x[0], x[1], x[2])))
+            update = ctrl.table.update
             for m in heard[a.i]:
                 x = m.x
                 update(m.sender, x[0], x[1], x[2], k)
-            cmd = a.ctrl.step(k)
-            if a.offboard.latest is not None:
-                a.offboard.send_rates(a.offboard.latest.time_boot_ms, cmd)
-            self._take_setpoints(a)  # stamp the arrival now; the plant applies it next tick
+            cmd = ctrl.step(k)
+            if off.latest is not None:
+                off.send_rates(off.latest.time_boot_ms, cmd)
+            # the vehicle stamps the setpoint's arrival now (its plant applies it next tick)
+            sp = v.setpoint
+            before = sp.count
+            v.poll(v.time_s, only="offboard")
+            if sp.count != before and sp.time_boot_ms == ms:  # the answer to this sample
+                latency.append(now() - sent)
+        # the states go out together (the other workers read them at their next tick anyway)
+        if states:
+            bus.publish_many(k, states)
         self.omega[k] = omegas
         self.q[k + 1] = qs
-        if len(self._sent) > 4 * len(self.agents):  # answers that never came (lost/late)
-            for key in sorted(self._sent, key=lambda kk: kk[1])[: len(self._sent) // 2]:
-                del self._sent[key]
-
-    def _take_setpoints(self, a: LocalAgent) -> None:
-        v = a.vehicle
-        before = v.setpoint.count
-        v.poll(v.time_s, only="offboard")
-        if v.setpoint.count != before:
-            sent = self._sent.pop((a.i, v.setpoint.time_boot_ms), None)
-            if sent is not None:
-                self.latency.append(time.perf_counter() - sent)
 
     def timing(self) -> dict[str, float]:
         """Jitter, busy time and latency statistics (s)."""

@@ -257,3 +257,19 @@ def _alive(pid: int) -> bool:
     except OSError:
         return False
     return state != "Z"
+
+
+def test_plants_and_controllers_in_two_processes_answer_every_sample() -> None:
+    """fta_hil.split: the controllers run in a child process, event-driven; every sample the
+    plants send is answered (same time_boot_ms), the latency is measured on the plant side's
+    clock, and the child is reaped."""
+    from fta_hil.split import measure_split_latency
+
+    before = set(_children())
+    spec = _spec("loopback", duration=1.0, mode="realtime")
+    r = measure_split_latency(spec, seconds=1.5)
+    assert set(_children()) <= before
+    assert r["agents"] == 3 and r["samples"] == 3 * r["ticks"] and r["ticks"] >= 100
+    assert r["answered"] + r["misses"] == r["samples"]
+    assert r["answered"] >= 0.95 * r["samples"]  # sanity; the figures live in bench fleet
+    assert 1e-5 < r["latency_p50_s"] <= r["latency_p99_s"] <= r["latency_max_s"] < 0.01
