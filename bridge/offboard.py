@@ -84,6 +84,25 @@ class OffboardLink:
             self.bad += self._parser.reject_total - before
         return out
 
+    def take(self, until_ms: int, limit: int = 64) -> AttitudeSample | None:
+        """Read datagrams one at a time until a sample stamped ``time_boot_ms >= until_ms``
+        arrives (returned), the socket is empty, or ``limit`` datagrams were read; then the
+        newest sample read, or None. For a loop that has just made the vehicle send that
+        sample: one ``recvfrom`` in the common case, where :meth:`poll` needs a second one
+        to find the socket empty."""
+        newest: AttitudeSample | None = None
+        udp = self.udp
+        for _ in range(limit):
+            before = udp.received
+            got = self.poll(limit=1)
+            if got:
+                newest = got[-1]
+                if newest.time_boot_ms >= until_ms:
+                    break
+            elif udp.received == before:  # nothing waiting
+                break
+        return newest
+
     def _poll_signed(self, data: bytes, out: list[AttitudeSample]) -> None:
         assert self._verifier is not None
         before = self._parser.reject_total

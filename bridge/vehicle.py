@@ -62,6 +62,7 @@ __all__ = [
 #: SET_ATTITUDE_TARGET type_mask for "body rates only": ignore thrust (64) and attitude (128).
 TYPE_MASK_BODY_RATES = 64 | 128
 _IGNORE_RATES = 1 | 2 | 4
+_HEARTBEAT = mav2.MAVLINK_MSG_ID_HEARTBEAT
 _COMP = mav2.MAV_COMP_ID_AUTOPILOT1
 _CAPS = (mav2.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mav2.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
          | mav2.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE)
@@ -337,7 +338,9 @@ class MavlinkVehicle:
             if interval_hz <= 0:
                 continue
             if t + 1e-9 >= self._next_due[mid]:
-                self._streaming = True
+                # HEARTBEAT goes out on every link (clients find the vehicle by it, e.g. MAVSDK
+                # on the offboard port); the other streams only on the stream_links
+                self._streaming = mid != _HEARTBEAT
                 try:
                     getattr(self, self._SENDERS[mid])()
                 finally:
@@ -397,6 +400,21 @@ class MavlinkVehicle:
                         n += 1
                         c.received += 1
         return n
+
+    def take_setpoint(self, time_boot_ms: int, t: float | None = None, limit: int = 64) -> bool:
+        """Handle offboard datagrams one at a time until the setpoint stamped ``time_boot_ms``
+        is in force (True), the socket is empty or ``limit`` were read (False). For a loop
+        that has just sent that setpoint: one ``recvfrom`` in the common case."""
+        udp = self.links[0].udp
+        sp = self.setpoint
+        for _ in range(limit):
+            before = udp.received
+            self.poll(t, only="offboard", limit=1)
+            if sp.time_boot_ms == time_boot_ms:
+                return True
+            if udp.received == before:
+                return False
+        return False
 
     def _pymavlink(self, link: _Link, data: bytes, now: float) -> int:
         try:

@@ -190,7 +190,9 @@ class LocalAgent:
         for j, w in zip(self.neighbours, A.data[A.indptr[i] : A.indptr[i + 1]], strict=True):
             self.ctrl.add_neighbour(j, float(w))
         ports = spec.ports.vehicle(i)
-        streams = ("gcs",) if spec.mode == "lockstep" else ("offboard", "gcs")
+        # telemetry streams go to the ground station; the offboard link carries the controller's
+        # ATTITUDE_QUATERNION every tick (and HEARTBEAT, as every link)
+        streams = ("gcs",)
         self.vehicle = MavlinkVehicle(i + 1, ports, self.store, self.plant, tlog=tlog,
                                       offboard_timeout=spec.offboard_timeout,
                                       stream_links=streams, signing_key=signing_key)
@@ -513,10 +515,10 @@ class RealtimeWorker(LockstepWorker):
             sent = now()
             # the controller: newest sample and neighbour states, a step, the answer
             off = a.offboard
-            samples = off.poll()
+            sample = off.take(ms)
             ctrl = a.ctrl
-            if samples:
-                q = samples[-1].q
+            if sample is not None:
+                q = sample.q
                 ctrl.set_attitude(q[0], q[1], q[2], q[3])
                 x = ctrl.x
                 states.append((a.i, (x[0], x[1], x[2])))
@@ -528,10 +530,7 @@ class RealtimeWorker(LockstepWorker):
             if off.latest is not None:
                 off.send_rates(off.latest.time_boot_ms, cmd)
             # the vehicle stamps the setpoint's arrival now (its plant applies it next tick)
-            sp = v.setpoint
-            before = sp.count
-            v.poll(v.time_s, only="offboard")
-            if sp.count != before and sp.time_boot_ms == ms:  # the answer to this sample
+            if v.take_setpoint(ms):  # the answer to this sample
                 latency.append(now() - sent)
         # the states go out together (the other workers read them at their next tick anyway)
         if states:
