@@ -255,3 +255,36 @@ def test_ports_follow_px4_and_refuse_non_loopback() -> None:
     with pytest.raises(ValueError, match="port = 70000"):
         Endpoint("127.0.0.1", 70000)
     assert str(Endpoint.parse("[::1]:14550")) == "[::1]:14550"
+
+
+def test_take_reads_until_the_stamped_sample_and_setpoint() -> None:
+    """OffboardLink.take and MavlinkVehicle.take_setpoint (the real-time chain's reads): they
+    drain a backlog up to the stamp asked for, skip other frames (a HEARTBEAT), and stop at
+    an empty socket."""
+    from bridge.offboard import OffboardLink
+
+    veh_port, off_port = free_udp_port(), free_udp_port()
+    ports = VehiclePorts(Endpoint("127.0.0.1", veh_port), Endpoint("127.0.0.1", off_port),
+                         Endpoint("127.0.0.1", free_udp_port()), Endpoint("127.0.0.1", free_udp_port()))
+    v = MavlinkVehicle(3, ports, ParamStore(), StaticState())
+    off = OffboardLink(3, Endpoint("127.0.0.1", off_port), Endpoint("127.0.0.1", veh_port))
+    try:
+        assert off.take(10) is None  # empty socket
+        for ms in (10, 20, 30):
+            v.time_s = ms / 1000.0
+            v.send_attitude_quaternion(only="offboard")
+        v.send_heartbeat()
+        s = off.take(20)
+        assert s is not None and s.time_boot_ms == 20 and off.samples == 2
+        s = off.take(40)  # 30 is the newest; the heartbeat behind it read, then empty
+        assert s is not None and s.time_boot_ms == 30 and off.heartbeats == 1
+        assert off.take(40) is None
+        assert not v.take_setpoint(50)
+        for ms in (40, 50):
+            off.send_rates(ms, (0.1 * ms, 0.0, 0.0))
+        assert v.take_setpoint(40) and v.setpoint.count == 1
+        assert v.take_setpoint(50) and v.applied_rates()[0] == pytest.approx(5.0)
+        assert not v.take_setpoint(60) and v.setpoint.count == 2
+    finally:
+        off.close()
+        v.close()
