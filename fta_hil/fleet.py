@@ -21,12 +21,14 @@ command reaches its plant at the next tick, and misses, jitter and latency are m
 
 from __future__ import annotations
 
+import contextlib
+import gc
 import itertools
 import json
 import math
 import select
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, BinaryIO, Literal, Protocol
@@ -306,12 +308,13 @@ class LockstepWorker:
             self.q[0, r] = a.plant.q
         sf = self.spec.speed_factor
         t0 = time.monotonic()
-        for k in range(self.spec.steps):
-            if sf > 0:
-                delay = t0 + k * self.spec.dt / sf - time.monotonic()
-                if delay > 0:
-                    time.sleep(delay)
-            self.step()
+        with _frozen_heap():
+            for k in range(self.spec.steps):
+                if sf > 0:
+                    delay = t0 + k * self.spec.dt / sf - time.monotonic()
+                    if delay > 0:
+                        time.sleep(delay)
+                self.step()
 
     def step(self) -> None:
         k = self.tick
@@ -452,6 +455,10 @@ class RealtimeWorker(LockstepWorker):
                 self._listeners_of.setdefault(j, []).append(a)
 
     def run(self) -> None:
+        with _frozen_heap():
+            self._run()
+
+    def _run(self) -> None:
         h = self.spec.dt
         now = time.monotonic
         k0 = self.first_tick
@@ -590,6 +597,19 @@ def vehicle_counts(agents: Sequence[LocalAgent]) -> list[dict[str, Any]]:
                                  "bad_signature": o.bad_signature, "replayed": o.replayed,
                                  "bad_frames": o.bad}})
     return out
+
+
+@contextlib.contextmanager
+def _frozen_heap() -> Iterator[None]:
+    """Everything allocated during set-up (modules, sockets, Zenoh, numpy) moves to the
+    permanent generation for the run: the cyclic collector then scans only what the loop
+    allocates, instead of pausing for a full scan of the heap (milliseconds) now and then."""
+    gc.collect()
+    gc.freeze()
+    try:
+        yield
+    finally:
+        gc.unfreeze()
 
 
 def _as_lockstep(spec: FleetSpec) -> FleetSpec:
