@@ -174,6 +174,21 @@ def build_parser() -> argparse.ArgumentParser:
                           "jitter and latency of launched fleets")
     bfl.add_argument("--quick", action="store_true")
     bfl.add_argument("--json", action="store_true")
+    bso = bsub.add_parser("soak", help="a real-time fleet left running for minutes: worker "
+                          "memory (RSS), descriptors and deadline misses over time",
+                          description="Run a real-time fleet (100 Hz) for --minutes and report, "
+                          "per interval, every worker's RSS and open descriptors (sampled by "
+                          "PID), its deadline misses and jitter p99, and whether memory grows "
+                          "past warm-up.")
+    bso.add_argument("--minutes", type=_positive_float("--minutes"), required=True)
+    bso.add_argument("--agents", type=int, default=32)
+    bso.add_argument("--workers", type=int, default=2)
+    bso.add_argument("--transport", choices=("zenoh", "loopback", "can"), default="zenoh")
+    bso.add_argument("--zenoh-mode", choices=("peer", "router"), default="peer")
+    bso.add_argument("--rate", type=_positive_float("--rate"), default=100.0, help="Hz")
+    bso.add_argument("--interval", type=_positive_float("--interval"),
+                     help="report interval, s (default 10, or a twelfth of shorter runs)")
+    bso.add_argument("--json", action="store_true", help="also print every figure as JSON")
     bf = bsub.add_parser("firmware", help="controller step cost on CPython and MicroPython, "
                          "allocations per tick")
     bf.add_argument("--quick", action="store_true")
@@ -419,6 +434,15 @@ def _cmd_bench(a: argparse.Namespace) -> int:
         if a.json:
             print(json.dumps(ff, indent=2, default=str))
         return 0
+    if a.what == "soak":
+        from .bench_soak import run_bench_soak
+
+        soak = run_bench_soak(a.minutes, agents=a.agents, workers=a.workers,
+                              transport=a.transport, zenoh_mode=a.zenoh_mode, rate=a.rate,
+                              interval=a.interval)
+        if a.json:
+            print(json.dumps(soak, indent=2, default=str))
+        return 0
     if a.what == "firmware":
         from .bench_firmware import run_bench_firmware
 
@@ -427,7 +451,7 @@ def _cmd_bench(a: argparse.Namespace) -> int:
             print(json.dumps(figs, indent=2))
         return 0
     if a.what != "sim":
-        raise ConfigError("bench", a.what, "sim | discrete | firmware | fleet")
+        raise ConfigError("bench", a.what, "sim | discrete | firmware | fleet | soak")
     from .bench import run_bench_sim
 
     figures = run_bench_sim(quick=a.quick)

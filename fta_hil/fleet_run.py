@@ -18,7 +18,7 @@ import signal
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -94,13 +94,15 @@ def _stop(procs: list[subprocess.Popen[bytes]]) -> None:
 
 
 def run_fleet(spec: FleetSpec, out: Path, *, workers: int = 1, timeout: float | None = None,
-              compare: bool = True, zenoh_mode: str = "peer") -> FleetResult:
+              compare: bool = True, zenoh_mode: str = "peer",
+              on_start: Callable[[Sequence[int]], None] | None = None) -> FleetResult:
     """Run the fleet; raise :class:`FleetError` (after stopping everything) if a worker fails.
 
     Zenoh: ``zenoh_mode="peer"`` (each worker listens on its own port and connects to the
     workers that host its agents' graph neighbours: Zenoh 1.x peers do not relay, so this is
     what lets neighbours hear each other) or ``"router"`` (one router session in the launcher,
-    the workers its clients)."""
+    the workers its clients). ``on_start``, if given, is called with the workers' PIDs once
+    they have all been started (e.g. to sample them from outside: ``fta-hil bench soak``)."""
     if zenoh_mode not in ("peer", "router"):
         raise ConfigError("zenoh_mode", zenoh_mode, "peer | router")
     if spec.transport in ("loopback", "can") and workers != 1:
@@ -142,6 +144,8 @@ def run_fleet(spec: FleetSpec, out: Path, *, workers: int = 1, timeout: float | 
                        "--tlog-dir", str(out / "tlog"), "--die-with-parent", str(os.getpid()),
                        *extra_of[w]]
                 procs.append(subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT))
+            if on_start is not None:
+                on_start([p.pid for p in procs])
             deadline = time.monotonic() + limit
             while any(p.poll() is None for p in procs):
                 failed = [p for p in procs if p.poll() not in (None, 0)]

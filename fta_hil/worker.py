@@ -12,6 +12,7 @@ import json
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -43,6 +44,15 @@ def _bus(spec: FleetSpec, router: str | None, listen: str | None = None,
                           "--zenoh-listen 127.0.0.1:PORT")
     return ZenohBus(spec.fleet, ZenohConfig(mode="client", listen=(), connect=(router,),
                                             congestion=cc))
+
+
+def _per_tick(w: RealtimeWorker) -> dict[str, Any]:
+    """A real-time run's per-tick timing (s) and deadline misses, for analyses over time
+    (``fta-hil bench soak``). A miss is the run loop's ``end > due + h``, here ``jitter + busy >
+    h``: both differences are exact (Sterbenz), so the two agree except for an end within
+    one rounding of ``due + h`` (about 1e-11 s)."""
+    missed = (w.jitter + w.busy) > w.spec.dt
+    return {"jitter": w.jitter, "busy": w.busy, "missed": missed}
 
 
 def _die_with_parent(parent: int) -> None:
@@ -95,15 +105,20 @@ def main(argv: list[str] | None = None) -> int:
                     for ag in w.agents:
                         wait_alive(ag.i, spec.peer_timeout)
                 t_run = time.perf_counter()
+                run_start_monotonic = time.monotonic()  # comparable across processes (Linux)
                 w.run()
                 t_end = time.perf_counter()
                 stats = {"agents": ids, "setup_s": t_run - t0, "run_s": t_end - t_run,
                          "mesh_wait_s": w.t_wait_mesh, "mavlink_wait_s": w.t_wait_mav,
                          "republished": w.republished,
-                         "mesh": getattr(bus, "counters", {})}
+                         "mesh": getattr(bus, "counters", {}),
+                         "run_start_monotonic": run_start_monotonic}
+                arrays: dict[str, Any] = {}
                 if isinstance(w, RealtimeWorker):
                     stats["timing"] = w.timing()
-                np.savez(a.result, q=w.q, omega=w.omega, stats=json.dumps(stats, default=str))
+                    arrays = _per_tick(w)
+                arrays.update(q=w.q, omega=w.omega, stats=json.dumps(stats, default=str))
+                np.savez(a.result, **arrays)
         finally:
             bus.close()  # type: ignore[attr-defined]
     except FleetError as e:
