@@ -12,8 +12,10 @@ interval and its jitter p99.
 
 Verdict "no growth past warm-up": over the second half of the run (the first half is the
 warm-up), for each worker the least-squares slope of RSS against time, minus what the worker
-records by design (its trajectory and timing arrays fill in as ticks pass, and one float per
-attitude -> command latency sample), is below ``GROWTH_BOUND_MIB_PER_MIN``; and its descriptor
+records by design, is below ``GROWTH_BOUND_MIB_PER_MIN``. The trajectory and timing arrays are
+touched before the first tick (``fta_hil.worker._prefault``), so what a worker still records as
+it runs is one Python float per attitude -> command latency sample (40 bytes with its list
+slot; the count is the worker's own); and its descriptor
 and thread counts in the second half never exceed their warm-up maxima (Zenoh's runtime starts
 and ends threads). Both the raw slope and the recording's are reported.
 """
@@ -41,12 +43,11 @@ __all__ = ["GROWTH_BOUND_MIB_PER_MIN", "run_bench_soak"]
 #: allowed RSS slope past warm-up, beyond the recording's, per worker (MiB per minute): 1 MiB
 #: per minute is 60 MiB an hour, a leak still worth fixing, but below what a short run resolves
 GROWTH_BOUND_MIB_PER_MIN = 1.0
-#: bytes a worker's result grows by per tick and local agent: q (4 float64) + omega (3 float64)
-RECORD_BYTES_PER_AGENT_TICK = 7 * 8
-#: ... per tick: jitter + busy (float64 each)
-RECORD_BYTES_PER_TICK = 2 * 8
-#: ... per latency sample: a Python float (24 bytes) and its list slot (8)
-RECORD_BYTES_PER_LATENCY = 24 + 8
+#: what a real-time worker's memory grows by as it runs, by design: per latency sample, a Python
+#: float (24 bytes, in pymalloc's 32-byte size class: 16-byte alignment) and its list slot (8);
+#: measured: 39.9 bytes of RSS per sample over 64000 samples, one allocated block each. (Its q,
+#: omega, jitter and busy arrays are allocated for the whole run, touched before the first tick.)
+RECORD_BYTES_PER_LATENCY = 32 + 8
 MIB = 1024.0 * 1024.0
 
 
@@ -194,8 +195,7 @@ def run_bench_soak(minutes: float, *, agents: int = 32, workers: int = 2,
         rss = np.array([s.rss_kib / 1024.0 for s in half])
         slope = _slope_per_min(ts, rss)
         lat_per_s = stats[w]["timing"]["latency_samples"] / run_s
-        rec = (len(blocks[w]) * RECORD_BYTES_PER_AGENT_TICK * rate + RECORD_BYTES_PER_TICK * rate
-               + RECORD_BYTES_PER_LATENCY * lat_per_s) * 60.0 / MIB
+        rec = RECORD_BYTES_PER_LATENCY * lat_per_s * 60.0 / MIB
         excess = slope - rec
         warm = [s for s in by_pid[pid] if s.t < t0 + run_s / 2]  # setup + first half
         fds = sorted({s.fds for s in half})

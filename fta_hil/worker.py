@@ -46,6 +46,16 @@ def _bus(spec: FleetSpec, router: str | None, listen: str | None = None,
                                             congestion=cc))
 
 
+def _prefault(w: RealtimeWorker) -> None:
+    """Touch the arrays a real-time run fills tick by tick, before its first tick: no page
+    fault in the loop (numpy asks for huge pages for arrays >= 4 MiB, and a huge-page fault may
+    compact memory first), and a resident set that does not grow with them (``bench soak``).
+    Every element is written by the run anyway (``q`` is NaN until then)."""
+    w.q.fill(np.nan)
+    for a in (w.omega, w.jitter, w.busy):
+        a.fill(0.0)
+
+
 def _per_tick(w: RealtimeWorker) -> dict[str, Any]:
     """A real-time run's per-tick timing (s) and deadline misses, for analyses over time
     (``fta-hil bench soak``). A miss is the run loop's ``end > due + h``, here ``jitter + busy >
@@ -104,6 +114,8 @@ def main(argv: list[str] | None = None) -> int:
                 if wait_alive is not None:
                     for ag in w.agents:
                         wait_alive(ag.i, spec.peer_timeout)
+                if isinstance(w, RealtimeWorker):
+                    _prefault(w)
                 t_run = time.perf_counter()
                 run_start_monotonic = time.monotonic()  # comparable across processes (Linux)
                 w.run()
