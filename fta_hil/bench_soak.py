@@ -22,6 +22,7 @@ and ends threads). Both the raw slope and the recording's are reported.
 
 from __future__ import annotations
 
+import itertools
 import math
 import os
 import tempfile
@@ -123,6 +124,17 @@ def _slope_per_min(t: np.ndarray, y: np.ndarray) -> float:
     return float(np.polyfit(t, y, 1)[0]) * 60.0
 
 
+def _theil_sen_per_min(t: np.ndarray, y: np.ndarray) -> float:
+    """Median of the pairwise slopes, per minute: steady growth shows in it, a single step
+    (a buffer grown once under a stall) hardly does. Reported beside the verdict's slope."""
+    if len(t) < 3:
+        return math.nan
+    i, j = np.triu_indices(len(t), 1)
+    dt = t[j] - t[i]
+    ok = dt > 0
+    return float(np.median((y[j] - y[i])[ok] / dt[ok])) * 60.0 if ok.any() else math.nan
+
+
 def interval_for(minutes: float) -> float:
     """Report interval (s): 10 s, or a twelfth of shorter runs."""
     return min(10.0, minutes * 60.0 / 12.0)
@@ -211,6 +223,8 @@ def run_bench_soak(minutes: float, *, agents: int = 32, workers: int = 2,
             "rss_last_mib": by_pid[pid][-1].rss_kib / 1024.0 if by_pid[pid] else math.nan,
             "rss_peak_mib": max((s.rss_kib for s in by_pid[pid]), default=0) / 1024.0,
             "rss_slope_mib_per_min": slope, "recording_mib_per_min": rec,
+            "rss_theil_sen_mib_per_min": _theil_sen_per_min(ts, rss),
+            "largest_interval_step_mib": _largest_step(by_pid[pid], t0, per * dt, steps * dt),
             "excess_mib_per_min": excess, "fds_second_half": fds,
             "threads_second_half": threads, "fds_within_warmup": fds_ok,
             "threads_within_warmup": threads_ok, "no_growth": ok,
@@ -232,6 +246,16 @@ def run_bench_soak(minutes: float, *, agents: int = 32, workers: int = 2,
     }
     _print(figs, out)
     return figs
+
+
+def _largest_step(samples: Sequence[Sample], t0: float, every: float, run_s: float) -> float:
+    """Largest RSS rise (MiB) between the ends of consecutive report intervals of the run."""
+    ends = []
+    for j in range(1, math.ceil(run_s / every) + 1):
+        inside = [s for s in samples if s.t < t0 + min(j * every, run_s)]
+        if inside:
+            ends.append(inside[-1].rss_kib / 1024.0)
+    return max((b - a for a, b in itertools.pairwise(ends)), default=math.nan)
 
 
 def _print(f: dict[str, Any], out: Callable[[str], None]) -> None:
@@ -256,8 +280,10 @@ def _print(f: dict[str, Any], out: Callable[[str], None]) -> None:
         out(f"worker {w} ({v['agents']} agents): RSS {v['rss_first_mib']:.1f} -> "
             f"{v['rss_last_mib']:.1f} MiB (peak {v['rss_peak_mib']:.1f}); second half: slope "
             f"{v['rss_slope_mib_per_min']:+.2f} MiB/min, of which recording "
-            f"{v['recording_mib_per_min']:.2f}, excess {v['excess_mib_per_min']:+.2f}; "
-            f"fds {v['fds_second_half']}, threads {v['threads_second_half']}")
+            f"{v['recording_mib_per_min']:.2f}, excess {v['excess_mib_per_min']:+.2f} "
+            f"(Theil-Sen slope {v['rss_theil_sen_mib_per_min']:+.2f}; largest rise in one "
+            f"interval {v['largest_interval_step_mib']:.2f} MiB); fds {v['fds_second_half']}, "
+            f"threads {v['threads_second_half']}")
     word = "yes" if f["no_growth_past_warmup"] else "NO"
     out(f"no growth past warm-up: {word} (second half of the run: RSS slope minus the "
         f"recording's < {f['growth_bound_mib_per_min']:g} MiB/min per worker; fds and "

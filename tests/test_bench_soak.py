@@ -90,6 +90,8 @@ def test_short_soak_reports_measured_figures() -> None:
         assert v["agents"] == n // workers and v["samples_second_half"] >= 10
         assert 0.0 < v["rss_first_mib"] <= v["rss_peak_mib"] and v["rss_last_mib"] > 20.0
         assert math.isfinite(v["rss_slope_mib_per_min"])
+        assert math.isfinite(v["rss_theil_sen_mib_per_min"])
+        assert math.isfinite(v["largest_interval_step_mib"]) and v["largest_interval_step_mib"] < 50
         lat = f["realtime"]["latency_p50_s"]
         assert math.isfinite(lat) and lat > 0
         # one latency sample per agent and tick at most, nearly all of them on loopback
