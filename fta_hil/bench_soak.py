@@ -277,8 +277,8 @@ def _print(f: dict[str, Any], out: Callable[[str], None]) -> None:
         f"latency p50/p99 {rt['latency_p50_s'] * 1e3:.3f} / {rt['latency_p99_s'] * 1e3:.3f} ms "
         "(worst worker)")
     for w, v in enumerate(f["per_worker"]):
-        out(f"worker {w} ({v['agents']} agents): RSS {v['rss_first_mib']:.1f} -> "
-            f"{v['rss_last_mib']:.1f} MiB (peak {v['rss_peak_mib']:.1f}); second half: slope "
+        out(f"worker {w} ({v['agents']} agents): RSS {v['rss_first_mib']:.1f} at start, "
+            f"peak {v['rss_peak_mib']:.1f}, last sample {v['rss_last_mib']:.1f} MiB; second half: slope "
             f"{v['rss_slope_mib_per_min']:+.2f} MiB/min, of which recording "
             f"{v['recording_mib_per_min']:.2f}, excess {v['excess_mib_per_min']:+.2f} "
             f"(Theil-Sen slope {v['rss_theil_sen_mib_per_min']:+.2f}; largest rise in one "
