@@ -447,7 +447,10 @@ class RealtimeWorker(LockstepWorker):
         self.busy = np.zeros(n)
         self.misses = 0
         self.late_start_ticks = 0
-        self.latency: list[float] = []
+        # one latency sample per agent and tick at most, allocated up front: nothing in the
+        # loop grows with the run (``fta-hil bench soak``)
+        self._latency = np.zeros(n * len(self.agents))
+        self.n_latency = 0
         self.liveliness: list[dict[str, Any]] = []
         self._listeners_of: dict[int, list[LocalAgent]] = {}
         for a in self.agents:
@@ -507,7 +510,8 @@ class RealtimeWorker(LockstepWorker):
         omegas = []
         qs = []
         states = []
-        latency = self.latency
+        lat = self._latency
+        nl = self.n_latency
         ms = round((t + h) * 1000.0)
         for a in self.agents:
             v = a.vehicle
@@ -538,16 +542,23 @@ class RealtimeWorker(LockstepWorker):
                 off.send_rates(off.latest.time_boot_ms, cmd)
             # the vehicle stamps the setpoint's arrival now (its plant applies it next tick)
             if v.take_setpoint(ms):  # the answer to this sample
-                latency.append(now() - sent)
+                lat[nl] = now() - sent
+                nl += 1
+        self.n_latency = nl
         # the states go out together (the other workers read them at their next tick anyway)
         if states:
             bus.publish_many(k, states)
         self.omega[k] = omegas
         self.q[k + 1] = qs
 
+    @property
+    def latency(self) -> Array:
+        """Attitude -> command latency samples so far (s), in order."""
+        return self._latency[: self.n_latency]
+
     def timing(self) -> dict[str, float]:
         """Jitter, busy time and latency statistics (s)."""
-        lat = np.asarray(self.latency) if self.latency else np.array([math.nan])
+        lat = self.latency if self.n_latency else np.array([math.nan])
         ran = self.spec.steps - self.first_tick
         jit = self.jitter[self.first_tick:]
         busy = self.busy[self.first_tick:]
@@ -564,7 +575,7 @@ class RealtimeWorker(LockstepWorker):
             "busy_p99_s": float(np.percentile(busy, 99)),
             "latency_p50_s": float(np.nanpercentile(lat, 50)),
             "latency_p99_s": float(np.nanpercentile(lat, 99)),
-            "latency_samples": float(len(self.latency)),
+            "latency_samples": float(self.n_latency),
         }
 
 

@@ -18,7 +18,7 @@ import signal
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -123,13 +123,15 @@ class _Proc:
 
 
 def run_fleet(spec: FleetSpec, out: Path, *, workers: int = 1, timeout: float | None = None,
-              compare: bool = True, zenoh_mode: str = "peer") -> FleetResult:
+              compare: bool = True, zenoh_mode: str = "peer",
+              on_start: Callable[[Sequence[int]], None] | None = None) -> FleetResult:
     """Run the fleet; raise :class:`FleetError` (after stopping everything) if a worker fails.
 
     Zenoh: ``zenoh_mode="peer"`` (each worker listens on its own port and connects to the
     workers that host its agents' graph neighbours: Zenoh 1.x peers do not relay, so this is
     what lets neighbours hear each other) or ``"router"`` (one router session in the launcher,
-    the workers its clients).
+    the workers its clients). ``on_start``, if given, is called with the workers' PIDs once
+    they have all been started (e.g. to sample them from outside: ``fta-hil bench soak``).
 
     Real time: the workers set up, then start together (a start time the launcher hands out
     once every worker is ready). Faults (``spec.faults``, :mod:`fta_hil.faults`): killed agents
@@ -202,6 +204,8 @@ def run_fleet(spec: FleetSpec, out: Path, *, workers: int = 1, timeout: float | 
         with ctx:
             for w, block in enumerate(blocks):
                 launch(w, block)
+            if on_start is not None:
+                on_start([p.popen.pid for p in procs])
             deadline = time.monotonic() + limit
             while True:
                 failed = [p for p in procs if p.killed_at is None and p.popen.poll() not in (None, 0)]

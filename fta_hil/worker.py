@@ -13,6 +13,7 @@ import os
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -48,6 +49,25 @@ def _bus(spec: FleetSpec, router: str | None, listen: str | None = None,
                           "--zenoh-listen 127.0.0.1:PORT")
     return ZenohBus(spec.fleet, ZenohConfig(mode="client", listen=(), connect=(router,),
                                             congestion=cc))
+
+
+def _prefault(w: RealtimeWorker) -> None:
+    """Touch the arrays a real-time run fills tick by tick, before its first tick: no page
+    fault in the loop (numpy asks for huge pages for arrays >= 4 MiB, and a huge-page fault may
+    compact memory first), and a resident set that does not grow with them (``bench soak``).
+    Every element is written by the run anyway (``q`` is NaN until then)."""
+    w.q.fill(np.nan)
+    for a in (w.omega, w.jitter, w.busy, w._latency):
+        a.fill(0.0)
+
+
+def _per_tick(w: RealtimeWorker) -> dict[str, Any]:
+    """A real-time run's per-tick timing (s) and deadline misses, for analyses over time
+    (``fta-hil bench soak``). A miss is the run loop's ``end > due + h``, here ``jitter + busy >
+    h``: both differences are exact (Sterbenz), so the two agree except for an end within
+    one rounding of ``due + h`` (about 1e-11 s)."""
+    missed = (w.jitter + w.busy) > w.spec.dt
+    return {"jitter": w.jitter, "busy": w.busy, "missed": missed}
 
 
 def _die_with_parent(parent: int) -> None:
@@ -148,12 +168,14 @@ def main(argv: list[str] | None = None) -> int:
                     for ag in w.agents:
                         wait_alive(ag.i, spec.peer_timeout)
                 if isinstance(w, RealtimeWorker):
+                    _prefault(w)
                     if a.ready_file is not None and a.go_file is not None:
                         a.ready_file.write_text(str(os.getpid()))
                         w.start_at = _wait_go(a.go_file, spec.peer_timeout + 30.0)
                     elif a.start_at is not None:
                         w.start_at = a.start_at
                 t_run = time.perf_counter()
+                run_start_monotonic = time.monotonic()  # comparable across processes (Linux)
                 w.run()
                 t_end = time.perf_counter()
                 stats = {"agents": ids, "setup_s": t_run - t0, "run_s": t_end - t_run,
@@ -161,12 +183,16 @@ def main(argv: list[str] | None = None) -> int:
                          "republished": w.republished,
                          "mesh": getattr(w.bus, "counters", {}),
                          "signing": spec.signing_key_file is not None,
-                         "vehicles": vehicle_counts(w.agents)}
+                         "vehicles": vehicle_counts(w.agents),
+                         "run_start_monotonic": run_start_monotonic}
+                arrays: dict[str, Any] = {}
                 if isinstance(w, RealtimeWorker):
                     stats["timing"] = w.timing()
                     stats["liveliness"] = w.liveliness
                     stats["start_at"] = w.start_at
-                np.savez(a.result, q=w.q, omega=w.omega, stats=json.dumps(stats, default=str))
+                    arrays = _per_tick(w)
+                arrays.update(q=w.q, omega=w.omega, stats=json.dumps(stats, default=str))
+                np.savez(a.result, **arrays)
         finally:
             bus.close()  # type: ignore[attr-defined]
     except FleetError as e:
