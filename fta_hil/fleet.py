@@ -451,6 +451,10 @@ class RealtimeWorker(LockstepWorker):
         # loop grows with the run (``fta-hil bench soak``)
         self._latency = np.zeros(n * len(self.agents))
         self.n_latency = 0
+        #: agents whose attitude -> command chains run phase by phase together (plants, then
+        #: controllers, then setpoints): the same code for several agents in a row runs warm,
+        #: at the price of a latency of about a chunk's work
+        self._chunk = 8
         self.liveliness: list[dict[str, Any]] = []
         self._listeners_of: dict[int, list[LocalAgent]] = {}
         for a in self.agents:
@@ -513,37 +517,43 @@ class RealtimeWorker(LockstepWorker):
         lat = self._latency
         nl = self.n_latency
         ms = round((t + h) * 1000.0)
-        for a in self.agents:
-            v = a.vehicle
-            # the plant: the setpoint taken at the end of the last tick, one period, then the
+        sent = [0.0] * self._chunk
+        agents = self.agents
+        for c0 in range(0, len(agents), self._chunk):
+            chunk = agents[c0:c0 + self._chunk]
+            # the plants: the setpoint taken at the end of the last tick, one period, then the
             # attitude goes out
-            w = v.applied_rates()
-            omegas.append(w)
-            a.plant.step(h, w)
-            qs.append(a.plant.q)
-            v.service(t + h)
-            v.send_attitude_quaternion(only="offboard")
-            sent = now()
-            # the controller: newest sample and neighbour states, a step, the answer
-            off = a.offboard
-            sample = off.take(ms)
-            ctrl = a.ctrl
-            if sample is not None:
-                q = sample.q
-                ctrl.set_attitude(q[0], q[1], q[2], q[3])
-                x = ctrl.x
-                states.append((a.i, (x[0], x[1], x[2])))
-            update = ctrl.table.update
-            for m in heard[a.i]:
-                x = m.x
-                update(m.sender, x[0], x[1], x[2], k)
-            cmd = ctrl.step(k)
-            if off.latest is not None:
-                off.send_rates(off.latest.time_boot_ms, cmd)
-            # the vehicle stamps the setpoint's arrival now (its plant applies it next tick)
-            if v.take_setpoint(ms):  # the answer to this sample
-                lat[nl] = now() - sent
-                nl += 1
+            for r, a in enumerate(chunk):
+                v = a.vehicle
+                w = v.applied_rates()
+                omegas.append(w)
+                a.plant.step(h, w)
+                qs.append(a.plant.q)
+                v.service(t + h)
+                v.send_attitude_quaternion(only="offboard")
+                sent[r] = now()
+            # the controllers: newest sample and neighbour states, a step, the answer
+            for a in chunk:
+                off = a.offboard
+                sample = off.take(ms)
+                ctrl = a.ctrl
+                if sample is not None:
+                    q = sample.q
+                    ctrl.set_attitude(q[0], q[1], q[2], q[3])
+                    x = ctrl.x
+                    states.append((a.i, (x[0], x[1], x[2])))
+                update = ctrl.table.update
+                for m in heard[a.i]:
+                    x = m.x
+                    update(m.sender, x[0], x[1], x[2], k)
+                cmd = ctrl.step(k)
+                if off.latest is not None:
+                    off.send_rates(off.latest.time_boot_ms, cmd)
+            # the vehicles stamp the setpoints' arrival now (the plants apply them next tick)
+            for r, a in enumerate(chunk):
+                if a.vehicle.take_setpoint(ms):  # the answer to this sample
+                    lat[nl] = now() - sent[r]
+                    nl += 1
         self.n_latency = nl
         # the states go out together (the other workers read them at their next tick anyway)
         if states:
