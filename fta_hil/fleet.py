@@ -409,11 +409,14 @@ class LockstepWorker:
 class RealtimeWorker(LockstepWorker):
     """Runs agents in real time: a wall-clock loop at the control rate, nothing waits for anyone.
 
-    Tick ``k`` is scheduled at ``t0 + k h`` (sleep, then a short spin). In it, for each local
-    agent: the vehicle applies the newest setpoint it has received, its plant advances ``h``,
-    it sends ATTITUDE_QUATERNION on the offboard link; the controller takes the newest sample,
-    publishes ``x_i``, takes the newest neighbour states the mesh has (stamped with the
-    receiving tick: older than ``FTA_STALE_TCK`` ticks they are left out), steps and answers.
+    Tick ``k`` is scheduled at ``t0 + k h`` (sleep, then a short spin; with several workers,
+    ``t0`` is the fleet's common start). In it, the mesh is drained once (neighbour states and
+    liveliness: a neighbour whose token vanished leaves the neighbour sums at once); then, for
+    chunks of 8 local agents: each vehicle applies the newest setpoint it has received, its plant
+    advances ``h``, it sends ATTITUDE_QUATERNION on the offboard link; each controller takes
+    that sample and the neighbour states (stamped with the receiving tick: older than
+    ``FTA_STALE_TCK`` ticks they are left out), steps and answers; each vehicle takes the
+    answer (applied next tick). The worker's states go out on the mesh at the end of the tick.
     Measured per tick: start jitter (actual - scheduled), overrun (a tick that ends after the
     next one should start is a deadline miss), and per sample the attitude -> command latency
     (ATTITUDE_QUATERNION sent -> its SET_ATTITUDE_TARGET received by the vehicle).
