@@ -126,6 +126,20 @@ class UdpLink:
             self.received += 1
         return out
 
+    def recv_one(self) -> bytes | None:
+        """One waiting datagram, or None if there is none (never blocks)."""
+        while True:
+            try:
+                data, addr = self.sock.recvfrom(self.MAX_DATAGRAM)
+            except (BlockingIOError, InterruptedError):
+                return None
+            except OSError:  # ICMP port unreachable surfaced on a later recv
+                continue
+            if self.remote is None:
+                self._peer = (addr[0], addr[1])
+            self.received += 1
+            return data
+
     def close(self) -> None:
         self.sock.close()
 

@@ -66,23 +66,27 @@ class OffboardLink:
         datagrams), oldest first."""
         out: list[AttitudeSample] = []
         for data in self.udp.recv_all(limit):
-            if self._signed:
-                self._poll_signed(data, out)
-                continue
-            before = self._parser.reject_total
-            for f in self._parser.feed(data):
-                if f.sysid != self.target:
-                    continue
-                if type(f) is AttitudeQuaternion:
-                    s = AttitudeSample(f.time_boot_ms, (f.q1, f.q2, f.q3, f.q4),
-                                       (f.rollspeed, f.pitchspeed, f.yawspeed))
-                    self.latest = s
-                    self.samples += 1
-                    out.append(s)
-                elif type(f) is Heartbeat:
-                    self.heartbeats += 1
-            self.bad += self._parser.reject_total - before
+            self._datagram(data, out)
         return out
+
+    def _datagram(self, data: bytes, out: list[AttitudeSample]) -> None:
+        if self._signed:
+            self._poll_signed(data, out)
+            return
+        parser = self._parser
+        before = parser.reject_total
+        for f in parser.feed(data):
+            if f.sysid != self.target:
+                continue
+            if type(f) is AttitudeQuaternion:
+                s = AttitudeSample(f.time_boot_ms, (f.q1, f.q2, f.q3, f.q4),
+                                   (f.rollspeed, f.pitchspeed, f.yawspeed))
+                self.latest = s
+                self.samples += 1
+                out.append(s)
+            elif type(f) is Heartbeat:
+                self.heartbeats += 1
+        self.bad += parser.reject_total - before
 
     def take(self, until_ms: int, limit: int = 64) -> AttitudeSample | None:
         """Read datagrams one at a time until a sample stamped ``time_boot_ms >= until_ms``
@@ -91,16 +95,17 @@ class OffboardLink:
         sample: one ``recvfrom`` in the common case, where :meth:`poll` needs a second one
         to find the socket empty."""
         newest: AttitudeSample | None = None
-        udp = self.udp
+        recv = self.udp.recv_one
+        got: list[AttitudeSample] = []
         for _ in range(limit):
-            before = udp.received
-            got = self.poll(limit=1)
+            data = recv()
+            if data is None:  # nothing waiting
+                break
+            self._datagram(data, got)
             if got:
                 newest = got[-1]
                 if newest.time_boot_ms >= until_ms:
                     break
-            elif udp.received == before:  # nothing waiting
-                break
         return newest
 
     def _poll_signed(self, data: bytes, out: list[AttitudeSample]) -> None:

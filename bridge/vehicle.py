@@ -372,48 +372,57 @@ class MavlinkVehicle:
         messages were handled. ``t`` stamps setpoints (defaults to the last ``service`` time)."""
         now = self.time_s if t is None else t
         n = 0
-        c = self.counters
         for link in self._route[(only, False)]:
             for data in link.udp.recv_all(limit):
-                if self.tlog is not None:
-                    self._log(data)
-                if self._verifier is not None:
-                    n += self._poll_signed(link, data, now)
-                    continue
-                parser = link.parser
-                before = parser.reject_total
-                frames = parser.feed(data)
-                c.bad_frames += parser.reject_total - before
-                for f in frames:
-                    if type(f) is SetAttitudeTarget:
-                        n += 1
-                        c.received += 1
-                        bt = c.by_type
-                        bt["SET_ATTITUDE_TARGET"] = bt.get("SET_ATTITUDE_TARGET", 0) + 1
-                        if f.target_system != self.sysid and f.target_system != 0:
-                            c.wrong_target += 1
-                        else:
-                            self._on_set_attitude_target(link, f, now)
-                    elif type(f) is RawFrame:
-                        n += self._pymavlink(link, f.data, now)
-                    else:  # a decoded message the vehicle does not act on (e.g. a GCS heartbeat)
-                        n += 1
-                        c.received += 1
+                n += self._datagram(link, data, now)
+        return n
+
+    def _datagram(self, link: _Link, data: bytes, now: float) -> int:
+        """Handle one datagram; return how many messages it held."""
+        if self.tlog is not None:
+            self._log(data)
+        if self._verifier is not None:
+            return self._poll_signed(link, data, now)
+        c = self.counters
+        n = 0
+        parser = link.parser
+        before = parser.reject_total
+        frames = parser.feed(data)
+        c.bad_frames += parser.reject_total - before
+        for f in frames:
+            if type(f) is SetAttitudeTarget:
+                n += 1
+                c.received += 1
+                bt = c.by_type
+                bt["SET_ATTITUDE_TARGET"] = bt.get("SET_ATTITUDE_TARGET", 0) + 1
+                if f.target_system != self.sysid and f.target_system != 0:
+                    c.wrong_target += 1
+                else:
+                    self._on_set_attitude_target(link, f, now)
+            elif type(f) is RawFrame:
+                n += self._pymavlink(link, f.data, now)
+            else:  # a decoded message the vehicle does not act on (e.g. a GCS heartbeat)
+                n += 1
+                c.received += 1
         return n
 
     def take_setpoint(self, time_boot_ms: int, t: float | None = None, limit: int = 64) -> bool:
         """Handle offboard datagrams one at a time until the setpoint stamped ``time_boot_ms``
         is in force (True), the socket is empty or ``limit`` were read (False). For a loop
         that has just sent that setpoint: one ``recvfrom`` in the common case."""
-        udp = self.links[0].udp
+        link = self.links[0]
+        recv = link.udp.recv_one
+        now = self.time_s if t is None else t
         sp = self.setpoint
+        if sp.time_boot_ms == time_boot_ms:
+            return True
         for _ in range(limit):
-            before = udp.received
-            self.poll(t, only="offboard", limit=1)
+            data = recv()
+            if data is None:
+                return False
+            self._datagram(link, data, now)
             if sp.time_boot_ms == time_boot_ms:
                 return True
-            if udp.received == before:
-                return False
         return False
 
     def _pymavlink(self, link: _Link, data: bytes, now: float) -> int:
