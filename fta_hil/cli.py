@@ -26,9 +26,41 @@ def _positive_float(name: str) -> type:
         try:
             v = float(text)
         except ValueError:
-            raise argparse.ArgumentTypeError(f"{name} = {text!r} is not a number") from None
+            raise argparse.ArgumentTypeError(f"{name} = {text!r} is not a number; "
+                                             "allowed: a finite number > 0") from None
         if not math.isfinite(v) or v <= 0:
             raise argparse.ArgumentTypeError(f"{name} = {text!r}; allowed: a finite number > 0")
+        return v
+
+    conv.__name__ = name
+    return conv  # type: ignore[return-value]
+
+
+def _nonneg_float(name: str) -> type:
+    def conv(text: str) -> float:
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name} = {text!r} is not a number; "
+                                             "allowed: a finite number >= 0") from None
+        if not math.isfinite(v) or v < 0:
+            raise argparse.ArgumentTypeError(f"{name} = {text!r}; allowed: a finite number >= 0")
+        return v
+
+    conv.__name__ = name
+    return conv  # type: ignore[return-value]
+
+
+def _int_in(name: str, lo: int, hi: int | None = None) -> type:
+    allowed = f"an integer >= {lo}" if hi is None else f"an integer in [{lo}, {hi}]"
+
+    def conv(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name} = {text!r}; allowed: {allowed}") from None
+        if v < lo or (hi is not None and v > hi):
+            raise argparse.ArgumentTypeError(f"{name} = {text!r}; allowed: {allowed}")
         return v
 
     conv.__name__ = name
@@ -68,7 +100,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--lipschitz-agents", type=_agent_list, default=[0],
                    help="0-based agents in I_c (protocol 1), comma-separated; '' for none "
                    "(default 0)")
-    s.add_argument("--lipschitz-kind", choices=("linear", "saturated"), default="linear")
+    s.add_argument("--lipschitz-kind", choices=("linear", "saturated"), default="linear",
+                   help="the Lipschitz agents' map: linear k u, or saturated at --limit "
+                   "(default linear)")
     s.add_argument("--lipschitz-gain", type=_positive_float("--lipschitz-gain"), default=1.0,
                    help="slope of the Lipschitz map (1/s, default 1)")
     s.add_argument("--limit", type=_positive_float("--limit"), default=math.inf,
@@ -81,9 +115,14 @@ def build_parser() -> argparse.ArgumentParser:
                    help="largest initial rotation angle of a custom fleet (rad, < pi)")
     s.add_argument("--tol", type=_positive_float("--tol"), help="disagreement band (rad) for the "
                    "convergence time (default 20 * dt * max rate)")
-    s.add_argument("--integrator", choices=("so3", "xdot"), default="so3")
-    s.add_argument("--engine", choices=("numpy", "numba"), default="numpy")
-    s.add_argument("--out", type=Path, default=Path("runs/simulate"), help="output folder")
+    s.add_argument("--integrator", choices=("so3", "xdot"), default="so3",
+                   help="so3: exact zero-order-hold step R <- R exp(dt hat(omega)); xdot: RK4 on "
+                   "dx/dt = L_x omega (default so3)")
+    s.add_argument("--engine", choices=("numpy", "numba"), default="numpy",
+                   help="numpy (vectorised) or numba (fused kernels, for large fleets; compiles "
+                   "on first use). Default numpy")
+    s.add_argument("--out", type=Path, default=Path("runs/simulate"),
+                   help="output folder (default runs/simulate)")
     s.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     s.add_argument("--json", action="store_true", help="print summary.json instead of the table")
 
@@ -103,11 +142,17 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--scenario", choices=sorted(SCENARIOS), help="default paper-global")
     f.add_argument("--graph", help="custom fleet graph (as for simulate)")
     f.add_argument("--agents", type=int, help="custom fleet size")
-    f.add_argument("--lipschitz-agents", type=_agent_list, default=[0])
-    f.add_argument("--gain", type=_positive_float("--gain"))
-    f.add_argument("--seed", type=int)
-    f.add_argument("--init-angle", type=_positive_float("--init-angle"), default=0.8 * math.pi)
-    f.add_argument("--transport", choices=("loopback", "zenoh", "can"), default="loopback")
+    f.add_argument("--lipschitz-agents", type=_agent_list, default=[0],
+                   help="0-based agents on the linear law, comma-separated; the others run the "
+                   "sign law (default 0)")
+    f.add_argument("--gain", type=_positive_float("--gain"),
+                   help="every agent's gain: sign rate in rad/s, linear slope in 1/s (default 1)")
+    f.add_argument("--seed", type=int, help="seed of random graphs and attitudes (default 0)")
+    f.add_argument("--init-angle", type=_positive_float("--init-angle"), default=0.8 * math.pi,
+                   help="largest initial rotation angle of a custom fleet (rad, < pi)")
+    f.add_argument("--transport", choices=("loopback", "zenoh", "can"), default="loopback",
+                   help="the neighbour mesh: in-process loopback, Zenoh over tcp/127.0.0.1, or "
+                   "python-can's virtual bus (default loopback)")
     f.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep",
                    help="lockstep: time advances when every controller answered (deterministic, "
                    "equals the reference bit for bit); realtime: wall-clock loops at --rate, "
@@ -115,16 +160,18 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--rate", type=_positive_float("--rate"), default=100.0,
                    help="control rate, Hz (lockstep: at most 1000)")
     f.add_argument("--duration", type=_positive_float("--duration"), help="simulated s (default 4)")
-    f.add_argument("--speed-factor", type=float, default=0.0,
+    f.add_argument("--speed-factor", type=_nonneg_float("--speed-factor"), default=0.0,
                    help="lockstep pacing: simulated seconds per wall second (1 = real time, for "
                    "ground stations; 0 = as fast as possible, the default)")
-    f.add_argument("--workers", type=int, default=1, help="worker processes (zenoh for > 1)")
+    f.add_argument("--workers", type=_int_in("--workers", 1), default=1,
+                   help="worker processes (zenoh for > 1; default 1)")
     f.add_argument("--zenoh-mode", choices=("peer", "router"), default="peer",
                    help="peer: workers connect to the workers of their neighbours; router: "
                    "one router session in the launcher (default peer)")
     f.add_argument("--discretisation", choices=("plain", "boundary", "implicit"),
                    default="implicit", help="of the sign law in the firmware (default implicit)")
-    f.add_argument("--gcs-port", type=int, default=14550, help="ground-station UDP port")
+    f.add_argument("--gcs-port", type=_int_in("--gcs-port", 1024, 65535), default=14550,
+                   help="ground-station UDP port on 127.0.0.1 (default 14550)")
     f.add_argument("--port-offset", type=int, default=0,
                    help="added to every vehicle port base (run two fleets side by side)")
     f.add_argument("--fault-drop", type=float, default=0.0, metavar="P",
@@ -134,70 +181,88 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--fault-kill", action="append", default=None, metavar="K@T[:T2]",
                    help="real time, zenoh: SIGKILL agent K's process at T s, restart it at T2 s "
                    "(repeatable)")
-    f.add_argument("--fault-seed", type=int, default=0, help="seed of the message-loss draws")
+    f.add_argument("--fault-seed", type=int, default=0,
+                   help="seed of the message-loss draws (default 0)")
     f.add_argument("--signing-key", type=Path, metavar="FILE",
                    help="MAVLink 2 signing: every vehicle and offboard link signs what it sends "
                    "and vehicles refuse unsigned, badly signed and replayed frames. FILE holds "
                    "the 32-byte key: 32 raw bytes or 64 hex characters (a MAVProxy or "
                    "QGroundControl passphrase's key is its SHA-256; see docs/ground-station.md)")
-    f.add_argument("--no-tlog", action="store_true")
-    f.add_argument("--no-plots", action="store_true")
-    f.add_argument("--out", type=Path, default=Path("runs/fleet"))
-    f.add_argument("--json", action="store_true", help="print summary.json")
+    f.add_argument("--no-tlog", action="store_true", help="do not record a .tlog per vehicle")
+    f.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    f.add_argument("--out", type=Path, default=Path("runs/fleet"),
+                   help="output folder (default runs/fleet)")
+    f.add_argument("--json", action="store_true", help="print summary.json instead of the table")
 
     ag = sub.add_parser("agent", help="run agents of a fleet spec in this process (joins the "
                         "others through a Zenoh router)",
                         description="Run agents A..B of a spec written by `fta-hil fleet "
                         "--write-spec`, connecting to a Zenoh router, so one fleet can span "
                         "processes and hosts. Lockstep: it waits for its neighbours at every tick.")
-    ag.add_argument("--spec", type=Path, required=True)
+    ag.add_argument("--spec", type=Path, required=True,
+                    help="the worker spec (JSON) written by `fta-hil fleet --write-spec`")
     ag.add_argument("--agents", required=True, help="A or A-B (0-based, inclusive)")
     ag.add_argument("--router", required=True, help="tcp/127.0.0.1:PORT of the Zenoh router")
-    ag.add_argument("--out", type=Path, default=Path("runs/agent"))
+    ag.add_argument("--out", type=Path, default=Path("runs/agent"),
+                    help="output folder: agentsA-B.npz and tlog/ (default runs/agent)")
     ag.add_argument("--signing-key", type=Path, metavar="FILE",
                     help="MAVLink 2 signing key file (as for fleet; overrides the spec's)")
 
     ro = sub.add_parser("router", help="run a Zenoh router for fleets spanning processes",
                         description="A Zenoh router (a Python session in router mode; "
                         "multicast scouting off) until Ctrl-C.")
-    ro.add_argument("--listen", default="tcp/127.0.0.1:7447", help="endpoint (loopback only)")
-    ro.add_argument("--lease-ms", type=int, default=500)
+    ro.add_argument("--listen", default="tcp/127.0.0.1:7447",
+                    help="endpoint tcp/127.0.0.1:PORT or tcp/[::1]:PORT (loopback only; "
+                    "default tcp/127.0.0.1:7447)")
+    ro.add_argument("--lease-ms", type=_int_in("--lease-ms", 1), default=500,
+                    help="Zenoh session lease, ms: a peer silent this long is dropped (default 500)")
 
     pp = sub.add_parser("params", help="the firmware parameter table (name, type, default, "
-                        "range, unit, description)")
+                        "range, unit, description)",
+                        description="Print the firmware parameter table (firmware_model/params.py), "
+                        "the parameters every vehicle serves over the MAVLink PARAM protocol.")
     pp.add_argument("--markdown", action="store_true", help="as the Markdown of docs/parameters.md")
 
-    c = sub.add_parser("check", help="check a theorem against random trials")
+    c = sub.add_parser("check", help="check a theorem against random trials",
+                       description="Check the paper's results against random trials.")
     csub = c.add_subparsers(dest="what", metavar="WHAT")
-    ct = csub.add_parser("theorem", help="Theorem 1 on random graphs, sizes, gains, attitudes")
-    ct.add_argument("--trials", type=int, default=1000)
-    ct.add_argument("--seed", type=int, default=0)
-    ct.add_argument("--max-agents", type=int, default=10)
-    ct.add_argument("--dt", type=_positive_float("--dt"), default=1e-3)
-    ct.add_argument("--engine", choices=("numpy", "numba"), default="numba")
-    ct.add_argument("--json", action="store_true")
+    ct = csub.add_parser("theorem", help="Theorem 1 on random graphs, sizes, gains, attitudes",
+                         description="Simulate random configurations that satisfy Theorem 1 (i) "
+                         "or (ii) and count how many reach consensus within the bound; exits 1 "
+                         "if any does not.")
+    ct.add_argument("--trials", type=int, default=1000, help="random configurations (default 1000)")
+    ct.add_argument("--seed", type=int, default=0, help="seed of the trials (default 0)")
+    ct.add_argument("--max-agents", type=int, default=10,
+                    help="largest fleet drawn, >= 2 (default 10)")
+    ct.add_argument("--dt", type=_positive_float("--dt"), default=1e-3,
+                    help="control period, s (default 1e-3)")
+    ct.add_argument("--engine", choices=("numpy", "numba"), default="numba",
+                    help="simulator engine (default numba)")
+    ct.add_argument("--json", action="store_true", help="print the result as JSON")
 
-    b = sub.add_parser("bench", help="benchmarks (figures measured side by side in one run)")
+    b = sub.add_parser("bench", help="benchmarks (figures measured side by side in one run)",
+                       description="Benchmarks; docs/benchmarks.md lists their figures on the "
+                       "development machine.")
     bsub = b.add_subparsers(dest="what", metavar="WHAT")
     bs = bsub.add_parser("sim", help="vectorised simulator vs a Python loop, solve_ivp, memcpy")
     bs.add_argument("--quick", action="store_true", help="tiny sizes (seconds)")
-    bs.add_argument("--json", action="store_true")
+    bs.add_argument("--json", action="store_true", help="also print the figures as JSON")
     bd = bsub.add_parser("discrete", help="chattering of the sign at a fixed rate, the remedies "
                          "(boundary layer, implicit SO(3) step) and the command quantisers")
     bd.add_argument("--quick", action="store_true", help="two periods, two attitudes")
     bfl = bsub.add_parser("fleet", help="lockstep throughput and real-time deadline misses, "
                           "jitter and latency of launched fleets")
-    bfl.add_argument("--quick", action="store_true")
-    bfl.add_argument("--json", action="store_true")
+    bfl.add_argument("--quick", action="store_true", help="two small fleets (seconds)")
+    bfl.add_argument("--json", action="store_true", help="also print the figures as JSON")
     bfa = bsub.add_parser("faults", help="convergence of a real-time fleet with mesh loss, "
                           "delay and a killed-and-restarted agent, side by side with a clean run")
-    bfa.add_argument("--quick", action="store_true")
-    bfa.add_argument("--seed", type=int, default=0)
-    bfa.add_argument("--json", action="store_true")
+    bfa.add_argument("--quick", action="store_true", help="shorter runs (seconds)")
+    bfa.add_argument("--seed", type=int, default=0, help="seed of the message-loss draws (default 0)")
+    bfa.add_argument("--json", action="store_true", help="also print the figures as JSON")
     bf = bsub.add_parser("firmware", help="controller step cost on CPython and MicroPython, "
                          "allocations per tick")
-    bf.add_argument("--quick", action="store_true")
-    bf.add_argument("--json", action="store_true")
+    bf.add_argument("--quick", action="store_true", help="fewer repetitions (seconds)")
+    bf.add_argument("--json", action="store_true", help="also print the figures as JSON")
     return p
 
 
@@ -255,8 +320,9 @@ _FLEET_KEYS = {
 }
 
 
-def load_fleet_toml(path: Path) -> dict[str, object]:
-    """A TOML fleet spec as option values; unknown keys are refused by name."""
+def load_fleet_toml(path: Path, parser: argparse.ArgumentParser | None = None) -> dict[str, object]:
+    """A TOML fleet spec as option values; unknown keys are refused by name, and (given the
+    ``fleet`` sub-parser) each value is checked as its command-line option would be."""
     try:
         import tomllib
     except ModuleNotFoundError:  # Python 3.10
@@ -278,9 +344,42 @@ def load_fleet_toml(path: Path) -> dict[str, object]:
         if key in ("out", "signing_key"):  # relative paths: to the working directory
             v = Path(str(v))
         if key == "lipschitz_agents" and isinstance(v, list):
+            if not all(isinstance(t, int) and not isinstance(t, bool) for t in v):
+                raise ConfigError(f"--spec key {k!r}", v, "a list of 0-based agent indices")
             v = [int(t) for t in v]
+        if parser is not None:
+            v = _check_toml_value(parser, k, key, v)
         out[key] = v
     return out
+
+
+def _check_toml_value(parser: argparse.ArgumentParser, k: str, key: str, v: object) -> object:
+    """``v`` for option ``key`` converted and checked as the command line would (its type,
+    choices and range); a bad value is one :class:`ConfigError` naming the key."""
+    act = next(a for a in parser._actions if a.dest == key)
+    field = f"--spec key {k!r}"
+    if act.nargs == 0:  # a flag such as --no-tlog
+        if not isinstance(v, bool):
+            raise ConfigError(field, v, "true or false")
+        return v
+    if isinstance(v, bool) or (isinstance(v, (dict, list)) and key != "lipschitz_agents"):
+        raise ConfigError(field, v, f"what --{key.replace('_', '-')} takes (not true/false, "
+                          "not a list or table)")
+    if act.choices is not None:
+        if v not in act.choices:
+            raise ConfigError(field, v, " | ".join(map(str, act.choices)))
+        return v
+    conv = act.type
+    if key == "lipschitz_agents" or isinstance(v, Path) or conv is None or conv is Path:
+        if conv is None and not isinstance(v, str):
+            raise ConfigError(field, v, "a string")
+        return v
+    if conv is int and not isinstance(v, int):
+        raise ConfigError(field, v, "an integer")
+    try:
+        return conv(str(v))  # type: ignore[operator]
+    except (argparse.ArgumentTypeError, ValueError) as e:
+        raise ConfigError(field, v, str(e).split("allowed: ")[-1]) from None
 
 
 def _cmd_fleet(a: argparse.Namespace) -> int:
@@ -388,13 +487,26 @@ def _signing_key_file(path: Path | None) -> str | None:
 
 
 def _cmd_agent(a: argparse.Namespace) -> int:
+    from .fleet import FleetSpec
     from .worker import main as worker_main
 
+    try:
+        spec = FleetSpec.from_json(a.spec.read_text())
+    except OSError as e:
+        raise ConfigError("--spec", str(a.spec), "a readable spec file (fta-hil fleet --write-spec)",
+                          e.strerror or "") from None
+    except (ValueError, KeyError, TypeError) as e:
+        raise ConfigError("--spec", str(a.spec), "a JSON spec written by fta-hil fleet --write-spec",
+                          f"{type(e).__name__}: {e}") from None
     lo, _, hi = a.agents.partition("-")
     try:
         ids = (int(lo), int(hi or lo))
     except ValueError:
         raise ConfigError("--agents", a.agents, "A or A-B (0-based agent indices)") from None
+    if not 0 <= ids[0] <= ids[1] < spec.n:
+        raise ConfigError("--agents", a.agents, f"A or A-B with 0 <= A <= B <= {spec.n - 1} "
+                          f"(the spec has {spec.n} agents)")
+    _check_router_endpoint(a.router, "--router")
     key_file = _signing_key_file(a.signing_key)
     a.out.mkdir(parents=True, exist_ok=True)
     return worker_main(["--spec", str(a.spec), "--agents", f"{ids[0]}-{ids[1]}",
@@ -403,9 +515,20 @@ def _cmd_agent(a: argparse.Namespace) -> int:
                         *(["--signing-key", key_file] if key_file else [])])
 
 
+def _check_router_endpoint(endpoint: str, field: str) -> None:
+    """Refuse anything but a loopback ``tcp/127.0.0.1:PORT`` (or ``tcp/[::1]:PORT``) at once."""
+    from bridge.mesh.zenoh_bus import check_endpoint
+
+    try:
+        check_endpoint(endpoint, field)
+    except ValueError as e:
+        raise FtaHilError(str(e)) from None
+
+
 def _cmd_router(a: argparse.Namespace) -> int:
     from bridge.mesh.zenoh_bus import main as router_main
 
+    _check_router_endpoint(a.listen, "--listen")
     return router_main(["router", "--listen", a.listen, "--lease-ms", str(a.lease_ms)])
 
 
@@ -523,7 +646,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             return _cmd_simulate(a)
         if a.command == "fleet":
             if a.spec is not None:
-                _subparser(parser, "fleet").set_defaults(**load_fleet_toml(a.spec))
+                fp = _subparser(parser, "fleet")
+                fp.set_defaults(**load_fleet_toml(a.spec, fp))
                 a = parser.parse_args(argv)
             return _cmd_fleet(a)
         if a.command == "agent":
