@@ -19,7 +19,7 @@ import subprocess
 import sys
 import time
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -58,6 +58,10 @@ class FleetResult:
     equal_to_reference: bool | None
     max_diff_to_reference: float | None
     summary: dict[str, Any]
+    #: real time: every attitude -> command latency sample and every tick's start jitter (s),
+    #: all workers concatenated (also in ``timing.npz``); empty in lockstep
+    latency: Array = field(default_factory=lambda: np.zeros(0))
+    jitter: Array = field(default_factory=lambda: np.zeros(0))
 
 
 def _free_tcp_port() -> int:
@@ -238,6 +242,8 @@ def run_fleet(spec: FleetSpec, out: Path, *, workers: int = 1, timeout: float | 
     q = np.full((spec.steps + 1, spec.n, 4), np.nan)
     omega = np.zeros((spec.steps, spec.n, 3))
     stats: list[dict[str, Any]] = []
+    lat_parts: list[Array] = []
+    jit_parts: list[Array] = []
     for p in procs:
         if p.killed_at is not None:
             assert p.traj is not None
@@ -248,6 +254,9 @@ def run_fleet(spec: FleetSpec, out: Path, *, workers: int = 1, timeout: float | 
         st = json.loads(str(z["stats"]))
         st["role"] = p.role
         stats.append(st)
+        if "latency" in z.files:
+            lat_parts.append(np.asarray(z["latency"], dtype=np.float64))
+            jit_parts.append(np.asarray(z["jitter"], dtype=np.float64))
         first = int(st.get("timing", {}).get("first_tick", 0))
         q[first:, p.agents] = z["q"][first:]
         omega[first:, p.agents] = z["omega"][first:]
@@ -269,7 +278,11 @@ def run_fleet(spec: FleetSpec, out: Path, *, workers: int = 1, timeout: float | 
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     np.savez_compressed(out / "trajectory.npz", q=q, omega=omega,
                         x=so3.quat_log(q, libm=True), t=np.arange(spec.steps + 1) * spec.dt)
-    return FleetResult(spec, q, omega, wall, eq, diff, summary)
+    latency = np.concatenate(lat_parts) if lat_parts else np.zeros(0)
+    jitter = np.concatenate(jit_parts) if jit_parts else np.zeros(0)
+    if realtime:
+        np.savez_compressed(out / "timing.npz", latency=latency, jitter=jitter)
+    return FleetResult(spec, q, omega, wall, eq, diff, summary, latency, jitter)
 
 
 #: A restarted agent's process is started at the kill, loads its modules, and joins the mesh

@@ -1,7 +1,8 @@
 """One fleet worker process: ``python -m fta_hil.worker --spec SPEC --agents A-B --result R``.
 
 Runs agents ``A..B`` of the fleet spec in lockstep over the spec's transport and writes their
-trajectory (``q``, ``omega``) and timing to ``R`` (``.npz``). Exits 0 on success, 2 on bad
+trajectory (``q``, ``omega``) and timing to ``R`` (``.npz``; in real time also the raw
+``latency`` and ``jitter`` samples, s). Exits 0 on success, 2 on bad
 input, 3 when the fleet cannot proceed (a peer never answered).
 """
 
@@ -13,6 +14,7 @@ import os
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -162,7 +164,12 @@ def main(argv: list[str] | None = None) -> int:
                     stats["timing"] = w.timing()
                     stats["liveliness"] = w.liveliness
                     stats["start_at"] = w.start_at
-                np.savez(a.result, q=w.q, omega=w.omega, stats=json.dumps(stats, default=str))
+                # real time: the raw samples behind the timing statistics (for the plots)
+                samples: dict[str, Any] = {"latency": np.asarray(w.latency, dtype=np.float64),
+                           "jitter": np.asarray(w.jitter[w.first_tick:], dtype=np.float64)
+                           } if isinstance(w, RealtimeWorker) else {}
+                np.savez(a.result, q=w.q, omega=w.omega, stats=json.dumps(stats, default=str),
+                         **samples)
         finally:
             bus.close()  # type: ignore[attr-defined]
     except FleetError as e:
