@@ -288,3 +288,23 @@ def test_lockstep_fleet_plots(tmp_path: Path) -> None:
     assert d["rates_zoom_samples"] in (20, 21)
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["equal_to_reference"] is True
+
+
+def test_toml_examples_load_as_fleet_specs(tmp_path: Path) -> None:
+    from fta_hil.cli import _subparser, build_parser, load_fleet_toml
+
+    fleet = _subparser(build_parser(), "fleet")
+    blocks = [b for path in sorted(DOCS.glob("*.md"))
+              for b in re.findall(r"```toml\n(.*?)```", path.read_text(), re.S)]
+    assert blocks
+    for k, b in enumerate(blocks):
+        f = tmp_path / f"spec{k}.toml"
+        f.write_text(b)
+        assert load_fleet_toml(f, fleet)
+
+
+def test_readme_links_every_guide() -> None:
+    readme = (ROOT / "README.md").read_text()
+    guides = readme.split("## Guides", 1)[1].split("\n## ", 1)[0]
+    for page in sorted(DOCS.glob("*.md")):
+        assert f"(docs/{page.name})" in guides, page.name
