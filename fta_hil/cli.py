@@ -490,6 +490,7 @@ def _cmd_agent(a: argparse.Namespace) -> int:
     from .fleet import FleetSpec
     from .worker import main as worker_main
 
+    key_file = _signing_key_file(a.signing_key)  # checked first: a bad key is named at once
     try:
         spec = FleetSpec.from_json(a.spec.read_text())
     except OSError as e:
@@ -507,7 +508,6 @@ def _cmd_agent(a: argparse.Namespace) -> int:
         raise ConfigError("--agents", a.agents, f"A or A-B with 0 <= A <= B <= {spec.n - 1} "
                           f"(the spec has {spec.n} agents)")
     _check_router_endpoint(a.router, "--router")
-    key_file = _signing_key_file(a.signing_key)
     a.out.mkdir(parents=True, exist_ok=True)
     return worker_main(["--spec", str(a.spec), "--agents", f"{ids[0]}-{ids[1]}",
                         "--result", str(a.out / f"agents{ids[0]}-{ids[1]}.npz"),
