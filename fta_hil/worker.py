@@ -1,7 +1,8 @@
 """One fleet worker process: ``python -m fta_hil.worker --spec SPEC --agents A-B --result R``.
 
 Runs agents ``A..B`` of the fleet spec in lockstep over the spec's transport and writes their
-trajectory (``q``, ``omega``) and timing to ``R`` (``.npz``). Exits 0 on success, 2 on bad
+trajectory (``q``, ``omega``) and timing to ``R`` (``.npz``; in real time also the raw
+``latency`` and ``jitter`` samples, s). Exits 0 on success, 2 on bad
 input, 3 when the fleet cannot proceed (a peer never answered).
 """
 
@@ -191,6 +192,8 @@ def main(argv: list[str] | None = None) -> int:
                     stats["liveliness"] = w.liveliness
                     stats["start_at"] = w.start_at
                     arrays = _per_tick(w)
+                    # the raw samples behind the timing statistics (for the plots)
+                    arrays["latency"] = np.asarray(w.latency, dtype=np.float64)
                 arrays.update(q=w.q, omega=w.omega, stats=json.dumps(stats, default=str))
                 np.savez(a.result, **arrays)
         finally:
