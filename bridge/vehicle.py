@@ -196,7 +196,12 @@ class MavlinkVehicle:
         self.offboard_lost = True  # no setpoint yet
         self.time_s = 0.0
         self._interval = dict(_STREAMS)
+        # SYS_STATUS (pymavlink-encoded, the costly one) of a fleet's vehicles is spread over its
+        # period (golden-ratio phases by sysid: vehicle 1 at 0 s), so a worker's ticks do not
+        # all pay for it at once; HEARTBEAT stays at 0 s, in sysid order for ground stations
+        phase = ((sysid - 1) * 0.6180339887498949) % 1.0
         self._next_due = {mid: 0.0 for mid in _STREAMS}
+        self._next_due[mav2.MAVLINK_MSG_ID_SYS_STATUS] = phase / _STREAMS[mav2.MAVLINK_MSG_ID_SYS_STATUS]
         try:
             for name, local, remote in (("offboard", ports.offboard_local, ports.offboard_remote),
                                         ("gcs", ports.gcs_local, ports.gcs_remote)):
@@ -212,7 +217,7 @@ class MavlinkVehicle:
                 self._route[(only, streaming)] = tuple(
                     lk for lk in self.links if (only is None or lk.name == only)
                     and (not streaming or lk.name in stream_links))
-        self._due_min = 0.0  # earliest _next_due of any enabled stream
+        self._due_min = min(self._next_due.values())  # earliest due of any enabled stream
 
     def _new_mav(self, link_id: int) -> Any:
         m = mav2.MAVLink(None, srcSystem=self.sysid, srcComponent=_COMP)

@@ -82,7 +82,8 @@ def _of(msgs: list[Any], typ: str) -> list[Any]:
 
 def test_telemetry_streams_on_both_links(rig: Rig) -> None:
     v, gcs, off, _ = rig
-    v.service(0.0)
+    for k in range(100):  # one second: vehicle 3's 1 Hz streams are due at 0.236 s (its phase)
+        v.service(k * 0.01)
     for peer in (gcs, off):
         msgs = peer.recv(v)
         hb = _of(msgs, "HEARTBEAT")
