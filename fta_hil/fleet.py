@@ -261,6 +261,7 @@ class LockstepWorker:
         self.q = np.empty((spec.steps + 1, len(self.agents), 4))
         self.omega = np.zeros((spec.steps, len(self.agents), 3))
         self.t_wait_mesh = 0.0
+        self.t_barrier = 0.0  # of which: waiting for the neighbours' states (lockstep)
         self.t_wait_mav = 0.0
 
     def _wait_neighbours(self, k: int, timeout: float, agents: Sequence[LocalAgent]
@@ -356,7 +357,9 @@ class LockstepWorker:
         for group in (self._interior, self._boundary):
             if not group:
                 continue
+            tb = time.perf_counter()
             got = self._wait_neighbours(k, timeout, group)
+            self.t_barrier += time.perf_counter() - tb
             for a in group:
                 update = a.ctrl.table.update
                 for j, m in got[a.i].items():

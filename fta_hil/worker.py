@@ -180,7 +180,8 @@ def main(argv: list[str] | None = None) -> int:
                 w.run()
                 t_end = time.perf_counter()
                 stats = {"agents": ids, "setup_s": t_run - t0, "run_s": t_end - t_run,
-                         "mesh_wait_s": w.t_wait_mesh, "mavlink_wait_s": w.t_wait_mav,
+                         "mesh_wait_s": w.t_wait_mesh, "barrier_wait_s": w.t_barrier,
+                         "mavlink_wait_s": w.t_wait_mav,
                          "republished": w.republished,
                          "mesh": getattr(w.bus, "counters", {}),
                          "signing": spec.signing_key_file is not None,
