@@ -415,7 +415,7 @@ class RealtimeWorker(LockstepWorker):
     Tick ``k`` is scheduled at ``t0 + k h`` (sleep, then a short spin; with several workers,
     ``t0`` is the fleet's common start). In it, the mesh is drained once (neighbour states and
     liveliness: a neighbour whose token vanished leaves the neighbour sums at once); then, for
-    chunks of 8 local agents: each vehicle applies the newest setpoint it has received, its plant
+    chunks of 4 local agents: each vehicle applies the newest setpoint it has received, its plant
     advances ``h``, it sends ATTITUDE_QUATERNION on the offboard link; each controller takes
     that sample and the neighbour states (stamped with the receiving tick: older than
     ``FTA_STALE_TCK`` ticks they are left out), steps and answers; each vehicle takes the
@@ -460,7 +460,7 @@ class RealtimeWorker(LockstepWorker):
         #: agents whose attitude -> command chains run phase by phase together (plants, then
         #: controllers, then setpoints): the same code for several agents in a row runs warm,
         #: at the price of a latency of about a chunk's work
-        self._chunk = 8
+        self._chunk = 4
         self.liveliness: list[dict[str, Any]] = []
         self._listeners_of: dict[int, list[LocalAgent]] = {}
         for a in self.agents:
