@@ -196,12 +196,11 @@ class MavlinkVehicle:
         self.offboard_lost = True  # no setpoint yet
         self.time_s = 0.0
         self._interval = dict(_STREAMS)
-        # SYS_STATUS (pymavlink-encoded, the costly one) of a fleet's vehicles is spread over its
-        # period (golden-ratio phases by sysid: vehicle 1 at 0 s), so a worker's ticks do not
-        # all pay for it at once; HEARTBEAT stays at 0 s, in sysid order for ground stations
-        phase = ((sysid - 1) * 0.6180339887498949) % 1.0
-        self._next_due = {mid: 0.0 for mid in _STREAMS}
-        self._next_due[mav2.MAVLINK_MSG_ID_SYS_STATUS] = phase / _STREAMS[mav2.MAVLINK_MSG_ID_SYS_STATUS]
+        # a fleet's vehicles spread their streams over each period (golden-ratio phases by
+        # sysid: vehicle 1 at 0 s), so the ticks of a worker serving many of them share the
+        # cost evenly instead of paying for every vehicle's HEARTBEAT in the same tick
+        self._phase = ((sysid - 1) * 0.6180339887498949) % 1.0
+        self._next_due = {mid: self._phase / hz for mid, hz in _STREAMS.items()}
         try:
             for name, local, remote in (("offboard", ports.offboard_local, ports.offboard_remote),
                                         ("gcs", ports.gcs_local, ports.gcs_remote)):

@@ -432,6 +432,11 @@ class Console:
                     f.close()
 
 
+def _parm_name(sysid: int) -> str:
+    """The file MAVProxy saves a vehicle's parameters to (``mav.parm`` for system 1)."""
+    return "mav.parm" if sysid == 1 else f"mav_{sysid}_1.parm"
+
+
 def _parm_file(path: Path) -> dict[str, float]:
     return {k: float(v) for k, v in (ln.split() for ln in path.read_text().splitlines() if ln.strip())}
 
@@ -448,17 +453,21 @@ def test_mavproxy_sees_every_vehicle_fetches_and_edits_params_of_the_one_it_addr
     assert "--non-interactive" not in cmd
     mp = Console(_mavproxy_args(cmd, fleet.gcs_port, state), cwd=tmp_path)
     try:
-        _, t_first, _ = mp.expect(r"Detected vehicle 1:1 on link 0")
-        for v in (2, 3):
+        # MAVProxy addresses the first vehicle it hears (the vehicles' heartbeats are spread over
+        # the second by sysid, so which one that is depends on when it started listening)
+        _, t_first, m0 = mp.expect(r"Detected vehicle (\d):1 on link 0")
+        first = int(m0[1])
+        others = [v for v in (1, 2, 3) if v != first]
+        for v in others:
             mp.expect(rf"Detected vehicle {v}:1 on link 0")
         assert _bound_udp_hosts(fleet.gcs_port) == ["127.0.0.1"]
         # MAVFTP first, our NAK, the PARAM protocol at MAVProxy's next 1 Hz check
         i, t_params, _ = mp.expect(r"Received 16 parameters")
         first_fetch_s = t_params - t_first
         assert first_fetch_s < 5.0  # an unanswered MAVFTP open would take > 10 s of retries
-        i, _, _ = mp.expect(r"Saved 16 parameters to .*/mav\.parm", since=i)
-        p1 = _parm_file(state / "mav.parm")
-        want1 = fleet.params(1)
+        i, _, _ = mp.expect(rf"Saved 16 parameters to .*/{re.escape(_parm_name(first))}", since=i)
+        p1 = _parm_file(state / _parm_name(first))
+        want1 = fleet.params(first)
         assert set(p1) == {p[0] for p in PARAMS}
         for name in _float_params():
             assert p1[name] == pytest.approx(want1[name], rel=1e-5, abs=1e-6), name
@@ -469,13 +478,13 @@ def test_mavproxy_sees_every_vehicle_fetches_and_edits_params_of_the_one_it_addr
 
         # the other vehicles, one at a time: their own parameter lists
         fetch_s = [first_fetch_s]
-        for v in (2, 3):
+        for v in others:
             mp.send(f"vehicle {v}")
             i, t_set, _ = mp.expect(rf"Set vehicle {v}\b", since=i)
             i, t_got, _ = mp.expect(r"Received 16 parameters", since=i)
             fetch_s.append(t_got - t_set)
-            i, _, _ = mp.expect(rf"Saved 16 parameters to .*mav_{v}_1\.parm", since=i)  # written
-            pv = _parm_file(state / f"mav_{v}_1.parm")
+            i, _, _ = mp.expect(rf"Saved 16 parameters to .*/{re.escape(_parm_name(v))}", since=i)  # written
+            pv = _parm_file(state / _parm_name(v))
             assert pv["FTA_GAIN"] == pytest.approx(fleet.params(v)["FTA_GAIN"])
 
         # an edit on vehicle 2 reaches vehicle 2 only
@@ -490,7 +499,8 @@ def test_mavproxy_sees_every_vehicle_fetches_and_edits_params_of_the_one_it_addr
             mp.send(f"vehicle {v}")
             i, _, _ = mp.expect(rf"Set vehicle {v}\b", since=i)
             i = _fetch_until(mp, "FTA_ZERO_TOL", 0.0, since=i, tries=1)
-        print(f"\nMAVProxy {_version('MAVProxy')}: parameter list of vehicles 1, 2, 3 fetched in "
+        print(f"\nMAVProxy {_version('MAVProxy')}: parameter list of vehicles {first}, "
+              f"{others[0]}, {others[1]} fetched in "
               + ", ".join(f"{s:.2f}" for s in fetch_s) + " s (MAVFTP NAK, then PARAM_REQUEST_LIST)")
     finally:
         mp.stop(eof=True)  # MAVProxy has no exit command unless requireexit is set
