@@ -107,8 +107,8 @@ BAD = [
      "allowed: a JSON spec written by fta-hil fleet --write-spec"),
     (["agent", "--spec", "{spec}", "--agents", "5", "--router", "tcp/127.0.0.1:7447"],
      "--agents = '5' is not allowed; allowed: A or A-B with 0 <= A <= B <= 2"),
-    (["agent", "--spec", "{spec}", "--agents", "0", "--router", "tcp/10.1.2.3:7447"],
-     "address 10.1.2.3 is not loopback; allowed: 127.0.0.1 or [::1] only"),
+    (["agent", "--spec", "{spec}", "--agents", "0", "--router", "tcp/192.0.2.3:7447"],  # TEST-NET-1
+     "address 192.0.2.3 is not loopback; allowed: 127.0.0.1 or [::1] only"),
     (["router", "--listen", "tcp/127.0.0.1:99999"], "port 99999; allowed range [1, 65535]"),
     (["check", "theorem", "--trials", "0"], "--trials = 0 is not allowed; allowed: an integer >= 1"),
 ]

@@ -160,7 +160,8 @@ def test_signed_setpoint_and_param_set_from_a_keyed_peer_are_accepted(rig: Rig) 
     assert store.get("FTA_GAIN") == 2.5 and v.counters.params_set == 1
     assert _rejections(v) == (0, 0, 0)
     # the answer (PARAM_VALUE) and the telemetry are signed, and verify with the key in the peer
-    v.service(0.0)
+    for k in range(100):  # one second: every stream is due once (each at its vehicle's phase)
+        v.service(k * 0.01)
     bufs = good.recv_raw(v)
     msgs = [m for b in bufs for m in good.mav.parse_buffer(b) or []]
     types = {m.get_type() for m in msgs}
