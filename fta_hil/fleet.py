@@ -331,8 +331,7 @@ class LockstepWorker:
             while pending:
                 rest = []
                 for a in pending:
-                    a.offboard.poll(limit=1)  # lockstep: exactly one sample is on its way
-                    s = a.offboard.latest
+                    s = a.offboard.take(ms)  # lockstep: exactly one sample is on its way
                     if s is not None and s.time_boot_ms == ms:
                         q = s.q
                         a.ctrl.set_attitude(q[0], q[1], q[2], q[3])
@@ -368,9 +367,7 @@ class LockstepWorker:
         while waiting:
             still: list[LocalAgent] = []
             for ag in waiting:
-                v = ag.vehicle
-                v.poll(t, only="offboard", limit=1)
-                if v.setpoint.time_boot_ms != ms:
+                if not ag.vehicle.take_setpoint(ms, t):
                     still.append(ag)
             waiting = still
             if waiting and time.monotonic() > deadline:
