@@ -38,18 +38,20 @@ def _bus(spec: FleetSpec, router: str | None, listen: str | None = None,
         return CanBus(CanConfig(interface="virtual", channel=f"fta-{spec.fleet}"))
     from bridge.mesh.zenoh_bus import ZenohBus, ZenohConfig
 
-    # lockstep must not lose a state (a lost one stalls the fleet): block on congestion;
-    # real time prefers the newest state to an old one: drop
+    # lockstep must not lose a state (a lost one stalls the fleet): block on congestion; and a
+    # peer is waiting for each state, so it goes out at once (express, no batching). Real time
+    # prefers the newest state to an old one: drop, and batch
     cc = "block" if spec.mode == "lockstep" else "drop"
+    express = spec.mode == "lockstep"
     if listen is not None:  # peer mode: listen here, connect to the neighbour workers
         peers = tuple(f"tcp/{p}" for p in (connect or "").split(",") if p)
         return ZenohBus(spec.fleet, ZenohConfig(mode="peer", listen=(f"tcp/{listen}",),
-                                                 connect=peers, congestion=cc))
+                                                 connect=peers, congestion=cc, express=express))
     if router is None:
         raise FtaHilError("transport zenoh needs --zenoh-router tcp/127.0.0.1:PORT or "
                           "--zenoh-listen 127.0.0.1:PORT")
     return ZenohBus(spec.fleet, ZenohConfig(mode="client", listen=(), connect=(router,),
-                                            congestion=cc))
+                                            congestion=cc, express=express))
 
 
 def _prefault(w: RealtimeWorker) -> None:
