@@ -174,19 +174,24 @@ def test_kill_and_restart_over_zenoh(tmp_path: Path) -> None:
     assert 0.0 <= k["max_noticed_after_periods"] < 3.0  # the bound
     assert k["remaining_graph_connected"] is True and k["remaining_components"] == [[0, 1, 3, 4]]
     assert k["rejoined"] is True and k["restart_tick"] == 220
-    assert all(v is not None and -20 < v < 10 for v in k["rejoin_seen_after_restart_periods"].values())
+    restart = [w for w in res.summary["workers_stats"] if w["role"] == "restart"]
+    assert len(restart) == 1 and restart[0]["agents"] == [2]
+    # it runs from its restart tick, or joins at the current one if it came up late (a slow
+    # machine: it loads its modules from the kill on); its token appears up to 0.15 s early
+    k1 = int(restart[0]["timing"]["first_tick"])
+    assert 220 <= k1 <= 260 and restart[0]["timing"]["late_start_ticks"] == k1 - 220
+    late = k1 - 220
+    assert all(v is not None and -20 < v < 10 + late
+               for v in k["rejoin_seen_after_restart_periods"].values())
     # while down (after its last row, before the restart) the body kept its attitude
     last = k["ticks_before_kill"]
     assert 95 <= last <= 110
-    held = res.q[last:220, 2]
+    held = res.q[last:k1, 2]
     assert len(held) > 100 and np.array_equal(held, np.broadcast_to(held[0], held.shape))
     # the restart starts from that attitude (through log and exp), then moves again
-    assert np.max(np.abs(res.q[220, 2] - held[0])) < 1e-12
-    assert np.max(np.abs(res.q[240, 2] - held[0])) > 1e-3
+    assert np.max(np.abs(res.q[k1, 2] - held[0])) < 1e-12
+    assert np.max(np.abs(res.q[k1 + 20, 2] - held[0])) > 1e-3
     assert not np.isnan(res.q).any()
-    restart = [w for w in res.summary["workers_stats"] if w["role"] == "restart"]
-    assert len(restart) == 1 and restart[0]["agents"] == [2]
-    assert restart[0]["timing"]["first_tick"] >= 220
     assert res.summary["final_disagreement"] < 1e-3 < res.summary["initial_disagreement"]
 
 
