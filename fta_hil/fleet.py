@@ -11,12 +11,17 @@ has answered tick ``k``. One tick, for the agents of one worker:
    SET_ATTITUDE_TARGET stamped with the same ``time_boot_ms``;
 4. each vehicle waits for the setpoint answering tick ``k`` and its plant holds it for ``h``.
 
+The agents with a neighbour in another worker go first in every step, and their states go out
+as one batch before the others': the interior agents step while those states travel.
+
 Everything crosses real sockets (MAVLink 2 over loopback UDP; the mesh), so the trajectory is
 that of :class:`fta_hil.reference.ReferenceFleet` with the matching :class:`WireModel`
 (float32 MAVLink fields, the mesh's quantisation) — bit for bit.
 
 Real time (:class:`RealtimeWorker`): wall-clock loops at the control rate; nothing waits, a
-command reaches its plant at the next tick, and misses, jitter and latency are measured.
+command reaches its plant at the next tick, and misses, jitter and latency are measured. Faults
+(:mod:`fta_hil.faults`) are injected there: a lossy, slow mesh, and liveliness losses that
+take a dead neighbour out of the sums at once.
 """
 
 from __future__ import annotations
