@@ -367,18 +367,7 @@ class NeighbourBus(abc.ABC):
         Older messages from the same sender are superseded (latest value wins). Ordered as the
         neighbours were given to :meth:`attach`.
         """
-        with self._lock:
-            loc = self._local(agent)
-            self._pump()
-            out: list[StateMsg] = []
-            for n in loc.neighbours:
-                h = loc.history.get(n)
-                if h:
-                    m = h[-1]
-                    if m.seq > loc.returned.get(n, -1):
-                        out.append(m)
-                        loc.returned[n] = m.seq
-            return out
+        return self.poll_many([agent])[agent]
 
     def poll_many(self, agents: Sequence[int]) -> dict[int, list[StateMsg]]:
         """:meth:`poll` for several local agents at once (the transport is drained once)."""
@@ -409,45 +398,7 @@ class NeighbourBus(abc.ABC):
 
         A neighbour not yet seen alive is not waited for: call :meth:`wait_alive` first.
         """
-        t = check_int(tick, "tick", _TICK_MIN, _TICK_MAX)
-        limit = check_seconds(timeout, "timeout")
-        deadline = time.monotonic() + limit
-        pause = 0.0
-        while True:
-            with self._lock:
-                loc = self._local(agent)
-                if loc.ref_tick is None or t > loc.ref_tick:
-                    loc.ref_tick = t
-                self._pump()
-                missing = False
-                for n in self._alive_of(loc):
-                    h = loc.history.get(n)
-                    if not h or h[-1].tick < t:
-                        missing = True
-                        break
-                if not missing:
-                    break
-            remaining = deadline - time.monotonic()
-            if remaining <= 0.0:
-                break
-            self._idle(min(pause, remaining), remaining)
-            pause = _next_pause(pause, limit - remaining)
-        with self._lock:
-            loc = self._local(agent)
-            result: dict[int, StateMsg] = {}
-            for n in loc.neighbours:
-                h = loc.history.get(n)
-                if not h:
-                    continue
-                pick = h[-1]
-                for m in h:
-                    if m.tick >= t:
-                        pick = m
-                        break
-                result[n] = pick
-                if pick.seq > loc.returned.get(n, -1):
-                    loc.returned[n] = pick.seq
-            return result
+        return self.wait_many(tick, [agent], timeout)[agent]
 
     def wait_many(self, tick: int, agents: Sequence[int], timeout: float
                   ) -> dict[int, dict[int, StateMsg]]:
