@@ -102,6 +102,8 @@ __all__ = [
     "MSG_ID_ATTITUDE_TARGET",
     "MSG_ID_HEARTBEAT",
     "MSG_ID_SET_ATTITUDE_TARGET",
+    "PAYLOAD_ATTITUDE_QUATERNION",
+    "PAYLOAD_SET_ATTITUDE_TARGET",
     "Attitude",
     "AttitudeQuaternion",
     "AttitudeTarget",
@@ -192,6 +194,9 @@ _P_ATTITUDE = struct.Struct("<Iffffff")
 _P_ATTITUDE_QUATERNION = struct.Struct("<Ifffffff4f")
 _P_SET_ATTITUDE_TARGET = struct.Struct("<I4fffffBBB3f")
 _P_ATTITUDE_TARGET = struct.Struct("<I4fffffB")
+#: Full-length payload structs for :meth:`FastParser.single` (fields in wire order)
+PAYLOAD_ATTITUDE_QUATERNION = _P_ATTITUDE_QUATERNION
+PAYLOAD_SET_ATTITUDE_TARGET = _P_SET_ATTITUDE_TARGET
 
 _ZEROS = bytes(64)  # zero fill for a truncated payload (the longest here is 51 bytes)
 
@@ -872,6 +877,28 @@ class FastParser:
         self._frames += len(out)
         self.reject_total = c[_BAD_CRC] + c[_TRUNCATED] + c[_BAD_MAGIC] + c[_BAD_INCOMPAT] + c[_UNVERIFIED]
         return out
+
+    def single(self, data: bytes, msgid: int, payload: struct.Struct) -> tuple[Any, ...] | None:
+        """The payload fields of ``data`` if it is exactly one unsigned MAVLink 2 frame of
+        ``msgid`` (< 256) with a good checksum, unpacked with ``payload`` (the message's
+        full-length struct: a truncated payload is zero-extended, as the protocol says); else
+        None, and nothing is counted: the caller hands ``data`` to :meth:`feed`, which decodes
+        or counts whatever it holds. The header is in ``data``: seq ``data[4]``, sysid
+        ``data[5]``, compid ``data[6]``.
+
+        The receive hot path: a loop that expects one message per datagram (an offboard link)
+        skips the general dispatch and the frame tuple."""
+        n = len(data)
+        if (n < 12 or data[0] != 0xFD or data[2] != 0 or n != 12 + data[1] or data[7] != msgid
+                or data[8] != 0 or data[9] != 0):
+            return None
+        body = data[1 : n - 2]
+        if (crc_hqx(_REV8_ONE[self._extras[msgid]], crc_hqx(body.translate(_REV8), 0xFFFF))
+                != (_REV8[data[n - 2]] << 8) | _REV8[data[n - 1]]):
+            return None
+        self._frames += 1
+        values: tuple[Any, ...] = payload.unpack_from(body + _ZEROS, 9)
+        return values
 
     def feed_stream(self, chunk: bytes | bytearray | memoryview) -> list[Frame]:
         """Decode the frames completed by ``chunk``; keeps an incomplete tail (at most one frame,

@@ -13,7 +13,15 @@ from typing import Any, NamedTuple
 
 from pymavlink.dialects.v20 import common as mav2
 
-from .mavcodec import AttitudeQuaternion, FastParser, Heartbeat, RawFrame, encode_set_attitude_target
+from .mavcodec import (
+    MSG_ID_ATTITUDE_QUATERNION,
+    PAYLOAD_ATTITUDE_QUATERNION,
+    AttitudeQuaternion,
+    FastParser,
+    Heartbeat,
+    RawFrame,
+    encode_set_attitude_target,
+)
 from .net import Endpoint, UdpLink
 from .signing import SignatureVerifier, Verdict, WallClockSigning
 from .vehicle import TYPE_MASK_BODY_RATES
@@ -23,6 +31,9 @@ __all__ = ["AttitudeSample", "OffboardLink"]
 _ONBOARD = mav2.MAV_COMP_ID_ONBOARD_COMPUTER
 _AUTOPILOT = mav2.MAV_COMP_ID_AUTOPILOT1
 _NO_ATTITUDE = (1.0, 0.0, 0.0, 0.0)  # ignored (type_mask), sent as the identity
+_AQ = MSG_ID_ATTITUDE_QUATERNION
+_P_AQ = PAYLOAD_ATTITUDE_QUATERNION
+_new_sample: Any = tuple.__new__  # a NamedTuple from a tuple, without its keyword __new__
 
 
 class AttitudeSample(NamedTuple):
@@ -93,14 +104,32 @@ class OffboardLink:
         arrives (returned), the socket is empty, or ``limit`` datagrams were read; then the
         newest sample read, or None. For a loop that has just made the vehicle send that
         sample: one ``recvfrom`` in the common case, where :meth:`poll` needs a second one
-        to find the socket empty."""
+        to find the socket empty. A datagram that is one unsigned ATTITUDE_QUATERNION of the
+        target is decoded in place; anything else goes the general way (counted there)."""
         newest: AttitudeSample | None = None
-        recv = self.udp.recv_one
+        udp = self.udp  # its remote is the vehicle: no peer to learn, recvfrom directly
+        recvfrom = udp.sock.recvfrom
+        size = udp.MAX_DATAGRAM
+        single = self._parser.single
+        fast = not self._signed
+        target = self.target
         got: list[AttitudeSample] = []
         for _ in range(limit):
-            data = recv()
-            if data is None:  # nothing waiting
+            try:
+                data = recvfrom(size)[0]
+            except (BlockingIOError, InterruptedError):  # nothing waiting
                 break
+            except OSError:  # ICMP port unreachable surfaced on a later recv
+                continue
+            udp.received += 1
+            v = single(data, _AQ, _P_AQ) if fast else None
+            if v is not None and data[5] == target:
+                newest = self.latest = _new_sample(AttitudeSample, (v[0], (v[1], v[2], v[3], v[4]),
+                                                                    (v[5], v[6], v[7])))
+                self.samples += 1
+                if v[0] >= until_ms:
+                    break
+                continue
             self._datagram(data, got)
             if got:
                 newest = got[-1]

@@ -39,6 +39,8 @@ from pymavlink.dialects.v20 import common as mav2
 from firmware_model.params import PARAMS, ParamStore, check_value, param_index
 
 from .mavcodec import (
+    MSG_ID_SET_ATTITUDE_TARGET,
+    PAYLOAD_SET_ATTITUDE_TARGET,
     FastParser,
     RawFrame,
     SetAttitudeTarget,
@@ -62,6 +64,8 @@ __all__ = [
 #: SET_ATTITUDE_TARGET type_mask for "body rates only": ignore thrust (64) and attitude (128).
 TYPE_MASK_BODY_RATES = 64 | 128
 _IGNORE_RATES = 1 | 2 | 4
+_SAT = MSG_ID_SET_ATTITUDE_TARGET
+_P_SAT = PAYLOAD_SET_ATTITUDE_TARGET
 _HEARTBEAT = mav2.MAVLINK_MSG_ID_HEARTBEAT
 _COMP = mav2.MAV_COMP_ID_AUTOPILOT1
 _CAPS = (mav2.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mav2.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
@@ -413,18 +417,40 @@ class MavlinkVehicle:
     def take_setpoint(self, time_boot_ms: int, t: float | None = None, limit: int = 64) -> bool:
         """Handle offboard datagrams one at a time until the setpoint stamped ``time_boot_ms``
         is in force (True), the socket is empty or ``limit`` were read (False). For a loop
-        that has just sent that setpoint: one ``recvfrom`` in the common case."""
-        link = self.links[0]
-        recv = link.udp.recv_one
-        now = self.time_s if t is None else t
+        that has just sent that setpoint: one ``recvfrom`` in the common case. A datagram that
+        is one unsigned SET_ATTITUDE_TARGET is decoded in place (same checks and counters as
+        :meth:`poll`); anything else goes the general way."""
         sp = self.setpoint
         if sp.time_boot_ms == time_boot_ms:
             return True
+        link = self.links[0]
+        udp = link.udp  # its remote is the offboard port: no peer to learn, recvfrom directly
+        recvfrom = udp.sock.recvfrom
+        size = udp.MAX_DATAGRAM
+        single = link.parser.single
+        fast = self._verifier is None
+        sysid = self.sysid
+        c = self.counters
+        now = self.time_s if t is None else t
         for _ in range(limit):
-            data = recv()
-            if data is None:
+            try:
+                data = recvfrom(size)[0]
+            except (BlockingIOError, InterruptedError):
                 return False
-            self._datagram(link, data, now)
+            except OSError:  # ICMP port unreachable surfaced on a later recv
+                continue
+            udp.received += 1
+            v = single(data, _SAT, _P_SAT) if fast else None
+            if v is not None and (v[9] == sysid or v[9] == 0):
+                if self.tlog is not None:
+                    self._log(data)
+                c.received += 1
+                bt = c.by_type
+                bt["SET_ATTITUDE_TARGET"] = bt.get("SET_ATTITUDE_TARGET", 0) + 1
+                # fields: time_boot_ms, q[4], roll, pitch, yaw rates, thrust, target sys/comp, mask
+                self._setpoint(v[11], v[5], v[6], v[7], v[0], now)
+            else:
+                self._datagram(link, data, now)
             if sp.time_boot_ms == time_boot_ms:
                 return True
         return False
@@ -491,24 +517,30 @@ class MavlinkVehicle:
             handler(self, link, msg, now)
 
     def _on_set_attitude_target(self, link: _Link, msg: Any, now: float) -> None:
-        p, q, r = float(msg.body_roll_rate), float(msg.body_pitch_rate), float(msg.body_yaw_rate)
-        rates = (p, q, r)
+        self._setpoint(msg.type_mask, float(msg.body_roll_rate), float(msg.body_pitch_rate),
+                       float(msg.body_yaw_rate), int(msg.time_boot_ms), now)
+
+    def _setpoint(self, type_mask: int, p: float, q: float, r: float, time_boot_ms: int,
+                  now: float) -> None:
+        """A SET_ATTITUDE_TARGET's body rates (rad/s, FRD): in force from ``now``, or refused
+        (counted, and said in a STATUSTEXT) if they are ignored by ``type_mask``, NaN or beyond
+        ``max_body_rate``."""
         lim = self.max_body_rate
-        if msg.type_mask & _IGNORE_RATES or not (-lim <= p <= lim and -lim <= q <= lim
-                                                 and -lim <= r <= lim):  # False for NaN too
+        if type_mask & _IGNORE_RATES or not (-lim <= p <= lim and -lim <= q <= lim
+                                             and -lim <= r <= lim):  # False for NaN too
             self.counters.setpoints_rejected += 1
             # STATUSTEXT holds 50 characters: the field, the value and what is allowed
-            if msg.type_mask & _IGNORE_RATES:
-                why = f"type_mask={msg.type_mask}: rates ignored, bits 0-2"
+            if type_mask & _IGNORE_RATES:
+                why = f"type_mask={type_mask}: rates ignored, bits 0-2"
             else:
-                bad = next(v for v in rates if not -lim <= v <= lim)
+                bad = next(v for v in (p, q, r) if not -lim <= v <= lim)
                 why = f"rate {bad:.3g} rad/s refused: |w|<={lim:g}"
             self.statustext(mav2.MAV_SEVERITY_WARNING, f"SET_ATT_TGT {why}"[:50])
             return
         sp = self.setpoint  # updated in place (the plant reads it every tick)
-        sp.omega = rates
+        sp.omega = (p, q, r)
         sp.received_at = now
-        sp.time_boot_ms = int(msg.time_boot_ms)
+        sp.time_boot_ms = time_boot_ms
         sp.count += 1
         self.counters.setpoints += 1
         if self.offboard_lost:

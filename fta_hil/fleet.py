@@ -458,6 +458,9 @@ class RealtimeWorker(LockstepWorker):
         #: at the price of a latency of about a chunk's work
         self._chunk = 4
         self.liveliness: list[dict[str, Any]] = []
+        #: time spent draining the mesh and publishing on it (s, whole run)
+        self.t_mesh_rx = 0.0
+        self.t_mesh_tx = 0.0
         self._listeners_of: dict[int, list[LocalAgent]] = {}
         for a in self.agents:
             for j in a.neighbours:
@@ -507,7 +510,9 @@ class RealtimeWorker(LockstepWorker):
             a.vehicle.poll(t, only="gcs")
         # neighbour states that arrived since the last tick, for every local agent at once (one
         # drain of the transport; a local neighbour's state of this tick is taken next tick)
+        tm0 = now()
         heard = bus.poll_many(self._ids)
+        self.t_mesh_rx += now() - tm0
         for tm, j, alive in bus.take_liveliness_events():
             self.liveliness.append({"t": tm, "tick": k, "agent": j, "alive": alive})
             if not alive:  # gone (its token vanished): out of the neighbour sums at once
@@ -559,7 +564,9 @@ class RealtimeWorker(LockstepWorker):
         self.n_latency = nl
         # the states go out together (the other workers read them at their next tick anyway)
         if states:
+            tm0 = now()
             bus.publish_many(k, states)
+            self.t_mesh_tx += now() - tm0
         self.omega[k] = omegas
         self.q[k + 1] = qs
 
@@ -588,6 +595,8 @@ class RealtimeWorker(LockstepWorker):
             "latency_p50_s": float(np.nanpercentile(lat, 50)),
             "latency_p99_s": float(np.nanpercentile(lat, 99)),
             "latency_samples": float(self.n_latency),
+            "mesh_rx_mean_s": self.t_mesh_rx / max(1, ran),
+            "mesh_tx_mean_s": self.t_mesh_tx / max(1, ran),
         }
 
 

@@ -299,6 +299,80 @@ def test_encode_equals_pymavlink_and_both_decoders_agree(name: str, data: st.Dat
     assert parser.pending == 0 and parser.stats.rejects == 0
 
 
+_SINGLE = {
+    "ATTITUDE_QUATERNION": mc.PAYLOAD_ATTITUDE_QUATERNION,
+    "SET_ATTITUDE_TARGET": mc.PAYLOAD_SET_ATTITUDE_TARGET,
+}
+
+
+@pytest.mark.parametrize("name", list(_SINGLE))
+@settings(derandomize=True, max_examples=250, deadline=None)
+@given(data=st.data())
+def test_single_frame_fast_path_equals_pymavlink(name: str, data: st.DataObject) -> None:
+    """FastParser.single (the offboard links' receive path) gives pymavlink's field values, in
+    wire order, for every payload length the truncation leaves."""
+    spec = SPECS[name]
+    seq, sysid, compid = data.draw(HEADER)
+    args = data.draw(message_args(spec))
+    frame = pym_pack(spec, seq, sysid, compid, args)
+    parser = mc.FastParser()
+    values = parser.single(frame, spec.msgid, _SINGLE[name])
+    assert values is not None
+    assert (frame[4], frame[5], frame[6]) == (seq, sysid, compid)
+    flat: list[Any] = list(values)
+    # the typed decoder (itself tested against pymavlink above) names the fields: the tuple
+    # holds them in wire order
+    typed = only_frame(frame)
+    for field, want in args.items():
+        assert same_value(getattr(typed, field), want), field
+    wire = [typed.time_boot_ms]
+    if name == "ATTITUDE_QUATERNION":
+        wire += [typed.q1, typed.q2, typed.q3, typed.q4, typed.rollspeed, typed.pitchspeed,
+                 typed.yawspeed, *typed.repr_offset_q]
+    else:
+        wire += [*typed.q, typed.body_roll_rate, typed.body_pitch_rate, typed.body_yaw_rate,
+                 typed.thrust, typed.target_system, typed.target_component, typed.type_mask,
+                 *typed.thrust_body]
+    assert same_value(flat, wire)
+    assert parser.stats.frames == 1 and parser.reject_total == 0
+
+
+@pytest.mark.parametrize("name", list(_SINGLE))
+def test_single_frame_fast_path_declines_everything_else(name: str) -> None:
+    """Anything but exactly one unsigned, intact frame of the message asked for is declined
+    (None) and counts nothing: the caller hands it to feed(), which decodes or counts it."""
+    spec = SPECS[name]
+    payload = _SINGLE[name]
+    args = {n: (0.25 if k == "f32" else 3 if k.startswith("u") else _ZERO[k]) for n, k, _ in spec.fields}
+    good = pym_pack(spec, 5, 2, 1, args)
+    other = SPECS["HEARTBEAT"]
+    hb = pym_pack(other, 5, 2, 1, {n: 1 for n, _, _ in other.fields})
+    flipped = bytearray(good)
+    flipped[-1] ^= 0x01
+    signer = pym(5, 2, 1)
+    signer.signing.secret_key = bytes(range(32))
+    signer.signing.link_id = 0
+    signer.signing.timestamp = 1
+    signer.signing.sign_outgoing = True
+    signed = getattr(signer, spec.pym_name + "_encode")(**args).pack(signer)
+    assert signed[2] == 1  # MAVLINK_IFLAG_SIGNED
+    declined = {
+        "two frames": good + good,
+        "bad crc": bytes(flipped),
+        "other message": hb,
+        "signed": signed,
+        "mavlink 1": pym_pack(spec, 5, 2, 1, args, force_mavlink1=True),
+        "cut": good[:-1],
+        "empty": b"",
+        "junk": bytes(40),
+    }
+    parser = mc.FastParser()
+    for why, data in declined.items():
+        assert parser.single(data, spec.msgid, payload) is None, why
+    assert parser.stats.frames == 0 and parser.reject_total == 0
+    assert parser.single(good, spec.msgid, payload) is not None
+
+
 @pytest.mark.parametrize("name", list(SPECS))
 def test_all_zero_message_keeps_one_payload_byte(name: str) -> None:
     spec = SPECS[name]

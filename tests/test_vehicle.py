@@ -184,14 +184,26 @@ def test_commands_autopilot_version_unsupported_and_ftp(rig: Rig) -> None:
     assert p[3] == 129 and p[5] == 4 and p[12] == 10 and struct.unpack_from("<H", p)[0] == 8
 
 
-def test_setpoints_offboard_loss_and_recovery(rig: Rig) -> None:
+@pytest.mark.parametrize("reader", ["poll", "take_setpoint"])
+def test_setpoints_offboard_loss_and_recovery(rig: Rig, reader: str) -> None:
+    """The same checks whichever way the setpoint is read: poll() (the general path) or
+    take_setpoint() (the real-time loop's single-frame fast path)."""
     v, gcs, off, _ = rig
     port = v.links[0].udp.port
 
     def setpoint(t: float, rates: tuple[float, float, float], mask: int = TYPE_MASK_BODY_RATES) -> None:
-        msg = off.mav.set_attitude_target_encode(int(t * 1000), 3, 1, mask, [1, 0, 0, 0], *rates, 0.0)
+        ms = int(t * 1000)
+        msg = off.mav.set_attitude_target_encode(ms, 3, 1, mask, [1, 0, 0, 0], *rates, 0.0)
         off.send(msg, port)
-        off.recv(v, t=t, rounds=3)
+        if reader == "poll":
+            off.recv(v, t=t, rounds=3)
+            return
+        handled = v.counters.setpoints + v.counters.setpoints_rejected
+        for _ in range(50):  # bounded: a loopback datagram arrives within microseconds
+            v.take_setpoint(ms, t)
+            if v.counters.setpoints + v.counters.setpoints_rejected > handled:
+                break
+            time.sleep(0.001)
 
     v.service(0.0)
     assert v.offboard_lost and v.applied_rates() == (0.0, 0.0, 0.0)
@@ -220,6 +232,39 @@ def test_setpoints_offboard_loss_and_recovery(rig: Rig) -> None:
     setpoint(1.3, (0.0, 0.0, 0.2))
     assert not v.offboard_lost and v.applied_rates()[2] == pytest.approx(0.2)
     assert any("resumed" in m.text for m in _of(gcs.recv(v), "STATUSTEXT"))
+
+
+def test_take_setpoint_counts_and_logs_as_poll_does(rig: Rig) -> None:
+    """take_setpoint's fast path: a setpoint for another system is counted and not applied,
+    a corrupt datagram is counted, and every datagram read is in the tlog."""
+    v, _, off, _ = rig
+    port = v.links[0].udp.port
+    sent = []
+
+    def put(data: bytes) -> None:
+        off.link._peer = ("127.0.0.1", port)
+        off.link.send(data)
+        sent.append(data)
+
+    def sat(ms: int, target: int, p: float) -> bytes:
+        frame: bytes = off.mav.set_attitude_target_encode(
+            ms, target, 1, TYPE_MASK_BODY_RATES, [1, 0, 0, 0], p, 0.0, 0.0, 0.0).pack(off.mav)
+        return frame
+
+    put(sat(10, 9, 0.5))  # for system 9: not ours
+    bad = bytearray(sat(20, 3, 0.5))
+    bad[-3] ^= 0x10
+    put(bytes(bad))
+    put(sat(30, 0, 0.75))  # target 0: broadcast, ours too
+    for _ in range(50):
+        if v.take_setpoint(30, 0.03):
+            break
+        time.sleep(0.001)
+    c = v.counters
+    assert (c.wrong_target, c.bad_frames, c.setpoints, c.received) == (1, 1, 1, 2)
+    assert v.setpoint.time_boot_ms == 30 and v.applied_rates()[0] == pytest.approx(0.75)
+    log = v.tlog.getvalue()  # type: ignore[union-attr]
+    assert all(d in log for d in sent)
 
 
 def test_garbage_is_counted_and_the_tlog_records_traffic(rig: Rig) -> None:
