@@ -835,6 +835,9 @@ class ParseStats:
         return self.bad_crc + self.truncated + self.bad_magic + self.bad_incompat + self.unverified
 
 
+_COMMON_EXTRAS: dict[int, int] = dict(COMMON_CRC_EXTRAS)  # read-only by convention
+
+
 class FastParser:
     """Incremental decoder for one link; counts what it rejects and never raises on bad bytes.
 
@@ -849,7 +852,9 @@ class FastParser:
     """
 
     def __init__(self, *, crc_extras: Mapping[int, int] | None = None) -> None:
-        self._extras = dict(_extras_table(crc_extras))
+        # the default table is one dict shared by every parser: a worker with hundreds of
+        # links keeps a single copy warm in cache
+        self._extras = _COMMON_EXTRAS if crc_extras is None else dict(_extras_table(crc_extras))
         self._pending = b""
         self._counts = [0] * 7
         self._frames = 0

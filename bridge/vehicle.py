@@ -139,12 +139,15 @@ class Counters:
 
 
 class _Link:
-    __slots__ = ("mav", "name", "parser", "udp")
+    """One of the vehicle's UDP links: its socket, MAVLink sequence number and parsers."""
+
+    __slots__ = ("mav", "name", "parser", "seq", "udp")
 
     def __init__(self, name: str, udp: UdpLink, mav: Any) -> None:
         self.name = name
         self.udp = udp
-        self.mav = mav
+        self.mav = mav  # pymavlink: cold-path encoding (and signing); its seq is set per pack
+        self.seq = 0  # the link's MAVLink sequence number, shared by both encoders
         self.parser = FastParser()  # hot path (unsigned links); the rest goes to pymavlink
 
 
@@ -237,8 +240,10 @@ class MavlinkVehicle:
 
     def _send(self, msg: Any, *, only: str | None = None) -> None:
         for link in self._route[(only, self._streaming)]:
-            buf = msg.pack(link.mav)
-            link.mav.seq = (link.mav.seq + 1) % 256
+            mav = link.mav
+            mav.seq = link.seq
+            buf = msg.pack(mav)
+            link.seq = (link.seq + 1) & 0xFF
             self._put(link, buf)
 
     def _put(self, link: _Link, buf: bytes) -> None:
@@ -251,8 +256,8 @@ class MavlinkVehicle:
         """Send a frame built by ``encode(seq)`` (the fast codec) on the links it is due on; a
         signed vehicle goes through pymavlink instead (see the callers)."""
         for link in self._route[(only, self._streaming)]:
-            seq = link.mav.seq
-            link.mav.seq = (seq + 1) & 0xFF
+            seq = link.seq
+            link.seq = (seq + 1) & 0xFF
             self._put(link, encode(seq))
 
     def _log(self, buf: bytes) -> None:
@@ -292,8 +297,8 @@ class MavlinkVehicle:
         ms = round(self.time_s * 1000.0) & 0xFFFFFFFF
         sysid = self.sysid  # the hot-path codec: byte-identical to pymavlink (tested)
         for link in self._route[(only, self._streaming)]:
-            seq = link.mav.seq
-            link.mav.seq = (seq + 1) & 0xFF
+            seq = link.seq
+            link.seq = (seq + 1) & 0xFF
             self._put(link, encode_attitude_quaternion(seq, sysid, _COMP, ms, w, x, y, z, p, q, r))
 
     def send_attitude(self) -> None:

@@ -720,6 +720,35 @@ def test_zenoh_binds_only_loopback() -> None:
         assert not any(s.startswith("udp") for s in socks), socks
 
 
+def test_zenoh_does_not_subscribe_to_its_own_agents() -> None:
+    """A bus serving agents 0 and 1 (neighbours of each other) and 2 (neighbour of remote 5)
+    subscribes over Zenoh to 5 only, whichever order the agents attach in: a subscription to
+    a local agent would make its publisher matched, and every one of its puts routed, for
+    nothing (the base class delivers it). The remote state still arrives, and 0 hears 1."""
+    p1, p2 = free_port(), free_port()
+    with ZenohBus("own", ZenohConfig.peer(p1)) as a, ZenohBus("own", ZenohConfig.peer(p2, [p1])) as b:
+        a.attach(0, [1])  # 1 is not attached yet: subscribed to, then dropped when it attaches
+        a.attach(1, [0, 2])
+        a.attach(2, [1, 5])
+        b.attach(5, [2])
+        pubs = a._pubs
+        deadline = time.monotonic() + 10.0
+        while not pubs[2].matching_status.matching and time.monotonic() < deadline:
+            time.sleep(0.005)
+        assert pubs[2].matching_status.matching  # b's agent 5 listens to 2
+        assert not pubs[0].matching_status.matching and not pubs[1].matching_status.matching
+        assert [n for n, _ in a._remote_subs] == [5] and [n for n, _ in a._remote_lsubs] == [5]
+        a.publish(1, 1, (0.1, 0.0, 0.0))
+        assert [m.sender for m in a.poll(0)] == [1]
+        got: dict[int, Any] = {}
+        for k in range(200):  # until 5's state crosses the session link (bounded waits)
+            b.publish(5, k, (0.0, 0.2, 0.0))
+            got = a.wait(2, k, 0.02)
+            if 5 in got:
+                break
+        assert got[5].x == (0.0, 0.2, 0.0)
+
+
 _CHILD = r"""
 import sys, time
 from bridge.mesh.zenoh_bus import ZenohBus, ZenohConfig

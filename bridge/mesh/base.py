@@ -343,9 +343,19 @@ class NeighbourBus(abc.ABC):
         ``states`` holds ``(agent, x)`` pairs. Every ``x`` is checked before anything is sent,
         so a bad one raises and nothing of the batch goes out."""
         t = check_int(tick, "tick", _TICK_MIN, _TICK_MAX)
-        checked = [(a, check_x(x, f"x of agent {a}")) for a, x in states]
+        checked: list[tuple[int, Vec3]] = []
+        for a, x in states:
+            if type(x) is tuple and len(x) == 3:  # the fleet's states: check_x's test, inline
+                x0, x1, x2 = x
+                if (type(x0) is float and type(x1) is float and type(x2) is float
+                        and x0 * x0 + x1 * x1 + x2 * x2 < _PI2):
+                    checked.append((a, x))
+                    continue
+            checked.append((a, check_x(x, f"x of agent {a}")))
         with self._lock:
-            locs = [self._local(a) for a, _ in checked]  # all known before anything changes
+            self._check_open()
+            got = self._locals.get
+            locs = [got(a) or self._local(a) for a, _ in checked]  # all known before any change
             batch: list[tuple[int, int, int, Vec3]] = []
             for loc, (_, xv) in zip(locs, checked, strict=True):
                 agent = loc.agent

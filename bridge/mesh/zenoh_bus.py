@@ -307,8 +307,14 @@ class ZenohBus(NeighbourBus):
             self._pubs[agent] = s.declare_publisher(
                 state_key(self.fleet, agent), congestion_control=self._cc,
                 express=self.config.express, reliability=zenoh.Reliability.RELIABLE)
+            local = set(self._locals) | {agent}
+            # an agent served by this bus is delivered locally by the base class: no Zenoh
+            # subscription to it (one would also make its publisher "matched" for nothing)
+            for stale in (self._subs.pop(agent, None), self._lsubs.pop(agent, None)):
+                if stale is not None:
+                    stale.undeclare()
             for n in neighbours:
-                if n not in self._subs:
+                if n not in self._subs and n not in local:
                     self._subs[n] = s.declare_subscriber(
                         state_key(self.fleet, n), zenoh.handlers.RingChannel(self._ring),
                         allowed_origin=zenoh.Locality.REMOTE)
@@ -318,17 +324,11 @@ class ZenohBus(NeighbourBus):
             self._tokens[agent] = s.liveliness().declare_token(alive_key(self.fleet, agent))
         except zenoh.ZError as exc:
             raise MeshError(f"cannot declare agent {agent} on Zenoh: {exc}") from exc
-        # a neighbour served by this bus never arrives over Zenoh (allowed_origin REMOTE): the
-        # pump reads only the others
-        local = set(self._locals) | {agent}
-        self._remote_subs = [(n, sub) for n, sub in self._subs.items() if n not in local]
-        self._remote_lsubs = [(n, ls) for n, ls in self._lsubs.items() if n not in local]
+        self._remote_subs = list(self._subs.items())
+        self._remote_lsubs = list(self._lsubs.items())
 
     def _transmit(self, agent: int, seq: int, tick: int, x: Vec3) -> None:
-        try:
-            self._pubs[agent].put(encode_state(agent, seq, tick, x))
-        except zenoh.ZError as exc:
-            raise MeshError(f"Zenoh put of agent {agent} failed: {exc}") from exc
+        self._transmit_many(((agent, seq, tick, x),))
 
     def _transmit_many(self, batch: Sequence[tuple[int, int, int, Vec3]]) -> None:
         pubs = self._pubs
