@@ -64,7 +64,7 @@ def run_bench_fleet(*, quick: bool = False, out: Callable[[str], None] = print,
     out(f"lockstep throughput (agent-ticks per wall second of the run phase; 100 Hz ticks; "
         f"best / median of {reps})")
     cases = [(8, "loopback", 1, "peer"), (8, "zenoh", 2, "peer")] if quick else [
-        (64, "loopback", 1, "peer"), (128, "zenoh", 2, "peer"), (254, "zenoh", 2, "peer"),
+        (64, "loopback", 1, "peer"), (128, "zenoh", 2, "peer"), (256, "zenoh", 2, "peer"),
         (128, "zenoh", 2, "router")]
     for n, tr, w, zm in cases:
         runs = [_run(n, tr, w, "lockstep", 0.3 if quick else 2.0, zm) for _ in range(reps)]
@@ -77,7 +77,7 @@ def run_bench_fleet(*, quick: bool = False, out: Callable[[str], None] = print,
             f"{rates[len(rates) // 2]:9.0f} agent-ticks/s  equal to reference: {r['equal']}")
     out("real time at 100 Hz on 2 workers (zenoh peers); latency in-worker")
     out(f"  {'agents':>6} {'misses':>8} {'jitter p50/p99 ms':>18} {'latency p50/p99 ms':>19}")
-    ns = list(sizes) if sizes is not None else ([8] if quick else [32, 64, 128, 192, 254])
+    ns = list(sizes) if sizes is not None else ([8] if quick else [32, 64, 128, 192, 256])
     best = 0
     for n in ns:
         r = _run(n, "zenoh", 2, "realtime", 1.0 if quick else 4.0)

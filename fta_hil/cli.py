@@ -422,9 +422,7 @@ def _cmd_fleet(a: argparse.Namespace) -> int:
     ns.lipschitz_kind, ns.lipschitz_gain, ns.limit = "linear", 1.0, math.inf
     sc, _ = _scenario_from_args(ns)
     proto = sc.protocol.with_discretisation(Discretisation(a.discretisation))
-    off = a.port_offset
-    ports = PortPlan(base_offboard=14580 + off, base_offboard_remote=14540 + off,
-                     base_gcs_local=18570 + off, gcs_port=a.gcs_port)
+    ports = PortPlan.for_fleet(sc.graph.n, offset=a.port_offset, gcs_port=a.gcs_port)
     duration = a.duration if a.duration is not None else 4.0
     key_file = _signing_key_file(a.signing_key)
     from .faults import Faults, Kill

@@ -36,7 +36,7 @@ import time
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, BinaryIO, Literal, Protocol
+from typing import Any, BinaryIO, ClassVar, Literal, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -76,11 +76,30 @@ class MeshBus(Protocol):
     def close(self) -> None: ...
 
 
+#: Vehicles on one MAVLink network: system ids 1..254 (0 is broadcast; 255 is the ground
+#: station's by convention, QGroundControl's and MAVProxy's own id).
+SYSIDS_PER_NETWORK = 254
+
+
+def mavlink_address(i: int) -> tuple[int, int]:
+    """``(system id, network)`` of agent ``i``: agents 0..253 are systems 1..254 of network 0
+    (ground-station port ``gcs_port``), agents 254..507 systems 1..254 of network 1
+    (``gcs_port + 1``), and so on; a ground station sees each network on its own port, as it
+    would see fleets behind separate MAVLink routers."""
+    return i % SYSIDS_PER_NETWORK + 1, i // SYSIDS_PER_NETWORK
+
+
+def networks_for(n: int) -> int:
+    """MAVLink networks (ground-station ports) a fleet of ``n`` agents needs."""
+    return max(1, -(-n // SYSIDS_PER_NETWORK))
+
+
 @dataclass(frozen=True)
 class PortPlan:
     """UDP ports after PX4 SITL (vehicle ``i``): offboard ``base_offboard + i`` (vehicle side) and
     ``base_offboard_remote + i`` (controller side); ground station: from ``base_gcs_local + i``
-    to ``gcs_port``. All on ``host`` (loopback)."""
+    to ``gcs_port`` (to ``gcs_port + 1`` for agents 254..507, the second MAVLink network: see
+    :func:`mavlink_address`). All on ``host`` (loopback)."""
 
     host: str = "127.0.0.1"
     base_offboard: int = 14580
@@ -88,17 +107,40 @@ class PortPlan:
     base_gcs_local: int = 18570
     gcs_port: int = 14550
 
+    #: Largest fleet on PX4 SITL's own ports: beyond it 14540+i reaches the ground station's
+    #: 14550 (PX4's multi-vehicle SITL scripts stop at the same point)
+    PX4_MAX_AGENTS: ClassVar[int] = 10
+    #: Where a larger fleet's ports start (offboard remote, then vehicle offboard, then
+    #: ground-station local ports, each ``n`` wide)
+    WIDE_BASE: ClassVar[int] = 30000
+
+    @classmethod
+    def for_fleet(cls, n: int, *, offset: int = 0, gcs_port: int = 14550) -> PortPlan:
+        """The default plan for ``n`` agents: PX4 SITL's ports (offboard 14580+i <-> 14540+i,
+        ground station from 18570+i) up to :attr:`PX4_MAX_AGENTS` agents; a larger fleet gets
+        three adjacent ranges from :attr:`WIDE_BASE` (controller side ``30000+i``, vehicle side
+        ``30000+n+i``, ground-station local ``30000+2n+i``). ``offset`` shifts every base (two
+        fleets side by side); the ground-station port stays ``gcs_port``."""
+        if n <= cls.PX4_MAX_AGENTS:
+            return cls(base_offboard=14580 + offset, base_offboard_remote=14540 + offset,
+                       base_gcs_local=18570 + offset, gcs_port=gcs_port)
+        b = cls.WIDE_BASE + offset
+        return cls(base_offboard=b + n, base_offboard_remote=b, base_gcs_local=b + 2 * n,
+                   gcs_port=gcs_port)
+
     @classmethod
     def free(cls, n: int, *, seed: int | None = None) -> PortPlan:
-        """A plan whose ``3 n + 1`` UDP ports were all free a moment ago (for tests and for
-        fleets run side by side): random bases in 20000..60000, each range probed by binding."""
+        """A plan whose ``3 n + 1`` UDP ports (one more per further MAVLink network) were all
+        free a moment ago (for tests and for fleets run side by side): random bases in
+        20000..60000, each range probed by binding."""
         import random
         import socket
 
         rng = random.Random(seed)
+        nets = networks_for(n)
         for _ in range(200):
             base = rng.randrange(20000, 60000 - 4 * n - 10)
-            ports = list(range(base, base + 3 * n + 1))
+            ports = list(range(base, base + 3 * n + nets))
             socks = []
             try:
                 for p in ports:
@@ -112,12 +154,17 @@ class PortPlan:
                     s.close()
             return cls(base_offboard=base, base_offboard_remote=base + n,
                        base_gcs_local=base + 2 * n, gcs_port=base + 3 * n)
-        raise FleetError(f"no free range of {3 * n + 1} UDP ports found on 127.0.0.1")
+        raise FleetError(f"no free range of {3 * n + nets} UDP ports found on 127.0.0.1")
 
     def vehicle(self, i: int) -> VehiclePorts:
         return VehiclePorts.px4(i, host=self.host, offboard_base=self.base_offboard,
                                 offboard_remote_base=self.base_offboard_remote,
-                                gcs_local_base=self.base_gcs_local, gcs_port=self.gcs_port)
+                                gcs_local_base=self.base_gcs_local,
+                                gcs_port=self.gcs_port + mavlink_address(i)[1])
+
+    def gcs_ports(self, n: int) -> list[int]:
+        """The ground-station port of each MAVLink network of a fleet of ``n`` agents."""
+        return [self.gcs_port + k for k in range(networks_for(n))]
 
     def check(self, n: int) -> None:
         for name, base in (("base_offboard", self.base_offboard),
@@ -131,9 +178,16 @@ class PortPlan:
         for (a, na), (b, nb) in itertools.pairwise(ranges):
             if a + n > b:
                 raise ConfigError(f"ports.{nb}", b, f">= {a + n} ({na} + {n} agents overlap it)")
+        last = self.gcs_ports(n)[-1]
+        if not 1024 <= self.gcs_port <= last <= 65535:
+            raise ConfigError("ports.gcs_port", self.gcs_port,
+                              f"1024 .. {65535 - (last - self.gcs_port)} for {n} agents")
         for base, nm in ranges:
-            if base <= self.gcs_port < base + n:
-                raise ConfigError("ports.gcs_port", self.gcs_port, f"outside {nm} .. {base + n - 1}")
+            if base <= last and self.gcs_port < base + n:
+                what = (f"{self.gcs_port} .. {last} (one port per {SYSIDS_PER_NETWORK} vehicles) "
+                        if last > self.gcs_port else "")
+                raise ConfigError("ports.gcs_port", self.gcs_port,
+                                  f"{what}outside {nm} {base} .. {base + n - 1}")
 
 
 @dataclass(frozen=True)
@@ -194,11 +248,12 @@ class LocalAgent:
         # telemetry streams go to the ground station; the offboard link carries the controller's
         # ATTITUDE_QUATERNION every tick (and HEARTBEAT, as every link)
         streams = ("gcs",)
-        self.vehicle = MavlinkVehicle(i + 1, ports, self.store, self.plant, tlog=tlog,
+        sysid = mavlink_address(i)[0]
+        self.vehicle = MavlinkVehicle(sysid, ports, self.store, self.plant, tlog=tlog,
                                       offboard_timeout=spec.offboard_timeout,
                                       stream_links=streams, signing_key=signing_key)
         try:
-            self.offboard = OffboardLink(i + 1, ports.offboard_remote, ports.offboard_local,
+            self.offboard = OffboardLink(sysid, ports.offboard_remote, ports.offboard_local,
                                          signing_key=signing_key)
         except Exception:
             self.vehicle.close()
@@ -346,8 +401,8 @@ class LockstepWorker:
                         rest.append(a)
                 pending = rest
                 if pending and time.monotonic() > deadline:
-                    raise FleetError(f"tick {k}: no ATTITUDE_QUATERNION from vehicles "
-                                     f"{[a.i + 1 for a in pending]} within {timeout} s")
+                    raise FleetError(f"tick {k}: no ATTITUDE_QUATERNION from the vehicles of "
+                                     f"agents {[a.i for a in pending]} within {timeout} s")
             if group:
                 self.bus.publish_many(k, [(a.i, published[a.i]) for a in group])
         # 3. controllers wait for their neighbours (the interior's are all here), step, answer
@@ -376,7 +431,7 @@ class LockstepWorker:
                     still.append(ag)
             waiting = still
             if waiting and time.monotonic() > deadline:
-                raise FleetError(f"tick {k}: vehicles {[ag.i + 1 for ag in waiting]} got no "
+                raise FleetError(f"tick {k}: the vehicles of agents {[ag.i for ag in waiting]} got no "
                                  f"setpoint within {timeout} s")
         omegas = []
         qs = []
@@ -621,7 +676,9 @@ def vehicle_counts(agents: Sequence[LocalAgent]) -> list[dict[str, Any]]:
     for a in agents:
         c = a.vehicle.counters
         o = a.offboard
-        out.append({"sysid": a.vehicle.sysid, "received": c.received, "sent": c.sent,
+        sysid, network = mavlink_address(a.i)
+        out.append({"agent": a.i, "sysid": sysid, "network": network,
+                    "received": c.received, "sent": c.sent,
                     "bad_frames": c.bad_frames, "unsigned_rejected": c.unsigned_rejected,
                     "bad_signature": c.bad_signature, "replayed": c.replayed,
                     "wrong_target": c.wrong_target, "setpoints": c.setpoints,
@@ -665,9 +722,6 @@ def spec_from_scenario(sc: Any, *, duration: float | None = None, dt: float | No
     dur = duration if duration is not None else sc.duration
     proto = protocol if protocol is not None else sc.protocol
     g = sc.graph
-    if g.n > 254:
-        raise ConfigError("agents", g.n, "at most 254 (MAVLink system ids 1..254; 255 is the "
-                          "ground station's)")
     steps = round(dur / h)
     if steps < 1:
         raise ConfigError("duration", dur, f">= dt ({h} s)")

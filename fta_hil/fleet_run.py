@@ -405,10 +405,11 @@ _REJECTIONS = ("unsigned_rejected", "bad_signature", "replayed")
 
 
 def signing_summary(spec: FleetSpec, stats: list[dict[str, Any]]) -> dict[str, Any]:
-    """Signing on/off and, per vehicle (by sysid), the frames its vehicle refused as unsigned,
-    badly signed or replayed (and the same for its offboard link), with totals."""
+    """Signing on/off and, per vehicle (by agent, with its sysid and MAVLink network), the
+    frames its vehicle refused as unsigned, badly signed or replayed (and the same for its
+    offboard link), with totals."""
     vehicles = sorted((v for st in stats for v in st.get("vehicles", [])),
-                      key=lambda v: int(v["sysid"]))
+                      key=lambda v: int(v["agent"]))
     per: list[dict[str, Any]] = []
     total = dict.fromkeys(_REJECTIONS, 0)
     for v in vehicles:
@@ -416,7 +417,8 @@ def signing_summary(spec: FleetSpec, stats: list[dict[str, Any]]) -> dict[str, A
         off = {k: int(v.get("offboard", {}).get(k, 0)) for k in _REJECTIONS}
         for k in _REJECTIONS:
             total[k] += own[k] + off[k]
-        per.append({"sysid": int(v["sysid"]), **own, "offboard": off})
+        per.append({"agent": int(v["agent"]), "sysid": int(v["sysid"]),
+                    "network": int(v["network"]), **own, "offboard": off})
     return {"enabled": spec.signing_key_file is not None, "key_file": spec.signing_key_file,
             "rejected_total": total, "vehicles": per}
 

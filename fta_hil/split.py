@@ -32,7 +32,7 @@ from typing import Any
 
 import numpy as np
 
-from .fleet import FleetSpec, LocalAgent
+from .fleet import FleetSpec, LocalAgent, mavlink_address
 
 __all__ = ["measure_split_latency"]
 
@@ -57,7 +57,7 @@ def _controllers(spec: FleetSpec, ready: Path, seconds: float) -> int:
             for j, w in zip(nb, A.data[A.indptr[i]:A.indptr[i + 1]], strict=True):
                 ctrl.add_neighbour(j, float(w))
             bus.attach(i, nb)
-            off = OffboardLink(i + 1, ports.offboard_remote, ports.offboard_local)
+            off = OffboardLink(mavlink_address(i)[0], ports.offboard_remote, ports.offboard_local)
             links[off.udp.sock.fileno()] = (i, off, ctrl)
             poller.register(off.udp.sock.fileno(), select.POLLIN)
         ready.write_text(str(os.getpid()))

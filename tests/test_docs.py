@@ -93,7 +93,11 @@ BAD = [
     (["fleet", "--gcs-port", "70000"], "--gcs-port = '70000'; allowed: an integer in [1024, 65535]"),
     (["fleet", "--speed-factor", "-1"], "--speed-factor = '-1'; allowed: a finite number >= 0"),
     (["fleet", "--rate", "0"], "--rate = '0'; allowed: a finite number > 0"),
-    (["fleet", "--graph", "ring", "--agents", "300"], "agents = 300 is not allowed; allowed: at most 254"),
+    (["fleet", "--graph", "ring", "--agents", "300", "--gcs-port", "30300"],
+     "ports.gcs_port = 30300 is not allowed; allowed: 30300 .. 30301 (one port per 254 vehicles) "
+     "outside base_offboard 30300 .. 30599"),
+    (["fleet", "--graph", "ring", "--agents", "300", "--port-offset", "40000"],
+     "ports.base_offboard = 70300 is not allowed; allowed: 1024 .. 65236 for 300 agents"),
     (["fleet", "--graph", "0-1,2-3"], "2 components"),
     (["fleet", "--spec", "{bad_toml}"], "allowed: valid TOML"),
     (["fleet", "--spec", "{unknown_key}"], "--spec key 'agentz' = 3 is not allowed; allowed: agents,"),

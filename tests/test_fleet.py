@@ -106,6 +106,49 @@ def _children() -> list[int]:
     return out
 
 
+def test_more_than_254_vehicles_are_a_second_mavlink_network(tmp_path: Path) -> None:
+    """Agents 254 and up are systems 1.. again, on the next ground-station port; a fleet of
+    256 runs, in lockstep equal to the reference bit for bit."""
+    from fta_hil.fleet import LocalAgent, mavlink_address, networks_for
+    from fta_hil.graphs import Graph
+    from fta_hil.protocols import Protocol
+    from fta_hil.scenarios import Scenario
+
+    n = 256
+    assert [mavlink_address(i) for i in (0, 253, 254, 255)] == [(1, 0), (254, 0), (1, 1), (2, 1)]
+    assert (networks_for(254), networks_for(255), networks_for(508), networks_for(509)) == (1, 2, 2, 3)
+    base = build_scenario("paper-global")
+    x0 = np.tile(base.x0, (n // 3 + 1, 1))[:n] * 0.9
+    sc = Scenario("big", "ring of 256", Graph.ring(n), Protocol.protocol1(n),
+                  x0, 0.01, 0.05, "finite-time")
+    spec = spec_from_scenario(sc, duration=0.05, dt=0.01, ports=PortPlan.free(n), tlog=False)
+    assert spec.ports.gcs_ports(n) == [spec.ports.gcs_port, spec.ports.gcs_port + 1]
+    listeners = [UdpLink(Endpoint("127.0.0.1", p)) for p in spec.ports.gcs_ports(n)]
+    agents = [LocalAgent(i, spec, spec.graph(), None) for i in (252, 253, 254, 255)]
+    try:
+        for a in agents:
+            a.vehicle.send_heartbeat()
+        heard: list[set[int]] = [set(), set()]
+        mav = mav2.MAVLink(None, srcSystem=255, srcComponent=190)
+        for _ in range(200):  # bounded: loopback datagrams arrive within microseconds
+            for k, lk in enumerate(listeners):
+                for d in lk.recv_all():
+                    heard[k] |= {m.get_srcSystem() for m in mav.parse_buffer(d) or []}
+            if heard == [{253, 254}, {1, 2}]:
+                break
+            threading.Event().wait(0.001)
+        assert heard == [{253, 254}, {1, 2}]
+    finally:
+        for a in agents:
+            a.close()
+        for lk in listeners:
+            lk.close()
+    res = run_fleet(spec, tmp_path, workers=1)
+    assert res.equal_to_reference is True
+    tail = [(v["agent"], v["sysid"], v["network"]) for v in res.summary["signing"]["vehicles"]][252:]
+    assert tail == [(252, 253, 0), (253, 254, 0), (254, 1, 1), (255, 2, 1)]
+
+
 def test_fleet_configuration_errors() -> None:
     with pytest.raises(ConfigError, match="workers = 2"):
         run_fleet(_spec("loopback"), Path("/tmp/unused-fleet"), workers=2)
