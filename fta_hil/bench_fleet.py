@@ -36,18 +36,18 @@ def _scenario(n: int, seed: int = 0) -> Scenario:
 
 
 def _run(n: int, transport: str, workers: int, mode: str, duration: float,
-         zenoh_mode: str = "peer") -> dict[str, Any]:
+         zenoh_mode: str = "peer", idle: str = "sleep") -> dict[str, Any]:
     sc = _scenario(n)
     spec = spec_from_scenario(sc, duration=duration, dt=0.01, transport=transport,  # type: ignore[arg-type]
                               mode=mode, ports=PortPlan.free(n), protocol=sc.protocol,  # type: ignore[arg-type]
-                              tlog=False)
+                              tlog=False, idle=idle)  # type: ignore[arg-type]
     with tempfile.TemporaryDirectory() as d:
         res = run_fleet(spec, Path(d), workers=workers, compare=(mode == "lockstep"),
                         zenoh_mode=zenoh_mode)
     s = res.summary
     run_s = max(st["run_s"] for st in s["workers_stats"])
     return {"n": n, "transport": transport, "workers": workers, "mode": mode,
-            "zenoh_mode": zenoh_mode,
+            "zenoh_mode": zenoh_mode, "idle": idle,
             "agent_ticks_per_s": n * spec.steps / run_s, "equal": res.equal_to_reference,
             "realtime": s["realtime"]}
 
@@ -75,21 +75,29 @@ def run_bench_fleet(*, quick: bool = False, out: Callable[[str], None] = print,
         how = f"{tr} ({zm})" if tr == "zenoh" else tr
         out(f"  {n:4d} agents  {how:15s} {w} worker(s)  {rates[-1]:9.0f} / "
             f"{rates[len(rates) // 2]:9.0f} agent-ticks/s  equal to reference: {r['equal']}")
-    out("real time at 100 Hz on 2 workers (zenoh peers); latency in-worker")
-    out(f"  {'agents':>6} {'misses':>8} {'jitter p50/p99 ms':>18} {'latency p50/p99 ms':>19}")
+    out("real time at 100 Hz on 2 workers (zenoh peers); latency in-worker; busy: the worker's "
+        "tick work, p50 per agent")
+    out(f"  {'agents':>6} {'idle':>5} {'misses':>8} {'jitter p50/p99 ms':>18} "
+        f"{'latency p50/p99 ms':>19} {'busy us/agent':>13}")
     ns = list(sizes) if sizes is not None else ([8] if quick else [32, 64, 128, 192, 256])
-    best = 0
+    largest = {"sleep": 0, "spin": 0}
+    workers = 2
+    # the two idle modes side by side, size by size, so both see the machine in the same state
     for n in ns:
-        r = _run(n, "zenoh", 2, "realtime", 1.0 if quick else 4.0)
-        rt = r["realtime"]
-        figs["realtime"].append(r)
-        out(f"  {n:6d} {100 * rt['miss_fraction']:7.2f}% {rt['jitter_p50_s'] * 1e3:8.3f} / "
-            f"{rt['jitter_p99_s'] * 1e3:7.3f} {rt['latency_p50_s'] * 1e3:8.3f} / "
-            f"{rt['latency_p99_s'] * 1e3:7.3f}")
-        if rt["miss_fraction"] < 0.01:
-            best = max(best, n)
-    figs["largest_realtime_fleet_under_1pct_misses"] = best
-    out(f"largest real-time fleet with < 1 % deadline misses: {best} agents")
+        for idle in ("sleep", "spin"):
+            r = _run(n, "zenoh", workers, "realtime", 1.0 if quick else 4.0, idle=idle)
+            rt = r["realtime"]
+            figs["realtime"].append(r)
+            out(f"  {n:6d} {idle:>5} {100 * rt['miss_fraction']:7.2f}% "
+                f"{rt['jitter_p50_s'] * 1e3:8.3f} / {rt['jitter_p99_s'] * 1e3:7.3f} "
+                f"{rt['latency_p50_s'] * 1e3:8.3f} / {rt['latency_p99_s'] * 1e3:7.3f} "
+                f"{rt['busy_p50_s'] / (n / workers) * 1e6:13.1f}")
+            if rt["miss_fraction"] < 0.01:
+                largest[idle] = max(largest[idle], n)
+    figs["largest_realtime_fleet_under_1pct_misses"] = largest["sleep"]
+    figs["largest_realtime_fleet_under_1pct_misses_spin"] = largest["spin"]
+    out(f"largest real-time fleet with < 1 % deadline misses: {largest['sleep']} agents "
+        f"(idle sleep), {largest['spin']} agents (idle spin)")
     out("plants and controllers in two processes, 100 Hz: attitude -> command latency across "
         "processes")
     out(f"  {'agents':>6} {'unanswered':>10} {'latency p50/p99 ms':>19}")

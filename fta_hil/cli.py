@@ -163,6 +163,9 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--speed-factor", type=_nonneg_float("--speed-factor"), default=0.0,
                    help="lockstep pacing: simulated seconds per wall second (1 = real time, for "
                    "ground stations; 0 = as fast as possible, the default)")
+    f.add_argument("--idle", choices=("sleep", "spin"), default="sleep",
+                   help="real time: between ticks each worker sleeps (the default) or spins "
+                   "(a whole core per worker, for the largest fleets: see docs/fleet.md)")
     f.add_argument("--workers", type=_int_in("--workers", 1), default=1,
                    help="worker processes (zenoh for > 1; default 1)")
     f.add_argument("--zenoh-mode", choices=("peer", "router"), default="peer",
@@ -340,7 +343,7 @@ def _cmd_simulate(a: argparse.Namespace) -> int:
 
 _FLEET_KEYS = {
     "scenario", "graph", "agents", "lipschitz_agents", "gain", "seed", "init_angle", "transport",
-    "mode", "rate", "duration", "speed_factor", "workers", "discretisation", "gcs_port",
+    "mode", "rate", "duration", "speed_factor", "idle", "workers", "discretisation", "gcs_port",
     "port_offset", "no_tlog", "no_plots", "out", "zenoh_mode", "signing_key",
 }
 
@@ -432,6 +435,7 @@ def _cmd_fleet(a: argparse.Namespace) -> int:
     faults.check(n=sc.graph.n, duration=duration, mode=a.mode, transport=a.transport)
     spec = spec_from_scenario(sc, duration=duration, dt=dt, transport=a.transport, ports=ports,
                               protocol=proto, tlog=not a.no_tlog, speed_factor=a.speed_factor,
+                              idle=a.idle,
                               mode=a.mode, faults=faults.to_dict() if faults.active else None,
                               signing_key_file=key_file)
     if a.write_spec is not None:

@@ -209,6 +209,8 @@ class FleetSpec:
     peer_timeout: float = 10.0
     tlog: bool = True
     speed_factor: float = 0.0  # lockstep pacing: simulated s per wall s (0: as fast as possible)
+    #: real time: what a worker does between ticks, "sleep" (then a short spin) or "spin"
+    idle: Literal["sleep", "spin"] = "sleep"
     faults: dict[str, Any] = field(default_factory=dict)  # fta_hil.faults.Faults.to_dict()
     #: MAVLink 2 signing: the key file (see :mod:`bridge.signing`; the key itself never goes
     #: into the spec); None: unsigned
@@ -273,6 +275,8 @@ class LockstepWorker:
             raise ConfigError("mode", spec.mode, "lockstep for LockstepWorker")
         if not (math.isfinite(spec.speed_factor) and spec.speed_factor >= 0):
             raise ConfigError("speed_factor", spec.speed_factor, "a finite number >= 0")
+        if spec.idle not in ("sleep", "spin"):
+            raise ConfigError("idle", spec.idle, "sleep | spin")
         if spec.dt < 1e-3:
             raise ConfigError("dt", spec.dt, ">= 0.001 s in lockstep (ticks travel as "
                               "MAVLink time_boot_ms)")
@@ -460,6 +464,11 @@ class LockstepWorker:
         self.close()
 
 
+#: Real time, ``idle = "sleep"``: a tick's wait ends in a spin this long (s), for the start
+#: jitter of a sleep's wake-up
+_SPIN_TAIL = 3e-4
+
+
 class RealtimeWorker(LockstepWorker):
     """Runs agents in real time: a wall-clock loop at the control rate, nothing waits for anyone.
 
@@ -530,6 +539,9 @@ class RealtimeWorker(LockstepWorker):
         now = time.monotonic
         k0 = self.first_tick
         t0 = (self.start_at if self.start_at is not None else now() + 0.05)
+        # "spin": never sleep between ticks (the core stays busy and its caches warm: about
+        # 15-20 % less work per tick on this machine, at the price of a whole core per worker)
+        spin = math.inf if self.spec.idle == "spin" else _SPIN_TAIL
         late = int((now() - (t0 + k0 * h)) // h)
         if late > 0:  # came up after its first tick was due (a restart): join at the current one
             k0 = min(self.spec.steps - 1, k0 + late)
@@ -540,8 +552,8 @@ class RealtimeWorker(LockstepWorker):
         for k in range(k0, self.spec.steps):
             due = t0 + k * h
             wait = due - now()
-            if wait > 3e-4:
-                time.sleep(wait - 3e-4)
+            if wait > spin:
+                time.sleep(wait - spin)
             while now() < due:
                 pass
             start = now()
@@ -712,6 +724,7 @@ def spec_from_scenario(sc: Any, *, duration: float | None = None, dt: float | No
                        transport: Literal["loopback", "zenoh", "can"] = "loopback",
                        ports: PortPlan | None = None, protocol: Any = None,
                        tlog: bool = True, speed_factor: float = 0.0,
+                       idle: Literal["sleep", "spin"] = "sleep",
                        faults: dict[str, Any] | None = None,
                        signing_key_file: str | None = None) -> FleetSpec:
     """A :class:`FleetSpec` for a :class:`fta_hil.scenarios.Scenario` (firmware parameters from
@@ -735,6 +748,6 @@ def spec_from_scenario(sc: Any, *, duration: float | None = None, dt: float | No
                      weights=[float(w) for w in g.weights],
                      x0=[[float(v) for v in row] for row in sc.x0], params=params, dt=h,
                      steps=steps, mode=mode, transport=transport, ports=pp, tlog=tlog,
-                     speed_factor=speed_factor, faults=dict(faults or {}),
+                     speed_factor=speed_factor, idle=idle, faults=dict(faults or {}),
                      signing_key_file=signing_key_file)
 

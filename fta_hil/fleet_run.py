@@ -455,6 +455,7 @@ def _summary(spec: FleetSpec, q: Array, wall: float, stats: list[dict[str, Any]]
                                    / sum(t_["ticks"] for t_ in timing)),
             "jitter_p50_s": float(max(t_["jitter_p50_s"] for t_ in timing)),
             "jitter_p99_s": float(max(t_["jitter_p99_s"] for t_ in timing)),
+            "busy_p50_s": float(max(t_["busy_p50_s"] for t_ in timing)),
             "busy_p99_s": float(max(t_["busy_p99_s"] for t_ in timing)),
             "latency_p50_s": float(max(t_["latency_p50_s"] for t_ in timing)),
             "latency_p99_s": float(max(t_["latency_p99_s"] for t_ in timing)),

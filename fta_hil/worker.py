@@ -179,9 +179,13 @@ def main(argv: list[str] | None = None) -> int:
                         w.start_at = a.start_at
                 t_run = time.perf_counter()
                 run_start_monotonic = time.monotonic()  # comparable across processes (Linux)
+                cpu0 = time.thread_time()
                 w.run()
                 t_end = time.perf_counter()
                 stats = {"agents": ids, "setup_s": t_run - t0, "run_s": t_end - t_run,
+                         # CPU time of the loop's thread (not Zenoh's): with idle "spin" about
+                         # run_s, with "sleep" the ticks' work only
+                         "loop_cpu_s": time.thread_time() - cpu0,
                          "mesh_wait_s": w.t_wait_mesh, "barrier_wait_s": w.t_barrier,
                          "mavlink_wait_s": w.t_wait_mav,
                          "republished": w.republished,

@@ -176,8 +176,9 @@ def test_fleet_cli_default_run(tmp_path: Path) -> None:
     assert z["x"].shape == (301, 3, 3)
 
 
-def test_realtime_fleet_converges_and_reports_timing(tmp_path: Path) -> None:
-    spec = _spec("loopback", duration=3.0, mode="realtime")
+@pytest.mark.parametrize("idle", ["sleep", "spin"])
+def test_realtime_fleet_converges_and_reports_timing(tmp_path: Path, idle: str) -> None:
+    spec = _spec("loopback", duration=3.0, mode="realtime", idle=idle)
     res = run_fleet(spec, tmp_path)
     s = res.summary
     rt = s["realtime"]
@@ -190,6 +191,10 @@ def test_realtime_fleet_converges_and_reports_timing(tmp_path: Path) -> None:
     # sanity only (speed targets live in `fta-hil bench fleet`): an answer arrives within a period
     assert 0.0 < rt["latency_p50_s"] < spec.dt
     assert 0 <= rt["deadline_misses"] <= spec.steps
+    # three agents' ticks take a few percent of each period: a sleeping loop uses little of
+    # its thread's CPU, a spinning one all of it (unless the machine preempts it often)
+    share = s["workers_stats"][0]["loop_cpu_s"] / s["workers_stats"][0]["run_s"]
+    assert (share > 0.6) if idle == "spin" else (share < 0.3), share
 
 
 def test_agents_started_by_hand_join_through_a_router(tmp_path: Path) -> None:
