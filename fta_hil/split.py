@@ -63,20 +63,22 @@ def _controllers(spec: FleetSpec, ready: Path, seconds: float) -> int:
         ready.write_text(str(os.getpid()))
         ms_per_tick = spec.dt * 1000.0
         end = time.monotonic() + seconds
+        newest = 1 << 32  # take() reads to the newest waiting sample (stamps are u32)
         while time.monotonic() < end:
             for fd, _ in poller.poll(2):
                 i, off, ctrl = links[fd]
-                samples = off.poll()
-                if not samples:
+                s = off.take(newest)
+                if s is None:
                     continue
-                s = samples[-1]
                 tick = round(s.time_boot_ms / ms_per_tick)
                 q = s.q
                 if ctrl.set_attitude(q[0], q[1], q[2], q[3]):
                     x = ctrl.x
                     bus.publish(i, tick, (x[0], x[1], x[2]))
+                update = ctrl.table.update
                 for m in bus.poll(i):
-                    ctrl.table.update(m.sender, m.x[0], m.x[1], m.x[2], tick)
+                    x = m.x
+                    update(m.sender, x[0], x[1], x[2], tick)
                 off.send_rates(s.time_boot_ms, ctrl.step(tick))
     finally:
         for _, off, _ in links.values():
@@ -163,8 +165,7 @@ def _plant_loop(spec: FleetSpec, agents: list[LocalAgent], steps: int) -> dict[s
             for fd, _ in poller.poll(max(0, int(left * 1000.0))):
                 r = by_fd[fd]
                 v = agents[r].vehicle
-                v.poll(v.time_s, only="offboard")
-                if r in waiting and v.setpoint.time_boot_ms == ms:
+                if v.take_setpoint(ms) and r in waiting:
                     waiting.discard(r)
                     if k >= warmup:
                         lat.append(now() - sent[r])

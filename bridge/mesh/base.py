@@ -354,8 +354,8 @@ class NeighbourBus(abc.ABC):
             checked.append((a, check_x(x, f"x of agent {a}")))
         with self._lock:
             self._check_open()
-            got = self._locals.get
-            locs = [got(a) or self._local(a) for a, _ in checked]  # all known before any change
+            known = self._locals.get
+            locs = [known(a) or self._local(a) for a, _ in checked]  # all known before any change
             batch: list[tuple[int, int, int, Vec3]] = []
             for loc, (_, xv) in zip(locs, checked, strict=True):
                 agent = loc.agent
@@ -366,10 +366,11 @@ class NeighbourBus(abc.ABC):
                 batch.append((agent, seq, t, xv))
             self._transmit_many(batch)
             listeners = self._listeners
+            exact = self.codec is EXACT  # its roundtrip is check_x, already passed
             roundtrip = self.codec.roundtrip
             for agent, seq, _, xv in batch:
                 if agent in listeners:
-                    self._accept(agent, seq, t, roundtrip(xv))
+                    self._accept(agent, seq, t, xv if exact else roundtrip(xv))
 
     def poll(self, agent: int) -> list[StateMsg]:
         """Newest message per neighbour received since the last read; never blocks.
@@ -382,7 +383,9 @@ class NeighbourBus(abc.ABC):
     def poll_many(self, agents: Sequence[int]) -> dict[int, list[StateMsg]]:
         """:meth:`poll` for several local agents at once (the transport is drained once)."""
         with self._lock:
-            locs = [self._local(a) for a in agents]
+            self._check_open()
+            known = self._locals.get
+            locs = [known(a) or self._local(a) for a in agents]
             self._pump()
             out: dict[int, list[StateMsg]] = {}
             for loc in locs:
