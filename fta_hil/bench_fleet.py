@@ -81,6 +81,7 @@ def run_bench_fleet(*, quick: bool = False, out: Callable[[str], None] = print,
         f"{'latency p50/p99 ms':>19} {'busy us/agent':>13}")
     ns = list(sizes) if sizes is not None else ([8] if quick else [32, 64, 128, 192, 256])
     largest = {"sleep": 0, "spin": 0}
+    failed = {"sleep": False, "spin": False}
     workers = 2
     # the two idle modes side by side, size by size, so both see the machine in the same state
     for n in ns:
@@ -92,12 +93,16 @@ def run_bench_fleet(*, quick: bool = False, out: Callable[[str], None] = print,
                 f"{rt['jitter_p50_s'] * 1e3:8.3f} / {rt['jitter_p99_s'] * 1e3:7.3f} "
                 f"{rt['latency_p50_s'] * 1e3:8.3f} / {rt['latency_p99_s'] * 1e3:7.3f} "
                 f"{rt['busy_p50_s'] / (n / workers) * 1e6:13.1f}")
-            if rt["miss_fraction"] < 0.01:
-                largest[idle] = max(largest[idle], n)
+            # the largest size that passed with every smaller one (a pass after a failure is
+            # the machine's noise, not headroom)
+            if rt["miss_fraction"] < 0.01 and not failed[idle]:
+                largest[idle] = n
+            else:
+                failed[idle] = True
     figs["largest_realtime_fleet_under_1pct_misses"] = largest["sleep"]
     figs["largest_realtime_fleet_under_1pct_misses_spin"] = largest["spin"]
-    out(f"largest real-time fleet with < 1 % deadline misses: {largest['sleep']} agents "
-        f"(idle sleep), {largest['spin']} agents (idle spin)")
+    out(f"largest real-time fleet with < 1 % deadline misses (and every smaller one): "
+        f"{largest['sleep']} agents (idle sleep), {largest['spin']} agents (idle spin)")
     out("plants and controllers in two processes, 100 Hz: attitude -> command latency across "
         "processes")
     out(f"  {'agents':>6} {'unanswered':>10} {'latency p50/p99 ms':>19}")
