@@ -9,8 +9,12 @@ module measures that arrangement on this machine:
   plant advances, and its vehicle sends ATTITUDE_QUATERNION on the offboard link; then it waits
   for the answers until the next tick is due;
 * the *controller side* (``python -m fta_hil.split``, one process) serves every offboard link
-  and firmware controller, event-driven: ``poll(2)`` on all offboard sockets, and each sample
-  that arrives is answered at once (the controllers share an in-process loopback mesh).
+  and firmware controller, event-driven: ``epoll`` on all offboard sockets; the samples waiting
+  at a wake-up are answered together, phase by phase (read, one mesh batch, step, answer; the
+  controllers share an in-process loopback mesh).
+
+With two or more CPUs each side keeps a CPU of its own, as two computers would (see
+:func:`_own_cpu`).
 
 The latency of one sample is the time from its ATTITUDE_QUATERNION leaving the plant side to
 the SET_ATTITUDE_TARGET that answers it (the same ``time_boot_ms``) arriving there, both read on
@@ -37,8 +41,50 @@ from .fleet import FleetSpec, LocalAgent, mavlink_address
 __all__ = ["measure_split_latency"]
 
 
+class _Poller:
+    """Readiness of many sockets: epoll where there is one (its cost grows with the sockets that
+    are ready, not with all of them, as poll(2)'s does), else poll. ``poll(timeout)`` in s."""
+
+    def __init__(self) -> None:
+        self._ep = select.epoll() if hasattr(select, "epoll") else None
+        self._p = select.poll() if self._ep is None else None
+
+    def register(self, fd: int) -> None:
+        if self._ep is not None:
+            self._ep.register(fd, select.EPOLLIN)
+        else:
+            assert self._p is not None
+            self._p.register(fd, select.POLLIN)
+
+    def poll(self, timeout: float) -> list[tuple[int, int]]:
+        if self._ep is not None:
+            return self._ep.poll(max(0.0, timeout))
+        assert self._p is not None
+        return self._p.poll(max(0, int(timeout * 1000.0)))
+
+    def close(self) -> None:
+        if self._ep is not None:
+            self._ep.close()
+
+
+def _own_cpu(side: int) -> set[int] | None:
+    """Keep this process on a CPU of its own (``side`` 0: the plant side, 1: the controllers),
+    as two computers would be, when the machine has two or more; return the CPUs it had
+    (None: nothing changed). Left alone, the scheduler puts a process woken by a datagram on
+    the sender's CPU (wake-affine), where it waits until the sender sleeps: on this 2-vCPU
+    machine that added about 1 ms to every tick's first answer."""
+    if not hasattr(os, "sched_getaffinity"):
+        return None
+    cpus = sorted(os.sched_getaffinity(0))
+    if len(cpus) < 2:
+        return None
+    os.sched_setaffinity(0, {cpus[side % len(cpus)]})
+    return set(cpus)
+
+
 def _controllers(spec: FleetSpec, ready: Path, seconds: float) -> int:
     """The controller side: every agent's offboard link and controller, event-driven."""
+    _own_cpu(1)
     from bridge.mesh.loopback import LoopbackBus, LoopbackHub
     from bridge.offboard import OffboardLink
     from firmware_model.controller import Controller
@@ -48,7 +94,7 @@ def _controllers(spec: FleetSpec, ready: Path, seconds: float) -> int:
     A = g.adjacency
     bus = LoopbackBus(LoopbackHub())
     links: dict[int, tuple[int, OffboardLink, Controller]] = {}
-    poller = select.poll()
+    poller = _Poller()
     try:
         for i in range(spec.n):
             ports = spec.ports.vehicle(i)
@@ -59,31 +105,42 @@ def _controllers(spec: FleetSpec, ready: Path, seconds: float) -> int:
             bus.attach(i, nb)
             off = OffboardLink(mavlink_address(i)[0], ports.offboard_remote, ports.offboard_local)
             links[off.udp.sock.fileno()] = (i, off, ctrl)
-            poller.register(off.udp.sock.fileno(), select.POLLIN)
+            poller.register(off.udp.sock.fileno())
         ready.write_text(str(os.getpid()))
         ms_per_tick = spec.dt * 1000.0
         end = time.monotonic() + seconds
-        newest = 1 << 32  # take() reads to the newest waiting sample (stamps are u32)
         while time.monotonic() < end:
-            for fd, _ in poller.poll(2):
+            # the samples that are waiting, phase by phase (one mesh batch for all of them):
+            # read, publish the states, take the neighbours', step and answer
+            batch = []
+            states: dict[int, list[tuple[int, tuple[float, float, float]]]] = {}
+            for fd, _ in poller.poll(0.002):
                 i, off, ctrl = links[fd]
-                s = off.take(newest)
+                s = off.take(0)  # the first sample waiting; a backlog stays ready for the next poll
                 if s is None:
                     continue
                 tick = round(s.time_boot_ms / ms_per_tick)
                 q = s.q
                 if ctrl.set_attitude(q[0], q[1], q[2], q[3]):
                     x = ctrl.x
-                    bus.publish(i, tick, (x[0], x[1], x[2]))
+                    states.setdefault(tick, []).append((i, (x[0], x[1], x[2])))
+                batch.append((i, off, ctrl, s.time_boot_ms, tick))
+            if not batch:
+                continue
+            for tick, st in states.items():
+                bus.publish_many(tick, st)
+            heard = bus.poll_many([b[0] for b in batch])
+            for i, off, ctrl, ms, tick in batch:
                 update = ctrl.table.update
-                for m in bus.poll(i):
-                    x = m.x
-                    update(m.sender, x[0], x[1], x[2], tick)
-                off.send_rates(s.time_boot_ms, ctrl.step(tick))
+                for m in heard[i]:
+                    xj = m.x
+                    update(m.sender, xj[0], xj[1], xj[2], tick)
+                off.send_rates(ms, ctrl.step(tick))
     finally:
         for _, off, _ in links.values():
             off.close()
         bus.close()
+        poller.close()
     return 0
 
 
@@ -116,7 +173,12 @@ def measure_split_latency(spec: FleetSpec, *, seconds: float = 3.0) -> dict[str,
                     err = child.stderr.read().decode(errors="replace") if child.stderr else ""
                     raise RuntimeError(f"controller process did not start: {err[-800:]}")
                 time.sleep(0.01)
-            return _plant_loop(spec, agents, steps)
+            had = _own_cpu(0)
+            try:
+                return _plant_loop(spec, agents, steps)
+            finally:
+                if had is not None:
+                    os.sched_setaffinity(0, had)
         finally:
             for a in agents:
                 a.vehicle.close()
@@ -133,11 +195,11 @@ def measure_split_latency(spec: FleetSpec, *, seconds: float = 3.0) -> dict[str,
 def _plant_loop(spec: FleetSpec, agents: list[LocalAgent], steps: int) -> dict[str, Any]:
     h = spec.dt
     now = time.monotonic
-    poller = select.poll()
+    poller = _Poller()
     by_fd = {}
     for r, a in enumerate(agents):
         fd = a.vehicle.links[0].udp.sock.fileno()
-        poller.register(fd, select.POLLIN)
+        poller.register(fd)
         by_fd[fd] = r
     lat: list[float] = []
     misses = 0
@@ -162,7 +224,7 @@ def _plant_loop(spec: FleetSpec, agents: list[LocalAgent], steps: int) -> dict[s
             left = nxt - now()
             if left <= 0:
                 break
-            for fd, _ in poller.poll(max(0, int(left * 1000.0))):
+            for fd, _ in poller.poll(left):
                 r = by_fd[fd]
                 v = agents[r].vehicle
                 if v.take_setpoint(ms) and r in waiting:
@@ -171,6 +233,7 @@ def _plant_loop(spec: FleetSpec, agents: list[LocalAgent], steps: int) -> dict[s
                         lat.append(now() - sent[r])
         if k >= warmup:
             misses += len(waiting)
+    poller.close()
     arr = np.asarray(lat) if lat else np.array([math.nan])
     samples = (steps - warmup) * len(agents)
     return {"agents": len(agents), "ticks": steps - warmup, "samples": samples,
