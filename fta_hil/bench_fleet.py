@@ -3,7 +3,10 @@
 * Lockstep throughput (agent-ticks per wall second) over MAVLink + the mesh: one worker on the
   in-process loopback mesh, and two workers on Zenoh (a router in the launcher);
 * real time at 100 Hz for growing fleets on two workers: deadline misses, start jitter p50/p99,
-  attitude -> command latency p50/p99 (in-worker), and the largest fleet with < 1 % misses.
+  attitude -> command latency p50/p99 (in-worker), and the largest fleet with < 1 % misses;
+* what a real-time tick costs per agent, phase by phase, in one worker process (loopback mesh):
+  ticks back to back, then at 100 Hz sleeping and spinning between ticks (:func:`tick_breakdown`);
+* the attitude -> command latency with plants and controllers in two processes.
 
 Fleets are rings with one Lipschitz agent, initial angles up to 0.8 pi, implicit discretisation.
 Every run is a real launch (worker processes, sockets); the figures are one run each.
@@ -13,6 +16,7 @@ from __future__ import annotations
 
 import math
 import tempfile
+import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -25,7 +29,55 @@ from .graphs import Graph
 from .protocols import Discretisation, Protocol
 from .scenarios import Scenario, random_rotvecs
 
-__all__ = ["run_bench_fleet"]
+__all__ = ["run_bench_fleet", "tick_breakdown"]
+
+_PHASES = ("mesh", "plants", "controllers", "setpoints")
+
+
+def tick_breakdown(n: int, ticks: int, how: str) -> dict[str, float]:
+    """Microseconds per agent and tick of one :class:`fta_hil.fleet.RealtimeWorker` of ``n``
+    agents on the loopback mesh, by phase (``mesh``: drain and publish; ``plants``: setpoint
+    applied, plant step, ground-station streams, ATTITUDE_QUATERNION out; ``controllers``:
+    sample in, neighbour states, firmware step, SET_ATTITUDE_TARGET out; ``setpoints``: the
+    answers in) and in all (``tick``). ``how``: ``"back-to-back"`` (ticks run one after the
+    other, the cost of the work itself), ``"sleep"`` or ``"spin"`` (at 100 Hz with that idle
+    mode; ``tick`` is then the median tick)."""
+    from bridge.mesh.loopback import LoopbackBus, LoopbackHub
+
+    from .fleet import RealtimeWorker
+
+    sc = _scenario(n)
+    spec = spec_from_scenario(sc, duration=ticks * 0.01, dt=0.01, ports=PortPlan.free(n),
+                              protocol=sc.protocol, tlog=False, mode="realtime",
+                              idle="spin" if how == "spin" else "sleep")
+    bus = LoopbackBus(LoopbackHub())
+    warm = min(20, ticks // 5)
+    try:
+        w = RealtimeWorker(spec, list(range(n)), bus)
+        try:
+            if how == "back-to-back":
+                for k in range(warm):  # caches and code paths warm, not counted
+                    w.step_rt(k)
+                w.t_mesh_rx = w.t_mesh_tx = 0.0
+                w.t_phases = [0.0, 0.0, 0.0]
+                t0 = time.perf_counter()
+                for k in range(warm, ticks):
+                    w.step_rt(k)
+                tick = (time.perf_counter() - t0) / (ticks - warm)
+                ran = ticks - warm
+            else:
+                w.run()
+                tick = float(np.median(w.busy))
+                ran = ticks
+            per = 1e6 / (n * ran)
+            out = {"mesh": (w.t_mesh_rx + w.t_mesh_tx) * per, "plants": w.t_phases[0] * per,
+                   "controllers": w.t_phases[1] * per, "setpoints": w.t_phases[2] * per,
+                   "tick": tick * 1e6 / n}
+        finally:
+            w.close()
+    finally:
+        bus.close()
+    return out
 
 
 def _scenario(n: int, seed: int = 0) -> Scenario:
@@ -103,6 +155,14 @@ def run_bench_fleet(*, quick: bool = False, out: Callable[[str], None] = print,
     figs["largest_realtime_fleet_under_1pct_misses_spin"] = largest["spin"]
     out(f"largest real-time fleet with < 1 % deadline misses (and every smaller one): "
         f"{largest['sleep']} agents (idle sleep), {largest['spin']} agents (idle spin)")
+    nb = 16 if quick else 128
+    out(f"one real-time worker of {nb} agents (loopback mesh): us per agent and tick, by phase")
+    out(f"  {'ticks':>12} " + " ".join(f"{p:>11}" for p in _PHASES) + f" {'tick':>7}")
+    figs["breakdown"] = []
+    for how in ("back-to-back", "sleep", "spin"):
+        b = tick_breakdown(nb, 100 if quick else 300, how)
+        figs["breakdown"].append({"agents": nb, "how": how, **b})
+        out(f"  {how:>12} " + " ".join(f"{b[p]:11.1f}" for p in _PHASES) + f" {b['tick']:7.1f}")
     out("plants and controllers in two processes, 100 Hz: attitude -> command latency across "
         "processes")
     out(f"  {'agents':>6} {'unanswered':>10} {'latency p50/p99 ms':>19}")

@@ -525,6 +525,10 @@ class RealtimeWorker(LockstepWorker):
         #: time spent draining the mesh and publishing on it (s, whole run)
         self.t_mesh_rx = 0.0
         self.t_mesh_tx = 0.0
+        #: time in the chunks' three phases (s, whole run): plants (the setpoint applied, the
+        #: plant step, ground-station streams, ATTITUDE_QUATERNION out), controllers (the sample
+        #: in, neighbour states, the firmware step, SET_ATTITUDE_TARGET out), setpoints in
+        self.t_phases = [0.0, 0.0, 0.0]
         self._listeners_of: dict[int, list[LocalAgent]] = {}
         for a in self.agents:
             for j in a.neighbours:
@@ -593,8 +597,10 @@ class RealtimeWorker(LockstepWorker):
         ms = round((t + h) * 1000.0)
         sent = [0.0] * self._chunk
         agents = self.agents
+        t_plants = t_ctrl = t_sp = 0.0
         for c0 in range(0, len(agents), self._chunk):
             chunk = agents[c0:c0 + self._chunk]
+            p0 = now()
             # the plants: the setpoint taken at the end of the last tick, one period, then the
             # attitude goes out
             for r, a in enumerate(chunk):
@@ -623,12 +629,21 @@ class RealtimeWorker(LockstepWorker):
                 cmd = ctrl.step(k)
                 if off.latest is not None:
                     off.send_rates(off.latest.time_boot_ms, cmd)
+            p2 = now()
             # the vehicles stamp the setpoints' arrival now (the plants apply them next tick)
             for r, a in enumerate(chunk):
                 if a.vehicle.take_setpoint(ms):  # the answer to this sample
                     lat[nl] = now() - sent[r]
                     nl += 1
+            p1 = sent[len(chunk) - 1]
+            t_plants += p1 - p0
+            t_ctrl += p2 - p1
+            t_sp += now() - p2
         self.n_latency = nl
+        tp = self.t_phases
+        tp[0] += t_plants
+        tp[1] += t_ctrl
+        tp[2] += t_sp
         # the states go out together (the other workers read them at their next tick anyway)
         if states:
             tm0 = now()
@@ -664,6 +679,9 @@ class RealtimeWorker(LockstepWorker):
             "latency_samples": float(self.n_latency),
             "mesh_rx_mean_s": self.t_mesh_rx / max(1, ran),
             "mesh_tx_mean_s": self.t_mesh_tx / max(1, ran),
+            "plants_mean_s": self.t_phases[0] / max(1, ran),
+            "controllers_mean_s": self.t_phases[1] / max(1, ran),
+            "setpoints_mean_s": self.t_phases[2] / max(1, ran),
         }
 
 

@@ -322,3 +322,15 @@ def test_plants_and_controllers_in_two_processes_answer_every_sample() -> None:
     assert r["answered"] >= 0.95 * r["samples"]  # sanity; the figures live in bench fleet
     assert 1e-5 < r["latency_p50_s"] <= r["latency_p99_s"] <= r["latency_max_s"]
     assert r["latency_p50_s"] < 0.01  # an answer within a period (a stall may exceed it)
+
+
+def test_tick_breakdown_accounts_for_the_tick() -> None:
+    """The phase timers of a real-time worker cover its tick: back to back, the phases add up
+    to most of the measured tick and never to more (the rest is the loop around them)."""
+    from fta_hil.bench_fleet import _PHASES, tick_breakdown
+
+    b = tick_breakdown(8, 60, "back-to-back")
+    parts = [b[p] for p in _PHASES]
+    assert all(v > 0 for v in parts), b
+    assert 0.6 * b["tick"] < sum(parts) <= b["tick"] * 1.0001, b
+    assert b["controllers"] > b["setpoints"]  # a firmware step and a send against one read
