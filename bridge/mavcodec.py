@@ -121,6 +121,7 @@ __all__ = [
     "encode_attitude_target",
     "encode_heartbeat",
     "encode_set_attitude_target",
+    "encode_statustext",
     "parse_frames",
 ]
 
@@ -135,6 +136,8 @@ _CRC_EXTRA_ATTITUDE = 39
 _CRC_EXTRA_ATTITUDE_QUATERNION = 246
 _CRC_EXTRA_SET_ATTITUDE_TARGET = 49
 _CRC_EXTRA_ATTITUDE_TARGET = 22
+_CRC_EXTRA_STATUSTEXT = 83
+MSG_ID_STATUSTEXT = 253
 
 HOT_CRC_EXTRAS: Mapping[int, int] = MappingProxyType(
     {
@@ -194,6 +197,7 @@ _P_ATTITUDE = struct.Struct("<Iffffff")
 _P_ATTITUDE_QUATERNION = struct.Struct("<Ifffffff4f")
 _P_SET_ATTITUDE_TARGET = struct.Struct("<I4fffffBBB3f")
 _P_ATTITUDE_TARGET = struct.Struct("<I4fffffB")
+_P_STATUSTEXT = struct.Struct("<B50sHB")
 #: Full-length payload structs for :meth:`FastParser.single` (fields in wire order)
 PAYLOAD_ATTITUDE_QUATERNION = _P_ATTITUDE_QUATERNION
 PAYLOAD_SET_ATTITUDE_TARGET = _P_SET_ATTITUDE_TARGET
@@ -213,6 +217,7 @@ def _frame(payload: bytes, seq: int, sysid: int, compid: int, msgid: int, crc_ex
 _ALLOWED = MappingProxyType(
     {
         "B": "an integer 0..255",
+        "H": "an integer 0..65535",
         "I": "an integer 0..4294967295",
         "f": "a float within float32 range (|x| <= 3.4028235e38), NaN or inf",
     }
@@ -403,6 +408,23 @@ def encode_set_attitude_target(
             ("thrust_body", "3f", thrust_body),
         ]
         raise _bad_field("SET_ATTITUDE_TARGET", _hdr(seq, sysid, compid) + fields, err) from err
+
+
+def encode_statustext(seq: int, sysid: int, compid: int, severity: int, text: bytes,
+                      id: int = 0, chunk_seq: int = 0) -> bytes:
+    """STATUSTEXT (#253): ``severity`` MAV_SEVERITY, ``text`` at most 50 bytes (NUL-padded on
+    the wire, no terminator when full), the ``id``/``chunk_seq`` extensions (0: one chunk).
+    Byte-identical to pymavlink's (which computes its checksum in Python, about 20x slower): a
+    fleet's vehicles announce offboard mode in the same tick."""
+    if not isinstance(text, (bytes, bytearray)) or len(text) > 50:
+        raise ValueError(f"STATUSTEXT.text = {text!r}; allowed: at most 50 bytes")
+    try:
+        payload = _P_STATUSTEXT.pack(severity, bytes(text), id, chunk_seq)
+        return _frame(payload, seq, sysid, compid, MSG_ID_STATUSTEXT, _CRC_EXTRA_STATUSTEXT)
+    except (struct.error, OverflowError, TypeError) as err:
+        fields: list[tuple[str, str, object]] = [
+            ("severity", "B", severity), ("id", "H", id), ("chunk_seq", "B", chunk_seq)]
+        raise _bad_field("STATUSTEXT", _hdr(seq, sysid, compid) + fields, err) from err
 
 
 def encode_attitude_target(

@@ -48,6 +48,7 @@ from .mavcodec import (
     encode_attitude_quaternion,
     encode_attitude_target,
     encode_heartbeat,
+    encode_statustext,
 )
 from .net import Endpoint, UdpLink
 from .signing import SignatureVerifier, Verdict, WallClockSigning
@@ -326,8 +327,13 @@ class MavlinkVehicle:
             seq, sysid, _COMP, ms, TYPE_MASK_BODY_RATES, (w, x, y, z), p, q, r, 0.0))
 
     def statustext(self, severity: int, text: str) -> None:
-        m = self.links[0].mav.statustext_encode(severity, text.encode()[:50])
-        self._send(m)
+        """STATUSTEXT on every link (``text`` cut to its 50 bytes)."""
+        raw = text.encode()[:50]
+        if self._signing_key is not None:
+            self._send(self.links[0].mav.statustext_encode(severity, raw))
+            return
+        sysid = self.sysid
+        self._send_encoded(lambda seq: encode_statustext(seq, sysid, _COMP, severity, raw))
 
     _SENDERS: ClassVar[dict[int, str]] = {
         mav2.MAVLINK_MSG_ID_HEARTBEAT: "send_heartbeat",

@@ -7,6 +7,7 @@ compared by their float32 bit patterns (NaN payloads, -0.0 and subnormals includ
 from __future__ import annotations
 
 import math
+import re
 import struct
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -371,6 +372,30 @@ def test_single_frame_fast_path_declines_everything_else(name: str) -> None:
         assert parser.single(data, spec.msgid, payload) is None, why
     assert parser.stats.frames == 0 and parser.reject_total == 0
     assert parser.single(good, spec.msgid, payload) is not None
+
+
+@settings(derandomize=True, max_examples=300, deadline=None)
+@given(header=HEADER, severity=U8, text=st.binary(max_size=50), ident=st.integers(0, 65535),
+       chunk=U8)
+def test_statustext_equals_pymavlink(header: tuple[int, int, int], severity: int, text: bytes,
+                                     ident: int, chunk: int) -> None:
+    seq, sysid, compid = header
+    ours = mc.encode_statustext(seq, sysid, compid, severity, text, ident, chunk)
+    m = pym(seq, sysid, compid)
+    theirs = m.statustext_encode(severity, text, ident, chunk).pack(m)
+    assert ours == theirs
+    msgs = pym().parse_buffer(ours)
+    assert msgs is not None and len(msgs) == 1 and msgs[0].get_type() == "STATUSTEXT"
+    assert msgs[0].severity == severity and (msgs[0].id, msgs[0].chunk_seq) == (ident, chunk)
+
+
+def test_statustext_refuses_what_does_not_fit() -> None:
+    with pytest.raises(ValueError, match=r"STATUSTEXT\.text = .*at most 50 bytes"):
+        mc.encode_statustext(0, 1, 1, 4, b"x" * 51)
+    with pytest.raises(ValueError, match=re.escape("STATUSTEXT.severity = 256; allowed: an integer 0..255")):
+        mc.encode_statustext(0, 1, 1, 256, b"hi")
+    with pytest.raises(ValueError, match=re.escape("STATUSTEXT.id = -1; allowed: an integer 0..65535")):
+        mc.encode_statustext(0, 1, 1, 4, b"hi", id=-1)
 
 
 @pytest.mark.parametrize("name", list(SPECS))
