@@ -474,6 +474,8 @@ def _cmd_fleet(a: argparse.Namespace) -> int:
             d = s["max_abs_diff_to_reference"]
             rows[5] = ("vs lockstep reference", "not compared" if d is None else f"max |q - q_ref| {d:.3g}")
             miss = f"{rt['deadline_misses']} ({100 * rt['miss_fraction']:.2f} %)"
+            if rt.get("skipped_ticks"):
+                miss += f", of which {rt['skipped_ticks']} skipped after stalls"
             rows.append(("deadline misses", miss))
             jit = f"{rt['jitter_p50_s'] * 1e3:.3f} / {rt['jitter_p99_s'] * 1e3:.3f} ms"
             rows.append(("jitter p50/p99", jit))

@@ -512,6 +512,8 @@ class RealtimeWorker(LockstepWorker):
         self.jitter = np.zeros(n)
         self.busy = np.zeros(n)
         self.misses = 0
+        self.skipped_ticks = 0  # of the misses: ticks given up after a stall (see _run)
+        self.skipped = np.zeros(n, dtype=bool)
         self.late_start_ticks = 0
         # one latency sample per agent and tick at most, allocated up front: nothing in the
         # loop grows with the run (``fta-hil bench soak``)
@@ -553,7 +555,9 @@ class RealtimeWorker(LockstepWorker):
             self.first_tick = k0
         for r, a in enumerate(self.agents):
             self.q[k0, r] = a.plant.q
-        for k in range(k0, self.spec.steps):
+        steps = self.spec.steps
+        k = k0
+        while k < steps:
             due = t0 + k * h
             wait = due - now()
             if wait > spin:
@@ -567,8 +571,39 @@ class RealtimeWorker(LockstepWorker):
             self.busy[k] = end - start
             if end > due + h:
                 self.misses += 1
+            k += 1
+            # a tick whose whole period is over before it could start is skipped, as a periodic
+            # timerfd reports overruns instead of firing late: after a stall the loop is back on
+            # its grid at once instead of running a cascade of late ticks
+            over = int((end - (t0 + k * h)) // h)
+            if over > 0 and k < steps:
+                m = min(over, steps - k)
+                self._skip(k, m, end - (t0 + k * h))
+                k += m
         if isinstance(self.q, np.memmap):
             self.q.flush()
+
+    def _skip(self, k: int, m: int, late: float) -> None:
+        """Ticks ``k .. k+m-1`` did not run (``late``: how late tick ``k`` would have started,
+        s): each is a deadline miss; the plants go through them with the rates they hold (the
+        world does not wait), the controllers do not run (a missed cycle's output is the last
+        one), nothing goes out on MAVLink or the mesh."""
+        h = self.spec.dt
+        for j in range(k, k + m):
+            omegas = []
+            qs = []
+            for a in self.agents:
+                w = a.vehicle.applied_rates()
+                omegas.append(w)
+                a.plant.step(h, w)
+                qs.append(a.plant.q)
+            self.omega[j] = omegas
+            self.q[j + 1] = qs
+            self.jitter[j] = late - (j - k) * h  # how late each was when given up (>= h)
+            self.busy[j] = 0.0
+            self.skipped[j] = True
+        self.misses += m
+        self.skipped_ticks += m
 
     def step_rt(self, k: int) -> None:
         """One real-time tick, agent by agent (each agent's attitude -> command chain runs
@@ -668,6 +703,7 @@ class RealtimeWorker(LockstepWorker):
             "first_tick": float(self.first_tick),
             "late_start_ticks": float(self.late_start_ticks),
             "deadline_misses": float(self.misses),
+            "skipped_ticks": float(self.skipped_ticks),
             "miss_fraction": self.misses / max(1, ran),
             "jitter_p50_s": float(np.percentile(jit, 50)),
             "jitter_p99_s": float(np.percentile(jit, 99)),

@@ -451,6 +451,7 @@ def _summary(spec: FleetSpec, q: Array, wall: float, stats: list[dict[str, Any]]
     if timing:
         rt = {
             "deadline_misses": int(sum(t_["deadline_misses"] for t_ in timing)),
+            "skipped_ticks": int(sum(t_.get("skipped_ticks", 0) for t_ in timing)),
             "miss_fraction": float(sum(t_["deadline_misses"] for t_ in timing)
                                    / sum(t_["ticks"] for t_ in timing)),
             "jitter_p50_s": float(max(t_["jitter_p50_s"] for t_ in timing)),

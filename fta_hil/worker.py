@@ -62,15 +62,17 @@ def _prefault(w: RealtimeWorker) -> None:
     w.q.fill(np.nan)
     for a in (w.omega, w.jitter, w.busy, w._latency):
         a.fill(0.0)
+    w.skipped.fill(False)
 
 
 def _per_tick(w: RealtimeWorker) -> dict[str, Any]:
     """A real-time run's per-tick timing (s) and deadline misses, for analyses over time
     (``fta-hil bench soak``). A miss is the run loop's ``end > due + h``, here ``jitter + busy >
     h``: both differences are exact (Sterbenz), so the two agree except for an end within
-    one rounding of ``due + h`` (about 1e-11 s)."""
-    missed = (w.jitter + w.busy) > w.spec.dt
-    return {"jitter": w.jitter, "busy": w.busy, "missed": missed}
+    one rounding of ``due + h`` (about 1e-11 s); a skipped tick (given up after a stall) is a
+    miss."""
+    missed = ((w.jitter + w.busy) > w.spec.dt) | w.skipped
+    return {"jitter": w.jitter, "busy": w.busy, "missed": missed, "skipped": w.skipped}
 
 
 def _die_with_parent(parent: int) -> None:

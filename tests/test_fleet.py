@@ -334,3 +334,45 @@ def test_tick_breakdown_accounts_for_the_tick() -> None:
     assert all(v > 0 for v in parts), b
     assert 0.6 * b["tick"] < sum(parts) <= b["tick"] * 1.0001, b
     assert b["controllers"] > b["setpoints"]  # a firmware step and a send against one read
+
+
+def test_a_stall_skips_the_ticks_whose_period_passed() -> None:
+    """A tick that ends 35 ms late gives up the ticks whose whole period is over (counted as
+    misses) instead of running them late: through them each plant holds its rates exactly,
+    and no controller runs."""
+    import time
+
+    from bridge.mesh.loopback import LoopbackBus, LoopbackHub
+    from fta_hil.fleet import RealtimeWorker
+    from fta_hil.plant import Plant
+
+    spec = _spec("loopback", duration=0.6, mode="realtime")
+    bus = LoopbackBus(LoopbackHub())
+    w = RealtimeWorker(spec, list(range(3)), bus)
+    try:
+        run_tick = w.step_rt
+
+        def stalled(k: int) -> None:
+            run_tick(k)
+            if k == 20:
+                time.sleep(0.035)  # the stall (the loop's own clock sees it as a host would)
+
+        w.step_rt = stalled  # type: ignore[method-assign]
+        w.run()
+        assert w.skipped[21] and w.skipped[22] and w.skipped_ticks >= 2
+        assert w.misses >= w.skipped_ticks + 1  # tick 20 itself ended late
+        t = w.timing()
+        assert t["skipped_ticks"] == w.skipped_ticks and t["deadline_misses"] == w.misses
+        assert np.isfinite(w.q).all()
+        h = spec.dt
+        for j in np.nonzero(w.skipped)[0]:
+            for r in range(3):
+                p = Plant((0.0, 0.0, 0.0))
+                p.q = tuple(float(v) for v in w.q[j, r])  # type: ignore[assignment]
+                p.step(h, tuple(float(v) for v in w.omega[j, r]))  # type: ignore[arg-type]
+                assert p.q == tuple(float(v) for v in w.q[j + 1, r])
+        for a in w.agents:  # one controller step per tick that ran, none for a skipped one
+            assert a.ctrl.runs == spec.steps - w.skipped_ticks
+    finally:
+        w.close()
+        bus.close()
