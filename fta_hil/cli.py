@@ -165,7 +165,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "ground stations; 0 = as fast as possible, the default)")
     f.add_argument("--idle", choices=("sleep", "spin"), default="sleep",
                    help="real time: between ticks each worker sleeps (the default) or spins "
-                   "(a whole core per worker, for the largest fleets: see docs/fleet.md)")
+                   "(a whole core per worker: see docs/fleet.md)")
     f.add_argument("--workers", type=_int_in("--workers", 1), default=1,
                    help="worker processes (zenoh for > 1; default 1)")
     f.add_argument("--zenoh-mode", choices=("peer", "router"), default="peer",

@@ -545,8 +545,8 @@ class RealtimeWorker(LockstepWorker):
         now = time.monotonic
         k0 = self.first_tick
         t0 = (self.start_at if self.start_at is not None else now() + 0.05)
-        # "spin": never sleep between ticks (the core stays busy and its caches warm: about
-        # 15-20 % less work per tick on this machine, at the price of a whole core per worker)
+        # "spin": never sleep between ticks (the core stays busy and its caches warm: 6-30 %
+        # less work per tick on this machine, at the price of a whole core per worker)
         spin = math.inf if self.spec.idle == "spin" else _SPIN_TAIL
         late = int((now() - (t0 + k0 * h)) // h)
         if late > 0:  # came up after its first tick was due (a restart): join at the current one
