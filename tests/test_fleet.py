@@ -351,16 +351,19 @@ def test_a_stall_skips_the_ticks_whose_period_passed() -> None:
     w = RealtimeWorker(spec, list(range(3)), bus)
     try:
         run_tick = w.step_rt
+        at: list[int] = []
 
         def stalled(k: int) -> None:
             run_tick(k)
-            if k == 20:
+            if k >= 20 and not at:  # the first tick from 20 on that runs
+                at.append(k)
                 time.sleep(0.035)  # the stall (the loop's own clock sees it as a host would)
 
         w.step_rt = stalled  # type: ignore[method-assign]
         w.run()
-        assert w.skipped[21] and w.skipped[22] and w.skipped_ticks >= 2
-        assert w.misses >= w.skipped_ticks + 1  # tick 20 itself ended late
+        k = at[0]
+        assert w.skipped[k + 1] and w.skipped[k + 2] and not w.skipped[k]
+        assert w.misses >= w.skipped_ticks + 1  # the stalled tick itself ended late
         t = w.timing()
         assert t["skipped_ticks"] == w.skipped_ticks and t["deadline_misses"] == w.misses
         assert np.isfinite(w.q).all()
