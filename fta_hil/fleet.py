@@ -437,17 +437,23 @@ class LockstepWorker:
             if waiting and time.monotonic() > deadline:
                 raise FleetError(f"tick {k}: the vehicles of agents {[ag.i for ag in waiting]} got no "
                                  f"setpoint within {timeout} s")
-        omegas = []
-        qs = []
-        for ag in self.agents:
-            w = ag.vehicle.applied_rates()
-            omegas.append(w)
-            ag.plant.step(h, w)
-            qs.append(ag.plant.q)
-        self.omega[k] = omegas
-        self.q[k + 1] = qs
+        self._advance_plants(k)
         self.t_wait_mav += time.perf_counter() - t0
         self.tick = k + 1
+
+    def _advance_plants(self, k: int) -> None:
+        """Every plant holds its vehicle's applied rates for one period: rows ``omega[k]`` and
+        ``q[k + 1]``."""
+        h = self.spec.dt
+        omegas = []
+        qs = []
+        for a in self.agents:
+            w = a.vehicle.applied_rates()
+            omegas.append(w)
+            a.plant.step(h, w)
+            qs.append(a.plant.q)
+        self.omega[k] = omegas
+        self.q[k + 1] = qs
 
     def close(self) -> None:
         for a in self.agents:
@@ -590,15 +596,7 @@ class RealtimeWorker(LockstepWorker):
         one), nothing goes out on MAVLink or the mesh."""
         h = self.spec.dt
         for j in range(k, k + m):
-            omegas = []
-            qs = []
-            for a in self.agents:
-                w = a.vehicle.applied_rates()
-                omegas.append(w)
-                a.plant.step(h, w)
-                qs.append(a.plant.q)
-            self.omega[j] = omegas
-            self.q[j + 1] = qs
+            self._advance_plants(j)
             self.jitter[j] = late - (j - k) * h  # how late each was when given up (>= h)
             self.busy[j] = 0.0
             self.skipped[j] = True
