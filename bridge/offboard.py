@@ -107,21 +107,15 @@ class OffboardLink:
         to find the socket empty. A datagram that is one unsigned ATTITUDE_QUATERNION of the
         target is decoded in place; anything else goes the general way (counted there)."""
         newest: AttitudeSample | None = None
-        udp = self.udp  # its remote is the vehicle: no peer to learn, recvfrom directly
-        recvfrom = udp.sock.recvfrom
-        size = udp.MAX_DATAGRAM
+        recv = self.udp.recv_one
         single = self._parser.single
         fast = not self._signed
         target = self.target
         got: list[AttitudeSample] = []
         for _ in range(limit):
-            try:
-                data = recvfrom(size)[0]
-            except (BlockingIOError, InterruptedError):  # nothing waiting
+            data = recv()
+            if data is None:  # nothing waiting
                 break
-            except OSError:  # ICMP port unreachable surfaced on a later recv
-                continue
-            udp.received += 1
             v = single(data, _AQ, _P_AQ) if fast else None
             if v is not None and data[5] == target:
                 newest = self.latest = _new_sample(AttitudeSample, (v[0], (v[1], v[2], v[3], v[4]),

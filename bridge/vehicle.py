@@ -435,22 +435,16 @@ class MavlinkVehicle:
         if sp.time_boot_ms == time_boot_ms:
             return True
         link = self.links[0]
-        udp = link.udp  # its remote is the offboard port: no peer to learn, recvfrom directly
-        recvfrom = udp.sock.recvfrom
-        size = udp.MAX_DATAGRAM
+        recv = link.udp.recv_one
         single = link.parser.single
         fast = self._verifier is None
         sysid = self.sysid
         c = self.counters
         now = self.time_s if t is None else t
         for _ in range(limit):
-            try:
-                data = recvfrom(size)[0]
-            except (BlockingIOError, InterruptedError):
+            data = recv()
+            if data is None:
                 return False
-            except OSError:  # ICMP port unreachable surfaced on a later recv
-                continue
-            udp.received += 1
             v = single(data, _SAT, _P_SAT) if fast else None
             if v is not None and (v[9] == sysid or v[9] == 0):
                 if self.tlog is not None:
