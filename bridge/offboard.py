@@ -54,7 +54,7 @@ class OffboardLink:
         self.udp = UdpLink(local, vehicle)
         self.mav = mav2.MAVLink(None, srcSystem=target_sysid, srcComponent=mav2.MAV_COMP_ID_ONBOARD_COMPUTER)
         self.mav.robust_parsing = True
-        self._signed = signing_key is not None
+        self._is_signed = signing_key is not None
         self._verifier: SignatureVerifier | None = None
         if signing_key is not None:  # wall-clock timestamps; frames verified as the vehicle does
             self.mav.signing = WallClockSigning(signing_key)
@@ -81,7 +81,7 @@ class OffboardLink:
         return out
 
     def _datagram(self, data: bytes, out: list[AttitudeSample]) -> None:
-        if self._signed:
+        if self._is_signed:
             self._poll_signed(data, out)
             return
         parser = self._parser
@@ -109,7 +109,7 @@ class OffboardLink:
         newest: AttitudeSample | None = None
         recv = self.udp.recv_one
         single = self._parser.single
-        fast = not self._signed
+        fast = not self._is_signed
         target = self.target
         got: list[AttitudeSample] = []
         for _ in range(limit):
@@ -178,7 +178,7 @@ class OffboardLink:
             finite = False
         if not finite:
             raise ValueError(f"rate command = {omega!r}; allowed: three finite numbers (rad/s)")
-        if self._signed:
+        if self._is_signed:
             msg = self.mav.set_attitude_target_encode(
                 time_boot_ms & 0xFFFFFFFF, self.target, mav2.MAV_COMP_ID_AUTOPILOT1,
                 TYPE_MASK_BODY_RATES, [1.0, 0.0, 0.0, 0.0], p, q, r, 0.0)

@@ -50,6 +50,7 @@ from .mavcodec import (
     encode_heartbeat,
     encode_statustext,
 )
+from .mavextra import PROTOCOL_VERSION_ID, ProtocolVersion
 from .net import Endpoint, UdpLink
 from .signing import SignatureVerifier, Verdict, WallClockSigning
 
@@ -646,9 +647,9 @@ class MavlinkVehicle:
             if mid == mav2.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
                 self._ack(link, msg, mav2.MAV_RESULT_ACCEPTED)
                 self._send(self._autopilot_version(link), only=link.name)
-            elif mid == _ProtocolVersion.id:  # QGroundControl's handshake (else: MAVLink 1)
+            elif mid == PROTOCOL_VERSION_ID:  # QGroundControl's handshake (else: MAVLink 1)
                 self._ack(link, msg, mav2.MAV_RESULT_ACCEPTED)
-                self._send(_ProtocolVersion(), only=link.name)
+                self._send(ProtocolVersion(), only=link.name)
             elif mid in self._SENDERS:
                 self._ack(link, msg, mav2.MAV_RESULT_ACCEPTED)
                 getattr(self, self._SENDERS[mid])()
@@ -689,24 +690,6 @@ class MavlinkVehicle:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
-
-
-class _ProtocolVersion(mav2.MAVLink_message):  # type: ignore[misc]
-    """PROTOCOL_VERSION (300): MAVLink 2.0, versions 1.0 to 2.0, no hashes. Recent pymavlink
-    no longer defines it (deprecated upstream), but QGroundControl asks for it on connect and,
-    unanswered, treats the link as MAVLink 1."""
-
-    id = 300
-    msgname = "PROTOCOL_VERSION"
-    crc_extra = 217
-    unpacker = struct.Struct("<HHH8B8B")
-
-    def __init__(self) -> None:
-        super().__init__(self.id, self.msgname)
-
-    def pack(self, mav: Any, force_mavlink1: bool = False) -> bytes:
-        payload = self.unpacker.pack(200, 100, 200, *([0] * 16))
-        return bytes(self._pack(mav, self.crc_extra, payload, force_mavlink1=force_mavlink1))
 
 
 def _allow_unsigned(mav: Any, msgid: int) -> bool:

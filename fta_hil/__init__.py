@@ -2,6 +2,8 @@
 
 from importlib.metadata import PackageNotFoundError, version
 
+import bridge.accel  # noqa: F401  (first: compiled hot path or pure Python, see bridge.accel)
+
 try:
     __version__ = version("fta-hil")
 except PackageNotFoundError:  # running from a source tree without installation

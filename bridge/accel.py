@@ -1,0 +1,168 @@
+"""Compiled hot path: which modules run as mypyc-compiled C extensions, and the way back to
+pure Python.
+
+The modules of :data:`HOT_MODULES` (the firmware step, the plant, the MAVLink codec, the UDP
+links, the vehicle and the offboard link: everything one agent does per tick) are ordinary,
+fully typed Python. ``pip install`` compiles them with mypyc when it can (``setup.py``; the
+way mypy and black ship): the same source, about 35 % less CPU per agent-tick
+(``fta-hil bench fleet`` measures both side by side). Nothing else changes: the firmware's
+source still runs unchanged under MicroPython, and the pure-Python modules are always there.
+
+Pure Python is used instead, for all of these modules together (compiled modules call each
+other directly, so a mix is not allowed), when
+
+* ``FTA_HIL_PURE_PYTHON=1`` is set (at install time it skips the compilation, at run time it
+  ignores a compiled build), or
+* a module's source changed after it was compiled (an editable install being worked on): a
+  stale build would silently run the old code, so it is ignored with a warning until
+  ``pip install -e .`` compiles again.
+
+This switch works when it is imported before any of the hot modules: ``bridge`` and
+``fta_hil`` import it first thing (``firmware_model`` cannot: it imports only ``math``,
+``array`` and ``struct``).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib.abc
+import importlib.machinery
+import importlib.util
+import json
+import os
+import sys
+import warnings
+from pathlib import Path
+from types import ModuleType
+from typing import Any
+
+__all__ = ["ENV_PURE", "HOT_MODULES", "SOURCES_FILE", "source_digest", "status"]
+
+#: The modules ``setup.py`` compiles (a test keeps the two lists equal).
+HOT_MODULES: tuple[str, ...] = (
+    "firmware_model.params",
+    "firmware_model.neighbours",
+    "firmware_model.so3lite",
+    "firmware_model.controller",
+    "fta_hil.plant",
+    "bridge.net",
+    "bridge.mavcodec",
+    "bridge.offboard",
+    "bridge.vehicle",
+)
+
+#: Set to 1 (or any value but 0 / empty): pure Python, at install time and at run time.
+ENV_PURE = "FTA_HIL_PURE_PYTHON"
+
+#: Written by ``setup.py`` beside this file after a successful compilation: the SHA-256 of
+#: each compiled module's source, by module name.
+SOURCES_FILE = "_compiled_sources.json"
+
+_ROOT = Path(__file__).resolve().parent.parent  # the directory holding the three packages
+
+
+def _source(name: str) -> Path:
+    return _ROOT.joinpath(*name.split(".")).with_suffix(".py")
+
+
+def _extension(name: str) -> Path | None:
+    base = _ROOT.joinpath(*name.split("."))
+    for suffix in importlib.machinery.EXTENSION_SUFFIXES:
+        p = base.with_name(base.name + suffix)
+        if p.exists():
+            return p
+    return None
+
+
+def source_digest(path: Path) -> str:
+    """SHA-256 (hex) of a source file, as ``setup.py`` records it."""
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _pure_requested() -> bool:
+    return os.environ.get(ENV_PURE, "") not in ("", "0")
+
+
+def _stale() -> list[str]:
+    """The hot modules whose source no longer matches the compiled build (or all of them when
+    the record of the build is missing or unreadable)."""
+    try:
+        recorded = json.loads((Path(__file__).with_name(SOURCES_FILE)).read_text())
+        if not isinstance(recorded, dict):
+            raise ValueError("not an object")
+    except (OSError, ValueError):
+        return list(HOT_MODULES)
+    out = []
+    for name in HOT_MODULES:
+        try:
+            if recorded.get(name) != source_digest(_source(name)):
+                out.append(name)
+        except OSError:
+            out.append(name)
+    return out
+
+
+class _SourceFirst(importlib.abc.MetaPathFinder):
+    """Loads the hot modules from their ``.py`` files although a compiled one sits beside
+    them (the normal path finder prefers the extension)."""
+
+    def find_spec(self, fullname: str, path: Any = None, target: ModuleType | None = None
+                  ) -> importlib.machinery.ModuleSpec | None:
+        if fullname not in HOT_MODULES:
+            return None
+        src = _source(fullname)
+        if not src.exists():
+            return None
+        return importlib.util.spec_from_file_location(fullname, src)
+
+
+_REASON = "not compiled"
+
+
+def _decide() -> None:
+    """Run once, at import: use the compiled build, or fall back to pure Python (all modules)."""
+    global _REASON
+    built = [n for n in HOT_MODULES if _extension(n) is not None]
+    if not built:
+        _REASON = f"not compiled (no build; {ENV_PURE} at install time, or no C compiler)"
+        return
+    why = ""
+    if _pure_requested():
+        why = f"{ENV_PURE} is set"
+    else:
+        stale = _stale()
+        missing = [n for n in HOT_MODULES if n not in built]
+        if missing:
+            why = "compiled build incomplete: " + ", ".join(missing) + " not built"
+        elif stale:
+            why = ("sources changed since they were compiled: " + ", ".join(stale)
+                   + " (`pip install -e .` compiles them again)")
+            warnings.warn(f"fta-hil: running pure Python, {why}", RuntimeWarning, stacklevel=3)
+    if not why:
+        _REASON = "compiled (mypyc)"
+        return
+    loaded = [n for n in HOT_MODULES if n in sys.modules]
+    if loaded:  # too late to switch these: say so rather than mix silently
+        warnings.warn("fta-hil: cannot switch to pure Python, already imported: " + ", ".join(loaded),
+                      RuntimeWarning, stacklevel=3)
+    if not any(isinstance(f, _SourceFirst) for f in sys.meta_path):
+        sys.meta_path.insert(0, _SourceFirst())
+    _REASON = "pure Python: " + why
+
+
+def status() -> dict[str, Any]:
+    """Whether the hot path runs compiled: ``{"compiled": bool, "reason": str, "modules":
+    {name: "compiled" | "pure"}}``, after importing them (a module counts as compiled when
+    the one imported is an extension module)."""
+    import importlib
+
+    mods: dict[str, str] = {}
+    for name in HOT_MODULES:
+        f = str(getattr(importlib.import_module(name), "__file__", "") or "")
+        mods[name] = "compiled" if f.endswith(tuple(importlib.machinery.EXTENSION_SUFFIXES)) else "pure"
+    compiled = all(v == "compiled" for v in mods.values())
+    return {"compiled": compiled, "reason": _REASON if compiled or not _REASON.startswith("compiled")
+            else "compiled build, but some modules were imported as pure Python", "modules": mods}
+
+
+_decide()
