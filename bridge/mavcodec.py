@@ -90,7 +90,7 @@ from binascii import crc_hqx
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from types import MappingProxyType
-from typing import Any, NamedTuple
+from typing import Any, NamedTuple, SupportsFloat
 
 from pymavlink.dialects.v20 import common as _common
 
@@ -287,12 +287,12 @@ def encode_attitude(
     sysid: int,
     compid: int,
     time_boot_ms: int,
-    roll: float,
-    pitch: float,
-    yaw: float,
-    rollspeed: float,
-    pitchspeed: float,
-    yawspeed: float,
+    roll: SupportsFloat,
+    pitch: SupportsFloat,
+    yaw: SupportsFloat,
+    rollspeed: SupportsFloat,
+    pitchspeed: SupportsFloat,
+    yawspeed: SupportsFloat,
 ) -> bytes:
     """ATTITUDE (#30): Euler angles (rad) and body rates (rad/s), FRD body, NED frame."""
     try:
@@ -316,13 +316,13 @@ def encode_attitude_quaternion(
     sysid: int,
     compid: int,
     time_boot_ms: int,
-    q1: float,
-    q2: float,
-    q3: float,
-    q4: float,
-    rollspeed: float,
-    pitchspeed: float,
-    yawspeed: float,
+    q1: SupportsFloat,
+    q2: SupportsFloat,
+    q3: SupportsFloat,
+    q4: SupportsFloat,
+    rollspeed: SupportsFloat,
+    pitchspeed: SupportsFloat,
+    yawspeed: SupportsFloat,
     repr_offset_q: Sequence[float] = (0.0, 0.0, 0.0, 0.0),
 ) -> bytes:
     """ATTITUDE_QUATERNION (#31): quaternion ``q1..q4`` = (w, x, y, z) of FRD body in NED, body
@@ -357,10 +357,10 @@ def encode_set_attitude_target(
     target_component: int,
     type_mask: int,
     q: Sequence[float],
-    body_roll_rate: float,
-    body_pitch_rate: float,
-    body_yaw_rate: float,
-    thrust: float,
+    body_roll_rate: SupportsFloat,
+    body_pitch_rate: SupportsFloat,
+    body_yaw_rate: SupportsFloat,
+    thrust: SupportsFloat,
     thrust_body: Sequence[float] = (0.0, 0.0, 0.0),
 ) -> bytes:
     """SET_ATTITUDE_TARGET (#82): ``q`` = (w, x, y, z), body rates (rad/s, FRD), ``thrust``
@@ -434,10 +434,10 @@ def encode_attitude_target(
     time_boot_ms: int,
     type_mask: int,
     q: Sequence[float],
-    body_roll_rate: float,
-    body_pitch_rate: float,
-    body_yaw_rate: float,
-    thrust: float,
+    body_roll_rate: SupportsFloat,
+    body_pitch_rate: SupportsFloat,
+    body_yaw_rate: SupportsFloat,
+    thrust: SupportsFloat,
 ) -> bytes:
     """ATTITUDE_TARGET (#83): the setpoint a vehicle reports; fields as SET_ATTITUDE_TARGET."""
     try:

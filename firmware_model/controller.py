@@ -49,7 +49,8 @@ def _round_half_away(s: float) -> float:
 class Controller:
     """State of one agent's controller. ``agent_id`` is the agent's index in the graph."""
 
-    def __init__(self, agent_id: int, params: "prm.ParamStore | None" = None, capacity: int = 8) -> None:
+    def __init__(self, agent_id: object, params: "prm.ParamStore | None" = None,
+                 capacity: object = 8) -> None:  # object: validated here (see bridge.accel)
         if isinstance(agent_id, bool) or not isinstance(agent_id, int) or agent_id < 0:
             raise ValueError("agent_id = " + repr(agent_id) + "; allowed: integer >= 0")
         self.agent_id = agent_id
@@ -105,7 +106,7 @@ class Controller:
             self._derive()
         return self._h
 
-    def add_neighbour(self, agent_id: int, weight: float = 1.0) -> int:
+    def add_neighbour(self, agent_id: object, weight: object = 1.0) -> int:
         if agent_id == self.agent_id:
             raise ValueError("neighbour id = " + repr(agent_id) + " is the agent itself")
         return self.table.add(agent_id, weight)

@@ -24,7 +24,7 @@ _PI2 = math.pi * math.pi  # |x| >= pi  <=>  |x|^2 >= pi^2
 class NeighbourTable:
     """Neighbour states ``x_j`` (rad, rotation vectors) with weights and receive ticks."""
 
-    def __init__(self, capacity: int) -> None:
+    def __init__(self, capacity: object) -> None:  # object: validated here (see bridge.accel)
         if isinstance(capacity, bool) or not isinstance(capacity, int) or capacity < 1:
             raise ValueError("capacity = " + repr(capacity) + "; allowed: integer >= 1")
         self.capacity = capacity
@@ -39,7 +39,7 @@ class NeighbourTable:
         self.rejected_range = 0
         self.rejected_old = 0
 
-    def add(self, agent_id: int, weight: float = 1.0) -> int:
+    def add(self, agent_id: object, weight: object = 1.0) -> int:
         """Register neighbour ``agent_id`` with edge weight ``weight > 0``; return its slot."""
         if isinstance(agent_id, bool) or not isinstance(agent_id, int) or agent_id < 0:
             raise ValueError("neighbour id = " + repr(agent_id) + "; allowed: integer >= 0")

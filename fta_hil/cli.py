@@ -78,13 +78,28 @@ def _agent_list(text: str) -> list[int]:
         ) from None
 
 
+class _VersionAction(argparse.Action):
+    """``fta-hil X.Y.Z (compiled: yes)``, as mypy prints it: whether the per-tick hot path
+    runs as mypyc-compiled modules (see :mod:`bridge.accel`); the reason when it does not."""
+
+    def __call__(self, parser: argparse.ArgumentParser, namespace: argparse.Namespace,
+                 values: object, option_string: str | None = None) -> None:
+        from bridge.accel import status
+
+        st = status()
+        how = "yes" if st["compiled"] else f"no: {st['reason']}"
+        print(f"fta-hil {__version__} (compiled: {how})")
+        parser.exit()
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="fta-hil",
         description="Finite-time attitude synchronization: simulate the paper's protocols, "
         "check its theorems, benchmark the simulator.",
     )
-    p.add_argument("--version", action="version", version=f"fta-hil {__version__}")
+    p.add_argument("--version", action=_VersionAction, nargs=0,
+                   help="show the version and whether the hot path is compiled, and exit")
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
 
     s = sub.add_parser("simulate", help="simulate a named scenario or a custom fleet",

@@ -482,6 +482,8 @@ def _summary(spec: FleetSpec, q: Array, wall: float, stats: list[dict[str, Any]]
         "max_abs_diff_to_reference": diff,
         "wall_time_s": wall,
         "agent_ticks_per_s": agent_ticks / wall if wall > 0 else math.nan,
+        # every worker's hot path compiled (mypyc) or not: see bridge.accel
+        "compiled": all(bool(st.get("compiled", False)) for st in stats) if stats else None,
         "realtime": rt,
         "signing": signing_summary(spec, stats),
         "workers_stats": stats,

@@ -18,6 +18,8 @@ from typing import Any
 
 import numpy as np
 
+from bridge.accel import status as accel_status
+
 from .errors import FtaHilError
 from .fleet import FleetError, FleetSpec, LockstepWorker, RealtimeWorker, vehicle_counts
 
@@ -194,7 +196,8 @@ def main(argv: list[str] | None = None) -> int:
                          "mesh": getattr(w.bus, "counters", {}),
                          "signing": spec.signing_key_file is not None,
                          "vehicles": vehicle_counts(w.agents),
-                         "run_start_monotonic": run_start_monotonic}
+                         "run_start_monotonic": run_start_monotonic,
+                         "compiled": bool(accel_status()["compiled"])}
                 arrays: dict[str, Any] = {}
                 if isinstance(w, RealtimeWorker):
                     stats["timing"] = w.timing()

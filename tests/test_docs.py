@@ -62,7 +62,7 @@ def test_version_is_the_pyproject_version() -> None:
         import tomli as tomllib
     version = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["version"]
     p = fta("--version")
-    assert p.returncode == 0 and p.stdout == f"fta-hil {version}\n"
+    assert p.returncode == 0 and p.stdout.startswith(f"fta-hil {version} (compiled: ")
 
 
 # ----------------------------------------------------------------------------- bad input

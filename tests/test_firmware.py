@@ -859,40 +859,53 @@ def _agent_header(c: Controller) -> dict[str, Any]:
             "nbrs": [[t.ids[k], _hx(t.weight[k])] for k in range(t.n)]}
 
 
+class _RecordedTable:
+    """A controller's neighbour table, recording each update."""
+
+    def __init__(self, table: Any, cur: dict[str, Any]) -> None:
+        self._table = table
+        self._cur = cur
+
+    def update(self, j: int, x0: float, x1: float, x2: float, tick: int) -> int:
+        self._cur["ups"].append([int(j), _hx(x0), _hx(x1), _hx(x2), int(tick)])
+        return int(self._table.update(j, x0, x1, x2, tick))
+
+
+class _Recorded:
+    """Stands in for a controller of the reference fleet and records its inputs and outputs
+    (a compiled Controller's methods cannot be replaced on the instance)."""
+
+    def __init__(self, c: Controller) -> None:
+        self.c = c
+        self.rec: dict[str, Any] = dict(_agent_header(c), steps=[], out=[])
+        self.cur: dict[str, Any] = {}
+        self.table = _RecordedTable(c.table, self.cur)
+
+    @property
+    def x(self) -> Any:
+        return self.c.x
+
+    def set_attitude(self, qw: float, qx: float, qy: float, qz: float) -> bool:
+        self.cur["q"] = [_hx(qw), _hx(qx), _hx(qy), _hx(qz)]
+        self.cur["ups"] = []
+        return bool(self.c.set_attitude(qw, qx, qy, qz))
+
+    def step(self, tick: int) -> Any:
+        cmd = self.c.step(tick)
+        self.rec["steps"].append([int(tick), self.cur["q"], self.cur["ups"]])
+        self.rec["out"].append(list(cmd) + list(self.c.x))
+        return cmd
+
+
 def _record_fleet(fleet: ReferenceFleet, ticks: int) -> list[dict[str, Any]]:
     """Run a reference fleet, capturing each controller's inputs and CPython outputs."""
-    agents = []
-    for c in fleet.controllers:
-        rec: dict[str, Any] = dict(_agent_header(c), steps=[], out=[])
-        cur: dict[str, Any] = {}
-
-        def set_attitude(qw: float, qx: float, qy: float, qz: float, _o: Any = c.set_attitude,
-                         _cur: dict[str, Any] = cur) -> bool:
-            _cur["q"] = [_hx(qw), _hx(qx), _hx(qy), _hx(qz)]
-            _cur["ups"] = []
-            return bool(_o(qw, qx, qy, qz))
-
-        def update(j: int, x0: float, x1: float, x2: float, tick: int, _o: Any = c.table.update,
-                   _cur: dict[str, Any] = cur) -> int:
-            _cur["ups"].append([int(j), _hx(x0), _hx(x1), _hx(x2), int(tick)])
-            return int(_o(j, x0, x1, x2, tick))
-
-        def step(tick: int, _c: Controller = c, _o: Any = c.step, _cur: dict[str, Any] = cur,
-                 _rec: dict[str, Any] = rec) -> Any:
-            cmd = _o(tick)
-            _rec["steps"].append([int(tick), _cur["q"], _cur["ups"]])
-            _rec["out"].append(list(cmd) + list(_c.x))
-            return cmd
-
-        c.set_attitude = set_attitude  # type: ignore[method-assign]
-        c.table.update = update  # type: ignore[method-assign]
-        c.step = step  # type: ignore[method-assign]
-        agents.append(rec)
+    recs = [_Recorded(c) for c in fleet.controllers]
+    fleet.controllers = recs  # type: ignore[assignment]
     for _ in range(ticks):
         fleet.step()
-    for rec, c in zip(agents, fleet.controllers, strict=True):
-        rec["counters"] = _counters(c)
-    return agents
+    for r in recs:
+        r.rec["counters"] = _counters(r.c)
+    return [r.rec for r in recs]
 
 
 def _synthetic(seed: int, over: dict[str, float], nbrs: list[tuple[int, float]],
