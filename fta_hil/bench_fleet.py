@@ -6,7 +6,10 @@
   attitude -> command latency p50/p99 (in-worker), and the largest fleet with < 1 % misses;
 * what a real-time tick costs per agent, phase by phase, in one worker process (loopback mesh):
   ticks back to back, then at 100 Hz sleeping and spinning between ticks (:func:`tick_breakdown`);
-* the attitude -> command latency with plants and controllers in two processes.
+* the attitude -> command latency with plants and controllers in two processes;
+* the compiled hot path against pure Python (:mod:`bridge.accel`): the back-to-back tick of one
+  worker in two fresh processes, one with ``FTA_HIL_PURE_PYTHON=1``, alternating
+  (:func:`compiled_vs_pure`).
 
 Fleets are rings with one Lipschitz agent, initial angles up to 0.8 pi, implicit discretisation.
 Every run is a real launch (worker processes, sockets); the figures are one run each.
@@ -14,7 +17,11 @@ Every run is a real launch (worker processes, sockets); the figures are one run 
 
 from __future__ import annotations
 
+import json
 import math
+import os
+import subprocess
+import sys
 import tempfile
 import time
 from collections.abc import Callable, Sequence
@@ -29,7 +36,7 @@ from .graphs import Graph
 from .protocols import Discretisation, Protocol
 from .scenarios import Scenario, random_rotvecs
 
-__all__ = ["run_bench_fleet", "tick_breakdown"]
+__all__ = ["compiled_vs_pure", "run_bench_fleet", "tick_breakdown"]
 
 _PHASES = ("mesh", "plants", "controllers", "setpoints")
 
@@ -80,6 +87,37 @@ def tick_breakdown(n: int, ticks: int, how: str) -> dict[str, float]:
     return out
 
 
+_TICK_IN_CHILD = ("import json, sys; from bridge.accel import status; "
+                  "from fta_hil.bench_fleet import tick_breakdown; "
+                  "b = tick_breakdown(int(sys.argv[1]), int(sys.argv[2]), 'back-to-back'); "
+                  "print(json.dumps({'compiled': status()['compiled'], **b}))")
+
+
+def compiled_vs_pure(n: int, ticks: int, rounds: int = 2) -> dict[str, Any]:
+    """Per-agent cost of a back-to-back real-time tick (:func:`tick_breakdown`) of one worker of
+    ``n`` agents, in fresh processes with the hot path as installed and with
+    ``FTA_HIL_PURE_PYTHON=1``, alternating ``rounds`` times (the machine's drift hits both);
+    medians of the rounds, µs. ``ratio``: compiled / pure (None when this install is not
+    compiled: both are then pure Python)."""
+    from bridge.accel import ENV_PURE
+
+    runs: dict[str, list[dict[str, float]]] = {"installed": [], "pure": []}
+    for _ in range(rounds):
+        for which in ("installed", "pure"):
+            env = {k: v for k, v in os.environ.items() if k != ENV_PURE}
+            if which == "pure":
+                env[ENV_PURE] = "1"
+            p = subprocess.run([sys.executable, "-c", _TICK_IN_CHILD, str(n), str(ticks)],
+                               env=env, capture_output=True, text=True, timeout=600, check=True)
+            runs[which].append(json.loads(p.stdout.strip().splitlines()[-1]))
+    compiled = all(bool(r["compiled"]) for r in runs["installed"])
+    med = {w: {k: float(np.median([r[k] for r in rs])) for k in (*_PHASES, "tick")}
+           for w, rs in runs.items()}
+    return {"agents": n, "ticks": ticks, "rounds": rounds, "compiled": compiled,
+            "installed": med["installed"], "pure": med["pure"],
+            "ratio": med["installed"]["tick"] / med["pure"]["tick"] if compiled else None}
+
+
 def _scenario(n: int, seed: int = 0) -> Scenario:
     g = Graph.ring(n)
     p = Protocol.protocol1(n, lipschitz_agents=[0]).with_discretisation(Discretisation("implicit"))
@@ -109,10 +147,15 @@ def run_bench_fleet(*, quick: bool = False, out: Callable[[str], None] = print,
     """Lockstep throughput (best and median of ``repeats`` launches per case: the machine is
     shared, a single run can be 2x off), real-time fleets of growing size, and the attitude ->
     command latency with plants and controllers in two processes (:mod:`fta_hil.split`)."""
+    from bridge.accel import status
+
     from .split import measure_split_latency
 
     figs: dict[str, Any] = {"lockstep": [], "realtime": [], "split": []}
     reps = 1 if quick else repeats
+    st = status()
+    figs["compiled"] = st["compiled"]
+    out(f"hot path: {'compiled (mypyc)' if st['compiled'] else st['reason']}")
     out(f"lockstep throughput (agent-ticks per wall second of the run phase; 100 Hz ticks; "
         f"best / median of {reps})")
     cases = [(8, "loopback", 1, "peer"), (8, "zenoh", 2, "peer")] if quick else [
@@ -163,6 +206,16 @@ def run_bench_fleet(*, quick: bool = False, out: Callable[[str], None] = print,
         b = tick_breakdown(nb, 100 if quick else 300, how)
         figs["breakdown"].append({"agents": nb, "how": how, **b})
         out(f"  {how:>12} " + " ".join(f"{b[p]:11.1f}" for p in _PHASES) + f" {b['tick']:7.1f}")
+    cv = compiled_vs_pure(nb, 100 if quick else 300)
+    figs["compiled_vs_pure"] = cv
+    out(f"the same worker, ticks back to back, in fresh processes ({cv['rounds']} rounds, "
+        f"alternating): us per agent and tick")
+    for which, label in (("installed", "compiled" if cv["compiled"] else "as installed"),
+                         ("pure", "pure Python")):
+        b = cv[which]
+        out(f"  {label:>12} " + " ".join(f"{b[p]:11.1f}" for p in _PHASES) + f" {b['tick']:7.1f}")
+    if cv["ratio"] is not None:
+        out(f"  compiled / pure Python: {cv['ratio']:.2f} of the CPU per agent-tick")
     out("plants and controllers in two processes, 100 Hz: attitude -> command latency across "
         "processes")
     out(f"  {'agents':>6} {'unanswered':>10} {'latency p50/p99 ms':>19}")

@@ -17,6 +17,7 @@ import pytest
 from bridge import accel
 
 ROOT = Path(__file__).resolve().parents[1]
+SRC = Path(accel.__file__).resolve().parents[1]  # where the packages were imported from
 _SCRIPT = Path(sys.executable).with_name("fta-hil")
 _CMD = [str(_SCRIPT)] if _SCRIPT.exists() else [sys.executable, "-m", "fta_hil.cli"]
 
@@ -48,10 +49,10 @@ needs_build = pytest.mark.skipif(not _COMPILED, reason="this install is not comp
 
 def test_the_hot_modules_exist_and_setup_compiles_those() -> None:
     for name in accel.HOT_MODULES:
-        assert (ROOT / Path(*name.split("."))).with_suffix(".py").is_file(), name
+        assert (SRC / Path(*name.split("."))).with_suffix(".py").is_file(), name
     # setup.py reads the list from bridge/accel.py; the build's record names exactly these
     if _COMPILED:
-        rec = json.loads((ROOT / "bridge" / accel.SOURCES_FILE).read_text())
+        rec = json.loads((SRC / "bridge" / accel.SOURCES_FILE).read_text())
         assert sorted(rec) == sorted(accel.HOT_MODULES)
 
 
@@ -83,8 +84,8 @@ def test_a_stale_build_is_ignored_with_a_warning(tmp_path: Path) -> None:
     old compiled code: every hot module then loads from source, and a warning says why."""
     tree = tmp_path / "tree"
     for pkg in ("bridge", "firmware_model", "fta_hil"):
-        shutil.copytree(ROOT / pkg, tree / pkg, ignore=shutil.ignore_patterns("__pycache__"))
-    for lib in ROOT.glob("*__mypyc*"):  # the shared library the compiled modules live in
+        shutil.copytree(SRC / pkg, tree / pkg, ignore=shutil.ignore_patterns("__pycache__"))
+    for lib in SRC.glob("*__mypyc*"):  # the shared library the compiled modules live in
         shutil.copy2(lib, tree / lib.name)
     st, _ = _status_in_subprocess(False, tmp_path, pythonpath=tree)
     assert st["compiled"] is True  # the copy as built
