@@ -43,6 +43,8 @@ def _source(name: str) -> Path:
 
 
 def ext_modules() -> list[Any]:
+    if set(sys.argv[1:2]) & {"egg_info", "dist_info"}:
+        return []  # metadata only (pip asks for it before it builds): no need to type-check
     if os.environ.get(ENV_PURE, "") not in ("", "0"):
         _note(f"{ENV_PURE} is set: pure Python")
         return []

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+from bridge.accel import status
 from fta_hil.bench_firmware import micropython_binary, run_bench_firmware
 
 
@@ -20,4 +21,9 @@ def test_bench_firmware_quick() -> None:
             assert 0.0 < figs[f"{key}_micropython_heap_bytes_per_tick"] < 50_000.0
         else:
             assert math.isnan(figs[f"{key}_micropython_control_us"])
+        # the compiled firmware is timed too where this install is compiled (no speed claim
+        # here: that is the benchmark's to print)
+        assert (f"{key}_compiled_tick_us" in figs) == status()["compiled"]
+        if status()["compiled"]:
+            assert 0.0 < figs[f"{key}_compiled_control_us"] < figs[f"{key}_compiled_tick_us"]
     assert any("protocol 1 sign, implicit SO(3)" in line for line in lines)
