@@ -80,7 +80,7 @@ def test_bad_input_is_one_clear_line_and_no_traceback(args: list[str], needle: s
 
 def test_version_and_help() -> None:
     p = fta("--version")
-    assert p.returncode == 0 and re.fullmatch(r"fta-hil \S+\n", p.stdout)
+    assert p.returncode == 0 and re.fullmatch(r"fta-hil \S+ \(compiled: (yes|no: .+)\)\n", p.stdout)
     h = fta("simulate", "--help")
     for opt in ("--scenario", "--graph", "--agents", "--protocol", "--lipschitz-agents",
                 "--gain", "--dt", "--duration", "--seed", "--out"):
