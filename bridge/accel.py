@@ -45,6 +45,7 @@ HOT_MODULES: tuple[str, ...] = (
     "firmware_model.so3lite",
     "firmware_model.controller",
     "fta_hil.plant",
+    "fta_hil.tick",
     "bridge.net",
     "bridge.mavcodec",
     "bridge.offboard",

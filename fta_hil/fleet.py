@@ -49,6 +49,7 @@ from firmware_model.params import ParamStore
 from .errors import ConfigError, FtaHilError
 from .graphs import Graph
 from .plant import Plant
+from .tick import Agent, realtime_chunk
 
 __all__ = ["FleetError", "FleetSpec", "LockstepWorker", "MeshBus", "PortPlan"]
 
@@ -232,38 +233,33 @@ class FleetSpec:
         return cls(**d)
 
 
-class LocalAgent:
-    """Plant + MAVLink vehicle + offboard link + firmware controller of agent ``i``."""
-
-    def __init__(self, i: int, spec: FleetSpec, graph: Graph, tlog: BinaryIO | None, *,
-                 signing_key: bytes | None = None) -> None:
-        self.i = i
-        self.plant = Plant(tuple(spec.x0[i]))  # type: ignore[arg-type]
-        self.store = ParamStore(spec.params[i])
-        A = graph.adjacency
-        nbrs = A.indices[A.indptr[i] : A.indptr[i + 1]]
-        self.neighbours = [int(j) for j in nbrs]
-        self.ctrl = Controller(i, self.store, capacity=max(1, len(self.neighbours)))
-        for j, w in zip(self.neighbours, A.data[A.indptr[i] : A.indptr[i + 1]], strict=True):
-            self.ctrl.add_neighbour(j, float(w))
-        ports = spec.ports.vehicle(i)
-        # telemetry streams go to the ground station; the offboard link carries the controller's
-        # ATTITUDE_QUATERNION every tick (and HEARTBEAT, as every link)
-        streams = ("gcs",)
-        sysid = mavlink_address(i)[0]
-        self.vehicle = MavlinkVehicle(sysid, ports, self.store, self.plant, tlog=tlog,
-                                      offboard_timeout=spec.offboard_timeout,
-                                      stream_links=streams, signing_key=signing_key)
-        try:
-            self.offboard = OffboardLink(sysid, ports.offboard_remote, ports.offboard_local,
-                                         signing_key=signing_key)
-        except Exception:
-            self.vehicle.close()
-            raise
-
-    def close(self) -> None:
-        self.offboard.close()
-        self.vehicle.close()
+def LocalAgent(i: int, spec: FleetSpec, graph: Graph, tlog: BinaryIO | None, *,
+               signing_key: bytes | None = None) -> Agent:
+    """Plant + MAVLink vehicle + offboard link + firmware controller of agent ``i`` of
+    ``spec`` (an :class:`fta_hil.tick.Agent`)."""
+    plant = Plant(tuple(spec.x0[i]))  # type: ignore[arg-type]
+    store = ParamStore(spec.params[i])
+    A = graph.adjacency
+    nbrs = A.indices[A.indptr[i] : A.indptr[i + 1]]
+    neighbours = [int(j) for j in nbrs]
+    ctrl = Controller(i, store, capacity=max(1, len(neighbours)))
+    for j, w in zip(neighbours, A.data[A.indptr[i] : A.indptr[i + 1]], strict=True):
+        ctrl.add_neighbour(j, float(w))
+    ports = spec.ports.vehicle(i)
+    # telemetry streams go to the ground station; the offboard link carries the controller's
+    # ATTITUDE_QUATERNION every tick (and HEARTBEAT, as every link)
+    streams = ("gcs",)
+    sysid = mavlink_address(i)[0]
+    vehicle = MavlinkVehicle(sysid, ports, store, plant, tlog=tlog,
+                             offboard_timeout=spec.offboard_timeout,
+                             stream_links=streams, signing_key=signing_key)
+    try:
+        offboard = OffboardLink(sysid, ports.offboard_remote, ports.offboard_local,
+                                signing_key=signing_key)
+    except Exception:
+        vehicle.close()
+        raise
+    return Agent(i, plant, store, ctrl, vehicle, offboard, neighbours)
 
 
 class LockstepWorker:
@@ -283,7 +279,7 @@ class LockstepWorker:
         self.spec = spec
         self.graph = spec.graph()
         self.bus = bus
-        self.agents: list[LocalAgent] = []
+        self.agents: list[Agent] = []
         self._tlogs: list[BinaryIO] = []
         key = load_signing_key(spec)
         try:
@@ -311,7 +307,7 @@ class LockstepWorker:
         self.republished = 0
         # one poll(2) call per tick tells which ground-station sockets have anything waiting
         self._gcs_poller = select.poll()
-        self._gcs_of: dict[int, LocalAgent] = {}
+        self._gcs_of: dict[int, Agent] = {}
         for a in self.agents:
             fd = a.vehicle.links[1].udp.sock.fileno()
             self._gcs_poller.register(fd, select.POLLIN)
@@ -322,7 +318,7 @@ class LockstepWorker:
         self.t_barrier = 0.0  # of which: waiting for the neighbours' states (lockstep)
         self.t_wait_mav = 0.0
 
-    def _wait_neighbours(self, k: int, timeout: float, agents: Sequence[LocalAgent]
+    def _wait_neighbours(self, k: int, timeout: float, agents: Sequence[Agent]
                          ) -> dict[int, dict[int, Any]]:
         """Every local agent's neighbours' tick-``k`` states. A state can be lost in flight
         (e.g. a mesh link re-established, a liveliness flap that drops a sender's data), and
@@ -353,7 +349,7 @@ class LockstepWorker:
             time.sleep(0.002)
             pause = min(2 * pause, 0.5)
 
-    def _gcs_ready(self) -> list[LocalAgent]:
+    def _gcs_ready(self) -> list[Agent]:
         return [self._gcs_of[fd] for fd, _ in self._gcs_poller.poll(0)]
 
     def _ms(self, k: int) -> int:
@@ -429,7 +425,7 @@ class LockstepWorker:
         waiting = self._order
         deadline = time.monotonic() + timeout
         while waiting:
-            still: list[LocalAgent] = []
+            still: list[Agent] = []
             for ag in waiting:
                 if not ag.vehicle.take_setpoint(ms, t):
                     still.append(ag)
@@ -537,7 +533,7 @@ class RealtimeWorker(LockstepWorker):
         #: plant step, ground-station streams, ATTITUDE_QUATERNION out), controllers (the sample
         #: in, neighbour states, the firmware step, SET_ATTITUDE_TARGET out), setpoints in
         self.t_phases = [0.0, 0.0, 0.0]
-        self._listeners_of: dict[int, list[LocalAgent]] = {}
+        self._listeners_of: dict[int, list[Agent]] = {}
         for a in self.agents:
             for j in a.neighbours:
                 self._listeners_of.setdefault(j, []).append(a)
@@ -622,61 +618,22 @@ class RealtimeWorker(LockstepWorker):
             if not alive:  # gone (its token vanished): out of the neighbour sums at once
                 for a in self._listeners_of.get(j, ()):
                     a.ctrl.table.forget(j)
-        omegas = []
-        qs = []
-        states = []
-        lat = self._latency
+        omegas: list[tuple[float, float, float]] = []
+        qs: list[tuple[float, float, float, float]] = []
+        states: list[tuple[int, tuple[float, float, float]]] = []
         nl = self.n_latency
         ms = round((t + h) * 1000.0)
         sent = [0.0] * self._chunk
         agents = self.agents
-        t_plants = t_ctrl = t_sp = 0.0
+        phases = [0.0, 0.0, 0.0]
         for c0 in range(0, len(agents), self._chunk):
-            chunk = agents[c0:c0 + self._chunk]
-            p0 = now()
-            # the plants: the setpoint taken at the end of the last tick, one period, then the
-            # attitude goes out
-            for r, a in enumerate(chunk):
-                v = a.vehicle
-                w = v.applied_rates()
-                omegas.append(w)
-                a.plant.step(h, w)
-                qs.append(a.plant.q)
-                v.service(t + h)
-                v.send_attitude_quaternion(only="offboard")
-                sent[r] = now()
-            # the controllers: newest sample and neighbour states, a step, the answer
-            for a in chunk:
-                off = a.offboard
-                sample = off.take(ms)
-                ctrl = a.ctrl
-                if sample is not None:
-                    q = sample.q
-                    ctrl.set_attitude(q[0], q[1], q[2], q[3])
-                    x = ctrl.x
-                    states.append((a.i, (x[0], x[1], x[2])))
-                update = ctrl.table.update
-                for m in heard[a.i]:
-                    x = m.x
-                    update(m.sender, x[0], x[1], x[2], k)
-                cmd = ctrl.step(k)
-                if off.latest is not None:
-                    off.send_rates(off.latest.time_boot_ms, cmd)
-            p2 = now()
-            # the vehicles stamp the setpoints' arrival now (the plants apply them next tick)
-            for r, a in enumerate(chunk):
-                if a.vehicle.take_setpoint(ms):  # the answer to this sample
-                    lat[nl] = now() - sent[r]
-                    nl += 1
-            p1 = sent[len(chunk) - 1]
-            t_plants += p1 - p0
-            t_ctrl += p2 - p1
-            t_sp += now() - p2
+            nl = realtime_chunk(agents[c0:c0 + self._chunk], k, h, ms, heard, now, omegas, qs,
+                                states, sent, self._latency, nl, phases)
         self.n_latency = nl
         tp = self.t_phases
-        tp[0] += t_plants
-        tp[1] += t_ctrl
-        tp[2] += t_sp
+        tp[0] += phases[0]
+        tp[1] += phases[1]
+        tp[2] += phases[2]
         # the states go out together (the other workers read them at their next tick anyway)
         if states:
             tm0 = now()
@@ -733,7 +690,7 @@ def load_signing_key(spec: FleetSpec) -> bytes | None:
                           e.problem) from None
 
 
-def vehicle_counts(agents: Sequence[LocalAgent]) -> list[dict[str, Any]]:
+def vehicle_counts(agents: Sequence[Agent]) -> list[dict[str, Any]]:
     """Per vehicle: what it received and refused (signing rejections apart), for the worker's
     stats and the fleet summary."""
     out = []

@@ -37,6 +37,7 @@ from typing import Any
 import numpy as np
 
 from .fleet import FleetSpec, LocalAgent, mavlink_address
+from .tick import Agent
 
 __all__ = ["measure_split_latency"]
 
@@ -155,7 +156,7 @@ def measure_split_latency(spec: FleetSpec, *, seconds: float = 3.0) -> dict[str,
         spec_path = Path(d) / "spec.json"
         spec_path.write_text(spec.to_json())
         ready = Path(d) / "ready"
-        agents: list[LocalAgent] = []
+        agents: list[Agent] = []
         child: subprocess.Popen[bytes] | None = None
         try:
             g = spec.graph()
@@ -192,7 +193,7 @@ def measure_split_latency(spec: FleetSpec, *, seconds: float = 3.0) -> dict[str,
                     child.wait()
 
 
-def _plant_loop(spec: FleetSpec, agents: list[LocalAgent], steps: int) -> dict[str, Any]:
+def _plant_loop(spec: FleetSpec, agents: list[Agent], steps: int) -> dict[str, Any]:
     h = spec.dt
     now = time.monotonic
     poller = _Poller()
