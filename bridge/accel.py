@@ -153,17 +153,24 @@ def _decide() -> None:
 
 def status() -> dict[str, Any]:
     """Whether the hot path runs compiled: ``{"compiled": bool, "reason": str, "modules":
-    {name: "compiled" | "pure"}}``, after importing them (a module counts as compiled when
-    the one imported is an extension module)."""
-    import importlib
-
+    {name: "compiled" | "pure" | "compiled, not imported" | "source, not imported"}}``. An
+    imported module counts as compiled when it is an extension module; nothing is imported
+    here (``bridge`` imports nothing of ``fta_hil``)."""
+    ext = tuple(importlib.machinery.EXTENSION_SUFFIXES)
+    use_build = _REASON.startswith("compiled")
     mods: dict[str, str] = {}
     for name in HOT_MODULES:
-        f = str(getattr(importlib.import_module(name), "__file__", "") or "")
-        mods[name] = "compiled" if f.endswith(tuple(importlib.machinery.EXTENSION_SUFFIXES)) else "pure"
-    compiled = all(v == "compiled" for v in mods.values())
-    return {"compiled": compiled, "reason": _REASON if compiled or not _REASON.startswith("compiled")
-            else "compiled build, but some modules were imported as pure Python", "modules": mods}
+        m = sys.modules.get(name)
+        if m is not None:
+            mods[name] = "compiled" if str(getattr(m, "__file__", "") or "").endswith(ext) else "pure"
+        else:
+            built = use_build and _extension(name) is not None
+            mods[name] = "compiled, not imported" if built else "source, not imported"
+    compiled = all(v.startswith("compiled") for v in mods.values())
+    reason = _REASON
+    if use_build and not compiled:
+        reason = "compiled build, but some modules were imported as pure Python"
+    return {"compiled": compiled, "reason": reason, "modules": mods}
 
 
 _decide()

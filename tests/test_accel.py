@@ -3,6 +3,7 @@ pure-Python switch and the stale-build guard work, and both builds compute the s
 
 from __future__ import annotations
 
+import importlib
 import json
 import os
 import shutil
@@ -21,7 +22,8 @@ SRC = Path(accel.__file__).resolve().parents[1]  # where the packages were impor
 _SCRIPT = Path(sys.executable).with_name("fta-hil")
 _CMD = [str(_SCRIPT)] if _SCRIPT.exists() else [sys.executable, "-m", "fta_hil.cli"]
 
-_STATUS = "import json, fta_hil, bridge.accel as a; print(json.dumps(a.status()))"
+_STATUS = ("import importlib, json, fta_hil, bridge.accel as a; "
+           "[importlib.import_module(m) for m in a.HOT_MODULES]; print(json.dumps(a.status()))")
 
 
 def _env(pure: bool) -> dict[str, str]:
@@ -63,6 +65,8 @@ def test_the_install_is_compiled_where_a_c_compiler_exists() -> None:
         pytest.skip(f"{accel.ENV_PURE} is set")
     if not (shutil.which("cc") or shutil.which("gcc")):
         pytest.skip("no C compiler here: the pure-Python build is the expected one")
+    for name in accel.HOT_MODULES:
+        importlib.import_module(name)
     st = accel.status()
     assert st["compiled"], f"hot path not compiled: {st['reason']}"
     assert set(st["modules"].values()) == {"compiled"}
