@@ -9,6 +9,7 @@ import os
 import shutil
 import subprocess
 import sys
+import sysconfig
 from pathlib import Path
 from typing import Any
 
@@ -65,6 +66,8 @@ def test_the_install_is_compiled_where_a_c_compiler_exists() -> None:
         pytest.skip(f"{accel.ENV_PURE} is set")
     if not (shutil.which("cc") or shutil.which("gcc")):
         pytest.skip("no C compiler here: the pure-Python build is the expected one")
+    if not (Path(sysconfig.get_paths()["include"]) / "Python.h").exists():
+        pytest.skip("no Python headers here: the pure-Python build is the expected one")
     for name in accel.HOT_MODULES:
         importlib.import_module(name)
     st = accel.status()
