@@ -4,7 +4,7 @@ pure Python.
 The modules of :data:`HOT_MODULES` (the firmware step, the plant, the MAVLink codec, the UDP
 links, the vehicle and the offboard link: everything one agent does per tick) are ordinary,
 fully typed Python. ``pip install`` compiles them with mypyc when it can (``setup.py``; the
-way mypy and black ship): the same source, about 35 % less CPU per agent-tick
+way mypy and black ship): the same source, about 45 % less CPU per agent-tick
 (``fta-hil bench fleet`` measures both side by side). Nothing else changes: the firmware's
 source still runs unchanged under MicroPython, and the pure-Python modules are always there.
 
