@@ -36,7 +36,8 @@ from pathlib import Path
 from types import ModuleType
 from typing import Any
 
-__all__ = ["ENV_PURE", "HOT_MODULES", "SOURCES_FILE", "source_digest", "status"]
+__all__ = ["ENV_PURE", "HOT_MODULES", "SOURCES_FILE", "environ", "run_python", "source_digest",
+           "status"]
 
 #: The modules ``setup.py`` compiles (a test keeps the two lists equal).
 HOT_MODULES: tuple[str, ...] = (
@@ -82,6 +83,29 @@ def source_digest(path: Path) -> str:
 
 def _pure_requested() -> bool:
     return os.environ.get(ENV_PURE, "") not in ("", "0")
+
+
+def environ(pure: bool) -> dict[str, str]:
+    """This process's environment for a child that runs the hot path as installed
+    (``pure=False``) or as pure Python (``pure=True``)."""
+    env = {k: v for k, v in os.environ.items() if k != ENV_PURE}
+    if pure:
+        env[ENV_PURE] = "1"
+    return env
+
+
+def run_python(code: str, *args: str, pure: bool, timeout: float = 600) -> Any:
+    """Run ``code`` in a fresh interpreter on the chosen build (see :func:`environ`), with
+    ``args`` as ``sys.argv[1:]``; return the JSON value its last line of output holds. A
+    failing child raises ``RuntimeError`` with the end of its stderr."""
+    import subprocess
+
+    p = subprocess.run([sys.executable, "-c", code, *args], env=environ(pure),
+                       capture_output=True, text=True, timeout=timeout, check=False)
+    if p.returncode != 0:
+        raise RuntimeError(f"child Python failed ({'pure' if pure else 'as installed'}): "
+                           f"{p.stderr[-1000:]}")
+    return json.loads(p.stdout.strip().splitlines()[-1])
 
 
 def _stale() -> list[str]:

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import shutil
 import subprocess
 import sys
@@ -168,20 +167,13 @@ def _cpython_in(n: int, *, pure: bool) -> tuple[bool, dict[str, tuple[float, flo
     """:func:`_cpython` in a fresh process: the firmware's source (``pure``) or the hot path
     as installed; returns (compiled, figures). tracemalloc sees only Python frames: for a
     compiled firmware its allocation figures are NaN."""
-    from bridge.accel import ENV_PURE
+    from bridge.accel import run_python
 
-    env = {k: v for k, v in os.environ.items() if k != ENV_PURE}
-    if pure:
-        env[ENV_PURE] = "1"
     code = ("import json, sys; from bridge.accel import status; "
             "from fta_hil.bench_firmware import _cpython; "
             "c = status()['modules']['firmware_model.controller'] == 'compiled'; "
             "print(json.dumps([c, _cpython(int(sys.argv[1]))]))")
-    p = subprocess.run([sys.executable, "-c", code, str(n)], env=env, capture_output=True,
-                       text=True, timeout=600, check=False)
-    if p.returncode != 0:
-        raise RuntimeError(f"CPython firmware bench failed: {p.stderr[-1000:]}")
-    compiled, figs = json.loads(p.stdout.strip().splitlines()[-1])
+    compiled, figs = run_python(code, str(n), pure=pure)
     nan = float("nan")
     return bool(compiled), {k: (v[0], v[1], nan, nan) if compiled else (v[0], v[1], v[2], v[3])
                             for k, v in figs.items()}

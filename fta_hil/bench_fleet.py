@@ -17,11 +17,7 @@ Every run is a real launch (worker processes, sockets); the figures are one run 
 
 from __future__ import annotations
 
-import json
 import math
-import os
-import subprocess
-import sys
 import tempfile
 import time
 from collections.abc import Callable, Sequence
@@ -99,17 +95,12 @@ def compiled_vs_pure(n: int, ticks: int, rounds: int = 2) -> dict[str, Any]:
     ``FTA_HIL_PURE_PYTHON=1``, alternating ``rounds`` times (the machine's drift hits both);
     medians of the rounds, µs. ``ratio``: compiled / pure (None when this install is not
     compiled: both are then pure Python)."""
-    from bridge.accel import ENV_PURE
+    from bridge.accel import run_python
 
     runs: dict[str, list[dict[str, float]]] = {"installed": [], "pure": []}
     for _ in range(rounds):
         for which in ("installed", "pure"):
-            env = {k: v for k, v in os.environ.items() if k != ENV_PURE}
-            if which == "pure":
-                env[ENV_PURE] = "1"
-            p = subprocess.run([sys.executable, "-c", _TICK_IN_CHILD, str(n), str(ticks)],
-                               env=env, capture_output=True, text=True, timeout=600, check=True)
-            runs[which].append(json.loads(p.stdout.strip().splitlines()[-1]))
+            runs[which].append(run_python(_TICK_IN_CHILD, str(n), str(ticks), pure=which == "pure"))
     compiled = all(bool(r["compiled"]) for r in runs["installed"])
     med = {w: {k: float(np.median([r[k] for r in rs])) for k in (*_PHASES, "tick")}
            for w, rs in runs.items()}

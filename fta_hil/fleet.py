@@ -625,15 +625,10 @@ class RealtimeWorker(LockstepWorker):
         ms = round((t + h) * 1000.0)
         sent = [0.0] * self._chunk
         agents = self.agents
-        phases = [0.0, 0.0, 0.0]
         for c0 in range(0, len(agents), self._chunk):
             nl = realtime_chunk(agents[c0:c0 + self._chunk], k, h, ms, heard, now, omegas, qs,
-                                states, sent, self._latency, nl, phases)
+                                states, sent, self._latency, nl, self.t_phases)
         self.n_latency = nl
-        tp = self.t_phases
-        tp[0] += phases[0]
-        tp[1] += phases[1]
-        tp[2] += phases[2]
         # the states go out together (the other workers read them at their next tick anyway)
         if states:
             tm0 = now()

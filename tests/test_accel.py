@@ -27,17 +27,9 @@ _STATUS = ("import importlib, json, fta_hil, bridge.accel as a; "
            "[importlib.import_module(m) for m in a.HOT_MODULES]; print(json.dumps(a.status()))")
 
 
-def _env(pure: bool) -> dict[str, str]:
-    env = dict(os.environ)
-    env.pop(accel.ENV_PURE, None)
-    if pure:
-        env[accel.ENV_PURE] = "1"
-    return env
-
-
 def _status_in_subprocess(pure: bool, cwd: Path, pythonpath: Path | None = None
                           ) -> tuple[dict[str, Any], str]:
-    env = _env(pure)
+    env = accel.environ(pure)
     if pythonpath is not None:
         env["PYTHONPATH"] = str(pythonpath)
     p = subprocess.run([sys.executable, "-c", _STATUS], cwd=cwd, env=env, capture_output=True,
@@ -80,7 +72,7 @@ def test_the_pure_python_switch_loads_every_hot_module_from_source(tmp_path: Pat
     assert st["compiled"] is False
     assert set(st["modules"].values()) == {"pure"}
     assert accel.ENV_PURE in st["reason"] or "not compiled" in st["reason"]
-    p = subprocess.run([*_CMD, "--version"], env=_env(True), capture_output=True, text=True,
+    p = subprocess.run([*_CMD, "--version"], env=accel.environ(True), capture_output=True, text=True,
                        timeout=60, check=False)
     assert p.returncode == 0 and "(compiled: no" in p.stdout
 
@@ -108,7 +100,7 @@ def test_a_stale_build_is_ignored_with_a_warning(tmp_path: Path) -> None:
 def _fleet(out: Path, pure: bool, *args: str) -> tuple[dict[str, Any], Any]:
     p = subprocess.run([*_CMD, "fleet", "--agents", "5", "--graph", "ring", "--duration", "5",
                         *args, "--no-plots", "--no-tlog", "--out", str(out)],
-                       env=_env(pure), capture_output=True, text=True, timeout=300, check=False)
+                       env=accel.environ(pure), capture_output=True, text=True, timeout=300, check=False)
     assert p.returncode == 0, p.stderr[-2000:]
     summary = json.loads((out / "summary.json").read_text())
     with np.load(out / "trajectory.npz") as z:
@@ -140,7 +132,7 @@ def test_the_pure_python_build_passes_the_hot_modules_own_tests() -> None:
              "test_fuzz.py"]
     p = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider",
                         *(str(ROOT / "tests" / f) for f in files)],
-                       cwd=ROOT, env=_env(True), capture_output=True, text=True, timeout=600,
+                       cwd=ROOT, env=accel.environ(True), capture_output=True, text=True, timeout=600,
                        check=False)
     assert p.returncode == 0, p.stdout[-3000:]
     assert " passed" in p.stdout and " failed" not in p.stdout
