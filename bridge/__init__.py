@@ -1,5 +1,5 @@
 """I/O shell: MAVLink endpoints and the neighbour mesh (Zenoh, CAN, loopback)."""
 
-from . import accel as _accel  # first: picks the compiled hot path or pure Python (see accel)
+from bridge import accel as _accel  # first: picks the compiled hot path or pure Python (see accel)
 
 del _accel

@@ -45,12 +45,12 @@ HOT_MODULES: tuple[str, ...] = (
     "firmware_model.neighbours",
     "firmware_model.so3lite",
     "firmware_model.controller",
-    "fta_hil.plant",
-    "fta_hil.tick",
+    "fta_hil.fleet.plant",
+    "fta_hil.fleet.agent",
     "bridge.net",
-    "bridge.mavcodec",
-    "bridge.offboard",
-    "bridge.vehicle",
+    "bridge.mavlink.codec",
+    "bridge.mavlink.offboard",
+    "bridge.mavlink.vehicle",
 )
 
 #: Set to 1 (or any value but 0 / empty): pure Python, at install time and at run time.

@@ -2,7 +2,7 @@
 
 Results are written into caller-owned ``array('d')`` buffers at an offset, so a control step
 allocates no containers. The formulas (and their series below 1e-2 rad) match
-``fta_hil.so3`` so the firmware and the vectorised simulator agree to rounding.
+``fta_hil.core.so3`` so the firmware and the vectorised simulator agree to rounding.
 
 Portable: imports only ``math``; runs unchanged under MicroPython.
 """

@@ -32,3 +32,7 @@ class GraphError(ConfigError):
 
 class AttitudeDomainError(ConfigError):
     """An attitude lies at or beyond the principal branch of log (rotation angle >= pi)."""
+
+
+class FleetError(FtaHilError, RuntimeError):
+    """A fleet could not proceed (a peer did not answer in time, a child process died)."""

@@ -13,8 +13,8 @@ import numpy as np
 from matplotlib.figure import Figure
 from numpy.typing import NDArray
 
-from .sim import SimResult
-from .theory import Verdict
+from fta_hil.core.theory import Verdict
+from fta_hil.sim.engine import SimResult
 
 __all__ = ["ZOOM_S", "PlotPaths", "write_fleet_plots", "write_plots"]
 
@@ -136,15 +136,15 @@ def _save(fig: Figure, path: Path) -> Path:
 
 
 def write_fleet_plots(res: Any, out: Path) -> PlotPaths:
-    """The plots of a fleet run (a :class:`fta_hil.fleet_run.FleetResult`): ``fleet_norms.png``,
+    """The plots of a fleet run (a :class:`fta_hil.fleet.launch.FleetResult`): ``fleet_norms.png``,
     ``fleet_disagreement.png`` (log), ``fleet_lyapunov.png`` (V with Theorem 1's guaranteed
     line), ``fleet_rates.png`` (the rates each plant applied, with the last ``ZOOM_S`` s held)
     and, for a real-time run, ``fleet_latency.png`` (histogram of every attitude -> command
     latency sample) and ``fleet_jitter.png`` (histogram of every tick's start jitter). Returns
     the paths with ``.data`` the numbers plotted (e.g. ``latency_hist_total``, the samples the
     histogram counts, equal to ``latency_samples``)."""
-    from . import so3
-    from .metrics import lyapunov_v, max_pairwise_disagreement
+    from fta_hil.core import so3
+    from fta_hil.core.metrics import lyapunov_v, max_pairwise_disagreement
 
     out.mkdir(parents=True, exist_ok=True)
     spec = res.spec
@@ -237,8 +237,8 @@ def write_fleet_plots(res: Any, out: Path) -> PlotPaths:
 
 def _fleet_verdict(spec: Any) -> Verdict | None:
     """What the theory says about the fleet's configuration (as its summary does)."""
-    from .protocols import Protocol
-    from .theory import assess
+    from fta_hil.core.protocols import Protocol
+    from fta_hil.core.theory import assess
 
     params = spec.params
     gain = min(float(p["FTA_GAIN"]) for p in params)

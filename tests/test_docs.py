@@ -16,7 +16,8 @@ from typing import Any
 import numpy as np
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
+from tests.helpers import ROOT
+
 DOCS = ROOT / "docs"
 
 _SCRIPT = Path(sys.executable).with_name("fta-hil")
@@ -219,10 +220,10 @@ def _png_ok(path: Path) -> None:
 
 
 def test_simulate_plots_show_the_chattering_of_the_plain_sign(tmp_path: Path) -> None:
+    from fta_hil.core.scenarios import build_scenario
     from fta_hil.plots import ZOOM_S, write_plots
-    from fta_hil.runner import run_scenario
-    from fta_hil.scenarios import build_scenario
-    from fta_hil.sim import SimConfig
+    from fta_hil.sim.engine import SimConfig
+    from fta_hil.sim.run import run_scenario
 
     sc = build_scenario("paper-global")
     run = run_scenario(sc, SimConfig(dt=1e-3, duration=3.0))
@@ -239,9 +240,9 @@ def test_simulate_plots_show_the_chattering_of_the_plain_sign(tmp_path: Path) ->
 
 
 def _fleet_spec(mode: str, duration: float) -> Any:
-    from fta_hil.fleet import PortPlan, spec_from_scenario
-    from fta_hil.protocols import Discretisation
-    from fta_hil.scenarios import build_scenario
+    from fta_hil.core.protocols import Discretisation
+    from fta_hil.core.scenarios import build_scenario
+    from fta_hil.fleet.spec import PortPlan, spec_from_scenario
 
     sc = build_scenario("paper-global")
     proto = sc.protocol.with_discretisation(Discretisation("implicit"))
@@ -250,7 +251,7 @@ def _fleet_spec(mode: str, duration: float) -> Any:
 
 
 def test_realtime_fleet_plots_latency_and_jitter_histograms(tmp_path: Path) -> None:
-    from fta_hil.fleet_run import run_fleet
+    from fta_hil.fleet.launch import run_fleet
     from fta_hil.plots import write_fleet_plots
 
     spec = _fleet_spec("realtime", 1.0)
@@ -276,7 +277,7 @@ def test_realtime_fleet_plots_latency_and_jitter_histograms(tmp_path: Path) -> N
 
 
 def test_lockstep_fleet_plots(tmp_path: Path) -> None:
-    from fta_hil.fleet_run import run_fleet
+    from fta_hil.fleet.launch import run_fleet
     from fta_hil.plots import write_fleet_plots
 
     spec = _fleet_spec("lockstep", 1.0)
@@ -295,7 +296,9 @@ def test_lockstep_fleet_plots(tmp_path: Path) -> None:
 
 
 def test_toml_examples_load_as_fleet_specs(tmp_path: Path) -> None:
-    from fta_hil.cli import _subparser, build_parser, load_fleet_toml
+    from fta_hil.cli import build_parser
+    from fta_hil.cli import subparser as _subparser
+    from fta_hil.cli.fleet import load_fleet_toml
 
     fleet = _subparser(build_parser(), "fleet")
     blocks = [b for path in sorted(DOCS.glob("*.md"))

@@ -47,7 +47,7 @@ from typing import Any
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
+from tests.helpers import ROOT
 
 INET_TABLES = ("tcp", "tcp6", "udp", "udp6")
 #: sockets that are not IP at all (local IPC, kernel messages): allowed, counted
@@ -311,7 +311,7 @@ class AuditRun:
 
 def _is_worker(pid: int) -> bool:
     try:
-        return b"fta_hil.worker" in (Path("/proc") / str(pid) / "cmdline").read_bytes()
+        return b"fta_hil.fleet.process" in (Path("/proc") / str(pid) / "cmdline").read_bytes()
     except OSError:
         return False
 
@@ -456,8 +456,8 @@ def test_zenoh_configs_of_the_fleet_have_multicast_scouting_off(
     by the fleet's own code paths and captured on their way to ``zenoh.open``."""
     from bridge.mesh import zenoh_bus
     from fta_hil import fleet_run, worker
-    from fta_hil.fleet import PortPlan, spec_from_scenario
-    from fta_hil.scenarios import build_scenario
+    from fta_hil.core.scenarios import build_scenario
+    from fta_hil.fleet.spec import PortPlan, spec_from_scenario
 
     captured: list[tuple[Any, str]] = []
     real_open = zenoh_bus._open_session

@@ -4,7 +4,7 @@
 * :mod:`bridge.mesh.loopback` -- in-process reference (:class:`LoopbackHub`, :class:`LoopbackBus`);
 * :mod:`bridge.mesh.zenoh_bus` -- Zenoh peers or clients of a router (``ZenohBus``);
 * :mod:`bridge.mesh.can_bus` -- CAN through python-can (``CanBus``);
-* :mod:`bridge.mesh.bench` -- latency and throughput figures (``bench_mesh``).
+* :mod:`fta_hil.bench.mesh` -- latency and throughput figures (``bench_mesh``).
 
 The Zenoh and CAN modules are imported on demand (they load their transports).
 """

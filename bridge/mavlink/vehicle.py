@@ -1,0 +1,728 @@
+"""The MAVLink face of one simulated vehicle (a plant), in the manner of PX4 SITL.
+
+A :class:`MavlinkVehicle` speaks MAVLink 2 as system ``sysid`` (component 1) on two UDP links,
+like a PX4 SITL instance: an *offboard* link (local ``14580+i`` <-> remote ``14540+i``) where the
+controller reads the attitude and sends ``SET_ATTITUDE_TARGET``, and a *ground-station* link
+(local ``18570+i`` -> ``14550``) where QGroundControl, MAVProxy or MAVSDK see it. Both links carry
+the same telemetry and accept the same commands.
+
+It serves HEARTBEAT (1 Hz), SYS_STATUS (1 Hz), ATTITUDE, ATTITUDE_QUATERNION and ATTITUDE_TARGET
+(rates changeable by MAV_CMD_SET_MESSAGE_INTERVAL), the PARAM protocol over the controller's
+parameter table (:mod:`firmware_model.params`), COMMAND_LONG with COMMAND_ACK
+(SET_MESSAGE_INTERVAL, REQUEST_MESSAGE incl. AUTOPILOT_VERSION and PROTOCOL_VERSION, UNSUPPORTED
+otherwise), an empty mission (MISSION_COUNT 0) to MISSION_REQUEST_LIST, and answers MAVLink FTP
+with a NAK so clients fall back to the PARAM protocol at once.
+
+Frames: the plant's world frame is NED and its body frame FRD, so the attitude quaternion (body
+to NED, w first) and body rates go on the wire as they are.
+
+The vehicle holds the last body-rate setpoint. When setpoints stop for longer than
+``offboard_timeout`` (PX4's COM_OF_LOSS_T, 1 s) it holds zero rates and says so in a
+STATUSTEXT; it says so again when they come back. Everything that arrives malformed, addressed
+elsewhere or, when signing is on (``signing_key``), unsigned, badly signed or replayed is
+counted (each apart) and dropped, never raised; see :mod:`bridge.mavlink.signing`.
+
+The vehicle is driven by its owner: ``poll()`` handles what arrived, ``service(t)`` sends what
+is due at time ``t`` (simulated or wall-clock seconds; the vehicle has no clock of its own).
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, BinaryIO, ClassVar, Protocol
+
+from pymavlink.dialects.v20 import common as mav2
+
+from bridge.mavlink.codec import (
+    MSG_ID_SET_ATTITUDE_TARGET,
+    PAYLOAD_SET_ATTITUDE_TARGET,
+    FastParser,
+    RawFrame,
+    SetAttitudeTarget,
+    encode_attitude,
+    encode_attitude_quaternion,
+    encode_attitude_target,
+    encode_heartbeat,
+    encode_statustext,
+)
+from bridge.mavlink.extra import PROTOCOL_VERSION_ID, ProtocolVersion
+from bridge.mavlink.signing import SignatureVerifier, Verdict, WallClockSigning
+from bridge.net import Endpoint, UdpLink
+from firmware_model.params import PARAMS, ParamStore, check_value, param_index
+
+__all__ = [
+    "TYPE_MASK_BODY_RATES",
+    "MavlinkVehicle",
+    "RateSetpoint",
+    "VehiclePorts",
+    "VehicleState",
+    "euler_zyx",
+]
+
+#: SET_ATTITUDE_TARGET type_mask for "body rates only": ignore thrust (64) and attitude (128).
+TYPE_MASK_BODY_RATES = 64 | 128
+_IGNORE_RATES = 1 | 2 | 4
+_SAT = MSG_ID_SET_ATTITUDE_TARGET
+_P_SAT = PAYLOAD_SET_ATTITUDE_TARGET
+_HEARTBEAT = mav2.MAVLINK_MSG_ID_HEARTBEAT
+_COMP = mav2.MAV_COMP_ID_AUTOPILOT1
+_CAPS = (mav2.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mav2.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
+         | mav2.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE)
+#: Default stream rates (Hz): PX4's "normal" MAVLink mode, the one its SITL runs on the
+#: ground-station port (mavlink_main.cpp: ATTITUDE 15, ATTITUDE_QUATERNION 10, ATTITUDE_TARGET 2).
+_STREAMS = {
+    mav2.MAVLINK_MSG_ID_HEARTBEAT: 1.0,
+    mav2.MAVLINK_MSG_ID_SYS_STATUS: 1.0,
+    mav2.MAVLINK_MSG_ID_ATTITUDE: 15.0,
+    mav2.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: 10.0,
+    mav2.MAVLINK_MSG_ID_ATTITUDE_TARGET: 2.0,
+}
+
+
+@dataclass(frozen=True)
+class VehiclePorts:
+    """UDP ports of vehicle ``i`` (all on 127.0.0.1 by default), after PX4 SITL."""
+
+    offboard_local: Endpoint
+    offboard_remote: Endpoint
+    gcs_local: Endpoint
+    gcs_remote: Endpoint
+
+    @classmethod
+    def px4(cls, i: int, *, host: str = "127.0.0.1", offboard_base: int = 14580,
+            offboard_remote_base: int = 14540, gcs_local_base: int = 18570,
+            gcs_port: int = 14550) -> VehiclePorts:
+        return cls(Endpoint(host, offboard_base + i), Endpoint(host, offboard_remote_base + i),
+                   Endpoint(host, gcs_local_base + i), Endpoint(host, gcs_port))
+
+
+class VehicleState(Protocol):
+    """What the vehicle reads from its plant."""
+
+    def attitude(self) -> tuple[float, float, float, float]:
+        """Unit quaternion body (FRD) to world (NED), w first."""
+
+    def body_rates(self) -> tuple[float, float, float]:
+        """Body rates being applied, rad/s (FRD)."""
+
+
+@dataclass(slots=True)
+class RateSetpoint:
+    """The body-rate setpoint the plant applies (rad/s, FRD) and when it arrived."""
+
+    omega: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    received_at: float = -math.inf
+    time_boot_ms: int = -1  # the sender's stamp (lockstep: the tick it answers)
+    count: int = 0
+
+
+@dataclass
+class Counters:
+    received: int = 0
+    sent: int = 0
+    bad_frames: int = 0
+    unsigned_rejected: int = 0  # signing on: an unsigned frame (MAVLink 1 included)
+    bad_signature: int = 0  # signing on: a signature that does not verify (wrong key, altered)
+    replayed: int = 0  # signing on: a stream's timestamp that did not increase (a replay)
+    wrong_target: int = 0
+    setpoints: int = 0
+    setpoints_rejected: int = 0
+    params_set: int = 0
+    params_rejected: int = 0
+    commands: int = 0
+    unsupported_commands: int = 0
+    ftp_nak: int = 0
+    offboard_losses: int = 0
+    by_type: dict[str, int] = field(default_factory=dict)
+
+
+class _Link:
+    """One of the vehicle's UDP links: its socket, MAVLink sequence number and parsers."""
+
+    __slots__ = ("mav", "name", "parser", "seq", "udp")
+
+    def __init__(self, name: str, udp: UdpLink, mav: Any) -> None:
+        self.name = name
+        self.udp = udp
+        self.mav = mav  # pymavlink: cold-path encoding (and signing); its seq is set per pack
+        self.seq = 0  # the link's MAVLink sequence number, shared by both encoders
+        self.parser = FastParser()  # hot path (unsigned links); the rest goes to pymavlink
+
+
+class MavlinkVehicle:
+    """MAVLink 2 vehicle ``sysid`` over two loopback UDP links (see module docstring)."""
+
+    def __init__(
+        self,
+        sysid: int,
+        ports: VehiclePorts,
+        params: ParamStore,
+        state: VehicleState,
+        *,
+        offboard_timeout: float = 1.0,
+        max_body_rate: float = 100.0,
+        signing_key: bytes | None = None,
+        tlog: BinaryIO | None = None,
+        wall_clock_us: Callable[[], int] | None = None,
+        on_param_set: Callable[[str, float], None] | None = None,
+        stream_links: tuple[str, ...] = ("offboard", "gcs"),
+    ) -> None:
+        if isinstance(sysid, bool) or not isinstance(sysid, int) or not 1 <= sysid <= 255:
+            raise ValueError(f"sysid = {sysid!r}; allowed: integer in [1, 255]")
+        if not (math.isfinite(offboard_timeout) and offboard_timeout > 0):
+            raise ValueError(f"offboard_timeout = {offboard_timeout!r}; allowed: seconds > 0")
+        if signing_key is not None and len(signing_key) != 32:
+            raise ValueError(f"signing key of {len(signing_key)} bytes; allowed: exactly 32 bytes")
+        self.sysid = sysid
+        self.params = params
+        self.state = state
+        self.offboard_timeout = offboard_timeout
+        if not (math.isfinite(max_body_rate) and max_body_rate > 0):
+            raise ValueError(f"max_body_rate = {max_body_rate!r}; allowed: rad/s > 0")
+        #: largest |body rate| per axis a setpoint may ask for (rad/s); beyond it the setpoint is
+        #: refused, like NaN (default: the firmware's largest FTA_RATE_MAX)
+        self.max_body_rate = max_body_rate
+        self.setpoint = RateSetpoint()
+        self.counters = Counters()
+        self.tlog = tlog
+        self._wall_us = wall_clock_us
+        self._param_hook = on_param_set
+        self._signing_key = signing_key
+        # signing on: one verifier (replay timestamps) for both links, and a keyless pymavlink
+        # that decodes frames once they are verified
+        self._verifier = SignatureVerifier(signing_key) if signing_key is not None else None
+        self._rx = mav2.MAVLink(None, srcSystem=sysid, srcComponent=_COMP)
+        self._rx.robust_parsing = True
+        bad_links = set(stream_links) - {"offboard", "gcs"}
+        if bad_links:
+            raise ValueError(f"stream_links = {stream_links!r}; allowed: 'offboard' and/or 'gcs'")
+        self._stream_links = stream_links
+        self.links: list[_Link] = []
+        self.offboard_lost = True  # no setpoint yet
+        self.time_s = 0.0
+        self._interval = dict(_STREAMS)
+        # a fleet's vehicles spread their streams over each period (golden-ratio phases by
+        # sysid: vehicle 1 at 0 s), so the ticks of a worker serving many of them share the
+        # cost evenly instead of paying for every vehicle's HEARTBEAT in the same tick
+        self._phase = ((sysid - 1) * 0.6180339887498949) % 1.0
+        self._next_due = {mid: self._phase / hz for mid, hz in _STREAMS.items()}
+        try:
+            for name, local, remote in (("offboard", ports.offboard_local, ports.offboard_remote),
+                                        ("gcs", ports.gcs_local, ports.gcs_remote)):
+                udp = UdpLink(local, remote)
+                self.links.append(_Link(name, udp, self._new_mav(len(self.links))))
+        except Exception:
+            self.close()
+            raise
+        # which links a frame goes out on: (only, streaming) -> links
+        self._route: dict[tuple[str | None, bool], tuple[_Link, ...]] = {}
+        for only in (None, "offboard", "gcs"):
+            for streaming in (False, True):
+                self._route[(only, streaming)] = tuple(
+                    lk for lk in self.links if (only is None or lk.name == only)
+                    and (not streaming or lk.name in stream_links))
+        self._due_min = min(self._next_due.values())  # earliest due of any enabled stream
+
+    def _new_mav(self, link_id: int) -> Any:
+        m = mav2.MAVLink(None, srcSystem=self.sysid, srcComponent=_COMP)
+        m.robust_parsing = True
+        if self._signing_key is not None:
+            # wall-clock timestamps, strictly increasing per link; link id = the link's index
+            # (ArduPilot: the channel number)
+            m.signing = WallClockSigning(self._signing_key, link_id=link_id)
+            m.signing.allow_unsigned_callback = _allow_unsigned
+        return m
+
+    # ----------------------------------------------------------------- outgoing
+    _streaming = False
+
+    def _send(self, msg: Any, *, only: str | None = None) -> None:
+        for link in self._route[(only, self._streaming)]:
+            mav = link.mav
+            mav.seq = link.seq
+            buf = msg.pack(mav)
+            link.seq = (link.seq + 1) & 0xFF
+            self._put(link, buf)
+
+    def _put(self, link: _Link, buf: bytes) -> None:
+        link.udp.send(buf)
+        self.counters.sent += 1
+        if self.tlog is not None:
+            self._log(buf)
+
+    def _send_encoded(self, encode: Callable[[int], bytes], only: str | None = None) -> None:
+        """Send a frame built by ``encode(seq)`` (the fast codec) on the links it is due on; a
+        signed vehicle goes through pymavlink instead (see the callers)."""
+        for link in self._route[(only, self._streaming)]:
+            seq = link.seq
+            link.seq = (seq + 1) & 0xFF
+            self._put(link, encode(seq))
+
+    def _log(self, buf: bytes) -> None:
+        assert self.tlog is not None
+        us = self._wall_us() if self._wall_us is not None else int(self.time_s * 1e6)
+        self.tlog.write(struct.pack(">Q", us) + buf)
+
+    def _time_boot_ms(self) -> int:
+        return round(self.time_s * 1000.0) & 0xFFFFFFFF
+
+    def send_heartbeat(self) -> None:
+        base = mav2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mav2.MAV_MODE_FLAG_GUIDED_ENABLED
+        if not self.offboard_lost:
+            base |= mav2.MAV_MODE_FLAG_SAFETY_ARMED
+        status = mav2.MAV_STATE_ACTIVE if not self.offboard_lost else mav2.MAV_STATE_STANDBY
+        if self._signing_key is not None:
+            self._send(self.links[0].mav.heartbeat_encode(
+                mav2.MAV_TYPE_QUADROTOR, mav2.MAV_AUTOPILOT_GENERIC, base, 0, status))
+            return
+        sysid = self.sysid
+        self._send_encoded(lambda seq: encode_heartbeat(
+            seq, sysid, _COMP, mav2.MAV_TYPE_QUADROTOR, mav2.MAV_AUTOPILOT_GENERIC, base, 0, status))
+
+    def send_sys_status(self) -> None:
+        sensors = mav2.MAV_SYS_STATUS_SENSOR_3D_GYRO | mav2.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL
+        m = self.links[0].mav.sys_status_encode(sensors, sensors, sensors, 0, 0, -1, -1, 0,
+                                                self.counters.bad_frames % 65536, 0, 0, 0, 0)
+        self._send(m)
+
+    def send_attitude_quaternion(self, *, only: str | None = None) -> None:
+        w, x, y, z = self.state.attitude()
+        p, q, r = self.state.body_rates()
+        if self._signing_key is not None:
+            m = self.links[0].mav.attitude_quaternion_encode(self._time_boot_ms(), w, x, y, z, p, q, r)
+            self._send(m, only=only)
+            return
+        ms = round(self.time_s * 1000.0) & 0xFFFFFFFF
+        sysid = self.sysid  # the hot-path codec: byte-identical to pymavlink (tested)
+        for link in self._route[(only, self._streaming)]:
+            seq = link.seq
+            link.seq = (seq + 1) & 0xFF
+            self._put(link, encode_attitude_quaternion(seq, sysid, _COMP, ms, w, x, y, z, p, q, r))
+
+    def send_attitude(self) -> None:
+        w, x, y, z = self.state.attitude()
+        roll, pitch, yaw = euler_zyx(w, x, y, z)
+        p, q, r = self.state.body_rates()
+        ms = self._time_boot_ms()
+        if self._signing_key is not None:
+            self._send(self.links[0].mav.attitude_encode(ms, roll, pitch, yaw, p, q, r))
+            return
+        sysid = self.sysid
+        self._send_encoded(lambda seq: encode_attitude(seq, sysid, _COMP, ms, roll, pitch, yaw,
+                                                       p, q, r))
+
+    def send_attitude_target(self) -> None:
+        w, x, y, z = self.state.attitude()
+        p, q, r = self.applied_rates()
+        ms = self._time_boot_ms()
+        if self._signing_key is not None:
+            self._send(self.links[0].mav.attitude_target_encode(
+                ms, TYPE_MASK_BODY_RATES, [w, x, y, z], p, q, r, 0.0))
+            return
+        sysid = self.sysid
+        self._send_encoded(lambda seq: encode_attitude_target(
+            seq, sysid, _COMP, ms, TYPE_MASK_BODY_RATES, (w, x, y, z), p, q, r, 0.0))
+
+    def statustext(self, severity: int, text: str) -> None:
+        """STATUSTEXT on every link (``text`` cut to its 50 bytes)."""
+        raw = text.encode()[:50]
+        if self._signing_key is not None:
+            self._send(self.links[0].mav.statustext_encode(severity, raw))
+            return
+        sysid = self.sysid
+        self._send_encoded(lambda seq: encode_statustext(seq, sysid, _COMP, severity, raw))
+
+    _SENDERS: ClassVar[dict[int, str]] = {
+        mav2.MAVLINK_MSG_ID_HEARTBEAT: "send_heartbeat",
+        mav2.MAVLINK_MSG_ID_SYS_STATUS: "send_sys_status",
+        mav2.MAVLINK_MSG_ID_ATTITUDE: "send_attitude",
+        mav2.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: "send_attitude_quaternion",
+        mav2.MAVLINK_MSG_ID_ATTITUDE_TARGET: "send_attitude_target",
+    }
+
+    def service(self, t: float) -> None:
+        """Advance the vehicle's notion of time to ``t`` (s): offboard-loss check, then every
+        stream that is due (on the ``stream_links``; in lockstep the offboard link instead gets
+        exactly one ATTITUDE_QUATERNION per tick from :meth:`send_attitude_quaternion`)."""
+        self.time_s = t
+        if (t - self.setpoint.received_at > self.offboard_timeout) is not self.offboard_lost:
+            self._check_offboard(t)
+        if t + 1e-9 < self._due_min:
+            return  # nothing due (most ticks of a fast control loop)
+        due_min = math.inf
+        for mid, interval_hz in self._interval.items():
+            if interval_hz <= 0:
+                continue
+            if t + 1e-9 >= self._next_due[mid]:
+                # HEARTBEAT goes out on every link (clients find the vehicle by it, e.g. MAVSDK
+                # on the offboard port); the other streams only on the stream_links
+                self._streaming = mid != _HEARTBEAT
+                try:
+                    getattr(self, self._SENDERS[mid])()
+                finally:
+                    self._streaming = False
+                period = 1.0 / interval_hz
+                nxt = self._next_due[mid] + period
+                self._next_due[mid] = nxt if nxt > t else t + period
+            due_min = min(due_min, self._next_due[mid])
+        self._due_min = due_min
+
+    def _check_offboard(self, t: float) -> None:
+        lost = t - self.setpoint.received_at > self.offboard_timeout
+        if lost and not self.offboard_lost:
+            self.offboard_lost = True
+            self.counters.offboard_losses += 1
+            self.statustext(mav2.MAV_SEVERITY_WARNING,
+                            f"offboard lost > {self.offboard_timeout:g} s: holding zero rates")
+        elif not lost and self.offboard_lost:
+            self.offboard_lost = False
+            self.statustext(mav2.MAV_SEVERITY_INFO, "offboard setpoints resumed")
+
+    def applied_rates(self) -> tuple[float, float, float]:
+        """The rates the plant must apply now: the last setpoint, or zero after offboard loss."""
+        return (0.0, 0.0, 0.0) if self.offboard_lost else self.setpoint.omega
+
+    # ----------------------------------------------------------------- incoming
+    def poll(self, t: float | None = None, *, only: str | None = None, limit: int = 256) -> int:
+        """Handle every datagram waiting on both links (or the link ``only``); return how many
+        messages were handled. ``t`` stamps setpoints (defaults to the last ``service`` time)."""
+        now = self.time_s if t is None else t
+        n = 0
+        for link in self._route[(only, False)]:
+            for data in link.udp.recv_all(limit):
+                n += self._datagram(link, data, now)
+        return n
+
+    def _datagram(self, link: _Link, data: bytes, now: float) -> int:
+        """Handle one datagram; return how many messages it held."""
+        if self.tlog is not None:
+            self._log(data)
+        if self._verifier is not None:
+            return self._poll_signed(link, data, now)
+        c = self.counters
+        n = 0
+        parser = link.parser
+        before = parser.reject_total
+        frames = parser.feed(data)
+        c.bad_frames += parser.reject_total - before
+        for f in frames:
+            if type(f) is SetAttitudeTarget:
+                n += 1
+                c.received += 1
+                bt = c.by_type
+                bt["SET_ATTITUDE_TARGET"] = bt.get("SET_ATTITUDE_TARGET", 0) + 1
+                if f.target_system != self.sysid and f.target_system != 0:
+                    c.wrong_target += 1
+                else:
+                    self._on_set_attitude_target(link, f, now)
+            elif type(f) is RawFrame:
+                n += self._pymavlink(link, f.data, now)
+            else:  # a decoded message the vehicle does not act on (e.g. a GCS heartbeat)
+                n += 1
+                c.received += 1
+        return n
+
+    def take_setpoint(self, time_boot_ms: int, t: float | None = None, limit: int = 64) -> bool:
+        """Handle offboard datagrams one at a time until the setpoint stamped ``time_boot_ms``
+        is in force (True), the socket is empty or ``limit`` were read (False). For a loop
+        that has just sent that setpoint: one ``recvfrom`` in the common case. A datagram that
+        is one unsigned SET_ATTITUDE_TARGET is decoded in place (same checks and counters as
+        :meth:`poll`); anything else goes the general way."""
+        sp = self.setpoint
+        if sp.time_boot_ms == time_boot_ms:
+            return True
+        link = self.links[0]
+        recv = link.udp.recv_one
+        single = link.parser.single
+        fast = self._verifier is None
+        sysid = self.sysid
+        c = self.counters
+        now = self.time_s if t is None else t
+        for _ in range(limit):
+            data = recv()
+            if data is None:
+                return False
+            v = single(data, _SAT, _P_SAT) if fast else None
+            if v is not None and (v[9] == sysid or v[9] == 0):
+                if self.tlog is not None:
+                    self._log(data)
+                c.received += 1
+                bt = c.by_type
+                bt["SET_ATTITUDE_TARGET"] = bt.get("SET_ATTITUDE_TARGET", 0) + 1
+                # fields: time_boot_ms, q[4], roll, pitch, yaw rates, thrust, target sys/comp, mask
+                self._setpoint(v[11], v[5], v[6], v[7], v[0], now)
+            else:
+                self._datagram(link, data, now)
+            if sp.time_boot_ms == time_boot_ms:
+                return True
+        return False
+
+    def _pymavlink(self, link: _Link, data: bytes, now: float) -> int:
+        try:
+            msgs = link.mav.parse_buffer(data) or []
+        except Exception:  # pymavlink raises on some malformed input
+            self.counters.bad_frames += 1
+            return 0
+        for msg in msgs:
+            self._handle(link, msg, now)
+        return len(msgs)
+
+    def _poll_signed(self, link: _Link, data: bytes, now: float) -> int:
+        """Signing on: every frame of ``data`` is verified (signature, then replay timestamp)
+        before it is decoded; unsigned, badly signed and replayed frames are counted apart."""
+        assert self._verifier is not None
+        c = self.counters
+        parser = link.parser
+        before = parser.reject_total
+        frames = parser.feed(data)
+        c.bad_frames += parser.reject_total - before
+        n = 0
+        for f in frames:
+            if type(f) is not RawFrame or not f.signed:  # the parser decodes unsigned hot frames
+                c.unsigned_rejected += 1
+                continue
+            verdict = self._verifier.check(f.data, f.sysid, f.compid)
+            if verdict is Verdict.BAD_SIGNATURE:
+                c.bad_signature += 1
+                continue
+            if verdict is Verdict.REPLAYED:
+                c.replayed += 1
+                continue
+            sig = link.mav.signing  # our next timestamp: at least the newest one received
+            ts = SignatureVerifier.timestamp_of(f.data)
+            if ts > sig.timestamp:
+                sig.timestamp = ts
+            try:
+                msgs = self._rx.parse_buffer(f.data) or []
+            except Exception:
+                c.bad_frames += 1
+                continue
+            for msg in msgs:
+                self._handle(link, msg, now)
+            n += len(msgs)
+        return n
+
+    def _handle(self, link: _Link, msg: Any, now: float) -> None:
+        c = self.counters
+        typ = msg.get_type()
+        if typ == "BAD_DATA" or typ.startswith("UNKNOWN"):  # bad CRC/length, or unknown id
+            c.bad_frames += 1
+            return
+        c.received += 1
+        c.by_type[typ] = c.by_type.get(typ, 0) + 1
+        target = getattr(msg, "target_system", None)
+        if target is not None and target not in (0, self.sysid):
+            c.wrong_target += 1
+            return
+        handler = _HANDLERS.get(typ)
+        if handler is not None:
+            handler(self, link, msg, now)
+
+    def _on_set_attitude_target(self, link: _Link, msg: Any, now: float) -> None:
+        self._setpoint(msg.type_mask, float(msg.body_roll_rate), float(msg.body_pitch_rate),
+                       float(msg.body_yaw_rate), int(msg.time_boot_ms), now)
+
+    def _setpoint(self, type_mask: int, p: float, q: float, r: float, time_boot_ms: int,
+                  now: float) -> None:
+        """A SET_ATTITUDE_TARGET's body rates (rad/s, FRD): in force from ``now``, or refused
+        (counted, and said in a STATUSTEXT) if they are ignored by ``type_mask``, NaN or beyond
+        ``max_body_rate``."""
+        lim = self.max_body_rate
+        if type_mask & _IGNORE_RATES or not (-lim <= p <= lim and -lim <= q <= lim
+                                             and -lim <= r <= lim):  # False for NaN too
+            self.counters.setpoints_rejected += 1
+            # STATUSTEXT holds 50 characters: the field, the value and what is allowed
+            if type_mask & _IGNORE_RATES:
+                why = f"type_mask={type_mask}: rates ignored, bits 0-2"
+            else:
+                bad = next(v for v in (p, q, r) if not -lim <= v <= lim)
+                why = f"rate {bad:.3g} rad/s refused: |w|<={lim:g}"
+            self.statustext(mav2.MAV_SEVERITY_WARNING, f"SET_ATT_TGT {why}"[:50])
+            return
+        sp = self.setpoint  # updated in place (the plant reads it every tick)
+        sp.omega = (p, q, r)
+        sp.received_at = now
+        sp.time_boot_ms = time_boot_ms
+        sp.count += 1
+        self.counters.setpoints += 1
+        if self.offboard_lost:
+            self._check_offboard(now)
+
+    def _param_value(self, k: int) -> Any:
+        name, typ = PARAMS[k][0], PARAMS[k][1]
+        v = self.params.values[k]
+        if typ == "i":
+            ptype = mav2.MAV_PARAM_TYPE_INT32
+            wire = struct.unpack("<f", struct.pack("<i", int(v)))[0]  # bytewise, as PX4
+        else:
+            ptype = mav2.MAV_PARAM_TYPE_REAL32
+            wire = v
+        return self.links[0].mav.param_value_encode(name.encode(), wire, ptype, len(PARAMS), k)
+
+    def _on_param_request_list(self, link: _Link, msg: Any, now: float) -> None:
+        for k in range(len(PARAMS)):
+            self._send(self._param_value(k), only=link.name)
+
+    def _on_param_request_read(self, link: _Link, msg: Any, now: float) -> None:
+        k = int(msg.param_index)
+        if k < 0:
+            k = param_index(_param_id(msg.param_id))
+        if 0 <= k < len(PARAMS):
+            self._send(self._param_value(k), only=link.name)
+
+    def _on_param_set(self, link: _Link, msg: Any, now: float) -> None:
+        name = _param_id(msg.param_id)
+        k = param_index(name)
+        if k < 0:
+            self.counters.params_rejected += 1
+            self.statustext(mav2.MAV_SEVERITY_WARNING, f"unknown parameter {name[:30]}")
+            return
+        raw = float(msg.param_value)
+        if PARAMS[k][1] == "i":
+            value: float = float(struct.unpack("<i", struct.pack("<f", raw))[0])
+            if msg.param_type not in (mav2.MAV_PARAM_TYPE_INT32, mav2.MAV_PARAM_TYPE_INT16,
+                                      mav2.MAV_PARAM_TYPE_INT8, mav2.MAV_PARAM_TYPE_UINT8,
+                                      mav2.MAV_PARAM_TYPE_UINT16, mav2.MAV_PARAM_TYPE_UINT32):
+                value = raw  # a client that sent the value as a plain float
+        else:
+            value = raw
+        try:
+            check_value(name, value)
+            self.params.set(name, value)
+            self.counters.params_set += 1
+            if self._param_hook is not None:
+                self._param_hook(name, value)
+        except (KeyError, ValueError):
+            self.counters.params_rejected += 1
+            row = PARAMS[k]
+            # STATUSTEXT holds 50 characters: name, value and the allowed range, tersely
+            self.statustext(mav2.MAV_SEVERITY_WARNING,
+                            f"{name}={value:.6g} refused: [{row[3]:g},{row[4]:g}]"[:50])
+        # PARAM_SET is always answered with the value now in force (unchanged on rejection)
+        self._send(self._param_value(k))
+
+    def _on_mission_request_list(self, link: _Link, msg: Any, now: float) -> None:
+        # no mission storage: answer "empty" (QGroundControl asks on connect, and without an
+        # answer retries, then reports "Mission transfer failed")
+        m = link.mav.mission_count_encode(msg.get_srcSystem(), msg.get_srcComponent(), 0,
+                                          int(msg.mission_type))
+        self._send(m, only=link.name)
+
+    def _ack(self, link: _Link, msg: Any, result: int) -> None:
+        m = link.mav.command_ack_encode(msg.command, result, 0, 0, msg.get_srcSystem(),
+                                        msg.get_srcComponent())
+        self._send(m, only=link.name)
+
+    def _on_command_long(self, link: _Link, msg: Any, now: float) -> None:
+        c = self.counters
+        c.commands += 1
+        if msg.target_component not in (0, _COMP):
+            c.wrong_target += 1
+            return
+        cmd = int(msg.command)
+        if cmd == mav2.MAV_CMD_SET_MESSAGE_INTERVAL:
+            mid = _msg_id(msg.param1)
+            interval_us = float(msg.param2)
+            if mid not in self._interval or not math.isfinite(interval_us):
+                self._ack(link, msg, mav2.MAV_RESULT_DENIED)
+                return
+            if interval_us == -1:
+                self._interval[mid] = 0.0
+            elif interval_us == 0:
+                self._interval[mid] = _STREAMS[mid]
+            elif interval_us > 0:
+                self._interval[mid] = min(1e6 / interval_us, 1000.0)
+            else:
+                self._ack(link, msg, mav2.MAV_RESULT_DENIED)
+                return
+            self._next_due[mid] = self.time_s
+            self._due_min = min(self._due_min, self.time_s)
+            self._ack(link, msg, mav2.MAV_RESULT_ACCEPTED)
+        elif cmd == mav2.MAV_CMD_REQUEST_MESSAGE:
+            mid = _msg_id(msg.param1)
+            if mid == mav2.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
+                self._ack(link, msg, mav2.MAV_RESULT_ACCEPTED)
+                self._send(self._autopilot_version(link), only=link.name)
+            elif mid == PROTOCOL_VERSION_ID:  # QGroundControl's handshake (else: MAVLink 1)
+                self._ack(link, msg, mav2.MAV_RESULT_ACCEPTED)
+                self._send(ProtocolVersion(), only=link.name)
+            elif mid in self._SENDERS:
+                self._ack(link, msg, mav2.MAV_RESULT_ACCEPTED)
+                getattr(self, self._SENDERS[mid])()
+            else:
+                self._ack(link, msg, mav2.MAV_RESULT_UNSUPPORTED)
+        elif cmd == mav2.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
+            self._ack(link, msg, mav2.MAV_RESULT_ACCEPTED)
+            self._send(self._autopilot_version(link), only=link.name)
+        else:
+            c.unsupported_commands += 1
+            self._ack(link, msg, mav2.MAV_RESULT_UNSUPPORTED)
+
+    def _autopilot_version(self, link: _Link) -> Any:
+        return link.mav.autopilot_version_encode(
+            _CAPS, 0x00010000, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, self.sysid)
+
+    def _on_ftp(self, link: _Link, msg: Any, now: float) -> None:
+        req = bytes(msg.payload)
+        seq = struct.unpack_from("<H", req, 0)[0] if len(req) >= 2 else 0
+        session = req[2] if len(req) > 2 else 0
+        opcode = req[3] if len(req) > 3 else 0
+        # NAK (129) with FileNotFound (10) for opens, UnknownCommand (9) otherwise: no MAVFTP
+        err = 10 if opcode in (4, 6, 7) else 9
+        payload = bytearray(251)
+        struct.pack_into("<HBBBBBB", payload, 0, (seq + 1) % 65536, session, 129, 1, opcode, 0, 0)
+        payload[12] = err
+        m = link.mav.file_transfer_protocol_encode(0, msg.get_srcSystem(), msg.get_srcComponent(),
+                                                   list(payload))
+        self.counters.ftp_nak += 1
+        self._send(m, only=link.name)
+
+    def close(self) -> None:
+        for link in self.links:
+            link.udp.close()
+
+    def __enter__(self) -> MavlinkVehicle:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def _allow_unsigned(mav: Any, msgid: int) -> bool:
+    # with signing on, unsigned frames are rejected by the vehicle itself (counted), except none
+    return False
+
+
+def _msg_id(param: float) -> int:
+    """A COMMAND_LONG parameter that names a message id, as an int; -1 (no such message) when
+    it is NaN or infinite, which ``int()`` would raise on."""
+    v = float(param)
+    return int(v) if math.isfinite(v) else -1
+
+
+def _param_id(raw: Any) -> str:
+    s = raw.decode(errors="replace") if isinstance(raw, bytes) else str(raw)
+    return s.split("\x00", 1)[0]
+
+
+def euler_zyx(w: float, x: float, y: float, z: float) -> tuple[float, float, float]:
+    """Roll, pitch, yaw (rad; ZYX, as MAVLink ATTITUDE) of a unit quaternion body -> NED."""
+    roll = math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
+    s = 2.0 * (w * y - z * x)
+    pitch = math.copysign(math.pi / 2, s) if abs(s) >= 1.0 else math.asin(s)
+    yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+    return roll, pitch, yaw
+
+
+_HANDLERS: dict[str, Callable[[MavlinkVehicle, _Link, Any, float], None]] = {
+    "SET_ATTITUDE_TARGET": MavlinkVehicle._on_set_attitude_target,
+    "PARAM_REQUEST_LIST": MavlinkVehicle._on_param_request_list,
+    "PARAM_REQUEST_READ": MavlinkVehicle._on_param_request_read,
+    "PARAM_SET": MavlinkVehicle._on_param_set,
+    "COMMAND_LONG": MavlinkVehicle._on_command_long,
+    "FILE_TRANSFER_PROTOCOL": MavlinkVehicle._on_ftp,
+    "MISSION_REQUEST_LIST": MavlinkVehicle._on_mission_request_list,
+}

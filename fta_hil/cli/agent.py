@@ -1,0 +1,59 @@
+"""`fta-hil agent`: run some agents of a written spec in this process, joined through a Zenoh
+router."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from fta_hil.cli.fleet import signing_key_file
+from fta_hil.cli.router import check_router_endpoint
+from fta_hil.errors import ConfigError
+
+__all__ = ["add_parser", "run"]
+
+
+def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    """The command's options."""
+    ag = sub.add_parser("agent", help="run agents of a fleet spec in this process (joins the "
+                        "others through a Zenoh router)",
+                        description="Run agents A..B of a spec written by `fta-hil fleet "
+                        "--write-spec`, connecting to a Zenoh router, so one fleet can span "
+                        "processes and hosts. Lockstep: it waits for its neighbours at every tick.")
+    ag.add_argument("--spec", type=Path, required=True,
+                    help="the worker spec (JSON) written by `fta-hil fleet --write-spec`")
+    ag.add_argument("--agents", required=True, help="A or A-B (0-based, inclusive)")
+    ag.add_argument("--router", required=True, help="tcp/127.0.0.1:PORT of the Zenoh router")
+    ag.add_argument("--out", type=Path, default=Path("runs/agent"),
+                    help="output folder: agentsA-B.npz and tlog/ (default runs/agent)")
+    ag.add_argument("--signing-key", type=Path, metavar="FILE",
+                    help="MAVLink 2 signing key file (as for fleet; overrides the spec's)")
+
+
+def run(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    from fta_hil.fleet.process import main as worker_main
+    from fta_hil.fleet.spec import FleetSpec
+
+    key_file = signing_key_file(a.signing_key)  # checked first: a bad key is named at once
+    try:
+        spec = FleetSpec.from_json(a.spec.read_text())
+    except OSError as e:
+        raise ConfigError("--spec", str(a.spec), "a readable spec file (fta-hil fleet --write-spec)",
+                          e.strerror or "") from None
+    except (ValueError, KeyError, TypeError) as e:
+        raise ConfigError("--spec", str(a.spec), "a JSON spec written by fta-hil fleet --write-spec",
+                          f"{type(e).__name__}: {e}") from None
+    lo, _, hi = a.agents.partition("-")
+    try:
+        ids = (int(lo), int(hi or lo))
+    except ValueError:
+        raise ConfigError("--agents", a.agents, "A or A-B (0-based agent indices)") from None
+    if not 0 <= ids[0] <= ids[1] < spec.n:
+        raise ConfigError("--agents", a.agents, f"A or A-B with 0 <= A <= B <= {spec.n - 1} "
+                          f"(the spec has {spec.n} agents)")
+    check_router_endpoint(a.router, "--router")
+    a.out.mkdir(parents=True, exist_ok=True)
+    return worker_main(["--spec", str(a.spec), "--agents", f"{ids[0]}-{ids[1]}",
+                        "--result", str(a.out / f"agents{ids[0]}-{ids[1]}.npz"),
+                        "--tlog-dir", str(a.out / "tlog"), "--zenoh-router", a.router,
+                        *(["--signing-key", key_file] if key_file else [])])

@@ -1,0 +1,275 @@
+"""`fta-hil fleet`: launch a virtual fleet (options, TOML specs, the result table)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from collections.abc import Sequence
+from pathlib import Path
+
+from fta_hil.cli.args import agent_list, int_in, nonneg_float, positive_float, subparser
+from fta_hil.cli.simulate import scenario_from_args
+from fta_hil.core.scenarios import SCENARIOS
+from fta_hil.errors import ConfigError
+
+__all__ = ["add_parser", "load_fleet_toml", "reparse", "run", "signing_key_file"]
+
+
+def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    """The command's options."""
+    f = sub.add_parser("fleet", help="launch a virtual fleet: MAVLink vehicles, firmware "
+                       "controllers, a Zenoh/CAN/loopback mesh",
+                       description="Launch a virtual fleet (default: the paper's Example 2, 3 "
+                       "agents, lockstep, implicit discretisation). Each agent is a simulated plant "
+                       "speaking MAVLink 2 on loopback UDP (PX4 SITL ports: offboard 14580+i <-> "
+                       "14540+i, ground station 14550) and a firmware controller behind its "
+                       "offboard link; neighbour states travel over the chosen mesh. Writes "
+                       "summary.json, trajectory.npz, plots and a .tlog per vehicle.")
+    f.add_argument("--spec", type=Path, help="a TOML fleet spec: keys are these options' long "
+                   "names with '_' for '-' (e.g. agents = 8, graph = \"ring\"); flags given on "
+                   "the command line override it")
+    f.add_argument("--write-spec", type=Path, help="write the worker spec (JSON) and exit: "
+                   "for `fta-hil agent` processes started by hand or on other hosts")
+    f.add_argument("--scenario", choices=sorted(SCENARIOS), help="default paper-global")
+    f.add_argument("--graph", help="custom fleet graph (as for simulate)")
+    f.add_argument("--agents", type=int, help="custom fleet size")
+    f.add_argument("--lipschitz-agents", type=agent_list, default=[0],
+                   help="0-based agents on the linear law, comma-separated; the others run the "
+                   "sign law (default 0)")
+    f.add_argument("--gain", type=positive_float("--gain"),
+                   help="every agent's gain: sign rate in rad/s, linear slope in 1/s (default 1)")
+    f.add_argument("--seed", type=int, help="seed of random graphs and attitudes (default 0)")
+    f.add_argument("--init-angle", type=positive_float("--init-angle"), default=0.8 * math.pi,
+                   help="largest initial rotation angle of a custom fleet (rad, < pi)")
+    f.add_argument("--transport", choices=("loopback", "zenoh", "can"), default="loopback",
+                   help="the neighbour mesh: in-process loopback, Zenoh over tcp/127.0.0.1, or "
+                   "python-can's virtual bus (default loopback)")
+    f.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep",
+                   help="lockstep: time advances when every controller answered (deterministic, "
+                   "equals the reference bit for bit); realtime: wall-clock loops at --rate, "
+                   "deadline misses, jitter and latency measured")
+    f.add_argument("--rate", type=positive_float("--rate"), default=100.0,
+                   help="control rate, Hz (lockstep: at most 1000)")
+    f.add_argument("--duration", type=positive_float("--duration"), help="simulated s (default 4)")
+    f.add_argument("--speed-factor", type=nonneg_float("--speed-factor"), default=0.0,
+                   help="lockstep pacing: simulated seconds per wall second (1 = real time, for "
+                   "ground stations; 0 = as fast as possible, the default)")
+    f.add_argument("--idle", choices=("sleep", "spin"), default="sleep",
+                   help="real time: between ticks each worker sleeps (the default) or spins "
+                   "(a whole core per worker: see docs/fleet.md)")
+    f.add_argument("--workers", type=int_in("--workers", 1), default=1,
+                   help="worker processes (zenoh for > 1; default 1)")
+    f.add_argument("--zenoh-mode", choices=("peer", "router"), default="peer",
+                   help="peer: workers connect to the workers of their neighbours; router: "
+                   "one router session in the launcher (default peer)")
+    f.add_argument("--discretisation", choices=("plain", "boundary", "implicit"),
+                   default="implicit", help="of the sign law in the firmware (default implicit)")
+    f.add_argument("--gcs-port", type=int_in("--gcs-port", 1024, 65535), default=14550,
+                   help="ground-station UDP port on 127.0.0.1 (default 14550)")
+    f.add_argument("--port-offset", type=int, default=0,
+                   help="added to every vehicle port base (run two fleets side by side)")
+    f.add_argument("--fault-drop", type=float, default=0.0, metavar="P",
+                   help="real time: lose each mesh state message on each edge with probability P")
+    f.add_argument("--fault-delay", type=float, default=0.0, metavar="S",
+                   help="real time: deliver mesh state messages S seconds late")
+    f.add_argument("--fault-kill", action="append", default=None, metavar="K@T[:T2]",
+                   help="real time, zenoh: SIGKILL agent K's process at T s, restart it at T2 s "
+                   "(repeatable)")
+    f.add_argument("--fault-seed", type=int, default=0,
+                   help="seed of the message-loss draws (default 0)")
+    f.add_argument("--signing-key", type=Path, metavar="FILE",
+                   help="MAVLink 2 signing: every vehicle and offboard link signs what it sends "
+                   "and vehicles refuse unsigned, badly signed and replayed frames. FILE holds "
+                   "the 32-byte key: 32 raw bytes or 64 hex characters (a MAVProxy or "
+                   "QGroundControl passphrase's key is its SHA-256; see docs/ground-station.md)")
+    f.add_argument("--no-tlog", action="store_true", help="do not record a .tlog per vehicle")
+    f.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    f.add_argument("--out", type=Path, default=Path("runs/fleet"),
+                   help="output folder (default runs/fleet)")
+    f.add_argument("--json", action="store_true", help="print summary.json instead of the table")
+
+
+_FLEET_KEYS = {
+    "scenario", "graph", "agents", "lipschitz_agents", "gain", "seed", "init_angle", "transport",
+    "mode", "rate", "duration", "speed_factor", "idle", "workers", "discretisation", "gcs_port",
+    "port_offset", "no_tlog", "no_plots", "out", "zenoh_mode", "signing_key",
+}
+
+
+def load_fleet_toml(path: Path, parser: argparse.ArgumentParser | None = None) -> dict[str, object]:
+    """A TOML fleet spec as option values; unknown keys are refused by name, and (given the
+    ``fleet`` sub-parser) each value is checked as its command-line option would be."""
+    try:
+        import tomllib
+    except ModuleNotFoundError:  # Python 3.10
+        import tomli as tomllib  # type: ignore[no-redef,import-not-found,unused-ignore]
+    try:
+        data = tomllib.loads(path.read_text())
+    except OSError as e:
+        raise ConfigError("--spec", str(path), "a readable TOML file", e.strerror or "") from None
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError("--spec", str(path), "valid TOML", str(e)) from None
+    data = data.get("fleet", data)
+    if not isinstance(data, dict):
+        raise ConfigError("--spec [fleet]", data, "a table of options")
+    out: dict[str, object] = {}
+    for k, v in data.items():
+        key = k.replace("-", "_")
+        if key not in _FLEET_KEYS:
+            raise ConfigError(f"--spec key {k!r}", v, ", ".join(sorted(_FLEET_KEYS)))
+        if key in ("out", "signing_key"):  # relative paths: to the working directory
+            v = Path(str(v))
+        if key == "lipschitz_agents" and isinstance(v, list):
+            if not all(isinstance(t, int) and not isinstance(t, bool) for t in v):
+                raise ConfigError(f"--spec key {k!r}", v, "a list of 0-based agent indices")
+            v = [int(t) for t in v]
+        if parser is not None:
+            v = _check_toml_value(parser, k, key, v)
+        out[key] = v
+    return out
+
+
+def _check_toml_value(parser: argparse.ArgumentParser, k: str, key: str, v: object) -> object:
+    """``v`` for option ``key`` converted and checked as the command line would (its type,
+    choices and range); a bad value is one :class:`ConfigError` naming the key."""
+    act = next(a for a in parser._actions if a.dest == key)
+    field = f"--spec key {k!r}"
+    if act.nargs == 0:  # a flag such as --no-tlog
+        if not isinstance(v, bool):
+            raise ConfigError(field, v, "true or false")
+        return v
+    if isinstance(v, bool) or (isinstance(v, (dict, list)) and key != "lipschitz_agents"):
+        raise ConfigError(field, v, f"what --{key.replace('_', '-')} takes (not true/false, "
+                          "not a list or table)")
+    if act.choices is not None:
+        if v not in act.choices:
+            raise ConfigError(field, v, " | ".join(map(str, act.choices)))
+        return v
+    conv = act.type
+    if key == "lipschitz_agents" or isinstance(v, Path) or conv is None or conv is Path:
+        if conv is None and not isinstance(v, str):
+            raise ConfigError(field, v, "a string")
+        return v
+    if conv is int and not isinstance(v, int):
+        raise ConfigError(field, v, "an integer")
+    try:
+        return conv(str(v))  # type: ignore[operator]
+    except (argparse.ArgumentTypeError, ValueError) as e:
+        raise ConfigError(field, v, str(e).split("allowed: ")[-1]) from None
+
+
+def run(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    from fta_hil.core.protocols import Discretisation
+    from fta_hil.fleet.launch import run_fleet
+    from fta_hil.fleet.spec import PortPlan, spec_from_scenario
+
+    if a.rate > 1000.0:
+        raise ConfigError("--rate", a.rate, "<= 1000 Hz in lockstep (ticks travel as time_boot_ms)")
+    dt = 1.0 / a.rate
+    if a.graph is None and a.scenario is None:
+        a.scenario = "paper-global"
+    ns = argparse.Namespace(**vars(a))
+    ns.dt, ns.tol, ns.integrator, ns.engine, ns.protocol = dt, None, "so3", "numpy", 1
+    ns.lipschitz_kind, ns.lipschitz_gain, ns.limit = "linear", 1.0, math.inf
+    sc, _ = scenario_from_args(ns)
+    proto = sc.protocol.with_discretisation(Discretisation(a.discretisation))
+    ports = PortPlan.for_fleet(sc.graph.n, offset=a.port_offset, gcs_port=a.gcs_port)
+    duration = a.duration if a.duration is not None else 4.0
+    key_file = signing_key_file(a.signing_key)
+    from fta_hil.fleet.fault_plan import Faults, Kill
+
+    faults = Faults(a.fault_drop, a.fault_delay, a.fault_seed,
+                    tuple(Kill.parse(k) for k in (a.fault_kill or [])))
+    faults.check(n=sc.graph.n, duration=duration, mode=a.mode, transport=a.transport)
+    spec = spec_from_scenario(sc, duration=duration, dt=dt, transport=a.transport, ports=ports,
+                              protocol=proto, tlog=not a.no_tlog, speed_factor=a.speed_factor,
+                              idle=a.idle,
+                              mode=a.mode, faults=faults.to_dict() if faults.active else None,
+                              signing_key_file=key_file)
+    if a.write_spec is not None:
+        a.write_spec.parent.mkdir(parents=True, exist_ok=True)
+        a.write_spec.write_text(spec.to_json())
+        print(f"wrote the spec of {spec.n} agents to {a.write_spec}")
+        return 0
+    res = run_fleet(spec, a.out, workers=a.workers, zenoh_mode=a.zenoh_mode)
+    s = res.summary
+    if not a.no_plots:
+        from fta_hil.plots import write_fleet_plots
+
+        write_fleet_plots(res, a.out)
+    if a.json:
+        print(json.dumps(s, indent=2))
+    else:
+        T = s["convergence_time"]
+        rows = [
+            ("fleet", f"{spec.n} agents, {sc.graph.describe()}"),
+            ("transport", f"{spec.transport}, {a.workers} worker(s), {spec.mode}, "
+                          f"{a.rate:g} Hz, {a.discretisation}"),
+            ("theorem", s["theory"]["summary"]),
+            ("measured T", "not within tol" if T is None else f"{T:.4g} s (tol {s['tol']:.3g} rad)"),
+            ("final disagreement", f"{s['final_disagreement']:.3e} rad"),
+            ("equals reference", "not compared" if s["max_abs_diff_to_reference"] is None else
+             f"{s['equal_to_reference']} (max |diff| {s['max_abs_diff_to_reference']:.3g})"),
+            ("throughput", f"{s['agent_ticks_per_s']:.0f} agent-ticks/s (wall {s['wall_time_s']:.2f} s)"),
+        ]
+        sg = s["signing"]
+        if sg["enabled"]:
+            rej = sg["rejected_total"]
+            rows.append(("signing", f"on; refused: {rej['unsigned_rejected']} unsigned, "
+                                    f"{rej['bad_signature']} bad signature, {rej['replayed']} replayed"))
+        rt = s.get("realtime")
+        if rt:
+            d = s["max_abs_diff_to_reference"]
+            rows[5] = ("vs lockstep reference", "not compared" if d is None else f"max |q - q_ref| {d:.3g}")
+            miss = f"{rt['deadline_misses']} ({100 * rt['miss_fraction']:.2f} %)"
+            if rt.get("skipped_ticks"):
+                miss += f", of which {rt['skipped_ticks']} skipped after stalls"
+            rows.append(("deadline misses", miss))
+            jit = f"{rt['jitter_p50_s'] * 1e3:.3f} / {rt['jitter_p99_s'] * 1e3:.3f} ms"
+            rows.append(("jitter p50/p99", jit))
+            rows.append(("att->cmd latency p50/p99",
+                         f"{rt['latency_p50_s'] * 1e3:.3f} / {rt['latency_p99_s'] * 1e3:.3f} ms"))
+        fr = s.get("faults")
+        if fr:
+            rows[5] = ("faults", f"drop {fr['drop']:g}, delay {fr['delay_s'] * 1e3:g} ms: "
+                                 f"{fr['mesh_dropped']} states lost, {fr['mesh_delayed']} delayed")
+            for kr in fr["kills"]:
+                noticed = kr["max_noticed_after_periods"]
+                txt = (f"killed at {kr['killed_s']:.3f} s; neighbours {kr['neighbours']} noticed "
+                       + ("(not all)" if not kr["all_noticed"] or noticed is None
+                          else f"within {noticed:.2f} periods"))
+                if kr.get("restart") is not None:
+                    txt += f"; restarted at {kr['restart']:g} s, rejoined: {kr.get('rejoined')}"
+                if not kr["remaining_graph_connected"]:
+                    txt += f"; remaining graph DISCONNECTED: {kr['remaining_components']}"
+                rows.append((f"agent {kr['agent']}", txt))
+        w = max(len(k) for k, _ in rows)
+        print("\n".join(f"{k:<{w}}  {v}" for k, v in rows))
+        print(f"wrote summary.json, trajectory.npz{'' if a.no_tlog else ', tlog/'} to {a.out}")
+    return 0 if s["equal_to_reference"] or a.mode == "realtime" else 1
+
+
+def signing_key_file(path: Path | None) -> str | None:
+    """``--signing-key FILE`` checked now (a bad file is one clear error naming it, its size and
+    what is allowed), as the absolute path the workers read."""
+    if path is None:
+        return None
+    from bridge.mavlink.signing import SigningKeyError, load_key_file
+
+    try:
+        load_key_file(path)
+    except SigningKeyError as e:
+        raise ConfigError("--signing-key", str(path), e.allowed, e.problem) from None
+    return str(path.resolve())
+
+
+def reparse(parser: argparse.ArgumentParser, argv: Sequence[str] | None,
+            a: argparse.Namespace) -> argparse.Namespace:
+    """With ``--spec FILE``: the TOML file's values become the defaults, and the command line
+    is parsed again so that flags given on it override them."""
+    if a.spec is None:
+        return a
+    fp = subparser(parser, "fleet")
+    fp.set_defaults(**load_fleet_toml(a.spec, fp))
+    return parser.parse_args(argv)

@@ -1,0 +1,291 @@
+"""Undirected weighted communication graphs: constructors, Laplacian, lambda_2, validation.
+
+A :class:`Graph` is immutable once built and always valid: at least two nodes, no self-loops,
+no duplicate edges, finite positive weights, connected. Anything else is refused with a
+:class:`~fta_hil.errors.GraphError` that says which field is wrong and why.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from functools import cached_property
+
+import numpy as np
+import scipy.sparse as sp
+from numpy.typing import ArrayLike, NDArray
+from scipy.sparse.csgraph import connected_components
+
+from fta_hil.errors import GraphError
+
+__all__ = ["GRAPH_KINDS", "Graph", "parse_graph"]
+
+GRAPH_KINDS = ("complete", "line", "ring", "star", "random", "edges")
+_DENSE_EIG_MAX = 2000
+
+
+@dataclass(frozen=True, eq=False)
+class Graph:
+    """An undirected, connected, weighted graph on nodes ``0 .. n-1``.
+
+    Attributes
+    ----------
+    n: number of nodes (agents).
+    edges: ``(m, 2)`` int array, each unordered edge once with ``edges[k, 0] < edges[k, 1]``.
+    weights: ``(m,)`` positive edge weights ``w_ij`` (the paper's ``a_ij``).
+    kind: the constructor that made it (used for closed-form spectra).
+    """
+
+    n: int
+    edges: NDArray[np.int64]
+    weights: NDArray[np.float64]
+    kind: str = "edges"
+    _cache: dict[str, object] = field(default_factory=dict, repr=False, compare=False)
+
+    # ------------------------------------------------------------------ constructors
+    @classmethod
+    def from_edges(
+        cls,
+        n: int,
+        edges: ArrayLike,
+        weights: ArrayLike | None = None,
+        *,
+        kind: str = "edges",
+    ) -> Graph:
+        """Validate and build a graph from an edge list ``[(i, j), ...]`` (0-based)."""
+        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 2:
+            raise GraphError("graph.n", n, "integer >= 2", "consensus needs at least two agents")
+        n = int(n)
+        try:
+            e = np.asarray(edges)
+            ef = e if np.issubdtype(e.dtype, np.integer) else e.astype(float)
+        except (TypeError, ValueError):  # ragged lists, strings, None
+            raise GraphError("graph.edges", edges, "a list of (i, j) integer pairs") from None
+        if e.size == 0:
+            raise GraphError("graph.edges", [], "at least one edge", "the graph is disconnected")
+        if e.ndim != 2 or e.shape[1] != 2:
+            raise GraphError("graph.edges", e.tolist(), "a list of (i, j) pairs")
+        if ef is not e and (not np.all(np.isfinite(ef)) or np.any(ef != np.round(ef))):
+            raise GraphError("graph.edges", e.tolist(), "integer node indices")
+        e = e.astype(np.int64)
+        for k, (i, j) in enumerate(e):
+            if not (0 <= i < n and 0 <= j < n):
+                raise GraphError(
+                    f"graph.edges[{k}]", (int(i), int(j)), f"node indices in [0, {n - 1}]"
+                )
+            if i == j:
+                raise GraphError(f"graph.edges[{k}]", (int(i), int(j)), "i != j", "no self-loops")
+        e = np.sort(e, axis=1)
+        if weights is None:
+            w = np.ones(len(e))
+        else:
+            w = np.asarray(weights, dtype=np.float64).reshape(-1)
+            if w.shape != (len(e),):
+                raise GraphError("graph.weights", w.tolist(), f"{len(e)} values, one per edge")
+            bad = ~np.isfinite(w) | (w <= 0)
+            if np.any(bad):
+                k = int(np.argmax(bad))
+                raise GraphError(f"graph.weights[{k}]", float(w[k]), "finite and > 0")
+        keys = e[:, 0] * n + e[:, 1]
+        uniq, counts = np.unique(keys, return_counts=True)
+        if np.any(counts > 1):
+            k = int(np.nonzero(keys == uniq[np.argmax(counts > 1)])[0][1])
+            raise GraphError(f"graph.edges[{k}]", tuple(int(v) for v in e[k]), "each edge once")
+        order = np.argsort(keys, kind="stable")
+        e, w = e[order], w[order]
+        g = cls(n=n, edges=e, weights=w, kind=kind)
+        ncomp, labels = connected_components(g.adjacency, directed=False)
+        if ncomp > 1:
+            comps = [np.nonzero(labels == c)[0] for c in range(ncomp)]
+            show = "; ".join(
+                "{" + ", ".join(str(int(v)) for v in c[:8]) + (", ..." if len(c) > 8 else "") + "}"
+                for c in comps[:4]
+            )
+            raise GraphError(
+                "graph", f"{kind} graph on {n} nodes", "a connected graph",
+                f"it has {ncomp} components: {show}{' ...' if ncomp > 4 else ''}",
+            )
+        return g
+
+    @classmethod
+    def complete(cls, n: int) -> Graph:
+        """Every pair of agents connected."""
+        cls._check_n(n, "complete")
+        i, j = np.triu_indices(n, 1)
+        return cls.from_edges(n, np.stack([i, j], 1), kind="complete")
+
+    @classmethod
+    def line(cls, n: int) -> Graph:
+        """Path 0 - 1 - ... - (n-1)."""
+        cls._check_n(n, "line")
+        i = np.arange(n - 1)
+        return cls.from_edges(n, np.stack([i, i + 1], 1), kind="line")
+
+    @classmethod
+    def ring(cls, n: int) -> Graph:
+        """Cycle 0 - 1 - ... - (n-1) - 0 (for n = 2 a single edge)."""
+        cls._check_n(n, "ring")
+        if n == 2:
+            return cls.from_edges(2, [(0, 1)], kind="line")
+        i = np.arange(n)
+        return cls.from_edges(n, np.stack([i, (i + 1) % n], 1), kind="ring")
+
+    @classmethod
+    def star(cls, n: int) -> Graph:
+        """Node 0 is the hub, linked to every other node."""
+        cls._check_n(n, "star")
+        j = np.arange(1, n)
+        return cls.from_edges(n, np.stack([np.zeros_like(j), j], 1), kind="star")
+
+    @classmethod
+    def random_connected(cls, n: int, *, p: float = 0.2, seed: int = 0) -> Graph:
+        """A random spanning tree (uniform random attachment over a shuffled order) plus
+        each other pair with probability ``p``; reproducible from ``seed``."""
+        cls._check_n(n, "random")
+        if not (isinstance(p, (int, float, np.floating)) and 0.0 <= p <= 1.0 and math.isfinite(p)):
+            raise GraphError("graph.p", p, "a probability in [0, 1]")
+        rng = np.random.default_rng(seed)
+        perm = rng.permutation(n)
+        parents = np.array([perm[rng.integers(0, k)] for k in range(1, n)], dtype=np.int64)
+        tree = np.stack([perm[1:], parents], 1)
+        edges = [tuple(sorted((int(a), int(b)))) for a, b in tree]
+        if p > 0 and n > 2:
+            if n <= 3000:
+                iu, ju = np.triu_indices(n, 1)
+                pick = rng.random(iu.size) < p
+                edges += list(zip(iu[pick].tolist(), ju[pick].tolist(), strict=True))
+            else:  # sparse sampling for very large graphs
+                m_extra = rng.binomial(n * (n - 1) // 2, p)
+                a = rng.integers(0, n, m_extra)
+                b = rng.integers(0, n, m_extra)
+                keep = a != b
+                pairs = zip(a[keep].tolist(), b[keep].tolist(), strict=True)
+                edges += [tuple(sorted(t)) for t in pairs]
+        uniq = np.unique(np.asarray(edges, dtype=np.int64), axis=0)
+        return cls.from_edges(n, uniq, kind="random")
+
+    @staticmethod
+    def _check_n(n: object, kind: str) -> None:
+        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or int(n) < 2:
+            raise GraphError("agents", n, "integer >= 2", f"a {kind} graph needs two or more nodes")
+
+    # ------------------------------------------------------------------ matrices
+    @property
+    def m(self) -> int:
+        """Number of edges."""
+        return len(self.edges)
+
+    @cached_property
+    def adjacency(self) -> sp.csr_matrix:
+        """Symmetric weighted adjacency ``A`` (CSR, ``n x n``)."""
+        i, j = self.edges[:, 0], self.edges[:, 1]
+        A = sp.coo_matrix(
+            (
+                np.concatenate([self.weights, self.weights]),
+                (np.concatenate([i, j]), np.concatenate([j, i])),
+            ),
+            shape=(self.n, self.n),
+        ).tocsr()
+        A.sort_indices()
+        return A
+
+    @cached_property
+    def degree(self) -> NDArray[np.float64]:
+        """Weighted degrees ``d_i = sum_j a_ij``."""
+        return np.asarray(self.adjacency.sum(axis=1)).reshape(-1)
+
+    @cached_property
+    def laplacian(self) -> sp.csr_matrix:
+        """Graph Laplacian ``L = diag(d) - A`` (CSR)."""
+        return (sp.diags(self.degree) - self.adjacency).tocsr()
+
+    def laplacian_dense(self) -> NDArray[np.float64]:
+        """Dense Laplacian (for small graphs and tests)."""
+        return np.asarray(self.laplacian.toarray())
+
+    @cached_property
+    def incidence(self) -> NDArray[np.float64]:
+        """Oriented incidence matrix ``B`` (``n x m``): +1 at the tail ``i``, -1 at the head ``j``
+        of edge ``(i, j)``; ``L = B diag(w) B^T``."""
+        B = np.zeros((self.n, self.m))
+        k = np.arange(self.m)
+        B[self.edges[:, 0], k] = 1.0
+        B[self.edges[:, 1], k] = -1.0
+        return B
+
+    def neighbours(self, i: int) -> NDArray[np.int64]:
+        """Neighbours ``N_i`` of node ``i`` in increasing order."""
+        A = self.adjacency
+        return np.asarray(A.indices[A.indptr[i] : A.indptr[i + 1]], dtype=np.int64)
+
+    @cached_property
+    def lambda2(self) -> float:
+        """Algebraic connectivity (second-smallest Laplacian eigenvalue), > 0 when connected."""
+        unit = bool(np.all(self.weights == 1.0))
+        n = self.n
+        if unit and self.kind == "complete":
+            return float(n)
+        if unit and self.kind == "ring":
+            return float(4.0 * math.sin(math.pi / n) ** 2)
+        if unit and self.kind == "line":
+            return float(4.0 * math.sin(math.pi / (2 * n)) ** 2)
+        if unit and self.kind == "star":
+            return 1.0 if n > 2 else 2.0
+        if n <= _DENSE_EIG_MAX:
+            ev = np.linalg.eigvalsh(self.laplacian_dense())
+            return float(ev[1])
+        from scipy.sparse.linalg import eigsh
+
+        vals = eigsh(self.laplacian.astype(np.float64), k=2, sigma=-1e-3, which="LM",
+                     return_eigenvectors=False)
+        return float(np.sort(vals)[1])
+
+    def describe(self) -> str:
+        return f"{self.kind} graph, n={self.n}, m={self.m}, lambda2={self.lambda2:.6g}"
+
+
+def parse_graph(spec: str, n: int | None = None, *, seed: int = 0) -> Graph:
+    """Build a graph from a command-line spec.
+
+    ``complete`` | ``line`` | ``ring`` | ``star`` | ``random`` | ``random:P`` (needs ``n``),
+    or an explicit 0-based edge list ``"0-1,1-2,2-0"`` (``n`` = largest index + 1 unless given),
+    optionally weighted ``"0-1:2.5,1-2"``.
+    """
+    s = spec.strip().lower()
+    kind, _, arg = s.partition(":")
+    if kind in ("complete", "line", "ring", "star", "random"):
+        if n is None:
+            raise GraphError("agents", None, "an integer >= 2", f"graph '{spec}' needs --agents")
+        if kind == "random":
+            p = 0.2
+            if arg:
+                try:
+                    p = float(arg)
+                except ValueError:
+                    raise GraphError("graph", spec, "random or random:P with P in [0, 1]") from None
+            return Graph.random_connected(n, p=p, seed=seed)
+        if arg:
+            raise GraphError("graph", spec, f"'{kind}' takes no argument")
+        ctor = {
+            "complete": Graph.complete, "line": Graph.line, "ring": Graph.ring, "star": Graph.star
+        }
+        return ctor[kind](n)
+    edges: list[tuple[int, int]] = []
+    weights: list[float] = []
+    for k, item in enumerate(t for t in s.replace(" ", "").split(",") if t):
+        pair, _, wtxt = item.partition(":")
+        a, dash, b = pair.partition("-")
+        try:
+            if not dash:
+                raise ValueError
+            edges.append((int(a), int(b)))
+            weights.append(float(wtxt) if wtxt else 1.0)
+        except ValueError:
+            raise GraphError(
+                f"graph edge {k}", item,
+                "one of complete|line|ring|star|random[:P], or edges like '0-1,1-2' or '0-1:2.5'",
+            ) from None
+    if not edges:
+        raise GraphError("graph", spec, "one of complete|line|ring|star|random[:P] or an edge list")
+    nn = max(max(e) for e in edges) + 1 if n is None else n
+    return Graph.from_edges(nn, edges, weights)

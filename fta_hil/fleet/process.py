@@ -1,0 +1,223 @@
+"""One fleet worker process: ``python -m fta_hil.fleet.process --spec SPEC --agents A-B --result R``.
+
+Runs agents ``A..B`` of the fleet spec in lockstep over the spec's transport and writes their
+trajectory (``q``, ``omega``) and timing to ``R`` (``.npz``; in real time also the raw
+``latency`` and ``jitter`` samples, s). Exits 0 on success, 2 on bad
+input, 3 when the fleet cannot proceed (a peer never answered).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from bridge.accel import status as accel_status
+from fta_hil.errors import FleetError, FtaHilError
+from fta_hil.fleet.spec import FleetSpec
+from fta_hil.fleet.workers import LockstepWorker, RealtimeWorker, vehicle_counts
+
+
+def _bus(spec: FleetSpec, router: str | None, listen: str | None = None,
+         connect: str | None = None) -> object:
+    if spec.transport == "loopback":
+        from bridge.mesh.loopback import LoopbackBus, LoopbackHub
+
+        return LoopbackBus(LoopbackHub())
+    if spec.transport == "can":
+        from bridge.mesh.can_bus import CanBus, CanConfig
+
+        if spec.mode == "realtime":  # a silent neighbour is dead after 2.5 control periods
+            return CanBus(CanConfig(interface="virtual", channel=f"fta-{spec.fleet}",
+                                    heartbeat_s=spec.dt, timeout_s=2.5 * spec.dt))
+        # lockstep: ticks do not follow the wall clock, keep the default (0.5 s)
+        return CanBus(CanConfig(interface="virtual", channel=f"fta-{spec.fleet}"))
+    from bridge.mesh.zenoh_bus import ZenohBus, ZenohConfig
+
+    # lockstep must not lose a state (a lost one stalls the fleet): block on congestion; and a
+    # peer is waiting for each state, so it goes out at once (express, no batching). Real time
+    # prefers the newest state to an old one: drop, and batch
+    cc = "block" if spec.mode == "lockstep" else "drop"
+    express = spec.mode == "lockstep"
+    if listen is not None:  # peer mode: listen here, connect to the neighbour workers
+        peers = tuple(f"tcp/{p}" for p in (connect or "").split(",") if p)
+        return ZenohBus(spec.fleet, ZenohConfig(mode="peer", listen=(f"tcp/{listen}",),
+                                                 connect=peers, congestion=cc, express=express))
+    if router is None:
+        raise FtaHilError("transport zenoh needs --zenoh-router tcp/127.0.0.1:PORT or "
+                          "--zenoh-listen 127.0.0.1:PORT")
+    return ZenohBus(spec.fleet, ZenohConfig(mode="client", listen=(), connect=(router,),
+                                            congestion=cc, express=express))
+
+
+def _prefault(w: RealtimeWorker) -> None:
+    """Touch the arrays a real-time run fills tick by tick, before its first tick: no page
+    fault in the loop (numpy asks for huge pages for arrays >= 4 MiB, and a huge-page fault may
+    compact memory first), and a resident set that does not grow with them (``bench soak``).
+    Every element is written by the run anyway (``q`` is NaN until then)."""
+    w.q.fill(np.nan)
+    for a in (w.omega, w.jitter, w.busy, w._latency):
+        a.fill(0.0)
+    w.skipped.fill(False)
+
+
+def _per_tick(w: RealtimeWorker) -> dict[str, Any]:
+    """A real-time run's per-tick timing (s) and deadline misses, for analyses over time
+    (``fta-hil bench soak``). A miss is the run loop's ``end > due + h``, here ``jitter + busy >
+    h``: both differences are exact (Sterbenz), so the two agree except for an end within
+    one rounding of ``due + h`` (about 1e-11 s); a skipped tick (given up after a stall) is a
+    miss."""
+    missed = ((w.jitter + w.busy) > w.spec.dt) | w.skipped
+    return {"jitter": w.jitter, "busy": w.busy, "missed": missed, "skipped": w.skipped}
+
+
+def _die_with_parent(parent: int) -> None:
+    """Linux: ask the kernel to SIGTERM this worker if its launcher ``parent`` dies (even by
+    SIGKILL), so no worker outlives the fleet that started it. A launcher that died before this
+    call (the race PR_SET_PDEATHSIG cannot see) is caught by comparing the parent pid."""
+
+    if not sys.platform.startswith("linux"):
+        return
+    try:
+        import ctypes
+        import signal
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        pr_set_pdeathsig = 1
+        libc.prctl(pr_set_pdeathsig, int(signal.SIGTERM), 0, 0, 0)
+    except (OSError, AttributeError):  # not available: the launcher still reaps by PID
+        return
+    if os.getppid() != parent:
+        raise SystemExit(4)
+
+
+def parse_agents(text: str) -> list[int]:
+    """``"A-B"``, ``"A"`` or a comma list of those (0-based, inclusive)."""
+    ids: list[int] = []
+    try:
+        for part in text.split(","):
+            lo, _, hi = part.partition("-")
+            ids.extend(range(int(lo), int(hi or lo) + 1))
+    except ValueError:
+        raise FtaHilError(f"--agents = {text!r}; allowed: A, A-B or a comma list of those "
+                          "(0-based agent indices)") from None
+    if not ids or len(set(ids)) != len(ids) or min(ids) < 0:
+        raise FtaHilError(f"--agents = {text!r}; allowed: distinct indices >= 0")
+    return ids
+
+
+def _wait_go(go: Path, timeout: float) -> float:
+    """Block until the launcher writes ``go`` (the fleet's start time, monotonic s)."""
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            return float(go.read_text())
+        except (FileNotFoundError, ValueError):
+            pass
+        if time.monotonic() > deadline:
+            raise FleetError(f"no start signal ({go}) within {timeout} s")
+        time.sleep(0.002)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="fta_hil.fleet.process")
+    ap.add_argument("--spec", type=Path, required=True)
+    ap.add_argument("--agents", required=True, help="A-B (inclusive, 0-based)")
+    ap.add_argument("--result", type=Path, required=True)
+    ap.add_argument("--tlog-dir", type=Path)
+    ap.add_argument("--zenoh-router")
+    ap.add_argument("--zenoh-listen", help="peer mode: HOST:PORT to listen on (loopback)")
+    ap.add_argument("--zenoh-connect", help="peer mode: HOST:PORT,... of the neighbour workers")
+    ap.add_argument("--die-with-parent", type=int, metavar="PID",
+                    help="terminate when process PID (the launcher) dies (set by fta-hil fleet)")
+    ap.add_argument("--ready-file", type=Path, help="real time: write this file when set up...")
+    ap.add_argument("--go-file", type=Path, help="...then start at the monotonic time it holds")
+    ap.add_argument("--start-at", type=float, help="real time: monotonic s of the fleet's tick 0")
+    ap.add_argument("--first-tick", type=int, default=0, help="real time: the first tick to run")
+    ap.add_argument("--not-before", type=float,
+                    help="sleep until this monotonic time before joining the mesh (a restart)")
+    ap.add_argument("--traj", type=Path, help="real time: write the trajectory here row by row")
+    ap.add_argument("--signing-key", type=Path, metavar="FILE",
+                    help="MAVLink 2 signing key file (overrides the spec's signing_key_file)")
+    a = ap.parse_args(argv)
+    if a.die_with_parent is not None:
+        _die_with_parent(a.die_with_parent)
+    try:
+        spec = FleetSpec.from_json(a.spec.read_text())
+        if a.signing_key is not None:
+            from dataclasses import replace
+
+            spec = replace(spec, signing_key_file=str(a.signing_key.resolve()))
+        ids = parse_agents(a.agents)
+        if a.not_before is not None:  # a restart: load everything, join the mesh just in time
+            if spec.transport == "zenoh":
+                import bridge.mesh.zenoh_bus  # noqa: F401
+            time.sleep(max(0.0, a.not_before - time.monotonic()))
+        bus = _bus(spec, a.zenoh_router, a.zenoh_listen, a.zenoh_connect)
+        t0 = time.perf_counter()
+        try:
+            w: LockstepWorker
+            if spec.mode == "realtime":
+                w = RealtimeWorker(spec, ids, bus, tlog_dir=a.tlog_dir,  # type: ignore[arg-type]
+                                   first_tick=a.first_tick, traj_path=a.traj)
+            else:
+                w = LockstepWorker(spec, ids, bus, tlog_dir=a.tlog_dir)  # type: ignore[arg-type]
+            with w:
+                # every neighbour outside this worker must be reachable before tick 0
+                wait_alive = getattr(bus, "wait_alive", None)
+                if wait_alive is not None:
+                    for ag in w.agents:
+                        wait_alive(ag.i, spec.peer_timeout)
+                if isinstance(w, RealtimeWorker):
+                    _prefault(w)
+                    if a.ready_file is not None and a.go_file is not None:
+                        a.ready_file.write_text(str(os.getpid()))
+                        w.start_at = _wait_go(a.go_file, spec.peer_timeout + 30.0)
+                    elif a.start_at is not None:
+                        w.start_at = a.start_at
+                t_run = time.perf_counter()
+                run_start_monotonic = time.monotonic()  # comparable across processes (Linux)
+                cpu0 = time.thread_time()
+                w.run()
+                t_end = time.perf_counter()
+                stats = {"agents": ids, "setup_s": t_run - t0, "run_s": t_end - t_run,
+                         # CPU time of the loop's thread (not Zenoh's): with idle "spin" about
+                         # run_s, with "sleep" the ticks' work only
+                         "loop_cpu_s": time.thread_time() - cpu0,
+                         "mesh_wait_s": w.t_wait_mesh, "barrier_wait_s": w.t_barrier,
+                         "mavlink_wait_s": w.t_wait_mav,
+                         "republished": w.republished,
+                         "mesh": getattr(w.bus, "counters", {}),
+                         "signing": spec.signing_key_file is not None,
+                         "vehicles": vehicle_counts(w.agents),
+                         "run_start_monotonic": run_start_monotonic,
+                         "compiled": bool(accel_status()["compiled"])}
+                arrays: dict[str, Any] = {}
+                if isinstance(w, RealtimeWorker):
+                    stats["timing"] = w.timing()
+                    stats["liveliness"] = w.liveliness
+                    stats["start_at"] = w.start_at
+                    arrays = _per_tick(w)
+                    # the raw samples behind the timing statistics (for the plots)
+                    arrays["latency"] = np.asarray(w.latency, dtype=np.float64)
+                arrays.update(q=w.q, omega=w.omega, stats=json.dumps(stats, default=str))
+                np.savez(a.result, **arrays)
+        finally:
+            bus.close()  # type: ignore[attr-defined]
+    except FleetError as e:
+        print(f"fta_hil.fleet.process: {e}", file=sys.stderr)
+        return 3
+    except (FtaHilError, ValueError) as e:
+        print(f"fta_hil.fleet.process: error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

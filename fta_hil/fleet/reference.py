@@ -1,0 +1,182 @@
+"""In-process reference fleet: N plants and N firmware controllers stepped in lockstep.
+
+This is the ground truth the networked fleet is compared with: the very controller code that
+would be flashed (``firmware_model``), fed by exact SO(3) plants, with neighbour states passed
+by direct calls. For the same configuration and discretisation it equals the vectorised
+simulator (``fta_hil.sim.engine``) to rounding.
+
+One lockstep tick ``k``: every plant's attitude goes to its controller (``set_attitude``),
+every controller's ``x_i`` goes into its neighbours' tables (received at tick ``k``), every
+controller steps, and every plant advances one base period under the command it got.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from firmware_model import params as fwp
+from firmware_model.controller import Controller
+from fta_hil.core import so3
+from fta_hil.core.graphs import Graph
+from fta_hil.core.protocols import Protocol
+from fta_hil.errors import ConfigError
+from fta_hil.sim.engine import _plant_step
+
+__all__ = ["ReferenceFleet", "WireModel", "params_for_agent", "run_reference"]
+
+Array = NDArray[np.float64]
+_DISC = {"plain": fwp.DISC_PLAIN, "boundary": fwp.DISC_BOUNDARY, "implicit": fwp.DISC_IMPLICIT}
+_QUANT = {"none": fwp.QUANT_NONE, "int16": fwp.QUANT_INT16, "levels": fwp.QUANT_LEVELS,
+          "float32": fwp.QUANT_FLOAT32}
+_LAW = {"sign": fwp.LAW_SIGN, "linear": fwp.LAW_LINEAR, "saturated": fwp.LAW_SATURATED}
+
+
+def params_for_agent(protocol: Protocol, i: int, *, base_hz: float, rate_div: int = 1,
+                     stale_ticks: int = 50) -> fwp.ParamStore:
+    """The firmware parameter table of agent ``i`` that runs ``protocol`` at period
+    ``rate_div / base_hz``. Raises :class:`ConfigError` for what the firmware cannot express."""
+    if protocol.sign_zero != "zero" or protocol.zero_tol > 1.0:
+        raise ConfigError("sign_zero", protocol.sign_zero,
+                          "zero (the firmware never picks a fixed direction for sign(0))")
+    d = protocol.disc_of(i)
+    a = protocol.actuator
+    over: dict[str, float] = {
+        "FTA_PROTOCOL": protocol.number,
+        "FTA_DISC": _DISC[d.kind],
+        "FTA_BL_WIDTH": d.width,
+        "FTA_CAPTURE_K": d.capture_k,
+        "FTA_RELAX": protocol.relax_of(i),
+        "FTA_ZERO_TOL": protocol.zero_tol,
+        "FTA_RATE_MAX": min(a.rate_max, 100.0),
+        "FTA_QUANT": _QUANT[a.quantiser],
+        "FTA_QUANT_LVL": a.levels,
+        "FTA_RATE_DIV": rate_div,
+        "FTA_BASE_HZ": base_hz,
+        "FTA_STALE_TCK": stale_ticks,
+    }
+    if protocol.number == 1:
+        law = protocol.laws[i]
+        over["FTA_LAW"] = _LAW[law.kind]
+        if law.kind == "sign":
+            over["FTA_GAIN"] = law.gain
+        else:
+            over["FTA_LIN_GAIN"] = law.gain
+            if law.kind == "saturated":
+                over["FTA_LIN_LIMIT"] = law.limit
+    else:
+        over["FTA_GAIN"] = protocol.gains[i]
+    try:
+        return fwp.ParamStore(over)
+    except (KeyError, ValueError) as e:
+        raise ConfigError(f"agent {i} firmware parameter", str(e), "the firmware's ranges") from None
+
+
+@dataclass(frozen=True)
+class WireModel:
+    """What the links between plant, controller and neighbours do to the numbers, so the
+    reference can reproduce a networked fleet bit for bit: MAVLink carries attitudes and rate
+    setpoints as float32; a mesh may quantise neighbour states (CAN: int16 counts)."""
+
+    attitude_f32: bool = False
+    command_f32: bool = False
+    state_roundtrip: Callable[[float, float, float], tuple[float, float, float]] | None = None
+
+    @classmethod
+    def mavlink(cls, state_roundtrip: Callable[[float, float, float], tuple[float, float, float]]
+                | None = None) -> WireModel:
+        return cls(True, True, state_roundtrip)
+
+
+def _f32(v: float) -> float:
+    return float(np.float32(v))
+
+
+@dataclass
+class ReferenceFleet:
+    """Plants (quaternions, exact SO(3) zero-order hold) and firmware controllers."""
+
+    graph: Graph
+    controllers: list[Controller]
+    q: Array
+    base_dt: float
+    tick: int = 0
+    wire: WireModel = WireModel()
+
+    @classmethod
+    def build(cls, graph: Graph, protocol: Protocol | None, x0: Array, *, dt: float,
+              rate_div: int = 1, stores: Sequence[fwp.ParamStore] | None = None,
+              wire: WireModel | None = None) -> ReferenceFleet:
+        """Fleet whose controllers run every ``rate_div`` base ticks of ``dt / rate_div`` s,
+        configured from ``protocol`` or, when given, from explicit parameter ``stores``."""
+        if stores is None:
+            if protocol is None:
+                raise ConfigError("protocol", None, "a Protocol, or explicit parameter stores")
+            protocol.validate_for(graph)
+        elif len(stores) != graph.n:
+            raise ConfigError("stores", len(stores), f"{graph.n} (one per agent)")
+        x = so3.validate_rotvecs(x0, field="x0")
+        if x.shape != (graph.n, 3):
+            raise ConfigError("x0", f"array of shape {x.shape}", f"shape ({graph.n}, 3)")
+        base_dt = dt / rate_div
+        ctrls = []
+        A = graph.adjacency
+        cap = int(np.max(np.diff(A.indptr)))
+        for i in range(graph.n):
+            if stores is not None:
+                st = stores[i]
+            else:
+                assert protocol is not None
+                st = params_for_agent(protocol, i, base_hz=1.0 / base_dt, rate_div=rate_div)
+            c = Controller(i, st, capacity=cap)
+            for k in range(A.indptr[i], A.indptr[i + 1]):
+                c.add_neighbour(int(A.indices[k]), float(A.data[k]))
+            ctrls.append(c)
+        return cls(graph, ctrls, so3.quat_exp(x, libm=True), base_dt, wire=wire or WireModel())
+
+    def step(self) -> Array:
+        """One lockstep base tick; returns the commands applied over it, ``(n, 3)`` rad/s."""
+        k = self.tick
+        ctrls = self.controllers
+        wire = self.wire
+        qin = self.q.astype(np.float32).astype(np.float64) if wire.attitude_f32 else self.q
+        for i, c in enumerate(ctrls):
+            q = qin[i]
+            c.set_attitude(float(q[0]), float(q[1]), float(q[2]), float(q[3]))
+        A = self.graph.adjacency
+        rt = wire.state_roundtrip
+        for i, c in enumerate(ctrls):
+            x0, x1, x2 = c.x[0], c.x[1], c.x[2]
+            if rt is not None:
+                x0, x1, x2 = rt(x0, x1, x2)
+            for j in A.indices[A.indptr[i] : A.indptr[i + 1]]:
+                ctrls[int(j)].table.update(i, x0, x1, x2, k)
+        omega = np.array([list(c.step(k)) for c in ctrls])
+        if wire.command_f32:
+            omega = omega.astype(np.float32).astype(np.float64)
+        self.q = _plant_step(self.q, omega, self.base_dt)
+        self.tick = k + 1
+        return omega
+
+    @property
+    def x(self) -> Array:
+        return so3.quat_log(self.q, field="x", libm=True)
+
+
+def run_reference(graph: Graph, protocol: Protocol, x0: Array, *, dt: float, steps: int,
+                  rate_div: int = 1, wire: WireModel | None = None) -> tuple[Array, Array]:
+    """States ``x`` (``(steps+1, n, 3)``) and commands (``(steps, n, 3)``) of a reference run."""
+    fleet = ReferenceFleet.build(graph, protocol, x0, dt=dt, rate_div=rate_div, wire=wire)
+    xs = np.empty((steps + 1, graph.n, 3))
+    ws = np.empty((steps, graph.n, 3))
+    xs[0] = fleet.x
+    for k in range(steps):
+        ws[k] = fleet.step()
+        xs[k + 1] = fleet.x
+    if not math.isfinite(float(np.max(np.abs(xs)))):
+        raise ConfigError("reference run", "non-finite state", "finite")
+    return xs, ws

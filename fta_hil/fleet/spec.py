@@ -1,0 +1,225 @@
+"""What a fleet is: its graph, initial attitudes, firmware parameters, time mode, transport
+and port plan (:class:`FleetSpec`, :class:`PortPlan`), and the MAVLink addresses of its agents.
+
+A spec is plain data (it travels to worker processes as JSON); building agents from it is
+:func:`fta_hil.fleet.agent.build_agent`, running them :mod:`fta_hil.fleet.workers`.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+from dataclasses import dataclass, field
+from typing import Any, ClassVar, Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from bridge.mavlink.vehicle import VehiclePorts
+from fta_hil.core.graphs import Graph
+from fta_hil.errors import ConfigError, FleetError
+
+Array = NDArray[np.float64]
+
+
+#: Vehicles on one MAVLink network: system ids 1..254 (0 is broadcast; 255 is the ground
+#: station's by convention, QGroundControl's and MAVProxy's own id).
+SYSIDS_PER_NETWORK = 254
+
+
+def mavlink_address(i: int) -> tuple[int, int]:
+    """``(system id, network)`` of agent ``i``: agents 0..253 are systems 1..254 of network 0
+    (ground-station port ``gcs_port``), agents 254..507 systems 1..254 of network 1
+    (``gcs_port + 1``), and so on; a ground station sees each network on its own port, as it
+    would see fleets behind separate MAVLink routers."""
+    return i % SYSIDS_PER_NETWORK + 1, i // SYSIDS_PER_NETWORK
+
+
+def networks_for(n: int) -> int:
+    """MAVLink networks (ground-station ports) a fleet of ``n`` agents needs."""
+    return max(1, -(-n // SYSIDS_PER_NETWORK))
+
+
+@dataclass(frozen=True)
+class PortPlan:
+    """UDP ports after PX4 SITL (vehicle ``i``): offboard ``base_offboard + i`` (vehicle side) and
+    ``base_offboard_remote + i`` (controller side); ground station: from ``base_gcs_local + i``
+    to ``gcs_port`` (to ``gcs_port + 1`` for agents 254..507, the second MAVLink network: see
+    :func:`mavlink_address`). All on ``host`` (loopback)."""
+
+    host: str = "127.0.0.1"
+    base_offboard: int = 14580
+    base_offboard_remote: int = 14540
+    base_gcs_local: int = 18570
+    gcs_port: int = 14550
+
+    #: Largest fleet on PX4 SITL's own ports: beyond it 14540+i reaches the ground station's
+    #: 14550 (PX4's multi-vehicle SITL scripts stop at the same point)
+    PX4_MAX_AGENTS: ClassVar[int] = 10
+    #: Where a larger fleet's ports start (offboard remote, then vehicle offboard, then
+    #: ground-station local ports, each ``n`` wide)
+    WIDE_BASE: ClassVar[int] = 30000
+
+    @classmethod
+    def for_fleet(cls, n: int, *, offset: int = 0, gcs_port: int = 14550) -> PortPlan:
+        """The default plan for ``n`` agents: PX4 SITL's ports (offboard 14580+i <-> 14540+i,
+        ground station from 18570+i) up to :attr:`PX4_MAX_AGENTS` agents; a larger fleet gets
+        three adjacent ranges from :attr:`WIDE_BASE` (controller side ``30000+i``, vehicle side
+        ``30000+n+i``, ground-station local ``30000+2n+i``). ``offset`` shifts every base (two
+        fleets side by side); the ground-station port stays ``gcs_port``."""
+        if n <= cls.PX4_MAX_AGENTS:
+            return cls(base_offboard=14580 + offset, base_offboard_remote=14540 + offset,
+                       base_gcs_local=18570 + offset, gcs_port=gcs_port)
+        b = cls.WIDE_BASE + offset
+        return cls(base_offboard=b + n, base_offboard_remote=b, base_gcs_local=b + 2 * n,
+                   gcs_port=gcs_port)
+
+    @classmethod
+    def free(cls, n: int, *, seed: int | None = None) -> PortPlan:
+        """A plan whose ``3 n + 1`` UDP ports (one more per further MAVLink network) were all
+        free a moment ago (for tests and for fleets run side by side): random bases in
+        20000..60000, each range probed by binding."""
+        import random
+        import socket
+
+        rng = random.Random(seed)
+        nets = networks_for(n)
+        for _ in range(200):
+            base = rng.randrange(20000, 60000 - 4 * n - 10)
+            ports = list(range(base, base + 3 * n + nets))
+            socks = []
+            try:
+                for p in ports:
+                    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                    socks.append(s)
+                    s.bind(("127.0.0.1", p))
+            except OSError:
+                continue
+            finally:
+                for s in socks:
+                    s.close()
+            return cls(base_offboard=base, base_offboard_remote=base + n,
+                       base_gcs_local=base + 2 * n, gcs_port=base + 3 * n)
+        raise FleetError(f"no free range of {3 * n + nets} UDP ports found on 127.0.0.1")
+
+    def vehicle(self, i: int) -> VehiclePorts:
+        return VehiclePorts.px4(i, host=self.host, offboard_base=self.base_offboard,
+                                offboard_remote_base=self.base_offboard_remote,
+                                gcs_local_base=self.base_gcs_local,
+                                gcs_port=self.gcs_port + mavlink_address(i)[1])
+
+    def gcs_ports(self, n: int) -> list[int]:
+        """The ground-station port of each MAVLink network of a fleet of ``n`` agents."""
+        return [self.gcs_port + k for k in range(networks_for(n))]
+
+    def check(self, n: int) -> None:
+        for name, base in (("base_offboard", self.base_offboard),
+                           ("base_offboard_remote", self.base_offboard_remote),
+                           ("base_gcs_local", self.base_gcs_local)):
+            if not (1024 <= base and base + n - 1 <= 65535):
+                raise ConfigError(f"ports.{name}", base, f"1024 .. {65535 - n + 1} for {n} agents")
+        ranges = sorted([(self.base_offboard, "base_offboard"),
+                         (self.base_offboard_remote, "base_offboard_remote"),
+                         (self.base_gcs_local, "base_gcs_local")])
+        for (a, na), (b, nb) in itertools.pairwise(ranges):
+            if a + n > b:
+                raise ConfigError(f"ports.{nb}", b, f">= {a + n} ({na} + {n} agents overlap it)")
+        last = self.gcs_ports(n)[-1]
+        if not 1024 <= self.gcs_port <= last <= 65535:
+            raise ConfigError("ports.gcs_port", self.gcs_port,
+                              f"1024 .. {65535 - (last - self.gcs_port)} for {n} agents")
+        for base, nm in ranges:
+            if base <= last and self.gcs_port < base + n:
+                what = (f"{self.gcs_port} .. {last} (one port per {SYSIDS_PER_NETWORK} vehicles) "
+                        if last > self.gcs_port else "")
+                raise ConfigError("ports.gcs_port", self.gcs_port,
+                                  f"{what}outside {nm} {base} .. {base + n - 1}")
+
+
+@dataclass(frozen=True)
+class FleetSpec:
+    """Everything a worker needs to rebuild its agents (JSON-serialisable)."""
+
+    n: int
+    edges: list[tuple[int, int]]
+    weights: list[float]
+    x0: list[list[float]]
+    params: list[dict[str, float]]  # firmware parameter overrides per agent
+    dt: float
+    steps: int
+    mode: Literal["lockstep", "realtime"] = "lockstep"
+    transport: Literal["loopback", "zenoh", "can"] = "loopback"
+    ports: PortPlan = field(default_factory=PortPlan)
+    fleet: str = "fta"
+    offboard_timeout: float = 1.0
+    peer_timeout: float = 10.0
+    tlog: bool = True
+    speed_factor: float = 0.0  # lockstep pacing: simulated s per wall s (0: as fast as possible)
+    #: real time: what a worker does between ticks, "sleep" (then a short spin) or "spin"
+    idle: Literal["sleep", "spin"] = "sleep"
+    faults: dict[str, Any] = field(default_factory=dict)  # fta_hil.fleet.fault_plan.Faults.to_dict()
+    #: MAVLink 2 signing: the key file (see :mod:`bridge.mavlink.signing`; the key itself never goes
+    #: into the spec); None: unsigned
+    signing_key_file: str | None = None
+
+    def graph(self) -> Graph:
+        return Graph.from_edges(self.n, self.edges, self.weights)
+
+    def to_json(self) -> str:
+        d = self.__dict__.copy()
+        d["ports"] = self.ports.__dict__
+        return json.dumps(d)
+
+    @classmethod
+    def from_json(cls, text: str) -> FleetSpec:
+        d = json.loads(text)
+        d["ports"] = PortPlan(**d["ports"])
+        d["edges"] = [tuple(e) for e in d["edges"]]
+        return cls(**d)
+
+
+def load_signing_key(spec: FleetSpec) -> bytes | None:
+    """The spec's signing key (None: signing off); a bad key file is a :class:`ConfigError`
+    naming the file, its size and what is allowed."""
+    if spec.signing_key_file is None:
+        return None
+    from bridge.mavlink.signing import SigningKeyError, load_key_file
+
+    try:
+        return load_key_file(spec.signing_key_file)
+    except SigningKeyError as e:
+        raise ConfigError("signing_key_file", spec.signing_key_file, e.allowed,
+                          e.problem) from None
+
+
+def spec_from_scenario(sc: Any, *, duration: float | None = None, dt: float | None = None,
+                       mode: Literal["lockstep", "realtime"] = "lockstep",
+                       transport: Literal["loopback", "zenoh", "can"] = "loopback",
+                       ports: PortPlan | None = None, protocol: Any = None,
+                       tlog: bool = True, speed_factor: float = 0.0,
+                       idle: Literal["sleep", "spin"] = "sleep",
+                       faults: dict[str, Any] | None = None,
+                       signing_key_file: str | None = None) -> FleetSpec:
+    """A :class:`FleetSpec` for a :class:`fta_hil.core.scenarios.Scenario` (firmware parameters from
+    :func:`fta_hil.fleet.reference.params_for_agent`)."""
+    from fta_hil.fleet.reference import params_for_agent
+
+    h = dt if dt is not None else sc.dt
+    dur = duration if duration is not None else sc.duration
+    proto = protocol if protocol is not None else sc.protocol
+    g = sc.graph
+    steps = round(dur / h)
+    if steps < 1:
+        raise ConfigError("duration", dur, f">= dt ({h} s)")
+    stores = [params_for_agent(proto, i, base_hz=1.0 / h) for i in range(g.n)]
+    from firmware_model.params import PARAMS
+
+    params = [{p[0]: st.values[k] for k, p in enumerate(PARAMS)} for st in stores]
+    pp = ports or PortPlan()
+    pp.check(g.n)
+    return FleetSpec(n=g.n, edges=[(int(a), int(b)) for a, b in g.edges],
+                     weights=[float(w) for w in g.weights],
+                     x0=[[float(v) for v in row] for row in sc.x0], params=params, dt=h,
+                     steps=steps, mode=mode, transport=transport, ports=pp, tlog=tlog,
+                     speed_factor=speed_factor, idle=idle, faults=dict(faults or {}),
+                     signing_key_file=signing_key_file)

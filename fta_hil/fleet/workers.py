@@ -1,0 +1,509 @@
+"""A virtual fleet: per agent a plant that speaks MAVLink, a firmware controller behind an
+offboard MAVLink link, and neighbour states over a mesh (loopback, Zenoh or CAN).
+
+Lockstep (:class:`LockstepWorker`): simulated time advances only once every controller
+has answered tick ``k``. One tick, for the agents of one worker:
+
+1. each vehicle services its ground-station streams at ``t = k h`` and sends one
+   ATTITUDE_QUATERNION (``time_boot_ms = k h`` in ms) on its offboard link;
+2. each controller takes that sample (``set_attitude``) and publishes its ``x_i`` on the mesh;
+3. each controller waits for every neighbour's tick-``k`` state, steps, and sends
+   SET_ATTITUDE_TARGET stamped with the same ``time_boot_ms``;
+4. each vehicle waits for the setpoint answering tick ``k`` and its plant holds it for ``h``.
+
+The agents with a neighbour in another worker go first in every step, and their states go out
+as one batch before the others': the interior agents step while those states travel.
+
+Everything crosses real sockets (MAVLink 2 over loopback UDP; the mesh), so the trajectory is
+that of :class:`fta_hil.fleet.reference.ReferenceFleet` with the matching :class:`WireModel`
+(float32 MAVLink fields, the mesh's quantisation) — bit for bit.
+
+Real time (:class:`RealtimeWorker`): wall-clock loops at the control rate; nothing waits, a
+command reaches its plant at the next tick, and misses, jitter and latency are measured. Faults
+(:mod:`fta_hil.fleet.fault_plan`) are injected there: a lossy, slow mesh, and liveliness losses that
+take a dead neighbour out of the sums at once.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import gc
+import math
+import select
+import time
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+from typing import Any, BinaryIO, Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+from fta_hil.errors import ConfigError, FleetError
+from fta_hil.fleet.agent import Agent, build_agent, realtime_chunk
+from fta_hil.fleet.spec import FleetSpec, load_signing_key, mavlink_address
+
+Array = NDArray[np.float64]
+
+
+class MeshBus(Protocol):
+    """What the fleet needs of a :mod:`bridge.mesh` neighbour bus."""
+
+    def attach(self, agent: int, neighbours: Sequence[int]) -> None: ...
+
+    def publish_many(self, tick: int, states: Sequence[tuple[int, Sequence[float]]]) -> None: ...
+
+    def wait_many(self, tick: int, agents: Sequence[int], timeout: float
+                  ) -> dict[int, dict[int, Any]]: ...
+
+    def poll_many(self, agents: Sequence[int]) -> dict[int, list[Any]]: ...
+
+    def take_liveliness_events(self) -> list[tuple[float, int, bool]]: ...
+
+    def close(self) -> None: ...
+
+
+class LockstepWorker:
+    """Runs agents ``agent_ids`` of ``spec`` in lockstep over ``bus``."""
+
+    def __init__(self, spec: FleetSpec, agent_ids: Sequence[int], bus: MeshBus,
+                 tlog_dir: Path | None = None) -> None:
+        if spec.mode != "lockstep":
+            raise ConfigError("mode", spec.mode, "lockstep for LockstepWorker")
+        if not (math.isfinite(spec.speed_factor) and spec.speed_factor >= 0):
+            raise ConfigError("speed_factor", spec.speed_factor, "a finite number >= 0")
+        if spec.idle not in ("sleep", "spin"):
+            raise ConfigError("idle", spec.idle, "sleep | spin")
+        if spec.dt < 1e-3:
+            raise ConfigError("dt", spec.dt, ">= 0.001 s in lockstep (ticks travel as "
+                              "MAVLink time_boot_ms)")
+        self.spec = spec
+        self.graph = spec.graph()
+        self.bus = bus
+        self.agents: list[Agent] = []
+        self._tlogs: list[BinaryIO] = []
+        key = load_signing_key(spec)
+        try:
+            for i in agent_ids:
+                tl = None
+                if tlog_dir is not None and spec.tlog:
+                    tlog_dir.mkdir(parents=True, exist_ok=True)
+                    tl = open(tlog_dir / f"agent{i + 1}.tlog", "wb")  # noqa: SIM115 (closed in close())
+                    self._tlogs.append(tl)
+                a = build_agent(i, spec, self.graph, tl, signing_key=key)
+                self.agents.append(a)
+                bus.attach(i, a.neighbours)
+        except Exception:
+            self.close()
+            raise
+        self.tick = 0
+        self._ids = [a.i for a in self.agents]
+        # boundary agents (a neighbour in another worker) go first in every phase of a lockstep
+        # tick: their states leave early, and the interior's work hides the mesh's latency
+        here = set(self._ids)
+        self._boundary = [a for a in self.agents if any(j not in here for j in a.neighbours)]
+        self._interior = [a for a in self.agents if all(j in here for j in a.neighbours)]
+        self._order = self._boundary + self._interior
+        self._published: dict[int, tuple[float, float, float]] = {}
+        self.republished = 0
+        # one poll(2) call per tick tells which ground-station sockets have anything waiting
+        self._gcs_poller = select.poll()
+        self._gcs_of: dict[int, Agent] = {}
+        for a in self.agents:
+            fd = a.vehicle.links[1].udp.sock.fileno()
+            self._gcs_poller.register(fd, select.POLLIN)
+            self._gcs_of[fd] = a
+        self.q = np.empty((spec.steps + 1, len(self.agents), 4))
+        self.omega = np.zeros((spec.steps, len(self.agents), 3))
+        self.t_wait_mesh = 0.0
+        self.t_barrier = 0.0  # of which: waiting for the neighbours' states (lockstep)
+        self.t_wait_mav = 0.0
+
+    def _wait_neighbours(self, k: int, timeout: float, agents: Sequence[Agent]
+                         ) -> dict[int, dict[int, Any]]:
+        """Every local agent's neighbours' tick-``k`` states. A state can be lost in flight
+        (e.g. a mesh link re-established, a liveliness flap that drops a sender's data), and
+        then both sides would wait for ever: after a short wait this worker says its own
+        tick-``k`` states again (a duplicate for the same tick is harmless: the receiver keeps
+        the earliest)."""
+        deadline = time.monotonic() + timeout
+        pause = 0.02
+        while True:
+            remaining = deadline - time.monotonic()
+            got = self.bus.wait_many(k, [a.i for a in agents], max(0.0, min(pause, remaining)))
+            # a neighbour the mesh thinks gone (a liveliness flap under load) comes back with an
+            # older state or none: only a tick-k state will do
+            missing: dict[int, list[int]] = {}
+            for a in agents:
+                states = got[a.i]
+                for j in a.neighbours:
+                    m = states.get(j)
+                    if m is None or m.tick != k:
+                        missing.setdefault(a.i, []).append(j)
+            if not missing:
+                return got
+            if remaining <= 0:
+                who = "; ".join(f"agent {i} from {js}" for i, js in sorted(missing.items())[:8])
+                raise FleetError(f"tick {k}: no tick-{k} state within {timeout} s: {who}")
+            self.republished += 1
+            self.bus.publish_many(k, list(self._published.items()))
+            time.sleep(0.002)
+            pause = min(2 * pause, 0.5)
+
+    def _gcs_ready(self) -> list[Agent]:
+        return [self._gcs_of[fd] for fd, _ in self._gcs_poller.poll(0)]
+
+    def _ms(self, k: int) -> int:
+        return round(k * self.spec.dt * 1000.0)
+
+    def run(self) -> None:
+        """All ticks; with ``speed_factor > 0`` tick ``k`` starts no earlier than
+        ``k h / speed_factor`` wall seconds after the first (PX4 SITL's lockstep speed factor:
+        1 keeps ground stations' 1 Hz heartbeat timing real)."""
+        for r, a in enumerate(self.agents):
+            self.q[0, r] = a.plant.q
+        sf = self.spec.speed_factor
+        t0 = time.monotonic()
+        with _frozen_heap():
+            for k in range(self.spec.steps):
+                if sf > 0:
+                    delay = t0 + k * self.spec.dt / sf - time.monotonic()
+                    if delay > 0:
+                        time.sleep(delay)
+                self.step()
+
+    def step(self) -> None:
+        k = self.tick
+        h = self.spec.dt
+        t = k * h
+        ms = self._ms(k)
+        timeout = self.spec.peer_timeout
+        for a in self._gcs_ready():
+            a.vehicle.poll(t, only="gcs")  # ground-station commands and parameter edits
+        for a in self._order:
+            a.vehicle.service(t)
+            a.vehicle.send_attitude_quaternion(only="offboard")
+        # 2. controllers take their sample and publish x_i (a batch for the boundary agents,
+        # then one for the interior)
+        published = self._published
+        for group in (self._boundary, self._interior):
+            pending = group
+            deadline = time.monotonic() + timeout
+            while pending:
+                rest = []
+                for a in pending:
+                    s = a.offboard.take(ms)  # lockstep: exactly one sample is on its way
+                    if s is not None and s.time_boot_ms == ms:
+                        q = s.q
+                        a.ctrl.set_attitude(q[0], q[1], q[2], q[3])
+                        x = a.ctrl.x
+                        published[a.i] = (x[0], x[1], x[2])
+                    else:
+                        rest.append(a)
+                pending = rest
+                if pending and time.monotonic() > deadline:
+                    raise FleetError(f"tick {k}: no ATTITUDE_QUATERNION from the vehicles of "
+                                     f"agents {[a.i for a in pending]} within {timeout} s")
+            if group:
+                self.bus.publish_many(k, [(a.i, published[a.i]) for a in group])
+        # 3. controllers wait for their neighbours (the interior's are all here), step, answer
+        t0 = time.perf_counter()
+        for group in (self._interior, self._boundary):
+            if not group:
+                continue
+            tb = time.perf_counter()
+            got = self._wait_neighbours(k, timeout, group)
+            self.t_barrier += time.perf_counter() - tb
+            for a in group:
+                update = a.ctrl.table.update
+                for j, m in got[a.i].items():
+                    x = m.x
+                    update(j, x[0], x[1], x[2], k)
+                a.offboard.send_rates(ms, a.ctrl.step(k))
+        self.t_wait_mesh += time.perf_counter() - t0
+        # 4. vehicles apply the answer to tick k
+        t0 = time.perf_counter()
+        waiting = self._order
+        deadline = time.monotonic() + timeout
+        while waiting:
+            still: list[Agent] = []
+            for ag in waiting:
+                if not ag.vehicle.take_setpoint(ms, t):
+                    still.append(ag)
+            waiting = still
+            if waiting and time.monotonic() > deadline:
+                raise FleetError(f"tick {k}: the vehicles of agents {[ag.i for ag in waiting]} got no "
+                                 f"setpoint within {timeout} s")
+        self._advance_plants(k)
+        self.t_wait_mav += time.perf_counter() - t0
+        self.tick = k + 1
+
+    def _advance_plants(self, k: int) -> None:
+        """Every plant holds its vehicle's applied rates for one period: rows ``omega[k]`` and
+        ``q[k + 1]``."""
+        h = self.spec.dt
+        omegas = []
+        qs = []
+        for a in self.agents:
+            w = a.vehicle.applied_rates()
+            omegas.append(w)
+            a.plant.step(h, w)
+            qs.append(a.plant.q)
+        self.omega[k] = omegas
+        self.q[k + 1] = qs
+
+    def close(self) -> None:
+        for a in self.agents:
+            a.close()
+        self.agents = []
+        for f in self._tlogs:
+            f.close()
+        self._tlogs = []
+
+    def __enter__(self) -> LockstepWorker:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+#: Real time, ``idle = "sleep"``: a tick's wait ends in a spin this long (s), for the start
+#: jitter of a sleep's wake-up
+_SPIN_TAIL = 3e-4
+
+
+class RealtimeWorker(LockstepWorker):
+    """Runs agents in real time: a wall-clock loop at the control rate, nothing waits for anyone.
+
+    Tick ``k`` is scheduled at ``t0 + k h`` (sleep, then a short spin; with several workers,
+    ``t0`` is the fleet's common start). In it, the mesh is drained once (neighbour states and
+    liveliness: a neighbour whose token vanished leaves the neighbour sums at once); then, for
+    chunks of 4 local agents: each vehicle applies the newest setpoint it has received, its plant
+    advances ``h``, it sends ATTITUDE_QUATERNION on the offboard link; each controller takes
+    that sample and the neighbour states (stamped with the receiving tick: older than
+    ``FTA_STALE_TCK`` ticks they are left out), steps and answers; each vehicle takes the
+    answer (applied next tick). The worker's states go out on the mesh at the end of the tick.
+    Measured per tick: start jitter (actual - scheduled), overrun (a tick that ends after the
+    next one should start is a deadline miss), and per sample the attitude -> command latency
+    (ATTITUDE_QUATERNION sent -> its SET_ATTITUDE_TARGET received by the vehicle).
+    """
+
+    def __init__(self, spec: FleetSpec, agent_ids: Sequence[int], bus: MeshBus,
+                 tlog_dir: Path | None = None, *, first_tick: int = 0,
+                 traj_path: Path | None = None) -> None:
+        from fta_hil.fleet.fault_plan import Faults
+
+        faults = Faults.from_dict(spec.faults)
+        if faults.lossy:  # each worker loses and delays its own receptions (seeded per worker)
+            from bridge.mesh.faults import FaultyBus
+
+            bus = FaultyBus(bus, drop=faults.drop, delay=faults.delay,  # type: ignore[arg-type]
+                            seed=faults.seed * 100003 + min(agent_ids))
+        super().__init__(_as_lockstep(spec), agent_ids, bus, tlog_dir)
+        self.spec = spec
+        n = spec.steps
+        if not 0 <= first_tick < n:
+            raise ConfigError("first_tick", first_tick, f"0 .. {n - 1}")
+        self.first_tick = first_tick
+        #: monotonic time (s) at which tick 0 of the fleet is (or would have been) due; None:
+        #: 50 ms after run() is called
+        self.start_at: float | None = None
+        if traj_path is not None:  # written row by row: survives a SIGKILL of this process
+            self.q = np.lib.format.open_memmap(traj_path, mode="w+", dtype=np.float64,
+                                               shape=(n + 1, len(self.agents), 4))
+            self.q[:] = np.nan
+        self.jitter = np.zeros(n)
+        self.busy = np.zeros(n)
+        self.misses = 0
+        self.skipped_ticks = 0  # of the misses: ticks given up after a stall (see _run)
+        self.skipped = np.zeros(n, dtype=bool)
+        self.late_start_ticks = 0
+        # one latency sample per agent and tick at most, allocated up front: nothing in the
+        # loop grows with the run (``fta-hil bench soak``)
+        self._latency = np.zeros(n * len(self.agents))
+        self.n_latency = 0
+        #: agents whose attitude -> command chains run phase by phase together (plants, then
+        #: controllers, then setpoints): the same code for several agents in a row runs warm,
+        #: at the price of a latency of about a chunk's work
+        self._chunk = 4
+        self.liveliness: list[dict[str, Any]] = []
+        #: time spent draining the mesh and publishing on it (s, whole run)
+        self.t_mesh_rx = 0.0
+        self.t_mesh_tx = 0.0
+        #: time in the chunks' three phases (s, whole run): plants (the setpoint applied, the
+        #: plant step, ground-station streams, ATTITUDE_QUATERNION out), controllers (the sample
+        #: in, neighbour states, the firmware step, SET_ATTITUDE_TARGET out), setpoints in
+        self.t_phases = [0.0, 0.0, 0.0]
+        self._listeners_of: dict[int, list[Agent]] = {}
+        for a in self.agents:
+            for j in a.neighbours:
+                self._listeners_of.setdefault(j, []).append(a)
+
+    def run(self) -> None:
+        with _frozen_heap():
+            self._run()
+
+    def _run(self) -> None:
+        h = self.spec.dt
+        now = time.monotonic
+        k0 = self.first_tick
+        t0 = (self.start_at if self.start_at is not None else now() + 0.05)
+        # "spin": never sleep between ticks (the core stays busy and its caches warm: 6-30 %
+        # less work per tick on this machine, at the price of a whole core per worker)
+        spin = math.inf if self.spec.idle == "spin" else _SPIN_TAIL
+        late = int((now() - (t0 + k0 * h)) // h)
+        if late > 0:  # came up after its first tick was due (a restart): join at the current one
+            k0 = min(self.spec.steps - 1, k0 + late)
+            self.late_start_ticks = k0 - self.first_tick
+            self.first_tick = k0
+        for r, a in enumerate(self.agents):
+            self.q[k0, r] = a.plant.q
+        steps = self.spec.steps
+        k = k0
+        while k < steps:
+            due = t0 + k * h
+            wait = due - now()
+            if wait > spin:
+                time.sleep(wait - spin)
+            while now() < due:
+                pass
+            start = now()
+            self.jitter[k] = start - due
+            self.step_rt(k)
+            end = now()
+            self.busy[k] = end - start
+            if end > due + h:
+                self.misses += 1
+            k += 1
+            # a tick whose whole period is over before it could start is skipped, as a periodic
+            # timerfd reports overruns instead of firing late: after a stall the loop is back on
+            # its grid at once instead of running a cascade of late ticks
+            over = int((end - (t0 + k * h)) // h)
+            if over > 0 and k < steps:
+                m = min(over, steps - k)
+                self._skip(k, m, end - (t0 + k * h))
+                k += m
+        if isinstance(self.q, np.memmap):
+            self.q.flush()
+
+    def _skip(self, k: int, m: int, late: float) -> None:
+        """Ticks ``k .. k+m-1`` did not run (``late``: how late tick ``k`` would have started,
+        s): each is a deadline miss; the plants go through them with the rates they hold (the
+        world does not wait), the controllers do not run (a missed cycle's output is the last
+        one), nothing goes out on MAVLink or the mesh."""
+        h = self.spec.dt
+        for j in range(k, k + m):
+            self._advance_plants(j)
+            self.jitter[j] = late - (j - k) * h  # how late each was when given up (>= h)
+            self.busy[j] = 0.0
+            self.skipped[j] = True
+        self.misses += m
+        self.skipped_ticks += m
+
+    def step_rt(self, k: int) -> None:
+        """One real-time tick, agent by agent (each agent's attitude -> command chain runs
+        back to back, so its latency is that chain's, not the whole worker's)."""
+        h = self.spec.dt
+        t = k * h
+        now = time.perf_counter
+        bus = self.bus
+        for a in self._gcs_ready():  # ground-station commands and parameter edits
+            a.vehicle.poll(t, only="gcs")
+        # neighbour states that arrived since the last tick, for every local agent at once (one
+        # drain of the transport; a local neighbour's state of this tick is taken next tick)
+        tm0 = now()
+        heard = bus.poll_many(self._ids)
+        self.t_mesh_rx += now() - tm0
+        for tm, j, alive in bus.take_liveliness_events():
+            self.liveliness.append({"t": tm, "tick": k, "agent": j, "alive": alive})
+            if not alive:  # gone (its token vanished): out of the neighbour sums at once
+                for a in self._listeners_of.get(j, ()):
+                    a.ctrl.table.forget(j)
+        omegas: list[tuple[float, float, float]] = []
+        qs: list[tuple[float, float, float, float]] = []
+        states: list[tuple[int, tuple[float, float, float]]] = []
+        nl = self.n_latency
+        ms = round((t + h) * 1000.0)
+        sent = [0.0] * self._chunk
+        agents = self.agents
+        for c0 in range(0, len(agents), self._chunk):
+            nl = realtime_chunk(agents[c0:c0 + self._chunk], k, h, ms, heard, now, omegas, qs,
+                                states, sent, self._latency, nl, self.t_phases)
+        self.n_latency = nl
+        # the states go out together (the other workers read them at their next tick anyway)
+        if states:
+            tm0 = now()
+            bus.publish_many(k, states)
+            self.t_mesh_tx += now() - tm0
+        self.omega[k] = omegas
+        self.q[k + 1] = qs
+
+    @property
+    def latency(self) -> Array:
+        """Attitude -> command latency samples so far (s), in order."""
+        return self._latency[: self.n_latency]
+
+    def timing(self) -> dict[str, float]:
+        """Jitter, busy time and latency statistics (s)."""
+        lat = self.latency if self.n_latency else np.array([math.nan])
+        ran = self.spec.steps - self.first_tick
+        jit = self.jitter[self.first_tick:]
+        busy = self.busy[self.first_tick:]
+        return {
+            "ticks": float(ran),
+            "first_tick": float(self.first_tick),
+            "late_start_ticks": float(self.late_start_ticks),
+            "deadline_misses": float(self.misses),
+            "skipped_ticks": float(self.skipped_ticks),
+            "miss_fraction": self.misses / max(1, ran),
+            "jitter_p50_s": float(np.percentile(jit, 50)),
+            "jitter_p99_s": float(np.percentile(jit, 99)),
+            "jitter_max_s": float(np.max(jit)),
+            "busy_p50_s": float(np.percentile(busy, 50)),
+            "busy_p99_s": float(np.percentile(busy, 99)),
+            "latency_p50_s": float(np.nanpercentile(lat, 50)),
+            "latency_p99_s": float(np.nanpercentile(lat, 99)),
+            "latency_samples": float(self.n_latency),
+            "mesh_rx_mean_s": self.t_mesh_rx / max(1, ran),
+            "mesh_tx_mean_s": self.t_mesh_tx / max(1, ran),
+            "plants_mean_s": self.t_phases[0] / max(1, ran),
+            "controllers_mean_s": self.t_phases[1] / max(1, ran),
+            "setpoints_mean_s": self.t_phases[2] / max(1, ran),
+        }
+
+
+def vehicle_counts(agents: Sequence[Agent]) -> list[dict[str, Any]]:
+    """Per vehicle: what it received and refused (signing rejections apart), for the worker's
+    stats and the fleet summary."""
+    out = []
+    for a in agents:
+        c = a.vehicle.counters
+        o = a.offboard
+        sysid, network = mavlink_address(a.i)
+        out.append({"agent": a.i, "sysid": sysid, "network": network,
+                    "received": c.received, "sent": c.sent,
+                    "bad_frames": c.bad_frames, "unsigned_rejected": c.unsigned_rejected,
+                    "bad_signature": c.bad_signature, "replayed": c.replayed,
+                    "wrong_target": c.wrong_target, "setpoints": c.setpoints,
+                    "offboard": {"unsigned_rejected": o.unsigned_rejected,
+                                 "bad_signature": o.bad_signature, "replayed": o.replayed,
+                                 "bad_frames": o.bad}})
+    return out
+
+
+@contextlib.contextmanager
+def _frozen_heap() -> Iterator[None]:
+    """Everything allocated during set-up (modules, sockets, Zenoh, numpy) moves to the
+    permanent generation for the run: the cyclic collector then scans only what the loop
+    allocates, instead of pausing for a full scan of the heap (milliseconds) now and then."""
+    gc.collect()
+    gc.freeze()
+    try:
+        yield
+    finally:
+        gc.unfreeze()
+
+
+def _as_lockstep(spec: FleetSpec) -> FleetSpec:
+    from dataclasses import replace
+
+    return replace(spec, mode="lockstep")

@@ -1,0 +1,350 @@
+"""Vectorised discrete-time simulator of a fleet under the paper's protocols.
+
+Every agent's attitude is one row of an ``(n, 4)`` quaternion array. One step of length ``dt``:
+
+1. ``x = log(q)`` (principal rotation vectors; the paper's ``x_i``),
+2. ``omega = protocol(x)`` (neighbour sums over the graph, then ``f_i`` or ``sign_c``),
+3. the plant holds ``omega`` over the step (zero-order hold, as a fixed-rate controller applies
+   it) and is advanced exactly on SO(3): ``R <- R exp(dt hat(omega))``, i.e.
+   ``q <- q * exp_q(dt omega)``.
+
+``integrator="xdot"`` instead integrates the paper's ``dx/dt = L_x omega`` (RK4, same held
+``omega``); both are the same flow, and their agreement is tested.
+
+An attitude that reaches the rotation angle pi has left the principal ball (the paper's
+``B_pi(I)``) and its axis-angle is no longer defined; the run stops there and says so.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Literal, TextIO
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from fta_hil.core import so3
+from fta_hil.core.graphs import Graph
+from fta_hil.core.metrics import convergence_time, lyapunov_v, max_pairwise_disagreement
+from fta_hil.core.protocols import Protocol, compute_rates
+from fta_hil.errors import AttitudeDomainError, ConfigError
+
+__all__ = ["SimConfig", "SimResult", "default_tolerance", "simulate"]
+
+Array = NDArray[np.float64]
+Progress = Callable[[float], None]
+_MAX_RECORDS = 20_000
+_MAX_STATE_FLOATS = 30_000_000
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """Discretisation of a run.
+
+    ``dt``: control period and plant step (s). ``duration``: simulated time (s).
+    ``integrator``: ``"so3"`` (exact) or ``"xdot"`` (RK4 of ``dx/dt = L_x omega``).
+    ``tol``: disagreement band (rad) for the convergence time; ``None`` picks
+    :func:`default_tolerance`. ``record_every``: steps between samples (``0`` = automatic, at
+    most 20 000 samples). ``record_states``: keep per-agent ``x`` and ``omega`` at each sample.
+    ``engine``: ``"numpy"`` or ``"numba"`` (fused kernels; identical law, see ``kernels``).
+    ``settle``: stop early once the disagreement has stayed within ``tol`` for this long (s).
+    """
+
+    dt: float = 1e-3
+    duration: float = 10.0
+    integrator: Literal["so3", "xdot"] = "so3"
+    tol: float | None = None
+    record_every: int = 0
+    record_states: bool = True
+    engine: Literal["numpy", "numba"] = "numpy"
+    settle: float | None = None
+
+    def __post_init__(self) -> None:
+        for name in ("dt", "duration"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
+                raise ConfigError(name, v, "a finite number of seconds > 0")
+        if self.dt > self.duration:
+            raise ConfigError("dt", self.dt, f"<= duration ({self.duration} s)")
+        if self.integrator not in ("so3", "xdot"):
+            raise ConfigError("integrator", self.integrator, "so3 | xdot")
+        if self.tol is not None and not (math.isfinite(self.tol) and self.tol > 0):
+            raise ConfigError("tol", self.tol, "a finite number of rad > 0")
+        if not isinstance(self.record_every, int) or self.record_every < 0:
+            raise ConfigError("record_every", self.record_every, "an integer >= 0")
+        if self.settle is not None and not (math.isfinite(self.settle) and self.settle > 0):
+            raise ConfigError("settle", self.settle, "a finite number of seconds > 0")
+        if self.engine not in ("numpy", "numba"):
+            raise ConfigError("engine", self.engine, "numpy | numba")
+
+    @property
+    def steps(self) -> int:
+        return round(self.duration / self.dt)
+
+
+@dataclass
+class SimResult:
+    """Samples of a run; all angles in rad, times in s."""
+
+    t: Array
+    disagreement: Array
+    max_norm: Array
+    V: Array
+    mean: Array
+    tol: float
+    steps: int
+    x: Array | None = None
+    omega: Array | None = None
+    final_x: Array = field(default_factory=lambda: np.zeros((0, 3)))
+    final_q: Array = field(default_factory=lambda: np.zeros((0, 4)))
+    left_ball: dict[str, float] | None = None
+    wall_time: float = 0.0
+
+    @property
+    def convergence_time(self) -> float | None:
+        """First time the max pairwise disagreement enters and stays within ``tol``."""
+        return convergence_time(self.t, self.disagreement, self.tol)
+
+    @property
+    def final_disagreement(self) -> float:
+        return float(self.disagreement[-1])
+
+    @property
+    def consensus_point(self) -> Array:
+        """Mean of the final states (rad): the consensus attitude once converged."""
+        return np.asarray(self.mean[-1])
+
+
+def default_tolerance(graph: Graph, protocol: Protocol, dt: float, d0: float) -> float:
+    """The disagreement band for "converged" in discrete time.
+
+    A sign law at period ``dt`` chatters with an amplitude of order ``rate * dt``; the band is
+    ``20 * dt * max_i |omega_i|max`` over the sign-type agents (``g_i`` for protocol 1,
+    ``sqrt(3) d_i g_i`` for protocol 2), never below ``1e-9 * max(d0, 1)`` rad."""
+    rb = protocol.rate_bound(graph)
+    band = 20.0 * dt * float(np.max(rb)) if rb.size else 0.0
+    return max(band, 1e-9 * max(d0, 1.0))
+
+
+class NumpyEngine:
+    """Reference engine: plain numpy, one step at a time."""
+
+    def __init__(self, graph: Graph, protocol: Protocol, q0: Array, integrator: str) -> None:
+        self.graph = graph
+        self.protocol = protocol
+        self.q = q0.copy()
+        self.integrator = integrator
+        self.h = 0.0
+        self.x = so3.quat_log(self.q, field="x", libm=True)
+        self.omega = np.zeros_like(self.x)
+
+    def start(self, h: float) -> None:
+        """Compute the first command (at t = 0) for period ``h``."""
+        self.h = h
+        self.omega = self._rates()
+
+    def _rates(self) -> Array:
+        return compute_rates(self.protocol, self.graph, self.x, q=self.q, dt=self.h)
+
+    def advance(self, h: float, nsteps: int) -> tuple[int, int] | None:
+        """Advance ``nsteps`` steps; return ``(step, agent)`` of a ball exit, else ``None``."""
+        for k in range(nsteps):
+            if self.integrator == "so3":
+                qn = _plant_step(self.q, self.omega, h)
+                bad = qn[:, 0] <= 0.0
+                if np.any(bad):
+                    return k, int(np.argmax(bad))
+                try:
+                    xn = so3.quat_log(qn, field="x", libm=True)
+                except AttitudeDomainError:  # w > 0 but the angle rounds to pi: an exit too
+                    w, v = qn[:, 0], qn[:, 1:]
+                    theta = 2.0 * np.arctan2(np.linalg.norm(v, axis=1), w)
+                    return k, int(np.argmax(theta))
+                self.q = qn
+                self.x = xn
+            else:
+                xn = _rk4_xdot(self.x, self.omega, h)
+                nrm = np.linalg.norm(xn, axis=1)
+                bad = nrm >= math.pi
+                if np.any(bad):
+                    return k, int(np.argmax(bad))
+                self.x = xn
+                self.q = so3.quat_exp(xn)
+            self.omega = self._rates()
+        return None
+
+
+def _plant_step(q: Array, omega: Array, h: float) -> Array:
+    """Exact zero-order hold on SO(3): ``q * exp_q(h omega)``, renormalised. Transcendentals come
+    from the C library (``libm=True``) so every engine and the reference fleet agree bit for bit."""
+    qn = so3.quat_mul(q, so3.quat_exp(h * omega, libm=True))
+    w, x, y, z = qn[:, 0], qn[:, 1], qn[:, 2], qn[:, 3]
+    return np.asarray(qn / np.sqrt(w * w + x * x + y * y + z * z)[:, None])
+
+
+def _xdot(x: Array, omega: Array) -> Array:
+    return np.asarray(np.einsum("nij,nj->ni", so3.inv_right_jacobian(x), omega))
+
+
+def _rk4_xdot(x: Array, omega: Array, h: float) -> Array:
+    k1 = _xdot(x, omega)
+    k2 = _xdot(x + 0.5 * h * k1, omega)
+    k3 = _xdot(x + 0.5 * h * k2, omega)
+    k4 = _xdot(x + h * k3, omega)
+    return np.asarray(x + (h / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4))
+
+
+def _make_engine(graph: Graph, protocol: Protocol, q0: Array, cfg: SimConfig) -> NumpyEngine:
+    if cfg.engine == "numba":
+        if cfg.integrator != "so3":
+            raise ConfigError("integrator", cfg.integrator, "so3 with engine=numba")
+        if not protocol.is_plain:
+            raise ConfigError("engine", "numba", "numpy for discretisations other than plain "
+                              "and for a saturating or quantising actuator")
+        from fta_hil.sim.kernels import NumbaEngine
+
+        eng: NumpyEngine = NumbaEngine(graph, protocol, q0)  # type: ignore[assignment]
+    else:
+        eng = NumpyEngine(graph, protocol, q0, cfg.integrator)
+    if hasattr(eng, "start"):
+        eng.start(cfg.dt)
+    return eng
+
+
+def simulate(
+    graph: Graph,
+    protocol: Protocol,
+    x0: ArrayLike,
+    cfg: SimConfig,
+    *,
+    progress: Progress | None = None,
+) -> SimResult:
+    """Run the fleet from initial rotation vectors ``x0`` (``(n, 3)``, rad, each ``|x0_i| < pi``).
+
+    Everything is validated before the first step. ``progress(fraction)`` is called now and then.
+    """
+    protocol.validate_for(graph)
+    x_init = so3.validate_rotvecs(x0, field="x0")
+    if x_init.shape != (graph.n, 3):
+        raise ConfigError("x0", f"array of shape {x_init.shape}", f"shape ({graph.n}, 3)")
+    steps = cfg.steps
+    every = cfg.record_every or max(1, math.ceil(steps / _MAX_RECORDS))
+    nrec = -(-steps // every) + 1  # a trailing partial chunk is recorded too
+    keep = cfg.record_states and nrec * graph.n * 6 <= _MAX_STATE_FLOATS
+    ts = np.empty(nrec)
+    dis = np.empty(nrec)
+    mx = np.empty(nrec)
+    V = np.empty(nrec)
+    mean = np.empty((nrec, 3))
+    xs = np.empty((nrec, graph.n, 3)) if keep else None
+    ws = np.empty((nrec, graph.n, 3)) if keep else None
+
+    q0 = so3.quat_exp(x_init, libm=True)
+    engine = _make_engine(graph, protocol, q0, cfg)
+    tol = cfg.tol if cfg.tol is not None else default_tolerance(
+        graph, protocol, cfg.dt, max_pairwise_disagreement(x_init)
+    )
+
+    def record(r: int, step: int) -> None:
+        x = engine.x
+        ts[r] = step * cfg.dt
+        dis[r] = max_pairwise_disagreement(x)
+        mx[r] = float(np.max(np.linalg.norm(x, axis=1)))
+        V[r] = lyapunov_v(graph, x)
+        mean[r] = x.mean(axis=0)
+        if xs is not None and ws is not None:
+            xs[r] = x
+            ws[r] = engine.omega
+
+    t_start = time.perf_counter()
+    record(0, 0)
+    r = 1
+    step = 0
+    left: dict[str, float] | None = None
+    inside_since: float | None = None if dis[0] > tol else 0.0
+    while step < steps:
+        n = min(every, steps - step)
+        exit_ = engine.advance(cfg.dt, n)
+        if exit_ is not None:
+            k, agent = exit_
+            # steps k+1 would have taken the agent out; the state stays at step + k
+            left = {"t": (step + k + 1) * cfg.dt, "agent": float(agent)}
+            step += k
+            if k > 0:
+                record(r, step)
+                r += 1
+            break
+        step += n
+        if n == every or step == steps:
+            record(r, step)
+            r += 1
+            if dis[r - 1] > tol:
+                inside_since = None
+            elif inside_since is None:
+                inside_since = float(ts[r - 1])
+            if (
+                cfg.settle is not None
+                and inside_since is not None
+                and ts[r - 1] - inside_since >= cfg.settle
+            ):
+                break
+        if progress is not None:
+            progress(step / steps)
+    if r < nrec or left is not None:
+        ts, dis, mx, V, mean = ts[:r], dis[:r], mx[:r], V[:r], mean[:r]
+        if xs is not None and ws is not None:
+            xs, ws = xs[:r], ws[:r]
+    if progress is not None:
+        progress(1.0)
+    return SimResult(
+        t=ts,
+        disagreement=dis,
+        max_norm=mx,
+        V=V,
+        mean=mean,
+        tol=tol,
+        steps=step,
+        x=xs,
+        omega=ws,
+        final_x=engine.x.copy(),
+        final_q=engine.q.copy(),
+        left_ball=left,
+        wall_time=time.perf_counter() - t_start,
+    )
+
+
+class ProgressBar:
+    """A one-line progress bar on stderr that appears only once a run has lasted > 1 s."""
+
+    def __init__(self, label: str = "simulate", stream: TextIO | None = None) -> None:
+        self.label = label
+        self.stream: TextIO = stream if stream is not None else sys.stderr
+        self.t0 = time.perf_counter()
+        self.shown = False
+        self.done = False
+        self.last = 0.0
+
+    def __call__(self, frac: float) -> None:
+        now = time.perf_counter()
+        if self.done or (frac >= 1.0 and not self.shown):
+            return
+        if now - self.t0 < 1.0 or (now - self.last < 0.1 and frac < 1.0):
+            return
+        self.last = now
+        self.shown = True
+        width = 30
+        fill = round(width * frac)
+        elapsed = now - self.t0
+        eta = elapsed * (1 - frac) / frac if frac > 0 else float("nan")
+        bar = "#" * fill + "." * (width - fill)
+        msg = f"\r{self.label} [{bar}] {100 * frac:5.1f}% {elapsed:5.1f}s eta {eta:5.1f}s"
+        stream = self.stream
+        stream.write(msg)
+        if frac >= 1.0:
+            self.done = True
+            stream.write("\n")
+        stream.flush()

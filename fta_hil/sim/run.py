@@ -1,0 +1,129 @@
+"""Run one configuration end to end: verdict, simulation, summary, files."""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from fta_hil.core.metrics import fit_decay_rate
+from fta_hil.core.scenarios import Scenario
+from fta_hil.core.theory import Verdict, assess
+from fta_hil.sim.engine import Progress, SimConfig, SimResult, simulate
+
+__all__ = ["RunOutcome", "run_scenario", "write_outputs"]
+
+
+@dataclass
+class RunOutcome:
+    scenario: Scenario
+    config: SimConfig
+    verdict: Verdict
+    result: SimResult
+    summary: dict[str, Any]
+
+
+def run_scenario(sc: Scenario, cfg: SimConfig, *, progress: Progress | None = None) -> RunOutcome:
+    """Check the paper's conditions, then simulate; everything is validated before work starts."""
+    verdict = assess(sc.graph, sc.protocol, sc.x0)
+    result = simulate(sc.graph, sc.protocol, sc.x0, cfg, progress=progress)
+    T = result.convergence_time
+    d0 = float(result.disagreement[0])
+    rate = fit_decay_rate(result.t, result.disagreement, max(result.tol * 1e-6, 1e-10), 0.5 * d0)
+    within = None if verdict.bound is None or T is None else bool(T <= verdict.bound)
+    summary: dict[str, Any] = {
+        "scenario": sc.name,
+        "description": sc.description,
+        "expect": sc.expect,
+        "graph": {
+            "kind": sc.graph.kind,
+            "n": sc.graph.n,
+            "edges": sc.graph.edges.tolist(),
+            "weights": sc.graph.weights.tolist(),
+            "lambda2": sc.graph.lambda2,
+        },
+        "protocol": sc.protocol.describe(),
+        "lipschitz_agents": list(sc.protocol.lipschitz_agents),
+        "dt": cfg.dt,
+        "duration": cfg.duration,
+        "integrator": cfg.integrator,
+        "engine": cfg.engine,
+        "steps": result.steps,
+        "x0": sc.x0.tolist(),
+        "theory": verdict.as_dict(),
+        "tol": result.tol,
+        "convergence_time": T,
+        "within_bound": within,
+        "initial_disagreement": d0,
+        "final_disagreement": result.final_disagreement,
+        "final_max_norm": float(result.max_norm[-1]),
+        "consensus_point": result.consensus_point.tolist(),
+        "consensus_drift": float(np.linalg.norm(result.mean[-1] - result.mean[0])),
+        "decay_rate_fit": rate,
+        "left_ball": result.left_ball,
+        "wall_time_s": result.wall_time,
+    }
+    return RunOutcome(sc, cfg, verdict, result, summary)
+
+
+def _jsonable(o: Any) -> Any:
+    if isinstance(o, float) and not math.isfinite(o):
+        return None if math.isnan(o) else ("inf" if o > 0 else "-inf")
+    if isinstance(o, dict):
+        return {k: _jsonable(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_jsonable(v) for v in o]
+    if isinstance(o, np.generic):
+        return o.item()
+    return o
+
+
+def write_outputs(run: RunOutcome, out: Path, *, plots: bool = True) -> list[Path]:
+    """Write ``summary.json``, ``trajectory.npz`` and (``plots``) the PNGs into ``out``."""
+    out.mkdir(parents=True, exist_ok=True)
+    paths = [out / "summary.json", out / "trajectory.npz"]
+    paths[0].write_text(json.dumps(_jsonable(run.summary), indent=2) + "\n")
+    r = run.result
+    arrays: dict[str, Any] = dict(
+        t=r.t, disagreement=r.disagreement, max_norm=r.max_norm, V=r.V, mean=r.mean,
+        final_x=r.final_x, final_q=r.final_q, x0=run.scenario.x0, edges=run.scenario.graph.edges,
+        weights=run.scenario.graph.weights,
+    )
+    if r.x is not None and r.omega is not None:
+        arrays.update(x=r.x, omega=r.omega)
+    np.savez_compressed(paths[1], **arrays)
+    if plots:
+        from fta_hil.plots import write_plots
+
+        paths += write_plots(r, run.verdict, out, title=run.scenario.name)
+    return paths
+
+
+def format_table(run: RunOutcome) -> str:
+    """The short human-readable table printed by ``fta-hil simulate``."""
+    s = run.summary
+    v = run.verdict
+    T = s["convergence_time"]
+    rows = [
+        ("scenario", f"{s['scenario']}: {s['description']}"),
+        ("graph", run.scenario.graph.describe()),
+        ("protocol", s["protocol"]),
+        ("discretisation", f"dt = {run.config.dt:g} s, {s['steps']} steps, {run.config.integrator}"),
+        ("theorem", v.summary),
+        ("  why", v.theorem1_reason if v.protocol == 1 else v.theorem2_reason),
+        ("bound T", "-" if v.bound is None else f"{v.bound:.4g} s (c1 = {v.c1:.4g}, V0 = {v.V0:.4g} rad)"),
+        ("measured T", "not within tol" if T is None else f"{T:.4g} s (tol {s['tol']:.3g} rad)"),
+        ("final disagreement", f"{s['final_disagreement']:.3e} rad"),
+        ("consensus point", "[" + ", ".join(f"{c:+.4f}" for c in s["consensus_point"]) + "] rad"),
+    ]
+    if s["decay_rate_fit"] is not None and s["expect"] == "asymptotic":
+        rows.append(("fitted decay rate", f"{s['decay_rate_fit']:.4f} 1/s"))
+    if s["left_ball"] is not None:
+        lb = s["left_ball"]
+        rows.append(("LEFT the pi-ball", f"agent {int(lb['agent']) + 1} at t = {lb['t']:.4g} s"))
+    w = max(len(k) for k, _ in rows)
+    return "\n".join(f"{k:<{w}}  {val}" for k, val in rows)

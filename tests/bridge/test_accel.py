@@ -1,0 +1,138 @@
+"""The compiled hot path (bridge.accel): the install is compiled where a C compiler exists, the
+pure-Python switch and the stale-build guard work, and both builds compute the same bits."""
+
+from __future__ import annotations
+
+import importlib
+import json
+import os
+import shutil
+import subprocess
+import sys
+import sysconfig
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from bridge import accel
+from tests.helpers import ROOT
+
+SRC = Path(accel.__file__).resolve().parents[1]  # where the packages were imported from
+_SCRIPT = Path(sys.executable).with_name("fta-hil")
+_CMD = [str(_SCRIPT)] if _SCRIPT.exists() else [sys.executable, "-m", "fta_hil.cli"]
+
+_STATUS = ("import importlib, json, fta_hil, bridge.accel as a; "
+           "[importlib.import_module(m) for m in a.HOT_MODULES]; print(json.dumps(a.status()))")
+
+
+def _status_in_subprocess(pure: bool, cwd: Path, pythonpath: Path | None = None
+                          ) -> tuple[dict[str, Any], str]:
+    env = accel.environ(pure)
+    if pythonpath is not None:
+        env["PYTHONPATH"] = str(pythonpath)
+    p = subprocess.run([sys.executable, "-c", _STATUS], cwd=cwd, env=env, capture_output=True,
+                       text=True, timeout=120, check=False)
+    assert p.returncode == 0, p.stderr
+    return json.loads(p.stdout), p.stderr
+
+
+_COMPILED = accel.status()["compiled"]
+needs_build = pytest.mark.skipif(not _COMPILED, reason="this install is not compiled")
+
+
+def test_the_hot_modules_exist_and_setup_compiles_those() -> None:
+    for name in accel.HOT_MODULES:
+        assert (SRC / Path(*name.split("."))).with_suffix(".py").is_file(), name
+    # setup.py reads the list from bridge/accel.py; the build's record names exactly these
+    if _COMPILED:
+        rec = json.loads((SRC / "bridge" / accel.SOURCES_FILE).read_text())
+        assert sorted(rec) == sorted(accel.HOT_MODULES)
+
+
+def test_the_install_is_compiled_where_a_c_compiler_exists() -> None:
+    """A silent fallback to pure Python would cost about a third of the fleet's CPU: where the
+    build could compile (a C compiler, no opt-out), it must have."""
+    if os.environ.get(accel.ENV_PURE, "") not in ("", "0"):
+        pytest.skip(f"{accel.ENV_PURE} is set")
+    if not (shutil.which("cc") or shutil.which("gcc")):
+        pytest.skip("no C compiler here: the pure-Python build is the expected one")
+    if not (Path(sysconfig.get_paths()["include"]) / "Python.h").exists():
+        pytest.skip("no Python headers here: the pure-Python build is the expected one")
+    for name in accel.HOT_MODULES:
+        importlib.import_module(name)
+    st = accel.status()
+    assert st["compiled"], f"hot path not compiled: {st['reason']}"
+    assert set(st["modules"].values()) == {"compiled"}
+
+
+def test_the_pure_python_switch_loads_every_hot_module_from_source(tmp_path: Path) -> None:
+    st, _ = _status_in_subprocess(True, tmp_path)
+    assert st["compiled"] is False
+    assert set(st["modules"].values()) == {"pure"}
+    assert accel.ENV_PURE in st["reason"] or "not compiled" in st["reason"]
+    p = subprocess.run([*_CMD, "--version"], env=accel.environ(True), capture_output=True, text=True,
+                       timeout=60, check=False)
+    assert p.returncode == 0 and "(compiled: no" in p.stdout
+
+
+@needs_build
+def test_a_stale_build_is_ignored_with_a_warning(tmp_path: Path) -> None:
+    """A source edited after compiling (an editable install being worked on) must not run the
+    old compiled code: every hot module then loads from source, and a warning says why."""
+    tree = tmp_path / "tree"
+    for pkg in ("bridge", "firmware_model", "fta_hil"):
+        shutil.copytree(SRC / pkg, tree / pkg, ignore=shutil.ignore_patterns("__pycache__"))
+    for lib in SRC.glob("*__mypyc*"):  # the shared library the compiled modules live in
+        shutil.copy2(lib, tree / lib.name)
+    st, _ = _status_in_subprocess(False, tmp_path, pythonpath=tree)
+    assert st["compiled"] is True  # the copy as built
+    plant = tree / "fta_hil" / "plant.py"
+    plant.write_text(plant.read_text() + "\n# edited after the build\n")
+    st, err = _status_in_subprocess(False, tmp_path, pythonpath=tree)
+    assert st["compiled"] is False
+    assert set(st["modules"].values()) == {"pure"}
+    assert "fta_hil.fleet.plant" in st["reason"] and "pip install -e ." in st["reason"]
+    assert "running pure Python" in err and "fta_hil.fleet.plant" in err
+
+
+def _fleet(out: Path, pure: bool, *args: str) -> tuple[dict[str, Any], Any]:
+    p = subprocess.run([*_CMD, "fleet", "--agents", "5", "--graph", "ring", "--duration", "5",
+                        *args, "--no-plots", "--no-tlog", "--out", str(out)],
+                       env=accel.environ(pure), capture_output=True, text=True, timeout=300, check=False)
+    assert p.returncode == 0, p.stderr[-2000:]
+    summary = json.loads((out / "summary.json").read_text())
+    with np.load(out / "trajectory.npz") as z:
+        arrays = {k: z[k] for k in z.files}
+    return summary, arrays
+
+
+@needs_build
+def test_compiled_and_pure_python_fleets_agree_bit_for_bit(tmp_path: Path) -> None:
+    """The same lockstep fleet (hostile start: some agents near pi, sign law and linear law)
+    with the compiled hot path and with pure Python: the same trajectory to the last bit, and
+    each equal to the in-process reference."""
+    args = ("--lipschitz-agents", "1,3", "--init-angle", "3.0", "--seed", "7")
+    s_c, a_c = _fleet(tmp_path / "compiled", False, *args)
+    s_p, a_p = _fleet(tmp_path / "pure", True, *args)
+    assert s_c["compiled"] is True and s_p["compiled"] is False
+    assert s_c["equal_to_reference"] is True and s_p["equal_to_reference"] is True
+    assert sorted(a_c) == sorted(a_p)
+    for k in a_c:
+        assert a_c[k].shape == a_p[k].shape, k
+        assert np.array_equal(a_c[k].view(np.uint8), a_p[k].view(np.uint8)), k
+    assert s_c["final_disagreement"] < 0.01 * s_c["initial_disagreement"]  # converged
+
+
+def test_the_pure_python_build_passes_the_hot_modules_own_tests() -> None:
+    """The fallback is a build too: the hot modules' own tests (codec against pymavlink,
+    firmware against MicroPython, vehicle, reference, fuzzers) run again on pure Python."""
+    files = ["test_mavcodec.py", "test_firmware.py", "test_vehicle.py", "test_reference.py",
+             "test_fuzz.py"]
+    p = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider",
+                        *(str(ROOT / "tests" / f) for f in files)],
+                       cwd=ROOT, env=accel.environ(True), capture_output=True, text=True, timeout=600,
+                       check=False)
+    assert p.returncode == 0, p.stdout[-3000:]
+    assert " passed" in p.stdout and " failed" not in p.stdout

@@ -1,0 +1,120 @@
+"""``fta-hil bench soak``: a short real run through the command line, its figures checked."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from fta_hil.bench.soak import (
+    RECORD_BYTES_PER_LATENCY,
+    count_fds,
+    interval_for,
+    read_status,
+    run_bench_soak,
+)
+from fta_hil.errors import ConfigError
+from tests.helpers import ROOT
+
+
+def _run(args: list[str], timeout: float) -> tuple[int, str, str]:
+    """``fta-hil`` in its own process group, stopped (group and PID) whatever happens."""
+    proc = subprocess.Popen([sys.executable, "-m", "fta_hil.cli", *args], cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+    try:
+        out, err = proc.communicate(timeout=timeout)
+        return proc.returncode, out, err
+    finally:
+        if proc.poll() is None:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+
+
+def _is_worker(pid: int) -> bool:
+    try:
+        cmd = (Path("/proc") / str(pid) / "cmdline").read_bytes()
+        state = (Path("/proc") / str(pid) / "stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return b"fta_hil.fleet.process" in cmd and state != "Z"
+
+
+def test_short_soak_reports_measured_figures() -> None:
+    n, workers = 8, 2
+    rc, out, err = _run(["bench", "soak", "--minutes", "0.2", "--agents", str(n), "--workers",
+                         str(workers), "--json"], timeout=120)
+    assert rc == 0, err[-2000:]
+    table, _, js = out.partition("\n{")
+    f = json.loads("{" + js)
+    assert "no growth past warm-up: " in table and "deadline misses: " in table
+    # 0.2 min at 100 Hz, reported every 12 s / 12 = 1 s: 12 intervals of 100 ticks
+    assert interval_for(0.2) == pytest.approx(1.0)
+    assert f["steps"] == 1200 and f["ticks_per_interval"] == 100 and f["n_intervals"] == 12
+    rows = f["intervals"]
+    assert len(rows) == 12 and [r["ticks"] for r in rows] == [100] * 12
+    assert [r["index"] for r in rows] == list(range(12))
+    assert rows[0]["t_start_s"] == 0.0 and rows[-1]["t_end_s"] == pytest.approx(12.0)
+    assert len(table.strip().splitlines()) >= 1 + 1 + 12  # title, header, one line a row
+    pids = f["worker_pids"]
+    assert len(set(pids)) == workers and all(isinstance(p, int) for p in pids)
+    # RSS sampled by PID: a Python process with numpy, Zenoh and 4 agents, 20 MiB .. 2 GiB
+    for r in rows:
+        assert len(r["rss_mib"]) == workers
+        for rss in r["rss_mib"]:
+            assert math.isfinite(rss) and 20.0 < rss < 2048.0, r
+        assert all(k >= 2 for k in r["rss_samples"]), r  # every 0.2 s: about 5 an interval
+        assert all(fd > 3 for fd in r["fds"]) and all(t >= 1 for t in r["threads"])
+        assert all(isinstance(m, int) and 0 <= m <= 100 for m in r["misses"])
+        assert r["misses_total"] == sum(r["misses"])
+        assert all(0.0 <= j < 1.0 for j in r["jitter_p99_s"])
+    assert f["samples"] >= sum(sum(r["rss_samples"]) for r in rows) >= 12 * workers * 2
+    # the per-interval misses add up to what each worker itself counted in its run loop
+    for w in range(workers):
+        per = [r["misses"][w] for r in rows]
+        assert sum(per) == f["deadline_misses_reported"][w] == f["deadline_misses_counted"][w]
+    assert f["deadline_misses"] == sum(f["deadline_misses_reported"])
+    assert f["realtime"]["deadline_misses"] == f["deadline_misses"]
+    assert f["miss_fraction"] == pytest.approx(f["deadline_misses"] / (1200 * workers))
+    # the verdict's inputs
+    for v in f["per_worker"]:
+        assert v["agents"] == n // workers and v["samples_second_half"] >= 10
+        assert 0.0 < v["rss_first_mib"] <= v["rss_peak_mib"] and v["rss_last_mib"] > 20.0
+        assert math.isfinite(v["rss_slope_mib_per_min"])
+        assert math.isfinite(v["rss_theil_sen_mib_per_min"])
+        assert math.isfinite(v["largest_interval_step_mib"]) and v["largest_interval_step_mib"] < 50
+        lat = f["realtime"]["latency_p50_s"]
+        assert math.isfinite(lat) and lat > 0
+        # the latency samples go into an array allocated up front: nothing grows by design
+        assert RECORD_BYTES_PER_LATENCY == 0 and v["recording_mib_per_min"] == 0.0
+        assert v["excess_mib_per_min"] == pytest.approx(
+            v["rss_slope_mib_per_min"] - v["recording_mib_per_min"])
+        assert v["fds_second_half"] and v["threads_second_half"]
+    assert isinstance(f["no_growth_past_warmup"], bool)
+    assert f["no_growth_past_warmup"] == all(v["no_growth"] for v in f["per_worker"])
+    assert not any(_is_worker(p) for p in pids)  # the fleet's workers were all stopped
+
+
+def test_samplers_read_this_process() -> None:
+    st = read_status(os.getpid())
+    assert st is not None and st[0] > 10 * 1024 and st[1] >= 1
+    fds = count_fds(os.getpid())
+    assert fds is not None and fds >= 3
+    assert read_status(2**22 + 1) is None and count_fds(2**22 + 1) is None  # above pid_max
+
+
+def test_soak_configuration_errors() -> None:
+    with pytest.raises(ConfigError, match="--agents"):
+        run_bench_soak(0.2, agents=1)
+    with pytest.raises(ConfigError, match="workers = 3"):
+        run_bench_soak(0.2, agents=2, workers=3)
+    rc, _, err = _run(["bench", "soak", "--minutes", "0"], timeout=60)
+    assert rc == 2 and "--minutes = '0'" in err and "Traceback" not in err
