@@ -7,11 +7,16 @@ import json
 import math
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 from fta_hil.cli.args import agent_list, int_in, nonneg_float, positive_float, subparser
 from fta_hil.cli.simulate import scenario_from_args
 from fta_hil.core.scenarios import SCENARIOS
 from fta_hil.errors import ConfigError
+
+if TYPE_CHECKING:
+    from fta_hil.core.scenarios import Scenario
+    from fta_hil.fleet.spec import FleetSpec
 
 __all__ = ["add_parser", "load_fleet_toml", "reparse", "run", "signing_key_file"]
 
@@ -160,8 +165,35 @@ def _check_toml_value(parser: argparse.ArgumentParser, k: str, key: str, v: obje
 
 
 def run(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
-    from fta_hil.core.protocols import Discretisation
     from fta_hil.fleet.launch import run_fleet
+
+    spec, sc = fleet_spec_from_args(a)
+    if a.write_spec is not None:
+        a.write_spec.parent.mkdir(parents=True, exist_ok=True)
+        a.write_spec.write_text(spec.to_json())
+        print(f"wrote the spec of {spec.n} agents to {a.write_spec}")
+        return 0
+    res = run_fleet(spec, a.out, workers=a.workers, zenoh_mode=a.zenoh_mode)
+    s = res.summary
+    if not a.no_plots:
+        from fta_hil.plots import write_fleet_plots
+
+        write_fleet_plots(res, a.out)
+    if a.json:
+        print(json.dumps(s, indent=2))
+    else:
+        rows = summary_rows(s, spec, sc, a)
+        w = max(len(k) for k, _ in rows)
+        print("\n".join(f"{k:<{w}}  {v}" for k, v in rows))
+        print(f"wrote summary.json, trajectory.npz{'' if a.no_tlog else ', tlog/'} to {a.out}")
+    return 0 if s["equal_to_reference"] or a.mode == "realtime" else 1
+
+
+def fleet_spec_from_args(a: argparse.Namespace) -> tuple[FleetSpec, Scenario]:
+    """The fleet spec the options describe (and the scenario it came from); every value is
+    checked here, before anything starts."""
+    from fta_hil.core.protocols import Discretisation
+    from fta_hil.fleet.fault_plan import Faults, Kill
     from fta_hil.fleet.spec import PortPlan, spec_from_scenario
 
     if a.rate > 1000.0:
@@ -177,8 +209,6 @@ def run(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     ports = PortPlan.for_fleet(sc.graph.n, offset=a.port_offset, gcs_port=a.gcs_port)
     duration = a.duration if a.duration is not None else 4.0
     key_file = signing_key_file(a.signing_key)
-    from fta_hil.fleet.fault_plan import Faults, Kill
-
     faults = Faults(a.fault_drop, a.fault_delay, a.fault_seed,
                     tuple(Kill.parse(k) for k in (a.fault_kill or [])))
     faults.check(n=sc.graph.n, duration=duration, mode=a.mode, transport=a.transport)
@@ -187,67 +217,56 @@ def run(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
                               idle=a.idle,
                               mode=a.mode, faults=faults.to_dict() if faults.active else None,
                               signing_key_file=key_file)
-    if a.write_spec is not None:
-        a.write_spec.parent.mkdir(parents=True, exist_ok=True)
-        a.write_spec.write_text(spec.to_json())
-        print(f"wrote the spec of {spec.n} agents to {a.write_spec}")
-        return 0
-    res = run_fleet(spec, a.out, workers=a.workers, zenoh_mode=a.zenoh_mode)
-    s = res.summary
-    if not a.no_plots:
-        from fta_hil.plots import write_fleet_plots
+    return spec, sc
 
-        write_fleet_plots(res, a.out)
-    if a.json:
-        print(json.dumps(s, indent=2))
-    else:
-        T = s["convergence_time"]
-        rows = [
-            ("fleet", f"{spec.n} agents, {sc.graph.describe()}"),
-            ("transport", f"{spec.transport}, {a.workers} worker(s), {spec.mode}, "
-                          f"{a.rate:g} Hz, {a.discretisation}"),
-            ("theorem", s["theory"]["summary"]),
-            ("measured T", "not within tol" if T is None else f"{T:.4g} s (tol {s['tol']:.3g} rad)"),
-            ("final disagreement", f"{s['final_disagreement']:.3e} rad"),
-            ("equals reference", "not compared" if s["max_abs_diff_to_reference"] is None else
-             f"{s['equal_to_reference']} (max |diff| {s['max_abs_diff_to_reference']:.3g})"),
-            ("throughput", f"{s['agent_ticks_per_s']:.0f} agent-ticks/s (wall {s['wall_time_s']:.2f} s)"),
-        ]
-        sg = s["signing"]
-        if sg["enabled"]:
-            rej = sg["rejected_total"]
-            rows.append(("signing", f"on; refused: {rej['unsigned_rejected']} unsigned, "
-                                    f"{rej['bad_signature']} bad signature, {rej['replayed']} replayed"))
-        rt = s.get("realtime")
-        if rt:
-            d = s["max_abs_diff_to_reference"]
-            rows[5] = ("vs lockstep reference", "not compared" if d is None else f"max |q - q_ref| {d:.3g}")
-            miss = f"{rt['deadline_misses']} ({100 * rt['miss_fraction']:.2f} %)"
-            if rt.get("skipped_ticks"):
-                miss += f", of which {rt['skipped_ticks']} skipped after stalls"
-            rows.append(("deadline misses", miss))
-            jit = f"{rt['jitter_p50_s'] * 1e3:.3f} / {rt['jitter_p99_s'] * 1e3:.3f} ms"
-            rows.append(("jitter p50/p99", jit))
-            rows.append(("att->cmd latency p50/p99",
-                         f"{rt['latency_p50_s'] * 1e3:.3f} / {rt['latency_p99_s'] * 1e3:.3f} ms"))
-        fr = s.get("faults")
-        if fr:
-            rows[5] = ("faults", f"drop {fr['drop']:g}, delay {fr['delay_s'] * 1e3:g} ms: "
-                                 f"{fr['mesh_dropped']} states lost, {fr['mesh_delayed']} delayed")
-            for kr in fr["kills"]:
-                noticed = kr["max_noticed_after_periods"]
-                txt = (f"killed at {kr['killed_s']:.3f} s; neighbours {kr['neighbours']} noticed "
-                       + ("(not all)" if not kr["all_noticed"] or noticed is None
-                          else f"within {noticed:.2f} periods"))
-                if kr.get("restart") is not None:
-                    txt += f"; restarted at {kr['restart']:g} s, rejoined: {kr.get('rejoined')}"
-                if not kr["remaining_graph_connected"]:
-                    txt += f"; remaining graph DISCONNECTED: {kr['remaining_components']}"
-                rows.append((f"agent {kr['agent']}", txt))
-        w = max(len(k) for k, _ in rows)
-        print("\n".join(f"{k:<{w}}  {v}" for k, v in rows))
-        print(f"wrote summary.json, trajectory.npz{'' if a.no_tlog else ', tlog/'} to {a.out}")
-    return 0 if s["equal_to_reference"] or a.mode == "realtime" else 1
+
+def summary_rows(s: dict[str, Any], spec: FleetSpec, sc: Scenario,
+                 a: argparse.Namespace) -> list[tuple[str, str]]:
+    """The result table of a fleet run: (label, value) rows from its summary."""
+    T = s["convergence_time"]
+    rows = [
+        ("fleet", f"{spec.n} agents, {sc.graph.describe()}"),
+        ("transport", f"{spec.transport}, {a.workers} worker(s), {spec.mode}, "
+                      f"{a.rate:g} Hz, {a.discretisation}"),
+        ("theorem", s["theory"]["summary"]),
+        ("measured T", "not within tol" if T is None else f"{T:.4g} s (tol {s['tol']:.3g} rad)"),
+        ("final disagreement", f"{s['final_disagreement']:.3e} rad"),
+        ("equals reference", "not compared" if s["max_abs_diff_to_reference"] is None else
+         f"{s['equal_to_reference']} (max |diff| {s['max_abs_diff_to_reference']:.3g})"),
+        ("throughput", f"{s['agent_ticks_per_s']:.0f} agent-ticks/s (wall {s['wall_time_s']:.2f} s)"),
+    ]
+    sg = s["signing"]
+    if sg["enabled"]:
+        rej = sg["rejected_total"]
+        rows.append(("signing", f"on; refused: {rej['unsigned_rejected']} unsigned, "
+                                f"{rej['bad_signature']} bad signature, {rej['replayed']} replayed"))
+    rt = s.get("realtime")
+    if rt:
+        d = s["max_abs_diff_to_reference"]
+        rows[5] = ("vs lockstep reference", "not compared" if d is None else f"max |q - q_ref| {d:.3g}")
+        miss = f"{rt['deadline_misses']} ({100 * rt['miss_fraction']:.2f} %)"
+        if rt.get("skipped_ticks"):
+            miss += f", of which {rt['skipped_ticks']} skipped after stalls"
+        rows.append(("deadline misses", miss))
+        jit = f"{rt['jitter_p50_s'] * 1e3:.3f} / {rt['jitter_p99_s'] * 1e3:.3f} ms"
+        rows.append(("jitter p50/p99", jit))
+        rows.append(("att->cmd latency p50/p99",
+                     f"{rt['latency_p50_s'] * 1e3:.3f} / {rt['latency_p99_s'] * 1e3:.3f} ms"))
+    fr = s.get("faults")
+    if fr:
+        rows[5] = ("faults", f"drop {fr['drop']:g}, delay {fr['delay_s'] * 1e3:g} ms: "
+                             f"{fr['mesh_dropped']} states lost, {fr['mesh_delayed']} delayed")
+        for kr in fr["kills"]:
+            noticed = kr["max_noticed_after_periods"]
+            txt = (f"killed at {kr['killed_s']:.3f} s; neighbours {kr['neighbours']} noticed "
+                   + ("(not all)" if not kr["all_noticed"] or noticed is None
+                      else f"within {noticed:.2f} periods"))
+            if kr.get("restart") is not None:
+                txt += f"; restarted at {kr['restart']:g} s, rejoined: {kr.get('rejoined')}"
+            if not kr["remaining_graph_connected"]:
+                txt += f"; remaining graph DISCONNECTED: {kr['remaining_components']}"
+            rows.append((f"agent {kr['agent']}", txt))
+    return rows
 
 
 def signing_key_file(path: Path | None) -> str | None:
