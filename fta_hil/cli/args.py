@@ -11,34 +11,32 @@ from fta_hil import __version__
 __all__ = ["VersionAction", "agent_list", "int_in", "nonneg_float", "positive_float", "subparser"]
 
 
-def positive_float(name: str) -> type:
+def _finite_float(name: str, *, strict: bool) -> type:
+    """A float option that must be finite and > 0 (``strict``) or >= 0."""
+    allowed = f"a finite number {'>' if strict else '>='} 0"
+
     def conv(text: str) -> float:
         try:
             v = float(text)
         except ValueError:
             raise argparse.ArgumentTypeError(f"{name} = {text!r} is not a number; "
-                                             "allowed: a finite number > 0") from None
-        if not math.isfinite(v) or v <= 0:
-            raise argparse.ArgumentTypeError(f"{name} = {text!r}; allowed: a finite number > 0")
+                                             f"allowed: {allowed}") from None
+        if not math.isfinite(v) or v < 0 or (strict and v == 0):
+            raise argparse.ArgumentTypeError(f"{name} = {text!r}; allowed: {allowed}")
         return v
 
     conv.__name__ = name
     return conv  # type: ignore[return-value]
+
+
+def positive_float(name: str) -> type:
+    """Option ``name``: a finite number > 0."""
+    return _finite_float(name, strict=True)
 
 
 def nonneg_float(name: str) -> type:
-    def conv(text: str) -> float:
-        try:
-            v = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{name} = {text!r} is not a number; "
-                                             "allowed: a finite number >= 0") from None
-        if not math.isfinite(v) or v < 0:
-            raise argparse.ArgumentTypeError(f"{name} = {text!r}; allowed: a finite number >= 0")
-        return v
-
-    conv.__name__ = name
-    return conv  # type: ignore[return-value]
+    """Option ``name``: a finite number >= 0."""
+    return _finite_float(name, strict=False)
 
 
 def int_in(name: str, lo: int, hi: int | None = None) -> type:
