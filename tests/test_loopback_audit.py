@@ -455,8 +455,9 @@ def test_zenoh_configs_of_the_fleet_have_multicast_scouting_off(
     """The sessions the fleet opens (router in the launcher, worker clients and peers), built
     by the fleet's own code paths and captured on their way to ``zenoh.open``."""
     from bridge.mesh import zenoh_bus
-    from fta_hil import fleet_run, worker
     from fta_hil.core.scenarios import build_scenario
+    from fta_hil.fleet import launch as fleet_run
+    from fta_hil.fleet import process as worker
     from fta_hil.fleet.spec import PortPlan, spec_from_scenario
 
     captured: list[tuple[Any, str]] = []

@@ -21,7 +21,7 @@ from bridge.mesh.can_bus import CanBus, CanConfig, open_can, state_frame
 from bridge.net import Endpoint, UdpLink, free_udp_port
 from firmware_model.params import PARAMS, ParamStore
 from fta_hil.cli import main
-from fta_hil.fuzz.targets import targets as fuzz
+from fta_hil.fuzz import targets as fuzz
 
 
 class _State:
