@@ -2,25 +2,19 @@
 
 Stock pymavlink builds a message object per frame and costs tens of microseconds for an
 encode plus a parse; a fleet of N agents pays that N times per tick. This module encodes and
-decodes the five per-tick messages with precompiled :class:`struct.Struct` objects and a CRC
-computed in C, and produces **the same bytes as pymavlink's** ``msg.pack(mav)`` for an unsigned
-MAVLink 2 link (property-tested against pymavlink in ``tests/test_mavcodec.py``):
+decodes the five per-tick messages (HEARTBEAT, ATTITUDE, ATTITUDE_QUATERNION,
+SET_ATTITUDE_TARGET, ATTITUDE_TARGET; it also encodes STATUSTEXT) with precompiled
+:class:`struct.Struct` objects and a CRC computed in C, and produces **the same bytes as
+pymavlink's** ``msg.pack(mav)`` for an unsigned MAVLink 2 link (property-tested against
+pymavlink in ``tests/bridge/mavlink/test_codec.py``).
 
-==========================  ====  =========  ====================================================
-message                     id    crc_extra  wire payload (MAVLink orders fields by type size)
-==========================  ====  =========  ====================================================
-HEARTBEAT                   0     50         custom_mode u32, type, autopilot, base_mode,
-                                             system_status, mavlink_version (u8) — 9 bytes
-ATTITUDE                    30    39         time_boot_ms u32, roll, pitch, yaw, rollspeed,
-                                             pitchspeed, yawspeed (f32) — 28 bytes
-ATTITUDE_QUATERNION         31    246        time_boot_ms u32, q1..q4, rollspeed, pitchspeed,
-                                             yawspeed (f32); extension repr_offset_q f32[4] — 48
-SET_ATTITUDE_TARGET         82    49         time_boot_ms u32, q f32[4], body roll/pitch/yaw
-                                             rate, thrust (f32), target_system, target_component,
-                                             type_mask (u8) — 39; extension thrust_body f32[3] — 51
-ATTITUDE_TARGET             83    22         time_boot_ms u32, q f32[4], body rates, thrust (f32),
-                                             type_mask (u8) — 37 bytes
-==========================  ====  =========  ====================================================
+Each message is specified once, in :data:`SPECS` (a :class:`MessageSpec`: name, id,
+``crc_extra`` and its fields as the MAVLink XML declares them, with a :mod:`struct` code each).
+The wire order (MAVLink sorts the base fields by type size), the payload structs, the lengths,
+:data:`HOT_CRC_EXTRAS`, the ``MSG_ID_*`` constants and the field lists of the encoders' errors
+are derived from it; the decoded named tuples are checked against it at import, and a test
+checks every spec against pymavlink's ``common`` dialect. The encoders and decoders themselves
+are written out by hand, one per message: a generic one driven by the spec would be slower.
 
 Frame: ``0xFD, len, incompat_flags, compat_flags, seq, sysid, compid, msgid (3 bytes, LE)``,
 the payload with trailing zero bytes removed (at least one byte kept), then the X.25
@@ -30,11 +24,11 @@ costs nothing on the wire.
 
 Encoding
     ``encode_heartbeat``, ``encode_attitude``, ``encode_attitude_quaternion``,
-    ``encode_set_attitude_target``, ``encode_attitude_target``: unsigned MAVLink 2 frames,
-    ``incompat_flags = compat_flags = 0``. Field values go to the wire as they are (NaN and
-    infinities included, as pymavlink does; several MAVLink fields use NaN for "not set");
-    a value the wire type cannot hold (an int out of range, a float beyond float32, an array
-    of the wrong length) raises ``ValueError`` naming the field, its value and the range.
+    ``encode_set_attitude_target``, ``encode_attitude_target``, ``encode_statustext``: unsigned
+    MAVLink 2 frames, ``incompat_flags = compat_flags = 0``. Field values go to the wire as they
+    are (NaN and infinities included, as pymavlink does; several MAVLink fields use NaN for "not
+    set"); a value the wire type cannot hold (an int out of range, a float beyond float32, an
+    array of the wrong length) raises ``ValueError`` naming the field, its value and the range.
     Signed outgoing frames are pymavlink's job (``MAVLink.setup_signing``): signing needs a key
     and a timestamp state this module does not keep.
 
@@ -76,21 +70,20 @@ Use, on a UDP offboard link (one parser per link; ``mav`` a pymavlink ``MAVLink`
     q_any = (1.0, 0.0, 0.0, 0.0)
     cmd = encode_set_attitude_target(seq, 255, 190, t_ms, 1, 1, 0b11000000, q_any, wx, wy, wz, 0.0)
 
-Benchmark: :func:`bench_codec` (ours against pymavlink, side by side).
+Benchmark: ``fta-hil bench codec`` (:mod:`fta_hil.bench.codec`: ours against pymavlink).
 
-No module-level mutable state: the tables below are tuples, bytes and read-only mappings.
+No module-level mutable state: the tables below are tuples, bytes, frozen specs and read-only
+mappings.
 """
 
 from __future__ import annotations
 
-import math
 import struct
-import time
 from binascii import crc_hqx
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from types import MappingProxyType
-from typing import Any, NamedTuple, SupportsFloat
+from typing import Any, Final, NamedTuple, SupportsFloat
 
 from pymavlink.dialects.v20 import common as _common
 
@@ -102,19 +95,21 @@ __all__ = [
     "MSG_ID_ATTITUDE_TARGET",
     "MSG_ID_HEARTBEAT",
     "MSG_ID_SET_ATTITUDE_TARGET",
+    "MSG_ID_STATUSTEXT",
     "PAYLOAD_ATTITUDE_QUATERNION",
     "PAYLOAD_SET_ATTITUDE_TARGET",
+    "SPECS",
     "Attitude",
     "AttitudeQuaternion",
     "AttitudeTarget",
     "FastParser",
     "Frame",
     "Heartbeat",
+    "MessageSpec",
     "ParseStats",
     "RawFrame",
     "Rejects",
     "SetAttitudeTarget",
-    "bench_codec",
     "crc_x25",
     "encode_attitude",
     "encode_attitude_quaternion",
@@ -125,29 +120,99 @@ __all__ = [
     "parse_frames",
 ]
 
-MSG_ID_HEARTBEAT = 0
-MSG_ID_ATTITUDE = 30
-MSG_ID_ATTITUDE_QUATERNION = 31
-MSG_ID_SET_ATTITUDE_TARGET = 82
-MSG_ID_ATTITUDE_TARGET = 83
+# ---------------------------------------------------------------------------------------------
+# The messages, one specification each
 
-_CRC_EXTRA_HEARTBEAT = 50
-_CRC_EXTRA_ATTITUDE = 39
-_CRC_EXTRA_ATTITUDE_QUATERNION = 246
-_CRC_EXTRA_SET_ATTITUDE_TARGET = 49
-_CRC_EXTRA_ATTITUDE_TARGET = 22
-_CRC_EXTRA_STATUSTEXT = 83
-MSG_ID_STATUSTEXT = 253
 
-HOT_CRC_EXTRAS: Mapping[int, int] = MappingProxyType(
-    {
-        MSG_ID_HEARTBEAT: _CRC_EXTRA_HEARTBEAT,
-        MSG_ID_ATTITUDE: _CRC_EXTRA_ATTITUDE,
-        MSG_ID_ATTITUDE_QUATERNION: _CRC_EXTRA_ATTITUDE_QUATERNION,
-        MSG_ID_SET_ATTITUDE_TARGET: _CRC_EXTRA_SET_ATTITUDE_TARGET,
-        MSG_ID_ATTITUDE_TARGET: _CRC_EXTRA_ATTITUDE_TARGET,
-    }
-)
+@dataclass(frozen=True)
+class MessageSpec:
+    """One MAVLink message as its XML definition declares it; the rest is derived from it.
+
+    ``fields`` (the base fields) and ``extensions`` are ``(name, struct code)`` pairs in the
+    order of the definition, which is also the order of the decoded named tuple's fields, of the
+    encoder's arguments and of its checks. A struct code is a :mod:`struct` format character,
+    with a count for arrays (``"4f"``: ``float[4]``; ``"50s"``: ``char[50]``).
+    ``upstream_only``: extension fields of upstream ``common.xml`` that pymavlink's dialects
+    (generated from ArduPilot's definitions) do not have; pymavlink's payload ends before them.
+    """
+
+    name: str
+    msgid: int
+    crc_extra: int
+    fields: tuple[tuple[str, str], ...]
+    extensions: tuple[tuple[str, str], ...] = ()
+    upstream_only: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        if not (0 <= self.msgid < 2**24 and 0 <= self.crc_extra <= 255):
+            raise ValueError(f"{self.name}: msgid = {self.msgid!r}, crc_extra = {self.crc_extra!r}; "
+                             "allowed: 0..2**24-1 and 0..255")
+        names = self.names
+        if len(set(names)) != len(names) or not set(self.upstream_only) <= {n for n, _ in self.extensions}:
+            raise ValueError(f"{self.name}: fields {names!r}, upstream_only {self.upstream_only!r}; "
+                             "allowed: distinct names, upstream_only among the extensions")
+        struct.calcsize("<" + "".join(code for _, code in self.declared))  # a bad code raises
+
+    @property
+    def declared(self) -> tuple[tuple[str, str], ...]:
+        """Every field (base, then extensions) in the definition's order."""
+        return self.fields + self.extensions
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        """The field names in the definition's order (the decoded tuple's, after the header)."""
+        return tuple(name for name, _ in self.declared)
+
+    @property
+    def wire(self) -> tuple[tuple[str, str], ...]:
+        """The fields in wire order: the base fields sorted by the size of their element type,
+        largest first, the definition's order kept among equals (MAVLink's rule, a stable
+        sort); then the extensions, unsorted."""
+        base = sorted(self.fields, key=lambda f: -struct.calcsize("<" + f[1][-1]))
+        return (*base, *self.extensions)
+
+    @property
+    def payload(self) -> struct.Struct:
+        """The full-length payload (extensions included), fields in wire order."""
+        return struct.Struct("<" + "".join(code for _, code in self.wire))
+
+    @property
+    def length(self) -> int:
+        """Bytes of the full-length payload (the most a frame of it carries)."""
+        return self.payload.size
+
+
+_HEARTBEAT = MessageSpec("HEARTBEAT", 0, 50, (
+    ("type", "B"), ("autopilot", "B"), ("base_mode", "B"), ("custom_mode", "I"),
+    ("system_status", "B"), ("mavlink_version", "B")))
+_ATTITUDE = MessageSpec("ATTITUDE", 30, 39, (
+    ("time_boot_ms", "I"), ("roll", "f"), ("pitch", "f"), ("yaw", "f"), ("rollspeed", "f"),
+    ("pitchspeed", "f"), ("yawspeed", "f")))
+_ATTITUDE_QUATERNION = MessageSpec("ATTITUDE_QUATERNION", 31, 246, (
+    ("time_boot_ms", "I"), ("q1", "f"), ("q2", "f"), ("q3", "f"), ("q4", "f"), ("rollspeed", "f"),
+    ("pitchspeed", "f"), ("yawspeed", "f")), extensions=(("repr_offset_q", "4f"),))
+_SET_ATTITUDE_TARGET = MessageSpec("SET_ATTITUDE_TARGET", 82, 49, (
+    ("time_boot_ms", "I"), ("target_system", "B"), ("target_component", "B"), ("type_mask", "B"),
+    ("q", "4f"), ("body_roll_rate", "f"), ("body_pitch_rate", "f"), ("body_yaw_rate", "f"),
+    ("thrust", "f")), extensions=(("thrust_body", "3f"),), upstream_only=("thrust_body",))
+_ATTITUDE_TARGET = MessageSpec("ATTITUDE_TARGET", 83, 22, (
+    ("time_boot_ms", "I"), ("type_mask", "B"), ("q", "4f"), ("body_roll_rate", "f"),
+    ("body_pitch_rate", "f"), ("body_yaw_rate", "f"), ("thrust", "f")))
+_STATUSTEXT = MessageSpec("STATUSTEXT", 253, 83, (("severity", "B"), ("text", "50s")),
+                          extensions=(("id", "H"), ("chunk_seq", "B")))
+
+_DECODED = (_HEARTBEAT, _ATTITUDE, _ATTITUDE_QUATERNION, _SET_ATTITUDE_TARGET, _ATTITUDE_TARGET)
+SPECS: tuple[MessageSpec, ...] = (*_DECODED, _STATUSTEXT)
+"""Every message this module encodes; all but STATUSTEXT are decoded too."""
+
+MSG_ID_HEARTBEAT: Final = _HEARTBEAT.msgid
+MSG_ID_ATTITUDE: Final = _ATTITUDE.msgid
+MSG_ID_ATTITUDE_QUATERNION: Final = _ATTITUDE_QUATERNION.msgid
+MSG_ID_SET_ATTITUDE_TARGET: Final = _SET_ATTITUDE_TARGET.msgid
+MSG_ID_ATTITUDE_TARGET: Final = _ATTITUDE_TARGET.msgid
+MSG_ID_STATUSTEXT: Final = _STATUSTEXT.msgid
+
+HOT_CRC_EXTRAS: Mapping[int, int] = MappingProxyType({s.msgid: s.crc_extra for s in _DECODED})
 """``crc_extra`` of the five messages this module encodes and decodes, by message id."""
 
 COMMON_CRC_EXTRAS: Mapping[int, int] = MappingProxyType(
@@ -192,24 +257,25 @@ def crc_x25(data: bytes | bytearray | memoryview, crc_extra: int) -> int:
 _HDR9 = struct.Struct("<BBBBBBBBB")  # the header after the 0xFD magic
 _CRC_BE = struct.Struct(">H")
 
-_P_HEARTBEAT = struct.Struct("<IBBBBB")
-_P_ATTITUDE = struct.Struct("<Iffffff")
-_P_ATTITUDE_QUATERNION = struct.Struct("<Ifffffff4f")
-_P_SET_ATTITUDE_TARGET = struct.Struct("<I4fffffBBB3f")
-_P_ATTITUDE_TARGET = struct.Struct("<I4fffffB")
-_P_STATUSTEXT = struct.Struct("<B50sHB")
+_P_HEARTBEAT: Final = _HEARTBEAT.payload
+_P_ATTITUDE: Final = _ATTITUDE.payload
+_P_ATTITUDE_QUATERNION: Final = _ATTITUDE_QUATERNION.payload
+_P_SET_ATTITUDE_TARGET: Final = _SET_ATTITUDE_TARGET.payload
+_P_ATTITUDE_TARGET: Final = _ATTITUDE_TARGET.payload
+_P_STATUSTEXT: Final = _STATUSTEXT.payload
 #: Full-length payload structs for :meth:`FastParser.single` (fields in wire order)
 PAYLOAD_ATTITUDE_QUATERNION = _P_ATTITUDE_QUATERNION
 PAYLOAD_SET_ATTITUDE_TARGET = _P_SET_ATTITUDE_TARGET
 
-_ZEROS = bytes(64)  # zero fill for a truncated payload (the longest here is 51 bytes)
+_ZEROS: Final = bytes(max(s.length for s in SPECS))  # zero fill for a truncated payload
 
 
-def _frame(payload: bytes, seq: int, sysid: int, compid: int, msgid: int, crc_extra: int) -> bytes:
+def _frame(payload: bytes, seq: int, sysid: int, compid: int, spec: MessageSpec) -> bytes:
     """Wrap a full-length payload into an unsigned MAVLink 2 frame (pymavlink's ``_pack``)."""
+    msgid = spec.msgid
     p = payload.rstrip(b"\x00") or b"\x00"
     body = _HDR9.pack(len(p), 0, 0, seq, sysid, compid, msgid & 0xFF, (msgid >> 8) & 0xFF, msgid >> 16) + p
-    r = crc_hqx(_REV8_ONE[crc_extra], crc_hqx(body.translate(_REV8), 0xFFFF))
+    r = crc_hqx(_REV8_ONE[spec.crc_extra], crc_hqx(body.translate(_REV8), 0xFFFF))
     # the wire wants rev16(r) little-endian, which is r big-endian with each byte reversed
     return b"\xfd" + body + _CRC_BE.pack(r).translate(_REV8)
 
@@ -220,38 +286,49 @@ _ALLOWED = MappingProxyType(
         "H": "an integer 0..65535",
         "I": "an integer 0..4294967295",
         "f": "a float within float32 range (|x| <= 3.4028235e38), NaN or inf",
+        "s": "a bytes string",
     }
 )
 
+_PACK_ERRORS = (struct.error, OverflowError, TypeError)
+_ARRAY_PACK_ERRORS = (struct.error, OverflowError, TypeError, IndexError)  # and a short array
 
-def _bad_field(message: str, fields: Sequence[tuple[str, str, object]], err: Exception) -> ValueError:
-    """The error for an encoder call whose values do not fit the wire (the cold path): names the
-    first offending field, its value and the allowed range. ``fields``: (name, code, value),
-    code a struct code, with a count for arrays (``"4f"``)."""
-    header = {"seq", "sysid", "compid"}
-    for name, code, value in fields:
-        where = name if name in header else f"{message}.{name}"
-        kind = code[-1]
-        count = int(code[:-1] or "1")
+
+def _misfit(where: str, code: str, value: object) -> str | None:
+    """Why ``value`` does not fit the struct ``code`` (a count for arrays, ``"4f"``), or None."""
+    kind = code[-1]
+    count = int(code[:-1] or "1")
+    try:
+        if count == 1 or kind == "s":
+            struct.pack("<" + code, value)
+            return None
+        items = list(value)  # type: ignore[call-overload]
+    except _PACK_ERRORS:
+        return f"{where} = {value!r}; allowed: {_ALLOWED[kind]}"
+    if len(items) != count:
+        return f"{where} = {value!r}; allowed: a sequence of {count} floats"
+    for k, item in enumerate(items):
         try:
-            if count == 1:
-                struct.pack("<" + kind, value)
-                continue
-            items = list(value)  # type: ignore[call-overload]
-        except (struct.error, OverflowError, TypeError):
-            return ValueError(f"{where} = {value!r}; allowed: {_ALLOWED[kind]}")
-        if len(items) != count:
-            return ValueError(f"{where} = {value!r}; allowed: a sequence of {count} floats")
-        for k, item in enumerate(items):
-            try:
-                struct.pack("<" + kind, item)
-            except (struct.error, OverflowError, TypeError):
-                return ValueError(f"{where}[{k}] = {item!r}; allowed: {_ALLOWED[kind]}")
-    return ValueError(f"{message}: {err}")
+            struct.pack("<" + kind, item)
+        except _PACK_ERRORS:
+            return f"{where}[{k}] = {item!r}; allowed: {_ALLOWED[kind]}"
+    return None
 
 
-def _hdr(seq: int, sysid: int, compid: int) -> list[tuple[str, str, object]]:
-    return [("seq", "B", seq), ("sysid", "B", sysid), ("compid", "B", compid)]
+def _bad_field(spec: MessageSpec, header: tuple[object, object, object], values: tuple[object, ...],
+               err: Exception) -> ValueError:
+    """The error for an encoder call whose values do not fit the wire (the cold path): names the
+    first offending value (the header's ``seq``, ``sysid``, ``compid``, then ``values``, the
+    message's fields in the definition's order), its value and the allowed range."""
+    for where, value in zip(("seq", "sysid", "compid"), header, strict=True):
+        why = _misfit(where, "B", value)
+        if why is not None:
+            return ValueError(why)
+    for (name, code), value in zip(spec.declared, values, strict=True):
+        why = _misfit(f"{spec.name}.{name}", code, value)
+        if why is not None:
+            return ValueError(why)
+    return ValueError(f"{spec.name}: {err}")
 
 
 def encode_heartbeat(
@@ -269,17 +346,10 @@ def encode_heartbeat(
     MAV_AUTOPILOT, ``base_mode`` MAV_MODE_FLAG bits, ``system_status`` MAV_STATE."""
     try:
         payload = _P_HEARTBEAT.pack(custom_mode, type, autopilot, base_mode, system_status, mavlink_version)
-        return _frame(payload, seq, sysid, compid, MSG_ID_HEARTBEAT, _CRC_EXTRA_HEARTBEAT)
-    except (struct.error, OverflowError, TypeError) as err:
-        fields: list[tuple[str, str, object]] = [
-            ("type", "B", type),
-            ("autopilot", "B", autopilot),
-            ("base_mode", "B", base_mode),
-            ("custom_mode", "I", custom_mode),
-            ("system_status", "B", system_status),
-            ("mavlink_version", "B", mavlink_version),
-        ]
-        raise _bad_field("HEARTBEAT", _hdr(seq, sysid, compid) + fields, err) from err
+        return _frame(payload, seq, sysid, compid, _HEARTBEAT)
+    except _PACK_ERRORS as err:
+        values = (type, autopilot, base_mode, custom_mode, system_status, mavlink_version)
+        raise _bad_field(_HEARTBEAT, (seq, sysid, compid), values, err) from err
 
 
 def encode_attitude(
@@ -297,18 +367,10 @@ def encode_attitude(
     """ATTITUDE (#30): Euler angles (rad) and body rates (rad/s), FRD body, NED frame."""
     try:
         payload = _P_ATTITUDE.pack(time_boot_ms, roll, pitch, yaw, rollspeed, pitchspeed, yawspeed)
-        return _frame(payload, seq, sysid, compid, MSG_ID_ATTITUDE, _CRC_EXTRA_ATTITUDE)
-    except (struct.error, OverflowError, TypeError) as err:
-        fields: list[tuple[str, str, object]] = [
-            ("time_boot_ms", "I", time_boot_ms),
-            ("roll", "f", roll),
-            ("pitch", "f", pitch),
-            ("yaw", "f", yaw),
-            ("rollspeed", "f", rollspeed),
-            ("pitchspeed", "f", pitchspeed),
-            ("yawspeed", "f", yawspeed),
-        ]
-        raise _bad_field("ATTITUDE", _hdr(seq, sysid, compid) + fields, err) from err
+        return _frame(payload, seq, sysid, compid, _ATTITUDE)
+    except _PACK_ERRORS as err:
+        values = (time_boot_ms, roll, pitch, yaw, rollspeed, pitchspeed, yawspeed)
+        raise _bad_field(_ATTITUDE, (seq, sysid, compid), values, err) from err
 
 
 def encode_attitude_quaternion(
@@ -332,20 +394,10 @@ def encode_attitude_quaternion(
         payload = _P_ATTITUDE_QUATERNION.pack(
             time_boot_ms, q1, q2, q3, q4, rollspeed, pitchspeed, yawspeed, r[0], r[1], r[2], r[3]
         )
-        return _frame(payload, seq, sysid, compid, MSG_ID_ATTITUDE_QUATERNION, _CRC_EXTRA_ATTITUDE_QUATERNION)
-    except (struct.error, OverflowError, TypeError, IndexError) as err:
-        fields: list[tuple[str, str, object]] = [
-            ("time_boot_ms", "I", time_boot_ms),
-            ("q1", "f", q1),
-            ("q2", "f", q2),
-            ("q3", "f", q3),
-            ("q4", "f", q4),
-            ("rollspeed", "f", rollspeed),
-            ("pitchspeed", "f", pitchspeed),
-            ("yawspeed", "f", yawspeed),
-            ("repr_offset_q", "4f", repr_offset_q),
-        ]
-        raise _bad_field("ATTITUDE_QUATERNION", _hdr(seq, sysid, compid) + fields, err) from err
+        return _frame(payload, seq, sysid, compid, _ATTITUDE_QUATERNION)
+    except _ARRAY_PACK_ERRORS as err:
+        values = (time_boot_ms, q1, q2, q3, q4, rollspeed, pitchspeed, yawspeed, repr_offset_q)
+        raise _bad_field(_ATTITUDE_QUATERNION, (seq, sysid, compid), values, err) from err
 
 
 def encode_set_attitude_target(
@@ -393,21 +445,11 @@ def encode_set_attitude_target(
             tb[1],
             tb[2],
         )
-        return _frame(payload, seq, sysid, compid, MSG_ID_SET_ATTITUDE_TARGET, _CRC_EXTRA_SET_ATTITUDE_TARGET)
-    except (struct.error, OverflowError, TypeError, IndexError) as err:
-        fields: list[tuple[str, str, object]] = [
-            ("time_boot_ms", "I", time_boot_ms),
-            ("target_system", "B", target_system),
-            ("target_component", "B", target_component),
-            ("type_mask", "B", type_mask),
-            ("q", "4f", q),
-            ("body_roll_rate", "f", body_roll_rate),
-            ("body_pitch_rate", "f", body_pitch_rate),
-            ("body_yaw_rate", "f", body_yaw_rate),
-            ("thrust", "f", thrust),
-            ("thrust_body", "3f", thrust_body),
-        ]
-        raise _bad_field("SET_ATTITUDE_TARGET", _hdr(seq, sysid, compid) + fields, err) from err
+        return _frame(payload, seq, sysid, compid, _SET_ATTITUDE_TARGET)
+    except _ARRAY_PACK_ERRORS as err:
+        values = (time_boot_ms, target_system, target_component, type_mask, q, body_roll_rate,
+                  body_pitch_rate, body_yaw_rate, thrust, thrust_body)
+        raise _bad_field(_SET_ATTITUDE_TARGET, (seq, sysid, compid), values, err) from err
 
 
 def encode_statustext(seq: int, sysid: int, compid: int, severity: int, text: bytes,
@@ -420,11 +462,9 @@ def encode_statustext(seq: int, sysid: int, compid: int, severity: int, text: by
         raise ValueError(f"STATUSTEXT.text = {text!r}; allowed: at most 50 bytes")
     try:
         payload = _P_STATUSTEXT.pack(severity, bytes(text), id, chunk_seq)
-        return _frame(payload, seq, sysid, compid, MSG_ID_STATUSTEXT, _CRC_EXTRA_STATUSTEXT)
-    except (struct.error, OverflowError, TypeError) as err:
-        fields: list[tuple[str, str, object]] = [
-            ("severity", "B", severity), ("id", "H", id), ("chunk_seq", "B", chunk_seq)]
-        raise _bad_field("STATUSTEXT", _hdr(seq, sysid, compid) + fields, err) from err
+        return _frame(payload, seq, sysid, compid, _STATUSTEXT)
+    except _PACK_ERRORS as err:
+        raise _bad_field(_STATUSTEXT, (seq, sysid, compid), (severity, text, id, chunk_seq), err) from err
 
 
 def encode_attitude_target(
@@ -453,18 +493,10 @@ def encode_attitude_target(
             thrust,
             type_mask,
         )
-        return _frame(payload, seq, sysid, compid, MSG_ID_ATTITUDE_TARGET, _CRC_EXTRA_ATTITUDE_TARGET)
-    except (struct.error, OverflowError, TypeError, IndexError) as err:
-        fields: list[tuple[str, str, object]] = [
-            ("time_boot_ms", "I", time_boot_ms),
-            ("type_mask", "B", type_mask),
-            ("q", "4f", q),
-            ("body_roll_rate", "f", body_roll_rate),
-            ("body_pitch_rate", "f", body_pitch_rate),
-            ("body_yaw_rate", "f", body_yaw_rate),
-            ("thrust", "f", thrust),
-        ]
-        raise _bad_field("ATTITUDE_TARGET", _hdr(seq, sysid, compid) + fields, err) from err
+        return _frame(payload, seq, sysid, compid, _ATTITUDE_TARGET)
+    except _ARRAY_PACK_ERRORS as err:
+        values = (time_boot_ms, type_mask, q, body_roll_rate, body_pitch_rate, body_yaw_rate, thrust)
+        raise _bad_field(_ATTITUDE_TARGET, (seq, sysid, compid), values, err) from err
 
 
 # ---------------------------------------------------------------------------------------------
@@ -610,7 +642,7 @@ class Rejects(NamedTuple):
 
 # ---------------------------------------------------------------------------------------------
 # Payload decoders: (padded, payload offset, seq, sysid, compid) -> frame. ``padded`` holds the
-# payload as received followed by at least 51 zero bytes: the zero fill of a truncated payload.
+# payload as received followed by enough zero bytes to fill the longest payload (``_ZEROS``).
 
 _Decoder = Callable[[bytes, int, int, int, int], Frame]
 _tuple_new: Callable[..., Any] = tuple.__new__
@@ -653,15 +685,23 @@ def _dec_attitude_target(padded: bytes, off: int, seq: int, sysid: int, compid: 
     return frame
 
 
-_DECODERS: Mapping[int, _Decoder] = MappingProxyType(
-    {
-        MSG_ID_HEARTBEAT: _dec_heartbeat,
-        MSG_ID_ATTITUDE: _dec_attitude,
-        MSG_ID_ATTITUDE_QUATERNION: _dec_attitude_quaternion,
-        MSG_ID_SET_ATTITUDE_TARGET: _dec_set_attitude_target,
-        MSG_ID_ATTITUDE_TARGET: _dec_attitude_target,
-    }
-)
+def _decoder_table(table: tuple[tuple[MessageSpec, type[Frame], _Decoder], ...]) -> Mapping[int, _Decoder]:
+    """The decoders by message id, once each decoded type is checked against its spec (a type
+    whose fields differ from the spec's is a bug, caught at import)."""
+    for spec, cls, _ in table:
+        if cls._fields[4:] != spec.names:
+            raise TypeError(f"{cls.__name__} fields {cls._fields[4:]!r}; the spec of {spec.name} "
+                            f"has {spec.names!r}")
+    return MappingProxyType({spec.msgid: dec for spec, _, dec in table})
+
+
+_DECODERS: Mapping[int, _Decoder] = _decoder_table((
+    (_HEARTBEAT, Heartbeat, _dec_heartbeat),
+    (_ATTITUDE, Attitude, _dec_attitude),
+    (_ATTITUDE_QUATERNION, AttitudeQuaternion, _dec_attitude_quaternion),
+    (_SET_ATTITUDE_TARGET, SetAttitudeTarget, _dec_set_attitude_target),
+    (_ATTITUDE_TARGET, AttitudeTarget, _dec_attitude_target),
+))
 
 # counter slots of the scanner
 _BAD_CRC, _TRUNCATED, _BAD_MAGIC, _BAD_INCOMPAT, _UNVERIFIED, _JUNK, _RAW = range(7)
@@ -970,81 +1010,3 @@ class FastParser:
             c[_UNVERIFIED],
             c[_JUNK],
         )
-
-
-# ---------------------------------------------------------------------------------------------
-# Benchmark
-
-
-def _best_us(fn: Callable[[], object], n: int, repeats: int) -> float:
-    best = math.inf
-    for _ in range(repeats):
-        t0 = time.perf_counter_ns()
-        for _ in range(n):
-            fn()
-        best = min(best, (time.perf_counter_ns() - t0) / n / 1e3)
-    return best
-
-
-def bench_codec(n: int = 2000, repeats: int = 5) -> dict[str, float]:
-    """Microseconds per agent-tick: encode + parse of one ATTITUDE_QUATERNION and one
-    SET_ATTITUDE_TARGET, this codec against pymavlink (``msg.pack(mav)`` and
-    ``mav.parse_buffer``), best of ``repeats`` runs of ``n`` ticks each.
-
-    Keys: ``{ours,pymavlink}_{encode,parse,total}_us`` and ``speedup`` (pymavlink / ours).
-    """
-    if n < 1 or repeats < 1:
-        raise ValueError(f"n = {n!r}, repeats = {repeats!r}; allowed: >= 1")
-    q = (0.9238795, 0.0, 0.3826834, 0.0)
-    aq_args = (123456, q[0], q[1], q[2], q[3], 0.01, -0.02, 0.03)
-    sat_args = (123456, 1, 1, 0b10000000 | 0b01000000, q, 0.1, -0.2, 0.3, 0.5)
-
-    def ours_encode() -> tuple[bytes, bytes]:
-        return (
-            encode_attitude_quaternion(7, 1, 1, *aq_args),
-            encode_set_attitude_target(7, 1, 1, *sat_args),
-        )
-
-    aq_frame, sat_frame = ours_encode()
-    parser = FastParser()
-
-    def ours_parse() -> tuple[list[Frame], list[Frame]]:
-        return parser.feed(aq_frame), parser.feed(sat_frame)
-
-    def ours_tick() -> None:
-        a, s = ours_encode()
-        parser.feed(a)
-        parser.feed(s)
-
-    mav = _common.MAVLink(None, srcSystem=1, srcComponent=1)
-    mav.seq = 7
-    mav_rx = _common.MAVLink(None, srcSystem=255, srcComponent=190)
-
-    def pym_encode() -> tuple[bytes, bytes]:
-        return (
-            mav.attitude_quaternion_encode(*aq_args).pack(mav),
-            mav.set_attitude_target_encode(*sat_args).pack(mav),
-        )
-
-    pa, ps = pym_encode()
-    if (pa, ps) != (aq_frame, sat_frame):
-        raise RuntimeError("bench_codec: this codec's frames differ from pymavlink's")
-
-    def pym_parse() -> tuple[object, object]:
-        return mav_rx.parse_buffer(pa), mav_rx.parse_buffer(ps)
-
-    def pym_tick() -> None:
-        a, s = pym_encode()
-        mav_rx.parse_buffer(a)
-        mav_rx.parse_buffer(s)
-
-    res = {
-        "ours_encode_us": _best_us(ours_encode, n, repeats),
-        "ours_parse_us": _best_us(ours_parse, n, repeats),
-        "ours_total_us": _best_us(ours_tick, n, repeats),
-        "pymavlink_encode_us": _best_us(pym_encode, n, repeats),
-        "pymavlink_parse_us": _best_us(pym_parse, n, repeats),
-        "pymavlink_total_us": _best_us(pym_tick, n, repeats),
-    }
-    res["speedup"] = res["pymavlink_total_us"] / res["ours_total_us"]
-    return res

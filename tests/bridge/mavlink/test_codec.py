@@ -9,7 +9,7 @@ from __future__ import annotations
 import math
 import re
 import struct
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -56,103 +56,46 @@ def crc_reference(data: bytes, crc_extra: int) -> int:
     return crc
 
 
+_KIND_OF_CODE = {"B": "u8", "I": "u32", "f": "f32", "3f": "f32x3", "4f": "f32x4"}
+
+
 @dataclass(frozen=True)
 class Spec:
-    """One message: our encoder, pymavlink's encoder name, our decoded type, and its fields as
-    (name, kind, wire position); kinds are u8, u32, f32, f32x3, f32x4."""
+    """One decoded message under test: the codec's spec of it, our encoder and our decoded type.
+    ``fields``: the fields pymavlink's dialect has, as (name, kind, wire position), in the
+    definition's order; kinds are u8, u32, f32, f32x3, f32x4 (``test_spec_equals_pymavlink``
+    checks the spec itself against pymavlink)."""
 
-    msgid: int
+    msg: mc.MessageSpec
     encode: Callable[..., bytes]
-    pym_name: str
     cls: Any
-    fields: tuple[tuple[str, str, int], ...]
-    base_len: int
+
+    @property
+    def msgid(self) -> int:
+        return self.msg.msgid
+
+    @property
+    def pym_name(self) -> str:
+        """pymavlink's name of the message (its ``<name>_encode`` method)."""
+        return self.msg.name.lower()
+
+    @property
+    def fields(self) -> tuple[tuple[str, str, int], ...]:
+        known = self.msg.upstream_only
+        wire = [n for n, _ in self.msg.wire if n not in known]
+        return tuple((n, _KIND_OF_CODE[c], wire.index(n)) for n, c in self.msg.declared if n not in known)
 
 
+_MSG = {m.name: m for m in mc.SPECS}
 SPECS = {
-    "HEARTBEAT": Spec(
-        0,
-        mc.encode_heartbeat,
-        "heartbeat",
-        mc.Heartbeat,
-        (
-            ("type", "u8", 1),
-            ("autopilot", "u8", 2),
-            ("base_mode", "u8", 3),
-            ("custom_mode", "u32", 0),
-            ("system_status", "u8", 4),
-            ("mavlink_version", "u8", 5),
-        ),
-        9,
-    ),
-    "ATTITUDE": Spec(
-        30,
-        mc.encode_attitude,
-        "attitude",
-        mc.Attitude,
-        (
-            ("time_boot_ms", "u32", 0),
-            ("roll", "f32", 1),
-            ("pitch", "f32", 2),
-            ("yaw", "f32", 3),
-            ("rollspeed", "f32", 4),
-            ("pitchspeed", "f32", 5),
-            ("yawspeed", "f32", 6),
-        ),
-        28,
-    ),
-    "ATTITUDE_QUATERNION": Spec(
-        31,
-        mc.encode_attitude_quaternion,
-        "attitude_quaternion",
-        mc.AttitudeQuaternion,
-        (
-            ("time_boot_ms", "u32", 0),
-            ("q1", "f32", 1),
-            ("q2", "f32", 2),
-            ("q3", "f32", 3),
-            ("q4", "f32", 4),
-            ("rollspeed", "f32", 5),
-            ("pitchspeed", "f32", 6),
-            ("yawspeed", "f32", 7),
-            ("repr_offset_q", "f32x4", 8),
-        ),
-        48,
-    ),
-    "SET_ATTITUDE_TARGET": Spec(
-        82,
-        mc.encode_set_attitude_target,
-        "set_attitude_target",
-        mc.SetAttitudeTarget,
-        (
-            ("time_boot_ms", "u32", 0),
-            ("target_system", "u8", 6),
-            ("target_component", "u8", 7),
-            ("type_mask", "u8", 8),
-            ("q", "f32x4", 1),
-            ("body_roll_rate", "f32", 2),
-            ("body_pitch_rate", "f32", 3),
-            ("body_yaw_rate", "f32", 4),
-            ("thrust", "f32", 5),
-        ),
-        39,
-    ),
-    "ATTITUDE_TARGET": Spec(
-        83,
-        mc.encode_attitude_target,
-        "attitude_target",
-        mc.AttitudeTarget,
-        (
-            ("time_boot_ms", "u32", 0),
-            ("type_mask", "u8", 6),
-            ("q", "f32x4", 1),
-            ("body_roll_rate", "f32", 2),
-            ("body_pitch_rate", "f32", 3),
-            ("body_yaw_rate", "f32", 4),
-            ("thrust", "f32", 5),
-        ),
-        37,
-    ),
+    name: Spec(_MSG[name], encode, cls)
+    for name, encode, cls in (
+        ("HEARTBEAT", mc.encode_heartbeat, mc.Heartbeat),
+        ("ATTITUDE", mc.encode_attitude, mc.Attitude),
+        ("ATTITUDE_QUATERNION", mc.encode_attitude_quaternion, mc.AttitudeQuaternion),
+        ("SET_ATTITUDE_TARGET", mc.encode_set_attitude_target, mc.SetAttitudeTarget),
+        ("ATTITUDE_TARGET", mc.encode_attitude_target, mc.AttitudeTarget),
+    )
 }
 
 # float32 values: any bit pattern (NaNs with payloads, infinities, subnormals), doubles that the
@@ -227,18 +170,53 @@ def only_frame(buf: bytes) -> mc.Frame:
 # tables and CRC
 
 
-def test_tables_match_pymavlink() -> None:
-    for spec in SPECS.values():
-        cls = mavlink2.mavlink_map[spec.msgid]
-        assert mc.HOT_CRC_EXTRAS[spec.msgid] == cls.crc_extra
-        assert cls.unpacker.size == spec.base_len
-        assert [f for f, _, _ in spec.fields] == list(cls.fieldnames)
-        wire = sorted(spec.fields, key=lambda f: f[2])
-        assert [f for f, _, _ in wire] == list(cls.ordered_fieldnames)
-        assert list(spec.cls._fields[4:]) == list(cls.fieldnames) + (
-            ["thrust_body"] if spec.msgid == mc.MSG_ID_SET_ATTITUDE_TARGET else []
-        )
+_TYPE_OF_CODE = {"B": "uint8_t", "H": "uint16_t", "I": "uint32_t", "f": "float", "s": "char"}
+
+
+def crc_extra_of(spec: mc.MessageSpec) -> int:
+    """MAVLink's crc_extra, computed as its generator does (mavparse.py) from the spec alone:
+    X.25 over the name and, for each base field in wire order, its type, name and array length."""
+    data = (spec.name + " ").encode()
+    for name, code in spec.wire[: len(spec.fields)]:
+        data += f"{_TYPE_OF_CODE[code[-1]]} {name} ".encode() + bytes([int(code[:-1])] if code[:-1] else [])
+    crc = mavlink2.x25crc(data)
+    return int((crc.crc & 0xFF) ^ (crc.crc >> 8))
+
+
+@pytest.mark.parametrize("spec", mc.SPECS, ids=lambda s: s.name)
+def test_spec_equals_pymavlink(spec: mc.MessageSpec) -> None:
+    """Each spec is its message of pymavlink's ``common`` dialect: id, crc_extra, field names,
+    types and array lengths, wire order, struct and length (but for the extensions marked
+    ``upstream_only``, which that dialect lacks), so a spec cannot drift from MAVLink."""
+    cls = getattr(mavlink2, f"MAVLink_{spec.name.lower()}_message")
+    assert mavlink2.mavlink_map[spec.msgid] is cls
+    assert (cls.msgname, cls.id, cls.crc_extra) == (spec.name, spec.msgid, spec.crc_extra)
+    assert crc_extra_of(spec) == spec.crc_extra
+    declared = [(n, c) for n, c in spec.declared if n not in spec.upstream_only]
+    wire = [(n, c) for n, c in spec.wire if n not in spec.upstream_only]
+    assert [n for n, _ in declared] == list(cls.fieldnames)
+    assert [n for n, _ in wire] == list(cls.ordered_fieldnames)
+    types = dict(zip(cls.fieldnames, cls.fieldtypes, strict=True))
+    lengths = dict(zip(cls.ordered_fieldnames, cls.array_lengths, strict=True))  # in wire order
+    code_of = {t: c for c, t in _TYPE_OF_CODE.items()}
+    assert declared == [(n, f"{lengths[n] or ''}{code_of[types[n]]}") for n in cls.fieldnames]
+    assert "<" + "".join(c for _, c in wire) == cls.unpacker.format
+    extra = struct.calcsize("<" + "".join(c for n, c in spec.extensions if n in spec.upstream_only))
+    assert spec.length == spec.payload.size == cls.unpacker.size + extra
+
+
+def test_decoded_types_and_tables_follow_the_specs() -> None:
+    assert [s.msg.names for s in SPECS.values()] == [s.cls._fields[4:] for s in SPECS.values()]
+    assert dict(mc.HOT_CRC_EXTRAS) == {s.msgid: s.msg.crc_extra for s in SPECS.values()}
+    ids = (mc.MSG_ID_HEARTBEAT, mc.MSG_ID_ATTITUDE, mc.MSG_ID_ATTITUDE_QUATERNION,
+           mc.MSG_ID_SET_ATTITUDE_TARGET, mc.MSG_ID_ATTITUDE_TARGET, mc.MSG_ID_STATUSTEXT)
+    assert ids == tuple(m.msgid for m in mc.SPECS)
+    assert mc.PAYLOAD_SET_ATTITUDE_TARGET.size == 51 and mc.PAYLOAD_ATTITUDE_QUATERNION.size == 48
     assert dict(mc.COMMON_CRC_EXTRAS) == {c.id: c.crc_extra for c in mavlink2.mavlink_map.values()}
+    with pytest.raises(ValueError, match="distinct names"):
+        mc.MessageSpec("X", 1, 2, (("a", "B"), ("a", "f")))
+    with pytest.raises(ValueError, match="crc_extra = 256"):
+        mc.MessageSpec("X", 1, 256, (("a", "B"),))
 
 
 @settings(derandomize=True, max_examples=300, deadline=None)
@@ -707,7 +685,7 @@ def test_fuzz_random_bytes_never_raise() -> None:
 
 
 # ---------------------------------------------------------------------------------------------
-# bad arguments and the benchmark
+# bad arguments
 
 
 @pytest.mark.parametrize(
@@ -764,12 +742,3 @@ def test_float64_overflow_behaves_as_pymavlink() -> None:
         m.attitude_encode(0, 1e39, 0.0, 0.0, 0.0, 0.0, 0.0).pack(m)
     with pytest.raises(ValueError, match=r"ATTITUDE\.roll"):
         mc.encode_attitude(0, 0, 0, 0, 1e39, 0.0, 0.0, 0.0, 0.0, 0.0)
-
-
-def test_bench_codec_sanity() -> None:
-    res = mc.bench_codec(n=100, repeats=1)
-    keys: Sequence[str] = [f"{w}_{p}_us" for w in ("ours", "pymavlink") for p in ("encode", "parse", "total")]
-    assert set(res) == {*keys, "speedup"}
-    assert all(math.isfinite(v) and v > 0 for v in res.values())
-    with pytest.raises(ValueError):
-        mc.bench_codec(n=0)
