@@ -54,6 +54,10 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
                          "allocations per tick")
     bf.add_argument("--quick", action="store_true", help="fewer repetitions (seconds)")
     bf.add_argument("--json", action="store_true", help="also print the figures as JSON")
+    bc = bsub.add_parser("codec", help="the hot MAVLink codec against pymavlink: encode + parse "
+                         "of one agent-tick's messages, source and compiled")
+    bc.add_argument("--quick", action="store_true", help="fewer repetitions (seconds)")
+    bc.add_argument("--json", action="store_true", help="also print the figures as JSON")
     bz = bsub.add_parser("fuzz", help="seeded fuzzing of the vehicle, offboard link, CAN and "
                          "Zenoh inputs over their real transports, then a fuzzed lockstep fleet")
     bz.add_argument("--quick", action="store_true", help="2*10^4 MAVLink frames (seconds)")
@@ -110,6 +114,13 @@ def run(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         if a.json:
             print(json.dumps(figs, indent=2))
         return 0
+    if a.what == "codec":
+        from fta_hil.bench.codec import run_bench_codec
+
+        codec = run_bench_codec(quick=a.quick)
+        if a.json:
+            print(json.dumps(codec, indent=2))
+        return 0
     if a.what == "fuzz":
         from fta_hil.fuzz.targets import run_fuzz
 
@@ -120,7 +131,7 @@ def run(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         print(json.dumps(rep.as_dict(), indent=2) if a.json else rep.format())
         return 0 if rep.ok else 1
     if a.what != "sim":
-        raise ConfigError("bench", a.what, "sim | discrete | firmware | fleet | faults | fuzz | soak")
+        raise ConfigError("bench", a.what, "sim | discrete | firmware | codec | fleet | faults | fuzz | soak")
     from fta_hil.bench.sim import run_bench_sim
 
     figures = run_bench_sim(quick=a.quick)
