@@ -122,7 +122,7 @@ def run(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
             print(json.dumps(codec, indent=2))
         return 0
     if a.what == "fuzz":
-        from fta_hil.fuzz.targets import run_fuzz
+        from fta_hil.fuzz.run import run_fuzz
 
         if a.count is not None and a.count < 10:
             raise ConfigError("--count", a.count, "an integer >= 10 (MAVLink frames)")

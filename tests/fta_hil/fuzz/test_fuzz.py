@@ -21,7 +21,11 @@ from bridge.mesh.can_bus import CanBus, CanConfig, open_can, state_frame
 from bridge.net import Endpoint, UdpLink, free_udp_port
 from firmware_model.params import PARAMS, ParamStore
 from fta_hil.cli import main
-from fta_hil.fuzz.targets import targets as fuzz
+from fta_hil.fuzz.can import fuzz_can
+from fta_hil.fuzz.fleet import fuzz_fleet
+from fta_hil.fuzz.frames import MavFuzzer, accepted_end, defuse, mav1_frame, mav2_frame
+from fta_hil.fuzz.udp import fuzz_offboard, fuzz_vehicle
+from fta_hil.fuzz.zenoh import fuzz_zenoh, fuzz_zenoh_decode
 
 
 class _State:
@@ -92,20 +96,20 @@ def test_frames_are_pymavlink_frames() -> None:
     mav = mav2.MAVLink(None, srcSystem=255, srcComponent=190)
     want = mav.param_set_encode(3, 1, b"FTA_GAIN", 2.5, mav2.MAV_PARAM_TYPE_REAL32).pack(mav)
     payload = struct.pack("<fBB16sB", 2.5, 3, 1, b"FTA_GAIN", mav2.MAV_PARAM_TYPE_REAL32)
-    assert fuzz.mav2_frame(23, payload, seq=0) == want
+    assert mav2_frame(23, payload, seq=0) == want
     rx = mav2.MAVLink(None)
     rx.robust_parsing = True
-    (m1,) = rx.parse_buffer(fuzz.mav1_frame(23, payload, seq=9, sysid=7, compid=8))
+    (m1,) = rx.parse_buffer(mav1_frame(23, payload, seq=9, sysid=7, compid=8))
     assert m1.get_type() == "PARAM_SET" and m1.param_id == "FTA_GAIN" and m1.param_value == 2.5
     assert (m1.get_srcSystem(), m1.get_srcComponent(), m1.get_seq()) == (7, 8, 9)
-    signed = fuzz.mav2_frame(23, payload, incompat=1, signature=bytes(13))
+    signed = mav2_frame(23, payload, incompat=1, signature=bytes(13))
     (m2,) = rx.parse_buffer(signed)
     assert m2.get_type() == "PARAM_SET" and len(signed) == len(want) + 13
 
 
 def test_fuzzer_is_seeded() -> None:
-    a = fuzz.MavFuzzer(random.Random(5), 3)
-    b = fuzz.MavFuzzer(random.Random(5), 3)
+    a = MavFuzzer(random.Random(5), 3)
+    b = MavFuzzer(random.Random(5), 3)
     da = [a.datagram().data for _ in range(300)]
     assert da == [b.datagram().data for _ in range(300)]
     assert len(set(da)) > 250
@@ -114,7 +118,7 @@ def test_fuzzer_is_seeded() -> None:
 def test_every_intact_valid_frame_is_found_by_the_parser() -> None:
     """The oracle agrees with the codec datagram by datagram: the valid frames a datagram
     claims are exactly the ones decoded (hot ids) and a corrupted one always costs a reject."""
-    fz = fuzz.MavFuzzer(random.Random(11), 3)
+    fz = MavFuzzer(random.Random(11), 3)
     parser = FastParser()
     found = claimed = corrupt = 0
     for _ in range(3000):
@@ -135,17 +139,17 @@ def test_every_intact_valid_frame_is_found_by_the_parser() -> None:
 def test_accepted_end_and_defuse() -> None:
     good = encode_set_attitude_target(0, 255, 190, 1, 3, 1, TYPE_MASK_BODY_RATES,
                                       (1.0, 0.0, 0.0, 0.0), 0.1, 0.2, 0.3, 0.0)
-    assert fuzz.accepted_end(good, 0, resyncing=False) == len(good)
-    assert fuzz.accepted_end(good[:-1] + bytes([good[-1] ^ 1]), 0, resyncing=False) == -1
+    assert accepted_end(good, 0, resyncing=False) == len(good)
+    assert accepted_end(good[:-1] + bytes([good[-1] ^ 1]), 0, resyncing=False) == -1
     # a cut header whose message id bytes come from the next frame: an id outside the dialect,
     # taken at its length byte; it would swallow the valid frame after it
     cut = good[:7]
     data = cut + good
-    assert fuzz.accepted_end(data, 0, resyncing=False) == 10 + good[1] + 2
+    assert accepted_end(data, 0, resyncing=False) == 10 + good[1] + 2
     frames, _, _ = parse_frames(data)
     assert not any(type(f) is SetAttitudeTarget for f in frames)  # swallowed: by design
     parts, kinds = [cut, good], ["truncate", "valid"]
-    fuzz._defuse(parts, kinds, random.Random(0))
+    defuse(parts, kinds, random.Random(0))
     assert kinds == ["magic", "valid"] and parts[1] == good and parts[0][0] not in (0xFD, 0xFE)
     frames, _, rej = parse_frames(b"".join(parts))
     assert [type(f) for f in frames] == [SetAttitudeTarget] and rej.bad_magic == 1
@@ -247,7 +251,7 @@ def test_can_foreign_frame_does_not_stall_a_poll() -> None:
 
 
 def test_fuzz_vehicle_gcs_small() -> None:
-    rep = fuzz.fuzz_vehicle(3000, seed=1, link="gcs")
+    rep = fuzz_vehicle(3000, seed=1, link="gcs")
     assert rep.ok, rep.failures
     assert rep.frames >= 3000 and rep.datagrams > 500
     assert rep.counters["received"] == rep.valid_sent > 1000  # every intact frame, no more
@@ -256,13 +260,13 @@ def test_fuzz_vehicle_gcs_small() -> None:
 
 
 def test_fuzz_offboard_link_small() -> None:
-    rep = fuzz.fuzz_offboard(2000, seed=2)
+    rep = fuzz_offboard(2000, seed=2)
     assert rep.ok, rep.failures
     assert rep.counters["samples"] > 300 and rep.rejects["offboard.bad"] > 300
 
 
 def test_fuzz_can_small() -> None:
-    rep = fuzz.fuzz_can(2048, seed=3)
+    rep = fuzz_can(2048, seed=3)
     assert rep.ok, rep.failures
     assert rep.frames == 2048
     # every frame of this fleet's id space landed in exactly one counter
@@ -273,10 +277,10 @@ def test_fuzz_can_small() -> None:
 
 
 def test_fuzz_zenoh_small() -> None:
-    dec = fuzz.fuzz_zenoh_decode(3000, seed=4)
+    dec = fuzz_zenoh_decode(3000, seed=4)
     assert dec.ok and set(dec.rejects) == {"length", "version", "flags"}
     assert dec.counters["decoded"] + sum(dec.rejects.values()) == 3000
-    rep = fuzz.fuzz_zenoh(600, seed=4)
+    rep = fuzz_zenoh(600, seed=4)
     assert rep.ok, rep.failures
     assert rep.frames == 600
     for kind in ("length", "version", "flags", "sender", "nonfinite", "range"):
@@ -284,7 +288,7 @@ def test_fuzz_zenoh_small() -> None:
 
 
 def test_fuzzed_lockstep_fleet_equals_the_reference_and_converges() -> None:
-    rep = fuzz.fuzz_fleet(250, seed=5)
+    rep = fuzz_fleet(250, seed=5)
     assert rep.ok, rep.failures
     assert rep.counters["ticks"] == 250 and rep.counters["bit_equal_to_reference"] == 1
     assert rep.datagrams == 250 * 3 * 4 and rep.rejects["vehicle.bad_frames"] > 500
