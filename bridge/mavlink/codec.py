@@ -735,6 +735,9 @@ def _scan(
     ``final`` is False) and whether the scan was resynchronising there. ``resyncing`` is True
     after bytes were discarded: until a frame is accepted again, a frame whose CRC cannot be
     checked (unknown crc_extra) cannot be told from noise and is skipped as ``unverified``.
+
+    One long function on purpose: this loop is the receive path of every frame, and a helper
+    call per frame (header, CRC, dispatch) would cost more than the body it would hold.
     """
     n = len(buf)
     i = 0
