@@ -15,6 +15,8 @@ The wire order (MAVLink sorts the base fields by type size), the payload structs
 are derived from it; the decoded named tuples are checked against it at import, and a test
 checks every spec against pymavlink's ``common`` dialect. The encoders and decoders themselves
 are written out by hand, one per message: a generic one driven by the spec would be slower.
+Adding a message: its spec in :data:`SPECS`, its encoder, and, when it is decoded too, its
+named tuple and decoder in the decoder table (which checks the two agree).
 
 Frame: ``0xFD, len, incompat_flags, compat_flags, seq, sysid, compid, msgid (3 bytes, LE)``,
 the payload with trailing zero bytes removed (at least one byte kept), then the X.25
