@@ -6,37 +6,46 @@ or ``"f"`` (float); names are at most 16 characters (MAVLink ``param_id``). :cla
 holds one agent's values in a fixed array and refuses unknown names, wrong types and values
 outside ``[min, max]`` with a message naming the parameter, the value and the range.
 
-Portable: imports only ``array`` and ``math``; runs unchanged under MicroPython.
+Portable: imports only ``array``, ``math`` and the law tables (``laws``); runs unchanged under
+MicroPython.
 """
 
 import array
 import math
 
-# Enumerations used by the table (kept as plain ints for MAVLink and the firmware).
-PROTO_DIRECTION = 1  # protocol 1: f_i(sum_j a_ij (x_j - x_i))
-PROTO_COMPONENT = 2  # protocol 2: sum_j a_ij sign_c(x_j - x_i)
-LAW_SIGN = 0
-LAW_LINEAR = 1
-LAW_SATURATED = 2
-DISC_PLAIN = 0  # the paper's sign held over one period
-DISC_BOUNDARY = 1  # boundary layer: g u / max(|u|, width)
-DISC_IMPLICIT = 2  # implicit step on SO(3) with a capture zone
-QUANT_NONE = 0  # float64 commands
-QUANT_INT16 = 1  # int16 counts of FTA_RATE_MAX per axis
-QUANT_LEVELS = 2  # FTA_QUANT_LVL levels per axis between -FTA_RATE_MAX and +FTA_RATE_MAX
-QUANT_FLOAT32 = 3  # IEEE float32 (what MAVLink SET_ATTITUDE_TARGET carries)
+# The codes of FTA_PROTOCOL, FTA_LAW, FTA_DISC and FTA_QUANT are those of the law tables
+# (``laws``), re-exported here for the parameter table's users.
+from .laws import (
+    CODE,
+    DISCS,
+    LAWS,
+    PROTOCOLS,
+    QUANTS,
+)
+from .laws import DISC_BOUNDARY as DISC_BOUNDARY
+from .laws import DISC_IMPLICIT as DISC_IMPLICIT
+from .laws import DISC_PLAIN as DISC_PLAIN
+from .laws import LAW_LINEAR as LAW_LINEAR
+from .laws import LAW_SATURATED as LAW_SATURATED
+from .laws import LAW_SIGN as LAW_SIGN
+from .laws import PROTO_COMPONENT as PROTO_COMPONENT
+from .laws import PROTO_DIRECTION as PROTO_DIRECTION
+from .laws import QUANT_FLOAT32 as QUANT_FLOAT32
+from .laws import QUANT_INT16 as QUANT_INT16
+from .laws import QUANT_LEVELS as QUANT_LEVELS
+from .laws import QUANT_NONE as QUANT_NONE
 
 # name, type, default, min, max, unit, description
 PARAMS = (
-    ("FTA_PROTOCOL", "i", 1, 1, 2, "",
+    ("FTA_PROTOCOL", "i", 1, PROTOCOLS[0][CODE], PROTOCOLS[-1][CODE], "",
      "Protocol: 1 direction-preserving f_i of the neighbour sum, 2 component-wise sign per edge"),
-    ("FTA_LAW", "i", 0, 0, 2, "",
+    ("FTA_LAW", "i", 0, LAWS[0][CODE], LAWS[-1][CODE], "",
      "Protocol 1 map f_i: 0 sign (agent not in I_c), 1 linear, 2 saturated linear (in I_c)"),
     ("FTA_GAIN", "f", 1.0, 1e-6, 100.0, "rad/s",
      "Sign gain g: rate of a sign agent (protocol 1) or per edge and axis (protocol 2)"),
     ("FTA_LIN_GAIN", "f", 1.0, 1e-6, 1000.0, "1/s", "Slope k of the linear and saturated maps"),
     ("FTA_LIN_LIMIT", "f", 10.0, 1e-6, 100.0, "rad/s", "Rate limit of the saturated map"),
-    ("FTA_DISC", "i", 0, 0, 2, "",
+    ("FTA_DISC", "i", 0, DISCS[0][CODE], DISCS[-1][CODE], "",
      "Discretisation of the sign: 0 plain (chatters ~g*h), 1 boundary layer, 2 implicit SO(3) step"),
     ("FTA_BL_WIDTH", "f", 0.01, 1e-9, 10.0, "rad",
      "Boundary-layer width: g*u/max(|u|, width) (asymptotic inside the layer)"),
@@ -48,7 +57,7 @@ PARAMS = (
     ("FTA_ZERO_TOL", "f", 0.0, 0.0, 1.0, "rad", "Plain sign: sign(u) = 0 for |u| <= this"),
     ("FTA_RATE_MAX", "f", 8.0, 1e-3, 100.0, "rad/s",
      "Actuator full scale: commands are saturated (direction preserved) to this norm per axis"),
-    ("FTA_QUANT", "i", 0, 0, 3, "",
+    ("FTA_QUANT", "i", 0, QUANTS[0][CODE], QUANTS[-1][CODE], "",
      "Command quantiser: 0 none, 1 int16 counts of RATE_MAX, 2 QUANT_LVL levels, 3 float32"),
     ("FTA_QUANT_LVL", "i", 7, 3, 65535, "", "Levels per axis for FTA_QUANT = 2 (odd: includes 0)"),
     ("FTA_RATE_DIV", "i", 1, 1, 10000, "ticks", "Control period in base ticks (runs when tick % DIV == 0)"),

@@ -237,13 +237,15 @@ def write_fleet_plots(res: Any, out: Path) -> PlotPaths:
 
 def _fleet_verdict(spec: Any) -> Verdict | None:
     """What the theory says about the fleet's configuration (as its summary does)."""
+    from firmware_model import laws as fwl
     from fta_hil.core.protocols import Protocol
     from fta_hil.core.theory import assess
 
     params = spec.params
     gain = min(float(p["FTA_GAIN"]) for p in params)
-    if int(params[0].get("FTA_PROTOCOL", 1)) == 1:
-        lip = [i for i, p in enumerate(params) if int(p.get("FTA_LAW", 0)) != 0]
+    if int(params[0].get("FTA_PROTOCOL", 1)) == fwl.PROTO_DIRECTION:
+        lip = [i for i, p in enumerate(params) if fwl.flag(
+            fwl.LAWS, fwl.name_of(fwl.LAWS, int(p.get("FTA_LAW", fwl.LAW_SIGN))), fwl.LIPSCHITZ)]
         proto = Protocol.protocol1(spec.n, lipschitz_agents=lip, gain=gain)
     else:
         proto = Protocol.protocol2(spec.n, gain=gain)

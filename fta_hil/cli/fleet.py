@@ -10,6 +10,7 @@ from pathlib import Path
 
 from fta_hil.cli.args import agent_list, int_in, nonneg_float, positive_float, subparser
 from fta_hil.cli.simulate import scenario_from_args
+from fta_hil.core.protocols import DISC_KINDS
 from fta_hil.core.scenarios import SCENARIOS
 from fta_hil.errors import ConfigError
 
@@ -63,7 +64,7 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     f.add_argument("--zenoh-mode", choices=("peer", "router"), default="peer",
                    help="peer: workers connect to the workers of their neighbours; router: "
                    "one router session in the launcher (default peer)")
-    f.add_argument("--discretisation", choices=("plain", "boundary", "implicit"),
+    f.add_argument("--discretisation", choices=DISC_KINDS,
                    default="implicit", help="of the sign law in the firmware (default implicit)")
     f.add_argument("--gcs-port", type=int_in("--gcs-port", 1024, 65535), default=14550,
                    help="ground-station UDP port on 127.0.0.1 (default 14550)")

@@ -11,7 +11,7 @@ import numpy as np
 
 from fta_hil.cli.args import agent_list, positive_float
 from fta_hil.core.graphs import parse_graph
-from fta_hil.core.protocols import Protocol
+from fta_hil.core.protocols import LIPSCHITZ_KINDS, Protocol
 from fta_hil.core.scenarios import SCENARIOS, Scenario, build_scenario, random_rotvecs
 from fta_hil.errors import ConfigError
 from fta_hil.sim.engine import ProgressBar, SimConfig
@@ -34,7 +34,7 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     s.add_argument("--lipschitz-agents", type=agent_list, default=[0],
                    help="0-based agents in I_c (protocol 1), comma-separated; '' for none "
                    "(default 0)")
-    s.add_argument("--lipschitz-kind", choices=("linear", "saturated"), default="linear",
+    s.add_argument("--lipschitz-kind", choices=LIPSCHITZ_KINDS, default="linear",
                    help="the Lipschitz agents' map: linear k u, or saturated at --limit "
                    "(default linear)")
     s.add_argument("--lipschitz-gain", type=positive_float("--lipschitz-gain"), default=1.0,

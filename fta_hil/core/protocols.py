@@ -24,18 +24,21 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
-from typing import Literal
+from typing import Literal, cast
 
 import numpy as np
 import scipy.sparse as sp
 from numpy.typing import NDArray
 
+from firmware_model import laws as fw
 from fta_hil.core.graphs import Graph
 from fta_hil.errors import ConfigError
 
 __all__ = [
     "DISC_KINDS",
     "LAW_KINDS",
+    "LIPSCHITZ_KINDS",
+    "PROTOCOL_NUMBERS",
     "QUANT_KINDS",
     "Actuator",
     "AgentLaw",
@@ -46,9 +49,17 @@ __all__ = [
     "neighbour_sums",
 ]
 
+# The names and codes of protocols, laws, discretisations and quantisers are those of the law
+# tables (``firmware_model.laws``); the Literal types below spell the same names for the type
+# checker (tests/test_laws.py keeps them equal to the tables).
+ProtocolNumber = Literal[1, 2]
 LawKind = Literal["sign", "linear", "saturated"]
-LAW_KINDS: tuple[LawKind, ...] = ("sign", "linear", "saturated")
-LAW_CODE = {"sign": 0, "linear": 1, "saturated": 2}
+PROTOCOL_NUMBERS: tuple[int, ...] = fw.codes(fw.PROTOCOLS)
+LAW_KINDS = cast("tuple[LawKind, ...]", fw.names(fw.LAWS))
+_LAW_CODE = {name: fw.code(fw.LAWS, name) for name in LAW_KINDS}
+_LIPSCHITZ = frozenset(name for name in LAW_KINDS if fw.flag(fw.LAWS, name, fw.LIPSCHITZ))
+#: The maps of agents in ``I_c``.
+LIPSCHITZ_KINDS: tuple[LawKind, ...] = tuple(name for name in LAW_KINDS if name in _LIPSCHITZ)
 Array = NDArray[np.float64]
 
 
@@ -82,13 +93,15 @@ class AgentLaw:
     @property
     def lipschitz(self) -> bool:
         """True when this agent belongs to ``I_c`` (Assumption 1 (i))."""
-        return self.kind != "sign"
+        return self.kind in _LIPSCHITZ
 
 
 DiscKind = Literal["plain", "boundary", "implicit"]
 QuantKind = Literal["none", "int16", "levels", "float32"]
-DISC_KINDS: tuple[DiscKind, ...] = ("plain", "boundary", "implicit")
-QUANT_KINDS: tuple[QuantKind, ...] = ("none", "int16", "levels", "float32")
+DISC_KINDS = cast("tuple[DiscKind, ...]", fw.names(fw.DISCS))
+QUANT_KINDS = cast("tuple[QuantKind, ...]", fw.names(fw.QUANTS))
+_DISC_CODE = {name: fw.code(fw.DISCS, name) for name in DISC_KINDS}
+_FULL_SCALE = frozenset(name for name in QUANT_KINDS if fw.flag(fw.QUANTS, name, fw.FULL_SCALE))
 
 
 @dataclass(frozen=True)
@@ -140,7 +153,7 @@ class Actuator:
             raise ConfigError("actuator.rate_max", self.rate_max, "a finite number > 0 (rad/s) or inf")
         if self.quantiser not in QUANT_KINDS:
             raise ConfigError("actuator.quantiser", self.quantiser, " | ".join(QUANT_KINDS))
-        if self.quantiser in ("int16", "levels") and self.rate_max == math.inf:
+        if self.quantiser in _FULL_SCALE and self.rate_max == math.inf:
             raise ConfigError("actuator.rate_max", self.rate_max, "finite: it is the quantiser's full scale")
         if isinstance(self.levels, bool) or not isinstance(self.levels, int) or self.levels < 3:
             raise ConfigError("actuator.levels", self.levels, "an integer >= 3")
@@ -156,7 +169,7 @@ class Protocol:
     (the sliding-consensus selection of Example 1, simulator only).
     """
 
-    number: Literal[1, 2]
+    number: ProtocolNumber
     laws: tuple[AgentLaw, ...] = ()
     gains: tuple[float, ...] = ()
     sign_zero: Literal["zero", "radial"] = "zero"
@@ -168,8 +181,8 @@ class Protocol:
     def __post_init__(self) -> None:
         # a fresh cache per instance (dataclasses.replace would otherwise share the old one)
         object.__setattr__(self, "_arrays", {})
-        if self.number not in (1, 2):
-            raise ConfigError("protocol", self.number, "1 or 2")
+        if self.number not in PROTOCOL_NUMBERS:
+            raise ConfigError("protocol", self.number, " or ".join(map(str, PROTOCOL_NUMBERS)))
         if self.number == 1 and not self.laws:
             raise ConfigError("protocol.laws", self.laws, "one law per agent for protocol 1")
         if self.number == 2:
@@ -223,8 +236,8 @@ class Protocol:
         zero_tol: float = 0.0,
     ) -> Protocol:
         """Protocol 1 with ``sign`` at gain ``gain`` everywhere except ``lipschitz_agents``."""
-        if lipschitz_kind == "sign":
-            raise ConfigError("lipschitz_kind", lipschitz_kind, "linear | saturated")
+        if lipschitz_kind in LAW_KINDS and lipschitz_kind not in LIPSCHITZ_KINDS:
+            raise ConfigError("lipschitz_kind", lipschitz_kind, " | ".join(LIPSCHITZ_KINDS))
         lip = set()
         for a in lipschitz_agents:
             if isinstance(a, bool) or not isinstance(a, (int, np.integer)) or not 0 <= a < n:
@@ -252,10 +265,11 @@ class Protocol:
         return tuple(i for i, law in enumerate(self.laws) if law.lipschitz)
 
     def arrays(self) -> tuple[NDArray[np.int8], Array, Array]:
-        """Per-agent ``(kind_code, gain, limit)`` arrays (sign = 0, linear = 1, saturated = 2)."""
+        """Per-agent ``(kind_code, gain, limit)`` arrays (codes of ``firmware_model.laws.LAWS``)."""
         if not self._arrays:
+            _refuse_unimplemented(self)
             if self.number == 1:
-                code = np.array([LAW_CODE[law.kind] for law in self.laws], dtype=np.float64)
+                code = np.array([_LAW_CODE[law.kind] for law in self.laws], dtype=np.float64)
                 gain = np.array([law.gain for law in self.laws])
                 lim = np.array([law.limit for law in self.laws])
             else:
@@ -265,7 +279,7 @@ class Protocol:
             discs = [self.disc_of(i) for i in range(self.n)]
             self._arrays.update(
                 code=code, gain=gain, limit=lim,
-                disc=np.array([DISC_KINDS.index(d.kind) for d in discs]),
+                disc=np.array([_DISC_CODE[d.kind] for d in discs]),
                 width=np.array([d.width for d in discs]),
                 capk=np.array([d.capture_k for d in discs]),
                 relax=np.array([self.relax_of(i) for i in range(self.n)]),
@@ -279,7 +293,7 @@ class Protocol:
         code, gain, _ = self.arrays()
         if self.number == 2:
             return np.asarray(gain * graph.degree * math.sqrt(3.0))
-        return np.where(code == 0, gain, 0.0)
+        return np.where(code == fw.LAW_SIGN, gain, 0.0)
 
     def describe(self) -> str:
         if self.number == 2:
@@ -381,7 +395,32 @@ def apply_actuator(actuator: Actuator, omega: Array) -> Array:
         out = _round_half_away(out * f) / f
     elif actuator.quantiser == "float32":
         out = out.astype(np.float32).astype(np.float64)
+    elif actuator.quantiser != "none":  # a quantiser of the tables with no branch here
+        raise ConfigError("actuator.quantiser", actuator.quantiser,
+                          "one the numpy law (fta_hil.core.protocols.apply_actuator) implements")
     return np.asarray(out)
+
+
+#: The codes of the law tables (``firmware_model.laws``) that :func:`compute_rates` implements
+#: (the quantisers: :func:`apply_actuator`'s branches); a protocol using any other is refused,
+#: never run as another.
+_IMPLEMENTED_LAWS = (fw.LAW_SIGN, fw.LAW_LINEAR, fw.LAW_SATURATED)
+_IMPLEMENTED_DISCS = (fw.DISC_PLAIN, fw.DISC_BOUNDARY, fw.DISC_IMPLICIT)
+
+
+def _refuse_unimplemented(protocol: Protocol) -> None:
+    """ConfigError when ``protocol`` uses a law, discretisation or quantiser of the tables that
+    the numpy law does not implement (a row added to ``firmware_model.laws`` before its code)."""
+    where = "one the numpy law (fta_hil.core.protocols.compute_rates) implements"
+    if protocol.number not in (fw.PROTO_DIRECTION, fw.PROTO_COMPONENT):
+        raise ConfigError("protocol", protocol.number, where)
+    if protocol.number == fw.PROTO_DIRECTION:
+        for law in protocol.laws:
+            if _LAW_CODE[law.kind] not in _IMPLEMENTED_LAWS:
+                raise ConfigError("law.kind", law.kind, where)
+    for d in protocol.discs:
+        if _DISC_CODE[d.kind] not in _IMPLEMENTED_DISCS:
+            raise ConfigError("discretisation", d.kind, where)
 
 
 def compute_rates(
@@ -400,7 +439,7 @@ def compute_rates(
     """
     code, gain, limit = protocol.arrays()
     dk = protocol._arrays["disc"]
-    implicit = dk == 2
+    implicit = dk == fw.DISC_IMPLICIT
     if np.any(implicit) and dt is None:
         raise ConfigError("dt", dt, "the control period (s): the implicit step needs it")
     if protocol.number == 2:
@@ -412,16 +451,16 @@ def compute_rates(
     u = neighbour_sums(graph, x)
     nu = np.sqrt(u[:, 0] * u[:, 0] + u[:, 1] * u[:, 1] + u[:, 2] * u[:, 2])
     omega = np.empty_like(u)
-    sgn = code == 0
+    sgn = code == fw.LAW_SIGN
     if np.any(sgn):
         width = protocol._arrays["width"]
         with np.errstate(invalid="ignore", divide="ignore"):
             s_plain = np.where((nu > protocol.zero_tol) & (nu > 0.0), gain / nu, 0.0)
             s_bl = gain / np.where(nu > width, nu, width)
-        s = np.where(dk == 1, s_bl, s_plain)
+        s = np.where(dk == fw.DISC_BOUNDARY, s_bl, s_plain)
         unit_scaled = s[:, None] * u
         if protocol.sign_zero == "radial":
-            at_zero = (nu <= protocol.zero_tol) & (dk == 0)
+            at_zero = (nu <= protocol.zero_tol) & (dk == fw.DISC_PLAIN)
             nx = np.linalg.norm(x, axis=1)
             with np.errstate(invalid="ignore", divide="ignore"):
                 radial = np.where(nx[:, None] > 0, gain[:, None] * x / nx[:, None], 0.0)
@@ -429,7 +468,7 @@ def compute_rates(
         omega[sgn] = unit_scaled[sgn]
         if np.any(implicit & sgn):
             _implicit(protocol, graph, x, q, dt, implicit & sgn, gain, u, omega)
-    lin = ~sgn
+    lin = ~sgn  # linear and saturated: _refuse_unimplemented let no other code through
     if np.any(lin):
         v = gain[lin, None] * u[lin]
         nv = np.sqrt(v[:, 0] * v[:, 0] + v[:, 1] * v[:, 1] + v[:, 2] * v[:, 2])

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from firmware_model import laws as fwl
 from firmware_model import params as fwp
 from firmware_model.controller import Controller
 from fta_hil.core import so3
@@ -30,10 +31,6 @@ from fta_hil.sim.engine import _plant_step
 __all__ = ["ReferenceFleet", "WireModel", "params_for_agent", "run_reference"]
 
 Array = NDArray[np.float64]
-_DISC = {"plain": fwp.DISC_PLAIN, "boundary": fwp.DISC_BOUNDARY, "implicit": fwp.DISC_IMPLICIT}
-_QUANT = {"none": fwp.QUANT_NONE, "int16": fwp.QUANT_INT16, "levels": fwp.QUANT_LEVELS,
-          "float32": fwp.QUANT_FLOAT32}
-_LAW = {"sign": fwp.LAW_SIGN, "linear": fwp.LAW_LINEAR, "saturated": fwp.LAW_SATURATED}
 
 
 def params_for_agent(protocol: Protocol, i: int, *, base_hz: float, rate_div: int = 1,
@@ -47,27 +44,28 @@ def params_for_agent(protocol: Protocol, i: int, *, base_hz: float, rate_div: in
     a = protocol.actuator
     over: dict[str, float] = {
         "FTA_PROTOCOL": protocol.number,
-        "FTA_DISC": _DISC[d.kind],
+        "FTA_DISC": fwl.code(fwl.DISCS, d.kind),
         "FTA_BL_WIDTH": d.width,
         "FTA_CAPTURE_K": d.capture_k,
         "FTA_RELAX": protocol.relax_of(i),
         "FTA_ZERO_TOL": protocol.zero_tol,
         "FTA_RATE_MAX": min(a.rate_max, 100.0),
-        "FTA_QUANT": _QUANT[a.quantiser],
+        "FTA_QUANT": fwl.code(fwl.QUANTS, a.quantiser),
         "FTA_QUANT_LVL": a.levels,
         "FTA_RATE_DIV": rate_div,
         "FTA_BASE_HZ": base_hz,
         "FTA_STALE_TCK": stale_ticks,
     }
-    if protocol.number == 1:
+    if protocol.number == fwl.PROTO_DIRECTION:
         law = protocol.laws[i]
-        over["FTA_LAW"] = _LAW[law.kind]
-        if law.kind == "sign":
-            over["FTA_GAIN"] = law.gain
-        else:
-            over["FTA_LIN_GAIN"] = law.gain
-            if law.kind == "saturated":
-                over["FTA_LIN_LIMIT"] = law.limit
+        over["FTA_LAW"] = fwl.code(fwl.LAWS, law.kind)
+        over[fwl.text(fwl.LAWS, law.kind, fwl.GAIN_PARAM)] = law.gain
+        limit = fwl.text(fwl.LAWS, law.kind, fwl.LIMIT_PARAM)
+        if limit:
+            over[limit] = law.limit
+        elif law.limit != math.inf and law.lipschitz:  # the numpy law would cap it at the limit
+            raise ConfigError(f"agent {i} law.limit", law.limit,
+                              f"inf: the firmware's {law.kind} map has no rate limit")
     else:
         over["FTA_GAIN"] = protocol.gains[i]
     try:

@@ -53,6 +53,7 @@ import numba
 import numpy as np
 from numpy.typing import NDArray
 
+from firmware_model import laws as fw
 from fta_hil.core import so3
 from fta_hil.core.graphs import Graph
 from fta_hil.core.protocols import Protocol
@@ -70,6 +71,13 @@ SMALL_MAX_AGENTS = 64
 BLOCK = 512
 # Same switch point as fta_hil.core.so3._SMALL for the series of sin(t)/t.
 _SMALL = 1e-2
+# codes of the law tables (numba freezes globals into the compiled kernels)
+_PROTO_DIRECTION = fw.PROTO_DIRECTION
+_PROTO_COMPONENT = fw.PROTO_COMPONENT
+_LAW_SIGN = fw.LAW_SIGN
+#: The protocol-1 maps ``_law`` implements (``linear`` and ``saturated`` by one formula with the
+#: agent's limit); a protocol with any other is refused, never run as another.
+_KERNEL_LAWS = (fw.LAW_SIGN, fw.LAW_LINEAR, fw.LAW_SATURATED)
 
 # atan on [0, inf): Cephes' ranges (0.66, tan(3 pi / 8)) and rational approximation.
 _T3P8 = 2.41421356237309504880
@@ -131,7 +139,7 @@ def _neighbour_sum(
     u0 = 0.0
     u1 = 0.0
     u2 = 0.0
-    if number == 1:
+    if number == _PROTO_DIRECTION:
         for p in range(indptr[i], indptr[i + 1]):
             j = indices[p]
             w = data[p]
@@ -157,11 +165,11 @@ def _law(
     """``omega_i`` (rad/s) from the neighbour sum, operation by operation as
     ``protocols.compute_rates`` for a plain protocol (non-finite rates become 0)."""
     g = gain[i]
-    if number == 2:
+    if number == _PROTO_COMPONENT:
         r0 = g * u0
         r1 = g * u1
         r2 = g * u2
-    elif code[i] == 0:
+    elif code[i] == _LAW_SIGN:
         nu = math.sqrt(u0 * u0 + u1 * u1 + u2 * u2)
         if radial and nu <= zero_tol:
             nx = math.sqrt(x0 * x0 + x1 * x1 + x2 * x2)
@@ -302,7 +310,7 @@ def _step_fast(
                 u0 = 0.0
                 u1 = 0.0
                 u2 = 0.0
-                if number == 1:
+                if number == _PROTO_DIRECTION:
                     for p in range(indptr[i], indptr[i + 1]):
                         j = indices[p]
                         w = data[p]
@@ -319,7 +327,7 @@ def _step_fast(
                 U0s[t, i - lo] = u0
                 U1s[t, i - lo] = u1
                 U2s[t, i - lo] = u2
-            if number == 1:
+            if number == _PROTO_DIRECTION:
                 for i in range(lo, hi):
                     u0 = U0s[t, i - lo]
                     u1 = U1s[t, i - lo]
@@ -349,7 +357,7 @@ def _step_fast(
                 v0 = gi * U0s[t, i - lo]
                 v1 = gi * U1s[t, i - lo]
                 v2 = gi * U2s[t, i - lo]
-                if number == 1:
+                if number == _PROTO_DIRECTION:
                     nv = math.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
                     if nv > limit[i]:
                         sc = limit[i] / nv
@@ -398,7 +406,7 @@ def _fast_general_exp(
     v0 = gi * u0
     v1 = gi * u1
     v2 = gi * u2
-    if number == 1:
+    if number == _PROTO_DIRECTION:
         nv = math.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
         if nv > lim:
             sc = lim / nv
@@ -449,7 +457,7 @@ def _step_small(
         u0 = 0.0
         u1 = 0.0
         u2 = 0.0
-        if number == 1:
+        if number == _PROTO_DIRECTION:
             for p in range(indptr[i], indptr[i + 1]):
                 j = indices[p]
                 w = data[p]
@@ -631,6 +639,11 @@ class NumbaEngine:
                 "engine", "numba", "numpy for discretisations other than plain and for a "
                 "saturating or quantising actuator",
             )
+        code, gain, limit = protocol.arrays()
+        if protocol.number not in (fw.PROTO_DIRECTION, fw.PROTO_COMPONENT) or (
+                protocol.number == fw.PROTO_DIRECTION and not np.all(np.isin(code, _KERNEL_LAWS))):
+            raise ConfigError("engine", "numba", "numpy for protocols and laws the kernels do not "
+                              "implement")
         q = np.asarray(q0, dtype=np.float64)
         n = graph.n
         if q.shape != (n, 4):
@@ -660,17 +673,16 @@ class NumbaEngine:
         self._indptr = np.ascontiguousarray(A.indptr, dtype=np.int32)
         self._indices = np.ascontiguousarray(A.indices, dtype=np.int32)
         self._data = np.ascontiguousarray(A.data, dtype=np.float64)
-        code, gain, limit = protocol.arrays()
         self._number = int(protocol.number)
         self._code = np.ascontiguousarray(code, dtype=np.int8)
         self._gain = np.ascontiguousarray(gain, dtype=np.float64)
         self._limit = np.ascontiguousarray(limit, dtype=np.float64)
         self._radial = protocol.sign_zero == "radial"
         self._zero_tol = float(protocol.zero_tol)
-        if self._number == 2:
+        if self._number == fw.PROTO_COMPONENT:
             self._general: IntArray = np.arange(n, dtype=np.int64)
         else:
-            self._general = np.flatnonzero(self._code != 0).astype(np.int64)
+            self._general = np.flatnonzero(self._code != fw.LAW_SIGN).astype(np.int64)
         self._is_general = np.zeros(n, dtype=np.int8)
         self._is_general[self._general] = 1
         self._h = math.nan

@@ -85,8 +85,9 @@ _DECORATORS = {"property", "staticmethod", "classmethod"}
 
 
 def _is_constant(node: ast.expr, known: set[str]) -> bool:
-    """A module-level constant: numbers, strings, tuples of constants, arithmetic on them,
-    ``math.<name>`` and names of constants already defined. Lists, dicts, sets, calls,
+    """A module-level constant: numbers, strings, tuples of constants, arithmetic on them, items
+    of constants, ``math.<name>`` and names of constants already defined (or imported from a
+    firmware module, whose own module level is checked the same way). Lists, dicts, sets, calls,
     comprehensions are (possibly mutable) state and are refused."""
     if isinstance(node, ast.Constant):
         return isinstance(node.value, (int, float, str)) or node.value is None
@@ -96,6 +97,8 @@ def _is_constant(node: ast.expr, known: set[str]) -> bool:
         return _is_constant(node.operand, known)
     if isinstance(node, ast.BinOp):
         return _is_constant(node.left, known) and _is_constant(node.right, known)
+    if isinstance(node, ast.Subscript):
+        return _is_constant(node.value, known) and _is_constant(node.slice, known)
     if isinstance(node, ast.Attribute):
         return isinstance(node.value, ast.Name) and node.value.id == "math"
     if isinstance(node, ast.Name):
@@ -119,6 +122,8 @@ def _body_problems(body: list[ast.stmt], where: str, known: set[str], in_class: 
                 st.value.value, str):
             continue  # docstring
         if isinstance(st, (ast.Import, ast.ImportFrom)) and not in_class:
+            if isinstance(st, ast.ImportFrom) and st.level == 1 and st.module is not None:
+                known.update(a.asname or a.name for a in st.names)  # a firmware module's names
             continue  # checked by the import rule
         if isinstance(st, (ast.FunctionDef, ast.ClassDef)):
             for d in st.decorator_list:
@@ -177,7 +182,7 @@ def test_firmware_file_is_portable(path: Path) -> None:
 
 def test_firmware_package_has_the_expected_files() -> None:
     # the parametrised checks above must not pass vacuously
-    assert {"__init__", "controller", "neighbours", "params", "so3lite"} <= FW_MODULES
+    assert {"__init__", "controller", "laws", "neighbours", "params", "so3lite"} <= FW_MODULES
 
 
 @pytest.mark.parametrize("snippet", [
@@ -191,6 +196,9 @@ def test_firmware_package_has_the_expected_files() -> None:
     "TABLE = {}\n",
     "S = {1, 2}\n",
     "X = make()\n",
+    "X = make()[0]\n",
+    "T = (1, 2)\nX = T[make()]\n",
+    "from os import sep\nX = sep[0]\n",
     "X = (1, [2])\n",
     "X = [i for i in range(3)]\n",
     "for i in range(3):\n    pass\n",
@@ -206,6 +214,7 @@ def test_portability_checker_flags_what_it_should(snippet: str) -> None:
 def test_portability_checker_accepts_constants() -> None:
     ok = ('"""doc"""\nimport math\nfrom . import params as prm\nfrom .neighbours import X\n'
           "_PI = math.pi\nA, B = 0, 1\nT = ((\"a\", 1, -2.5), (\"b\", 2, _PI * 2))\n"
+          "F = (T[0][A], T[-1][B], X[0])\n"
           "class C:\n    K = 3\n    @property\n    def p(self):\n        return 1\n")
     assert portability_problems(ok, "ok.py") == []
 
