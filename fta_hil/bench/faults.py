@@ -5,7 +5,9 @@ One fleet (a ring of 6 agents, agent 0 Lipschitz, the others on sign, implicit d
 mesh states lost, with 20 ms of added delay, with both, and with agent 3 SIGKILLed at 1 s and
 restarted at 2.5 s. Reported: the convergence time T (first time the disagreement stays below
 the tolerance 20 g h), its ratio to the clean run's, the final disagreement, and for the kill how
-many control periods its neighbours took to drop it and whether it rejoined.
+many control periods its neighbours took to drop it and whether it rejoined. The CPython
+reference loop of :mod:`fta_hil.bench.floor`, timed in the same run, says how fast the machine was
+(deadline misses depend on it).
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from fta_hil.bench.floor import reference_loop, reference_text
 from fta_hil.core.graphs import Graph
 from fta_hil.core.protocols import Discretisation, Protocol
 from fta_hil.core.scenarios import Scenario, random_rotvecs
@@ -53,6 +56,8 @@ def run_bench_faults(*, quick: bool = False, out: Callable[[str], None] = print,
     ]
     if quick:
         cases = [cases[0], cases[3], cases[4]]
+    ref = reference_loop()
+    out(reference_text(ref))
     out(f"real-time fleet, ring of {n}, 100 Hz, zenoh, 2 workers (+1 process per killed agent)")
     out(f"  {'case':32s} {'T (s)':>7} {'T/T_clean':>9} {'final dis. (rad)':>17}  notes")
     rows = []
@@ -78,4 +83,4 @@ def run_bench_faults(*, quick: bool = False, out: Callable[[str], None] = print,
         rows.append({"case": name, "convergence_time": T, "ratio_to_clean": ratio,
                      "final_disagreement": s["final_disagreement"], "faults": fr,
                      "miss_fraction": rt["miss_fraction"]})
-    return {"n": n, "duration": duration, "rows": rows}
+    return {"n": n, "duration": duration, "rows": rows, "reference_loop": ref}

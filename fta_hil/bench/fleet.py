@@ -9,7 +9,12 @@
 * the attitude -> command latency with plants and controllers in two processes;
 * the compiled hot path against pure Python (:mod:`bridge.accel`): the back-to-back tick of one
   worker in two fresh processes, one with ``FTA_HIL_PURE_PYTHON=1``, alternating
-  (:func:`compiled_vs_pure`).
+  (:func:`compiled_vs_pure`);
+* two floors measured in the same run, so that every figure can be read as a ratio: the bare
+  agent-tick (:func:`bare_agent_tick`: the tick's system calls, MAVLink encodes and decodes,
+  firmware step and plant step, each timed alone in this process), against which the measured
+  tick is a multiple, and the CPython reference loop (:mod:`fta_hil.bench.floor`), in whose
+  iterations every agent-tick figure is also given.
 
 Fleets are rings with one Lipschitz agent, initial angles up to 0.8 pi, implicit discretisation.
 Every run is a real launch (worker processes, sockets); the figures are one run each.
@@ -18,21 +23,24 @@ Every run is a real launch (worker processes, sockets); the figures are one run 
 from __future__ import annotations
 
 import math
+import socket
 import tempfile
 import time
+import timeit
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from fta_hil.bench.floor import in_reference_iterations, reference_loop, reference_text
 from fta_hil.core.graphs import Graph
 from fta_hil.core.protocols import Discretisation, Protocol
 from fta_hil.core.scenarios import Scenario, random_rotvecs
 from fta_hil.fleet.launch import run_fleet
 from fta_hil.fleet.spec import PortPlan, spec_from_scenario
 
-__all__ = ["compiled_vs_pure", "run_bench_fleet", "tick_breakdown"]
+__all__ = ["bare_agent_tick", "compiled_vs_pure", "run_bench_fleet", "tick_breakdown"]
 
 _PHASES = ("mesh", "plants", "controllers", "setpoints")
 
@@ -44,7 +52,8 @@ def tick_breakdown(n: int, ticks: int, how: str) -> dict[str, float]:
     sample in, neighbour states, firmware step, SET_ATTITUDE_TARGET out; ``setpoints``: the
     answers in) and in all (``tick``). ``how``: ``"back-to-back"`` (ticks run one after the
     other, the cost of the work itself), ``"sleep"`` or ``"spin"`` (at 100 Hz with that idle
-    mode; ``tick`` is then the median tick)."""
+    mode; ``tick`` is then the median tick). ``messages``: the MAVLink frames sent per agent and
+    tick (vehicle and offboard link: each one UDP ``sendto``)."""
     from bridge.mesh.loopback import LoopbackBus, LoopbackHub
     from fta_hil.fleet.workers import RealtimeWorker
 
@@ -62,24 +71,32 @@ def tick_breakdown(n: int, ticks: int, how: str) -> dict[str, float]:
                     w.step_rt(k)
                 w.t_mesh_rx = w.t_mesh_tx = 0.0
                 w.t_phases = [0.0, 0.0, 0.0]
+                sent0 = _frames_sent(w)
                 t0 = time.perf_counter()
                 for k in range(warm, ticks):
                     w.step_rt(k)
                 tick = (time.perf_counter() - t0) / (ticks - warm)
                 ran = ticks - warm
             else:
+                sent0 = _frames_sent(w)
                 w.run()
                 tick = float(np.median(w.busy))
                 ran = ticks
             per = 1e6 / (n * ran)
             out = {"mesh": (w.t_mesh_rx + w.t_mesh_tx) * per, "plants": w.t_phases[0] * per,
                    "controllers": w.t_phases[1] * per, "setpoints": w.t_phases[2] * per,
-                   "tick": tick * 1e6 / n}
+                   "tick": tick * 1e6 / n, "messages": (_frames_sent(w) - sent0) / (n * ran)}
         finally:
             w.close()
     finally:
         bus.close()
     return out
+
+
+def _frames_sent(w: Any) -> int:
+    """MAVLink frames the worker's vehicles and offboard links have sent (or tried to)."""
+    return sum(a.vehicle.counters.sent + a.offboard.udp.sent + a.offboard.udp.send_errors
+               for a in w.agents)
 
 
 _TICK_IN_CHILD = ("import json, sys; from bridge.accel import status; "
@@ -132,38 +149,150 @@ def _run(n: int, transport: str, workers: int, mode: str, duration: float,
             "realtime": s["realtime"]}
 
 
-def run_bench_fleet(*, quick: bool = False, out: Callable[[str], None] = print,
-                    sizes: Sequence[int] | None = None, repeats: int = 3) -> dict[str, Any]:
-    """Lockstep throughput (best and median of ``repeats`` launches per case: the machine is
-    shared, a single run can be 2x off), real-time fleets of growing size, and the attitude ->
-    command latency with plants and controllers in two processes (:mod:`fta_hil.bench.split`)."""
-    from bridge.accel import status
-    from fta_hil.bench.split import measure_split_latency
+def _per_call_us(stmt: str, names: dict[str, Any], n: int, repeats: int) -> float:
+    """Best of ``repeats`` tight loops (:mod:`timeit`: no call around ``stmt``) of ``n`` runs of
+    ``stmt``, in microseconds per run."""
+    return min(timeit.Timer(stmt, globals=names).repeat(repeats, n)) / n * 1e6
 
-    figs: dict[str, Any] = {"lockstep": [], "realtime": [], "split": []}
-    reps = 1 if quick else repeats
-    st = status()
-    figs["compiled"] = st["compiled"]
-    out(f"hot path: {'compiled (mypyc)' if st['compiled'] else st['reason']}")
+
+def _udp_pair_us(frame: bytes, n: int, repeats: int) -> float:
+    """One ``sendto`` and one ``recvfrom`` of ``frame`` between two non-blocking UDP sockets on
+    127.0.0.1 (the raw socket calls, as the tick's links make them), µs per pair."""
+    import select
+
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        rx.bind(("127.0.0.1", 0))
+        rx.setblocking(False)
+        tx.bind(("127.0.0.1", 0))
+        tx.setblocking(False)
+
+        def late() -> None:  # not yet delivered (rare on loopback): wait for it
+            select.select([rx], [], [], 1.0)
+            rx.recvfrom(8192)
+
+        names = {"tx": tx.sendto, "rx": rx.recvfrom, "frame": frame, "to": rx.getsockname(),
+                 "late": late}
+        stmt = "tx(frame, to)\ntry:\n    rx(8192)\nexcept BlockingIOError:\n    late()"
+        return _per_call_us(stmt, names, n, repeats)
+    finally:
+        tx.close()
+        rx.close()
+
+
+def bare_agent_tick(messages: float, *, n: int = 20_000, repeats: int = 5) -> dict[str, float]:
+    """The floor of one real-time agent-tick, in µs: its work with nothing around it, each part
+    timed alone in a tight loop in this process (the build as installed; best of ``repeats``
+    loops of ``n``), then summed (``bare_us``):
+
+    * ``udp_us``: ``messages`` (the frames one agent-tick sends, from :func:`tick_breakdown`)
+      times a ``sendto`` + ``recvfrom`` pair on loopback (``udp_pair_us``);
+    * ``encode_us``: ATTITUDE_QUATERNION and SET_ATTITUDE_TARGET, and one ATTITUDE for each
+      further frame (the ground-station streams);
+    * ``decode_us``: the single-frame decodes of the ATTITUDE_QUATERNION and the
+      SET_ATTITUDE_TARGET;
+    * ``firmware_us``: ``set_attitude``, its two neighbour states (a ring) and ``step`` of the
+      bench fleet's agent 1 (sign, implicit discretisation, its initial attitude);
+    * ``plant_us``: one plant step of 10 ms.
+    """
+    import itertools
+
+    from bridge.mavlink import codec
+    from bridge.mavlink.vehicle import TYPE_MASK_BODY_RATES
+    from firmware_model.controller import Controller
+    from firmware_model.params import ParamStore
+    from fta_hil.fleet.plant import Plant
+
+    if not messages >= 2.0:
+        raise ValueError(f"messages = {messages!r}; allowed: >= 2 (the attitude and its answer)")
+    sc = _scenario(8)
+    spec = spec_from_scenario(sc, duration=0.01, dt=0.01, protocol=sc.protocol, tlog=False)
+    plant = Plant(tuple(spec.x0[1]))  # type: ignore[arg-type]
+    ctrl = Controller(1, ParamStore(spec.params[1]), capacity=2)
+    ctrl.add_neighbour(0, 1.0)
+    ctrl.add_neighbour(2, 1.0)
+    q = plant.q
+    assert ctrl.set_attitude(*q)
+    c0 = ctrl.step(0)
+    cmd = (c0[0], c0[1], c0[2])
+    aq = codec.encode_attitude_quaternion(7, 2, 1, 123456, q[0], q[1], q[2], q[3], *cmd)
+    sat = codec.encode_set_attitude_target(7, 2, 191, 123456, 2, 1, TYPE_MASK_BODY_RATES,
+                                           (1.0, 0.0, 0.0, 0.0), *cmd, 0.0)
+    parser = codec.FastParser()
+    aq_id, aq_p = codec.MSG_ID_ATTITUDE_QUATERNION, codec.PAYLOAD_ATTITUDE_QUATERNION
+    sat_id, sat_p = codec.MSG_ID_SET_ATTITUDE_TARGET, codec.PAYLOAD_SET_ATTITUDE_TARGET
+    if parser.single(aq, aq_id, aq_p) is None or parser.single(sat, sat_id, sat_p) is None:
+        raise RuntimeError("bare_agent_tick: the codec does not decode its own frames")
+    ns: dict[str, Any] = {
+        "c": ctrl, "up": ctrl.table.update, "nxt": itertools.count(1).__next__, "q": q,
+        "a": tuple(spec.x0[0]), "b": tuple(spec.x0[2]), "plant": plant.step, "w": cmd,
+        "codec": codec, "mask": TYPE_MASK_BODY_RATES, "one": (1.0, 0.0, 0.0, 0.0),
+        "single": parser.single, "aq": aq, "sat": sat, "aq_id": aq_id, "aq_p": aq_p,
+        "sat_id": sat_id, "sat_p": sat_p,
+    }
+    enc_aq, enc_sat, enc_att = (codec.encode_attitude_quaternion, codec.encode_set_attitude_target,
+                                codec.encode_attitude)
+    ns.update(enc_aq=enc_aq, enc_sat=enc_sat, enc_att=enc_att)
+    t = {
+        "udp_pair_us": _udp_pair_us(aq, n, repeats),
+        "encode_attitude_quaternion_us": _per_call_us(
+            "enc_aq(7, 2, 1, 123456, q[0], q[1], q[2], q[3], w[0], w[1], w[2])", ns, n, repeats),
+        "encode_set_attitude_target_us": _per_call_us(
+            "enc_sat(7, 2, 191, 123456, 2, 1, mask, one, w[0], w[1], w[2], 0.0)", ns, n, repeats),
+        "encode_attitude_us": _per_call_us(
+            "enc_att(7, 2, 1, 123456, 0.1, -0.2, 0.3, w[0], w[1], w[2])", ns, n, repeats),
+        "decode_attitude_quaternion_us": _per_call_us("single(aq, aq_id, aq_p)", ns, n, repeats),
+        "decode_set_attitude_target_us": _per_call_us("single(sat, sat_id, sat_p)", ns, n, repeats),
+        "firmware_us": _per_call_us("k = nxt(); c.set_attitude(q[0], q[1], q[2], q[3]); "
+                                    "up(0, a[0], a[1], a[2], k); up(2, b[0], b[1], b[2], k); "
+                                    "c.step(k)", ns, n, repeats),
+        "plant_us": _per_call_us("plant(0.01, w)", ns, n, repeats),
+    }
+    t["messages"] = messages
+    t["udp_us"] = messages * t["udp_pair_us"]
+    t["encode_us"] = (t["encode_attitude_quaternion_us"] + t["encode_set_attitude_target_us"]
+                      + (messages - 2.0) * t["encode_attitude_us"])
+    t["decode_us"] = t["decode_attitude_quaternion_us"] + t["decode_set_attitude_target_us"]
+    t["bare_us"] = t["udp_us"] + t["encode_us"] + t["decode_us"] + t["firmware_us"] + t["plant_us"]
+    return t
+
+
+Out = Callable[[str], None]
+
+
+def _ref_it(us: float, ref: dict[str, float]) -> float:
+    """``us`` microseconds in reference-loop iterations."""
+    return in_reference_iterations(us * 1e-6, ref)
+
+
+def _lockstep(quick: bool, reps: int, ref: dict[str, float], out: Out) -> list[dict[str, Any]]:
     out(f"lockstep throughput (agent-ticks per wall second of the run phase; 100 Hz ticks; "
-        f"best / median of {reps})")
+        f"best / median of {reps}; one agent-tick in reference-loop iterations)")
     cases = [(8, "loopback", 1, "peer"), (8, "zenoh", 2, "peer")] if quick else [
         (64, "loopback", 1, "peer"), (128, "zenoh", 2, "peer"), (256, "zenoh", 2, "peer"),
         (128, "zenoh", 2, "router")]
+    rows = []
     for n, tr, w, zm in cases:
         runs = [_run(n, tr, w, "lockstep", 0.3 if quick else 2.0, zm) for _ in range(reps)]
         rates = sorted(r["agent_ticks_per_s"] for r in runs)
+        it = _ref_it(1e6 / rates[-1], ref)
         r = dict(runs[0], agent_ticks_per_s=rates[-1], median_agent_ticks_per_s=rates[len(rates) // 2],
-                 all_agent_ticks_per_s=rates, equal=all(x["equal"] for x in runs))
-        figs["lockstep"].append(r)
+                 all_agent_ticks_per_s=rates, equal=all(x["equal"] for x in runs),
+                 agent_tick_reference_iterations=it)
+        rows.append(r)
         how = f"{tr} ({zm})" if tr == "zenoh" else tr
         out(f"  {n:4d} agents  {how:15s} {w} worker(s)  {rates[-1]:9.0f} / "
-            f"{rates[len(rates) // 2]:9.0f} agent-ticks/s  equal to reference: {r['equal']}")
+            f"{rates[len(rates) // 2]:9.0f} agent-ticks/s  {it:7.0f} ref. it.  "
+            f"equal to reference: {r['equal']}")
+    return rows
+
+
+def _realtime(ns: list[int], quick: bool, figs: dict[str, Any], out: Out) -> None:
     out("real time at 100 Hz on 2 workers (zenoh peers); latency in-worker; busy: the worker's "
         "tick work, p50 per agent")
     out(f"  {'agents':>6} {'idle':>5} {'misses':>8} {'jitter p50/p99 ms':>18} "
         f"{'latency p50/p99 ms':>19} {'busy us/agent':>13}")
-    ns = list(sizes) if sizes is not None else ([8] if quick else [32, 64, 128, 192, 256])
     largest = {"sleep": 0, "spin": 0}
     failed = {"sleep": False, "spin": False}
     workers = 2
@@ -187,33 +316,101 @@ def run_bench_fleet(*, quick: bool = False, out: Callable[[str], None] = print,
     figs["largest_realtime_fleet_under_1pct_misses_spin"] = largest["spin"]
     out(f"largest real-time fleet with < 1 % deadline misses (and every smaller one): "
         f"{largest['sleep']} agents (idle sleep), {largest['spin']} agents (idle spin)")
-    nb = 16 if quick else 128
-    out(f"one real-time worker of {nb} agents (loopback mesh): us per agent and tick, by phase")
-    out(f"  {'ticks':>12} " + " ".join(f"{p:>11}" for p in _PHASES) + f" {'tick':>7}")
-    figs["breakdown"] = []
+
+
+def _breakdown(nb: int, quick: bool, ref: dict[str, float], out: Out) -> list[dict[str, Any]]:
+    out(f"one real-time worker of {nb} agents (loopback mesh): us per agent and tick, by phase "
+        f"(and the tick in reference-loop iterations)")
+    out(f"  {'ticks':>12} " + " ".join(f"{p:>11}" for p in _PHASES) + f" {'tick':>7} {'ref. it.':>8}")
+    rows = []
     for how in ("back-to-back", "sleep", "spin"):
         b = tick_breakdown(nb, 100 if quick else 300, how)
-        figs["breakdown"].append({"agents": nb, "how": how, **b})
-        out(f"  {how:>12} " + " ".join(f"{b[p]:11.1f}" for p in _PHASES) + f" {b['tick']:7.1f}")
+        rows.append({"agents": nb, "how": how, **b, "tick_reference_iterations": _ref_it(b["tick"], ref)})
+        out(f"  {how:>12} " + " ".join(f"{b[p]:11.1f}" for p in _PHASES)
+            + f" {b['tick']:7.1f} {_ref_it(b['tick'], ref):8.0f}")
+    return rows
+
+
+def _bare(rows: list[dict[str, Any]], quick: bool, ref: dict[str, float], out: Out) -> dict[str, Any]:
+    """The bare agent-tick of the back-to-back row's work, and each row's tick as a multiple."""
+    b = bare_agent_tick(rows[0]["messages"], n=2000 if quick else 20_000, repeats=3 if quick else 5)
+    m = b["messages"]
+    out("the same agent-tick bare: each part alone in a tight loop in this process, us")
+    out(f"  {m:.2f} UDP sendto + recvfrom pairs on loopback (the frames an agent-tick sends) "
+        f"x {b['udp_pair_us']:.2f} = {b['udp_us']:.2f}")
+    out(f"  MAVLink encodes: ATTITUDE_QUATERNION {b['encode_attitude_quaternion_us']:.2f}, "
+        f"SET_ATTITUDE_TARGET {b['encode_set_attitude_target_us']:.2f}, {m - 2:.2f} x ATTITUDE "
+        f"{b['encode_attitude_us']:.2f} = {b['encode_us']:.2f}")
+    out(f"  MAVLink decodes: ATTITUDE_QUATERNION {b['decode_attitude_quaternion_us']:.2f}, "
+        f"SET_ATTITUDE_TARGET {b['decode_set_attitude_target_us']:.2f} = {b['decode_us']:.2f}")
+    out(f"  firmware: set_attitude, 2 neighbour states, step = {b['firmware_us']:.2f}")
+    out(f"  plant step = {b['plant_us']:.2f}")
+    out(f"  bare agent-tick: {b['bare_us']:.2f} us ({_ref_it(b['bare_us'], ref):.0f} ref. it.)")
+    ratios = {r["how"]: r["tick"] / b["bare_us"] for r in rows}
+    for r in rows:
+        r["tick_over_bare"] = ratios[r["how"]]
+    out("  measured tick / bare: " + ", ".join(f"{how} {v:.2f}" for how, v in ratios.items()))
+    return {**b, "bare_reference_iterations": _ref_it(b["bare_us"], ref), "tick_over_bare": ratios}
+
+
+def _compiled(nb: int, quick: bool, ref: dict[str, float], out: Out) -> dict[str, Any]:
     cv = compiled_vs_pure(nb, 100 if quick else 300)
-    figs["compiled_vs_pure"] = cv
     out(f"the same worker, ticks back to back, in fresh processes ({cv['rounds']} rounds, "
         f"alternating): us per agent and tick")
     for which, label in (("installed", "compiled" if cv["compiled"] else "as installed"),
                          ("pure", "pure Python")):
         b = cv[which]
-        out(f"  {label:>12} " + " ".join(f"{b[p]:11.1f}" for p in _PHASES) + f" {b['tick']:7.1f}")
+        b["tick_reference_iterations"] = _ref_it(b["tick"], ref)
+        out(f"  {label:>12} " + " ".join(f"{b[p]:11.1f}" for p in _PHASES)
+            + f" {b['tick']:7.1f} {b['tick_reference_iterations']:8.0f}")
     if cv["ratio"] is not None:
         out(f"  compiled / pure Python: {cv['ratio']:.2f} of the CPU per agent-tick")
+    return cv
+
+
+def _split(quick: bool, out: Out) -> list[dict[str, Any]]:
+    from fta_hil.bench.split import measure_split_latency
+
     out("plants and controllers in two processes, 100 Hz: attitude -> command latency across "
         "processes")
     out(f"  {'agents':>6} {'unanswered':>10} {'latency p50/p99 ms':>19}")
+    rows = []
     for n in ([4] if quick else [16, 32, 64, 128]):
         sc = _scenario(n)
         spec = spec_from_scenario(sc, duration=1.0, dt=0.01, mode="realtime",
                                   ports=PortPlan.free(n), protocol=sc.protocol, tlog=False)
         sp = measure_split_latency(spec, seconds=1.0 if quick else 3.0)
-        figs["split"].append(sp)
+        rows.append(sp)
         out(f"  {n:6d} {100 * sp['miss_fraction']:9.2f}% {sp['latency_p50_s'] * 1e3:8.3f} / "
             f"{sp['latency_p99_s'] * 1e3:7.3f}")
+    return rows
+
+
+def run_bench_fleet(*, quick: bool = False, out: Out = print,
+                    sizes: Sequence[int] | None = None, repeats: int = 3) -> dict[str, Any]:
+    """Lockstep throughput (best and median of ``repeats`` launches per case: the machine is
+    shared, a single run can be 2x off), real-time fleets of growing size, one worker's tick by
+    phase against its bare cost (:func:`bare_agent_tick`), compiled against pure Python, the
+    attitude -> command latency with plants and controllers in two processes
+    (:mod:`fta_hil.bench.split`), and the CPython reference loop (:mod:`fta_hil.bench.floor`)
+    at the start and at the end, in whose iterations the agent-tick figures are also given."""
+    from bridge.accel import status
+
+    figs: dict[str, Any] = {"lockstep": [], "realtime": [], "split": []}
+    st = status()
+    figs["compiled"] = st["compiled"]
+    out(f"hot path: {'compiled (mypyc)' if st['compiled'] else st['reason']}")
+    ref = reference_loop()
+    out(reference_text(ref))
+    figs["lockstep"] = _lockstep(quick, 1 if quick else repeats, ref, out)
+    _realtime(list(sizes) if sizes is not None else ([8] if quick else [32, 64, 128, 192, 256]),
+              quick, figs, out)
+    nb = 16 if quick else 128
+    figs["breakdown"] = _breakdown(nb, quick, ref, out)
+    bare = _bare(figs["breakdown"], quick, ref, out)
+    figs["compiled_vs_pure"] = _compiled(nb, quick, ref, out)
+    figs["split"] = _split(quick, out)
+    end = reference_loop()
+    out(reference_text(end) + " (again, at the end)")
+    figs["floors"] = {"reference_loop": ref, "reference_loop_end": end, "bare_agent_tick": bare}
     return figs
