@@ -22,7 +22,7 @@ from bridge.mavlink.codec import (
     RawFrame,
     encode_set_attitude_target,
 )
-from bridge.mavlink.signing import SignatureVerifier, Verdict, WallClockSigning
+from bridge.mavlink.signing import SignatureVerdict, SignatureVerifier, WallClockSigning
 from bridge.mavlink.vehicle import TYPE_MASK_BODY_RATES
 from bridge.net import Endpoint, UdpLink
 
@@ -141,9 +141,9 @@ class OffboardLink:
                 self.unsigned_rejected += 1
                 continue
             verdict = self._verifier.check(f.data, f.sysid, f.compid)
-            if verdict is Verdict.BAD_SIGNATURE:
+            if verdict is SignatureVerdict.BAD_SIGNATURE:
                 self.bad_signature += 1
-            elif verdict is Verdict.REPLAYED:
+            elif verdict is SignatureVerdict.REPLAYED:
                 self.replayed += 1
             else:
                 try:

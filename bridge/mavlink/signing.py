@@ -48,9 +48,9 @@ __all__ = [
     "ALLOWED_KEYS",
     "KEY_BYTES",
     "SIGNING_EPOCH",
+    "SignatureVerdict",
     "SignatureVerifier",
     "SigningKeyError",
-    "Verdict",
     "WallClockSigning",
     "load_key_file",
     "parse_key",
@@ -146,7 +146,9 @@ class WallClockSigning:
         self._ts = int(value)
 
 
-class Verdict(Enum):
+class SignatureVerdict(Enum):
+    """What :meth:`SignatureVerifier.check` found on one signed frame."""
+
     OK = "ok"
     BAD_SIGNATURE = "bad_signature"
     REPLAYED = "replayed"
@@ -164,29 +166,29 @@ class SignatureVerifier:
         self.streams: dict[tuple[int, int, int], int] = {}
         self.newest = 0  # the newest timestamp accepted
 
-    def check(self, frame: bytes, sysid: int, compid: int) -> Verdict:
+    def check(self, frame: bytes, sysid: int, compid: int) -> SignatureVerdict:
         """The verdict on one complete signed frame (magic to the end of its 13-byte signature
         block, CRC already checked); an ``OK`` frame's timestamp is recorded."""
         if len(frame) < 13 + 12:
-            return Verdict.BAD_SIGNATURE
+            return SignatureVerdict.BAD_SIGNATURE
         h = hashlib.sha256(self._key)
         h.update(frame[:-6])
         if h.digest()[:6] != frame[-6:]:
-            return Verdict.BAD_SIGNATURE
+            return SignatureVerdict.BAD_SIGNATURE
         ts = int.from_bytes(frame[-12:-6], "little")
         key = (frame[-13], sysid, compid)
         last = self.streams.get(key)
         if last is not None:
             if ts <= last:
-                return Verdict.REPLAYED
+                return SignatureVerdict.REPLAYED
         else:
             known = max(self.newest, self._clock())
             if ts + NEW_STREAM_SLACK < known:
-                return Verdict.REPLAYED
+                return SignatureVerdict.REPLAYED
         self.streams[key] = ts
         if ts > self.newest:
             self.newest = ts
-        return Verdict.OK
+        return SignatureVerdict.OK
 
     @staticmethod
     def timestamp_of(frame: bytes) -> int:

@@ -49,7 +49,7 @@ from bridge.mavlink.codec import (
     encode_statustext,
 )
 from bridge.mavlink.extra import PROTOCOL_VERSION_ID, ProtocolVersion
-from bridge.mavlink.signing import SignatureVerifier, Verdict, WallClockSigning
+from bridge.mavlink.signing import SignatureVerdict, SignatureVerifier, WallClockSigning
 from bridge.net import Endpoint, UdpLink
 from firmware_model.params import PARAMS, ParamStore, check_value, param_index
 
@@ -485,10 +485,10 @@ class MavlinkVehicle:
                 c.unsigned_rejected += 1
                 continue
             verdict = self._verifier.check(f.data, f.sysid, f.compid)
-            if verdict is Verdict.BAD_SIGNATURE:
+            if verdict is SignatureVerdict.BAD_SIGNATURE:
                 c.bad_signature += 1
                 continue
-            if verdict is Verdict.REPLAYED:
+            if verdict is SignatureVerdict.REPLAYED:
                 c.replayed += 1
                 continue
             sig = link.mav.signing  # our next timestamp: at least the newest one received

@@ -22,9 +22,9 @@ from pymavlink.dialects.v20 import common as mav2
 from bridge.mavlink.codec import FastParser, RawFrame
 from bridge.mavlink.signing import (
     SIGNING_EPOCH,
+    SignatureVerdict,
     SignatureVerifier,
     SigningKeyError,
-    Verdict,
     WallClockSigning,
     load_key_file,
     parse_key,
@@ -276,9 +276,9 @@ def test_verifier_and_wall_clock_timestamps() -> None:
     clock[0] = 5000
     assert SignatureVerifier.timestamp_of(bytes(m.heartbeat_encode(2, 0, 0, 0, 0).pack(m))) == 5000
     ver = SignatureVerifier(KEY, clock=lambda: 1000)
-    assert [ver.check(f, 1, 1) for f in frames] == [Verdict.OK] * 3
-    assert ver.check(frames[1], 1, 1) is Verdict.REPLAYED
-    assert SignatureVerifier(WRONG, clock=lambda: 0).check(frames[0], 1, 1) is Verdict.BAD_SIGNATURE
+    assert [ver.check(f, 1, 1) for f in frames] == [SignatureVerdict.OK] * 3
+    assert ver.check(frames[1], 1, 1) is SignatureVerdict.REPLAYED
+    assert SignatureVerifier(WRONG, clock=lambda: 0).check(frames[0], 1, 1) is SignatureVerdict.BAD_SIGNATURE
     assert abs(signing_timestamp() - _now_ts()) < 100_000
     assert signing_timestamp(SIGNING_EPOCH + 1.5) == 150_000
 
