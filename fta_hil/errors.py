@@ -6,6 +6,8 @@ and also inherits the builtin a caller would naturally catch (`ValueError`).
 
 from __future__ import annotations
 
+from bridge.errors import ConfigError as BridgeConfigError
+
 __all__ = ["AttitudeDomainError", "ConfigError", "FtaHilError", "GraphError"]
 
 
@@ -13,8 +15,9 @@ class FtaHilError(Exception):
     """Base class of every error raised by fta-hil on purpose."""
 
 
-class ConfigError(FtaHilError, ValueError):
-    """A configuration value is missing, of the wrong type or out of its allowed range."""
+class ConfigError(FtaHilError, BridgeConfigError):
+    """A configuration value is missing, of the wrong type or out of its allowed range (a
+    :class:`bridge.errors.ConfigError`, hence a ``ValueError``, too)."""
 
     def __init__(self, field: str, value: object, allowed: str, why: str = "") -> None:
         self.field = field

@@ -44,6 +44,8 @@ from collections.abc import Callable
 from enum import Enum
 from pathlib import Path
 
+from bridge.errors import ConfigError
+
 __all__ = [
     "ALLOWED_KEYS",
     "KEY_BYTES",
@@ -67,7 +69,7 @@ ALLOWED_KEYS = (f"a file of exactly {KEY_BYTES} raw bytes, or of {2 * KEY_BYTES}
             "and QGroundControl derive from PASSPHRASE)")
 
 
-class SigningKeyError(ValueError):
+class SigningKeyError(ConfigError):
     """A signing key file that cannot be used: ``source`` (the file), ``problem`` (e.g. its
     size) and ``allowed``, all three in the message."""
 

@@ -48,6 +48,8 @@ from collections.abc import Iterable, Sequence
 from types import TracebackType
 from typing import NamedTuple
 
+from bridge.errors import BridgeError, ConfigError
+
 Vec3 = tuple[float, float, float]
 
 PI = math.pi
@@ -78,12 +80,9 @@ _TICK_MIN = -(1 << 63)
 _TICK_MAX = (1 << 63) - 1
 
 
-class MeshError(Exception):
-    """A mesh operation failed at run time (closed bus, transport failure)."""
-
-
-class ConfigError(MeshError, ValueError):
-    """A configuration value or argument is invalid; the message names the field."""
+class MeshError(BridgeError):
+    """A mesh operation failed at run time (closed bus, transport failure). A bad argument or
+    setting is a :class:`bridge.errors.ConfigError` instead (re-exported here)."""
 
 
 class StateMsg(NamedTuple):
