@@ -48,7 +48,8 @@ from collections.abc import Iterable, Sequence
 from types import TracebackType
 from typing import NamedTuple
 
-from bridge.errors import BridgeError, ConfigError
+from bridge.errors import BridgeError
+from bridge.errors import ConfigError as ConfigError  # re-exported: the mesh's bad input
 
 Vec3 = tuple[float, float, float]
 
