@@ -8,8 +8,9 @@ no duplicate edges, finite positive weights, connected. Anything else is refused
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from functools import cached_property
+from typing import Any
 
 import numpy as np
 import scipy.sparse as sp
@@ -40,7 +41,6 @@ class Graph:
     edges: NDArray[np.int64]
     weights: NDArray[np.float64]
     kind: str = "edges"
-    _cache: dict[str, object] = field(default_factory=dict, repr=False, compare=False)
 
     # ------------------------------------------------------------------ constructors
     @classmethod
@@ -212,6 +212,27 @@ class Graph:
         B[self.edges[:, 0], k] = 1.0
         B[self.edges[:, 1], k] = -1.0
         return B
+
+    @cached_property
+    def csr_rows(self) -> NDArray[np.intp]:
+        """The agent (row) of each stored entry of :attr:`adjacency`, in CSR order: the edge
+        differences ``x_j - x_i`` as the neighbour sums visit them are
+        ``x[adjacency.indices] - x[csr_rows]``."""
+        A = self.adjacency
+        return np.repeat(np.arange(self.n), np.diff(A.indptr))
+
+    @cached_property
+    def by_degree(self) -> tuple[NDArray[np.intp], NDArray[np.signedinteger[Any]], NDArray[np.intp]]:
+        """The plan for summing every agent's CSR row in order with ``max degree`` vector
+        operations: the agents by decreasing degree (stable), where each one's row starts in
+        the CSR arrays (in that order), and for each ``k`` how many agents have degree ``> k``
+        (so the ``k``-th terms of all rows still going are a prefix of that order)."""
+        A = self.adjacency
+        deg = np.diff(A.indptr)
+        order = np.argsort(-deg, kind="stable")
+        sdeg = deg[order]
+        n_above = np.searchsorted(-sdeg, -np.arange(int(sdeg[0]) if sdeg.size else 0), side="left")
+        return order, A.indptr[:-1][order], n_above
 
     def neighbours(self, i: int) -> NDArray[np.int64]:
         """Neighbours ``N_i`` of node ``i`` in increasing order."""

@@ -27,7 +27,6 @@ from dataclasses import dataclass, field, replace
 from typing import Literal
 
 import numpy as np
-import scipy.sparse as sp
 from numpy.typing import NDArray
 
 from fta_hil.core.graphs import Graph
@@ -306,50 +305,22 @@ def neighbour_sums(graph: Graph, x: Array) -> Array:
 
 
 def _edge_diffs(graph: Graph, x: Array) -> Array:
-    A = graph.adjacency
-    rows = graph._cache.get("_rows")
-    if rows is None:
-        rows = np.repeat(np.arange(graph.n), np.diff(A.indptr))
-        graph._cache["_rows"] = rows
-    assert isinstance(rows, np.ndarray)
-    return np.asarray(x[A.indices] - x[rows])
+    return np.asarray(x[graph.adjacency.indices] - x[graph.csr_rows])
 
 
 def _accumulate(graph: Graph, terms: Array, x: Array) -> Array:
     """Per agent, ``0.0 + t_1 + t_2 + ...`` over its CSR terms in order (as the firmware sums).
 
     Agents are visited in decreasing degree, so the ``k``-th terms of all agents of degree
-    ``> k`` are a prefix of that order: total work O(edges), ``max degree`` numpy calls."""
-    cache = graph._cache.get("_acc")
-    if cache is None:
-        A = graph.adjacency
-        deg = np.diff(A.indptr)
-        by_deg = np.argsort(-deg, kind="stable")
-        sdeg = deg[by_deg]
-        # n_above[k] = number of agents with degree > k
-        n_above = np.searchsorted(-sdeg, -np.arange(int(sdeg[0]) if sdeg.size else 0), side="left")
-        cache = (by_deg, A.indptr[:-1][by_deg], n_above)
-        graph._cache["_acc"] = cache
-    assert isinstance(cache, tuple)
-    order: NDArray[np.intp] = cache[0]
-    start: NDArray[np.intp] = cache[1]
-    counts: NDArray[np.intp] = cache[2]
+    ``> k`` are a prefix of that order (:attr:`Graph.by_degree`): total work O(edges),
+    ``max degree`` numpy calls."""
+    order, start, counts = graph.by_degree
     acc = np.zeros((len(order), x.shape[1]))
     for k, c in enumerate(counts):
         acc[:c] += terms[start[:c] + k]
     out = np.empty_like(acc)
     out[order] = acc
     return out
-
-
-def _incidence_sparse(graph: Graph) -> sp.csr_matrix:
-    key = "_Bsp"
-    cache = graph._cache
-    if key not in cache:
-        cache[key] = sp.csr_matrix(graph.incidence)
-    B = cache[key]
-    assert isinstance(B, sp.csr_matrix)
-    return B
 
 
 def _component_sums(graph: Graph, x: Array) -> Array:

@@ -68,6 +68,14 @@ def check_invariants(g: Graph) -> None:
     assert_allclose(np.diag(L), A.sum(axis=1), rtol=1e-15)
     for i in range(min(n, 20)):
         assert g.neighbours(i).tolist() == np.nonzero(A[i])[0].tolist()
+    # the summation plans the protocols read, against the CSR arrays walked by hand
+    rows = [i for i in range(n) for _ in g.neighbours(i)]
+    assert g.csr_rows.tolist() == rows and g.csr_rows is g.csr_rows  # computed once
+    order, start, counts = g.by_degree
+    deg = [len(g.neighbours(i)) for i in range(n)]
+    assert order.tolist() == sorted(range(n), key=lambda i: -deg[i])  # stable: ties by index
+    assert start.tolist() == [int(g.adjacency.indptr[i]) for i in order]
+    assert counts.tolist() == [sum(d > k for d in deg) for k in range(max(deg))]
     # positive semidefinite with a simple zero eigenvalue (connected <=> lambda2 > 0)
     ev = np.linalg.eigvalsh(L)
     assert ev[0] == pytest.approx(0.0, abs=1e-12)
