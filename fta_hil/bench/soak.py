@@ -11,14 +11,12 @@ report gives each worker's RSS and descriptors at the end of the interval, its m
 interval and its jitter p99.
 
 Verdict "no growth past warm-up": over the second half of the run (the first half is the
-warm-up), for each worker the least-squares slope of RSS against time, minus what the worker
-records by design, is below ``GROWTH_BOUND_MIB_PER_MIN``. The trajectory and timing arrays are
-touched before the first tick (``fta_hil.fleet.process._prefault``), latency samples included (an
-array of one per agent and tick, allocated up front), so nothing a worker records grows as it
-runs (``RECORD_BYTES_PER_LATENCY`` is 0; a list of floats cost 40 bytes per sample); and its
-descriptor
-and thread counts in the second half never exceed their warm-up maxima (Zenoh's runtime starts
-and ends threads). Both the raw slope and the recording's are reported.
+warm-up), for each worker the least-squares slope of RSS against time is below
+``GROWTH_BOUND_MIB_PER_MIN``. Nothing a worker records grows as it runs: its trajectory and
+timing arrays, latency samples included (one per agent and tick), are allocated for the whole
+run and touched before the first tick (``fta_hil.fleet.process._prefault``); a list of floats
+cost 40 bytes per sample. And its descriptor and thread counts in the second half never exceed
+their warm-up maxima (Zenoh's runtime starts and ends threads).
 """
 
 from __future__ import annotations
@@ -37,20 +35,14 @@ from typing import Any, Literal
 import numpy as np
 
 from fta_hil.errors import ConfigError
-from fta_hil.fleet.launch import run_fleet, split_agents
-from fta_hil.fleet.spec import PortPlan, spec_from_scenario
+from fta_hil.fleet.launch import FleetResult, run_fleet, split_agents
+from fta_hil.fleet.spec import FleetSpec, PortPlan, spec_from_scenario
 
 __all__ = ["GROWTH_BOUND_MIB_PER_MIN", "run_bench_soak"]
 
-#: allowed RSS slope past warm-up, beyond the recording's, per worker (MiB per minute): 1 MiB
-#: per minute is 60 MiB an hour, a leak still worth fixing, but below what a short run resolves
+#: allowed RSS slope past warm-up per worker (MiB per minute): 1 MiB per minute is 60 MiB an
+#: hour, a leak still worth fixing, but below what a short run resolves
 GROWTH_BOUND_MIB_PER_MIN = 1.0
-#: what a real-time worker's memory grows by as it runs, by design, per latency sample: nothing
-#: now (a preallocated array). It was a Python float and its list slot, 40 bytes: measured 39.9
-#: bytes of RSS per sample over 64000 samples, one allocated block each. (Its q,
-#: omega, jitter and busy arrays are allocated for the whole run, touched before the first tick.)
-RECORD_BYTES_PER_LATENCY = 0  # since the samples went into a preallocated array
-MIB = 1024.0 * 1024.0
 
 
 @dataclass(frozen=True)
@@ -166,70 +158,15 @@ def run_bench_soak(minutes: float, *, agents: int = 32, workers: int = 2,
     out(f"soak: {agents} agents ({sc.graph.describe()}), {transport}"
         f"{f' ({zenoh_mode})' if transport == 'zenoh' else ''}, {workers} worker(s), real time "
         f"{rate:g} Hz, {steps * dt / 60:.3g} min; report every {per * dt:g} s")
-    with tempfile.TemporaryDirectory(prefix="fta-soak-") as d:
-        try:
-            res = run_fleet(spec, Path(d), workers=workers, compare=False, zenoh_mode=zenoh_mode,
-                            on_start=sampler.start)
-        finally:
-            sampler.stop()
-        per_tick = []
-        for w in range(workers):
-            with np.load(Path(d) / f"worker{w}.npz") as z:
-                per_tick.append({k: np.array(z[k]) for k in ("jitter", "busy", "missed")})
+    res, per_tick = _run_watched(spec, workers, zenoh_mode, sampler)
     stats = res.summary["workers_stats"]
     pids = sampler.pids
     by_pid = {p: [s for s in sampler.samples if s.pid == p] for p in pids}
-    intervals: list[dict[str, Any]] = []
-    for j in range(n_int):
-        lo, hi = j * per, min((j + 1) * per, steps)
-        row: dict[str, Any] = {"index": j, "t_start_s": lo * dt, "t_end_s": hi * dt,
-                               "ticks": hi - lo, "rss_mib": [], "fds": [], "threads": [],
-                               "rss_samples": [], "misses": [], "jitter_p99_s": []}
-        for w, pid in enumerate(pids):
-            t0 = float(stats[w]["run_start_monotonic"])
-            inside = [s for s in by_pid[pid] if t0 + lo * dt <= s.t < t0 + hi * dt]
-            last = inside[-1] if inside else None
-            row["rss_samples"].append(len(inside))
-            row["rss_mib"].append(last.rss_kib / 1024.0 if last else math.nan)
-            row["fds"].append(last.fds if last else -1)
-            row["threads"].append(last.threads if last else -1)
-            row["misses"].append(int(np.count_nonzero(per_tick[w]["missed"][lo:hi])))
-            row["jitter_p99_s"].append(float(np.percentile(per_tick[w]["jitter"][lo:hi], 99)))
-        row["misses_total"] = sum(row["misses"])
-        intervals.append(row)
-    # the verdict over the second half of the run phase
+    starts = [float(stats[w]["run_start_monotonic"]) for w in range(len(pids))]
+    intervals = _intervals(by_pid, pids, starts, per_tick, per, steps, dt)
     blocks = split_agents(agents, workers)
-    verdicts = []
-    for w, pid in enumerate(pids):
-        t0 = float(stats[w]["run_start_monotonic"])
-        run_s = steps * dt
-        half = [s for s in by_pid[pid] if t0 + run_s / 2 <= s.t < t0 + run_s]
-        ts = np.array([s.t - t0 for s in half])
-        rss = np.array([s.rss_kib / 1024.0 for s in half])
-        slope = _slope_per_min(ts, rss)
-        lat_per_s = stats[w]["timing"]["latency_samples"] / run_s
-        rec = RECORD_BYTES_PER_LATENCY * lat_per_s * 60.0 / MIB
-        excess = slope - rec
-        warm = [s for s in by_pid[pid] if s.t < t0 + run_s / 2]  # setup + first half
-        fds = sorted({s.fds for s in half})
-        threads = sorted({s.threads for s in half})
-        # descriptors and threads may come and go (Zenoh's runtime), but not grow past warm-up
-        fds_ok = bool(half and warm and fds[-1] <= max(s.fds for s in warm))
-        threads_ok = bool(half and warm and threads[-1] <= max(s.threads for s in warm))
-        ok = bool(math.isfinite(excess) and excess < GROWTH_BOUND_MIB_PER_MIN and fds_ok
-                  and threads_ok)
-        verdicts.append({
-            "pid": pid, "agents": len(blocks[w]), "samples_second_half": len(half),
-            "rss_first_mib": by_pid[pid][0].rss_kib / 1024.0 if by_pid[pid] else math.nan,
-            "rss_last_mib": by_pid[pid][-1].rss_kib / 1024.0 if by_pid[pid] else math.nan,
-            "rss_peak_mib": max((s.rss_kib for s in by_pid[pid]), default=0) / 1024.0,
-            "rss_slope_mib_per_min": slope, "recording_mib_per_min": rec,
-            "rss_theil_sen_mib_per_min": _theil_sen_per_min(ts, rss),
-            "largest_interval_step_mib": _largest_step(by_pid[pid], t0, per * dt, steps * dt),
-            "excess_mib_per_min": excess, "fds_second_half": fds,
-            "threads_second_half": threads, "fds_within_warmup": fds_ok,
-            "threads_within_warmup": threads_ok, "no_growth": ok,
-        })
+    verdicts = [_verdict(by_pid[pid], pid, len(blocks[w]), starts[w], per, steps, dt)
+                for w, pid in enumerate(pids)]
     reported = [int(st["timing"]["deadline_misses"]) for st in stats]
     counted = [int(np.count_nonzero(pt["missed"])) for pt in per_tick]
     no_growth = all(v["no_growth"] for v in verdicts)
@@ -247,6 +184,79 @@ def run_bench_soak(minutes: float, *, agents: int = 32, workers: int = 2,
     }
     _print(figs, out)
     return figs
+
+
+def _run_watched(spec: FleetSpec, workers: int, zenoh_mode: str, sampler: Sampler
+                 ) -> tuple[FleetResult, list[dict[str, np.ndarray]]]:
+    """Run the fleet with ``sampler`` watching its workers from their start on; the fleet's
+    result and each worker's per-tick ``jitter``, ``busy`` and ``missed`` arrays."""
+    with tempfile.TemporaryDirectory(prefix="fta-soak-") as d:
+        try:
+            res = run_fleet(spec, Path(d), workers=workers, compare=False, zenoh_mode=zenoh_mode,
+                            on_start=sampler.start)
+        finally:
+            sampler.stop()
+        per_tick = []
+        for w in range(workers):
+            with np.load(Path(d) / f"worker{w}.npz") as z:
+                per_tick.append({k: np.array(z[k]) for k in ("jitter", "busy", "missed")})
+    return res, per_tick
+
+
+def _intervals(by_pid: dict[int, list[Sample]], pids: Sequence[int], starts: Sequence[float],
+               per_tick: Sequence[dict[str, np.ndarray]], per: int, steps: int, dt: float
+               ) -> list[dict[str, Any]]:
+    """One report row per interval of ``per`` ticks: per worker (its run began at monotonic
+    ``starts[w]``) the last sample inside the interval, its misses and its jitter p99."""
+    intervals: list[dict[str, Any]] = []
+    for j in range(math.ceil(steps / per)):
+        lo, hi = j * per, min((j + 1) * per, steps)
+        row: dict[str, Any] = {"index": j, "t_start_s": lo * dt, "t_end_s": hi * dt,
+                               "ticks": hi - lo, "rss_mib": [], "fds": [], "threads": [],
+                               "rss_samples": [], "misses": [], "jitter_p99_s": []}
+        for w, pid in enumerate(pids):
+            t0 = starts[w]
+            inside = [s for s in by_pid[pid] if t0 + lo * dt <= s.t < t0 + hi * dt]
+            last = inside[-1] if inside else None
+            row["rss_samples"].append(len(inside))
+            row["rss_mib"].append(last.rss_kib / 1024.0 if last else math.nan)
+            row["fds"].append(last.fds if last else -1)
+            row["threads"].append(last.threads if last else -1)
+            row["misses"].append(int(np.count_nonzero(per_tick[w]["missed"][lo:hi])))
+            row["jitter_p99_s"].append(float(np.percentile(per_tick[w]["jitter"][lo:hi], 99)))
+        row["misses_total"] = sum(row["misses"])
+        intervals.append(row)
+    return intervals
+
+
+def _verdict(samples: Sequence[Sample], pid: int, agents: int, t0: float, per: int, steps: int,
+             dt: float) -> dict[str, Any]:
+    """One worker's verdict over the second half of its run (begun at monotonic ``t0``): RSS
+    slope below the bound, descriptors and threads no more than during warm-up."""
+    run_s = steps * dt
+    half = [s for s in samples if t0 + run_s / 2 <= s.t < t0 + run_s]
+    ts = np.array([s.t - t0 for s in half])
+    rss = np.array([s.rss_kib / 1024.0 for s in half])
+    slope = _slope_per_min(ts, rss)
+    warm = [s for s in samples if s.t < t0 + run_s / 2]  # setup + first half
+    fds = sorted({s.fds for s in half})
+    threads = sorted({s.threads for s in half})
+    # descriptors and threads may come and go (Zenoh's runtime), but not grow past warm-up
+    fds_ok = bool(half and warm and fds[-1] <= max(s.fds for s in warm))
+    threads_ok = bool(half and warm and threads[-1] <= max(s.threads for s in warm))
+    ok = bool(math.isfinite(slope) and slope < GROWTH_BOUND_MIB_PER_MIN and fds_ok
+              and threads_ok)
+    return {
+        "pid": pid, "agents": agents, "samples_second_half": len(half),
+        "rss_first_mib": samples[0].rss_kib / 1024.0 if samples else math.nan,
+        "rss_last_mib": samples[-1].rss_kib / 1024.0 if samples else math.nan,
+        "rss_peak_mib": max((s.rss_kib for s in samples), default=0) / 1024.0,
+        "rss_slope_mib_per_min": slope,
+        "rss_theil_sen_mib_per_min": _theil_sen_per_min(ts, rss),
+        "largest_interval_step_mib": _largest_step(samples, t0, per * dt, run_s),
+        "fds_second_half": fds, "threads_second_half": threads, "fds_within_warmup": fds_ok,
+        "threads_within_warmup": threads_ok, "no_growth": ok,
+    }
 
 
 def _largest_step(samples: Sequence[Sample], t0: float, every: float, run_s: float) -> float:
@@ -280,12 +290,11 @@ def _print(f: dict[str, Any], out: Callable[[str], None]) -> None:
     for w, v in enumerate(f["per_worker"]):
         out(f"worker {w} ({v['agents']} agents): RSS {v['rss_first_mib']:.1f} at start, "
             f"peak {v['rss_peak_mib']:.1f}, last sample {v['rss_last_mib']:.1f} MiB; second half: slope "
-            f"{v['rss_slope_mib_per_min']:+.2f} MiB/min, of which recording "
-            f"{v['recording_mib_per_min']:.2f}, excess {v['excess_mib_per_min']:+.2f} "
+            f"{v['rss_slope_mib_per_min']:+.2f} MiB/min "
             f"(Theil-Sen slope {v['rss_theil_sen_mib_per_min']:+.2f}; largest rise in one "
             f"interval {v['largest_interval_step_mib']:.2f} MiB); fds {v['fds_second_half']}, "
             f"threads {v['threads_second_half']}")
     word = "yes" if f["no_growth_past_warmup"] else "NO"
-    out(f"no growth past warm-up: {word} (second half of the run: RSS slope minus the "
-        f"recording's < {f['growth_bound_mib_per_min']:g} MiB/min per worker; fds and "
+    out(f"no growth past warm-up: {word} (second half of the run: RSS slope "
+        f"< {f['growth_bound_mib_per_min']:g} MiB/min per worker; fds and "
         "threads no more than during warm-up)")

@@ -10,11 +10,15 @@ import signal
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
+import numpy as np
 import pytest
 
 from fta_hil.bench.soak import (
-    RECORD_BYTES_PER_LATENCY,
+    GROWTH_BOUND_MIB_PER_MIN,
+    Sample,
+    _verdict,
     count_fds,
     interval_for,
     read_status,
@@ -93,14 +97,51 @@ def test_short_soak_reports_measured_figures() -> None:
         assert math.isfinite(v["largest_interval_step_mib"]) and v["largest_interval_step_mib"] < 50
         lat = f["realtime"]["latency_p50_s"]
         assert math.isfinite(lat) and lat > 0
-        # the latency samples go into an array allocated up front: nothing grows by design
-        assert RECORD_BYTES_PER_LATENCY == 0 and v["recording_mib_per_min"] == 0.0
-        assert v["excess_mib_per_min"] == pytest.approx(
-            v["rss_slope_mib_per_min"] - v["recording_mib_per_min"])
         assert v["fds_second_half"] and v["threads_second_half"]
+        # the verdict follows from its inputs: the slope against the bound, and descriptors
+        # and threads of the second half against the warm-up's
+        assert v["no_growth"] == (v["rss_slope_mib_per_min"] < GROWTH_BOUND_MIB_PER_MIN
+                                  and v["fds_within_warmup"] and v["threads_within_warmup"])
+        assert f["growth_bound_mib_per_min"] == GROWTH_BOUND_MIB_PER_MIN
     assert isinstance(f["no_growth_past_warmup"], bool)
     assert f["no_growth_past_warmup"] == all(v["no_growth"] for v in f["per_worker"])
     assert not any(_is_worker(p) for p in pids)  # the fleet's workers were all stopped
+
+
+def _samples(slope_mib_per_min: float, *, fds_after: int = 40, threads_after: int = 9,
+             seed: int = 1) -> list[Sample]:
+    """A minute of samples every 0.5 s from t0 = 100 s: RSS 100 MiB growing at the given
+    slope plus 16 KiB of seeded noise; 40 descriptors and 9 threads, ``fds_after`` and
+    ``threads_after`` in the second half."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for k in range(121):
+        t = 0.5 * k
+        rss = 100 * 1024 + slope_mib_per_min * 1024 * t / 60 + int(rng.integers(-16, 17))
+        late = t >= 30.0
+        out.append(Sample(100.0 + t, 7, int(rss), threads_after if late else 9,
+                          fds_after if late else 40))
+    return out
+
+
+def test_the_verdict_sees_growth_and_leaked_descriptors() -> None:
+    """The verdict on synthetic samples: the fitted slope is the one put in, and growth above
+    the bound, or more descriptors or threads than during warm-up, is a "no"."""
+    def verdict(samples: list[Sample]) -> dict[str, Any]:
+        return _verdict(samples, 7, 4, 100.0, per=100, steps=6000, dt=0.01)
+
+    flat = verdict(_samples(0.0))
+    assert flat["no_growth"] is True and flat["samples_second_half"] == 60
+    assert abs(float(flat["rss_slope_mib_per_min"])) < 0.05
+    grow = verdict(_samples(3.0))
+    assert float(grow["rss_slope_mib_per_min"]) == pytest.approx(3.0, abs=0.05)
+    assert grow["no_growth"] is False
+    assert verdict(_samples(0.9))["no_growth"] is True  # below the bound of 1 MiB/min
+    leak = verdict(_samples(0.0, fds_after=41))
+    assert leak["fds_within_warmup"] is False and leak["no_growth"] is False
+    threads = verdict(_samples(0.0, threads_after=10))
+    assert threads["threads_within_warmup"] is False and threads["no_growth"] is False
+    assert verdict(_samples(0.0, fds_after=39, threads_after=8))["no_growth"] is True
 
 
 def test_samplers_read_this_process() -> None:
