@@ -99,13 +99,6 @@ class Controller:
         self._stale = v[idx("FTA_STALE_TCK")]
         self._version = self.params.version
 
-    @property
-    def period(self) -> float:
-        """Control period ``h`` in seconds (``FTA_RATE_DIV / FTA_BASE_HZ``)."""
-        if self._version != self.params.version:
-            self._derive()
-        return self._h
-
     def add_neighbour(self, agent_id: object, weight: object = 1.0) -> int:
         if agent_id == self.agent_id:
             raise ValueError("neighbour id = " + repr(agent_id) + " is the agent itself")

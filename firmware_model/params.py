@@ -121,6 +121,3 @@ class ParamStore:
         if k < 0:
             raise KeyError("unknown parameter " + repr(name))
         return self.values[k]
-
-    def count(self) -> int:
-        return len(PARAMS)

@@ -66,7 +66,3 @@ def quat_mul(aw: float, ax: float, ay: float, az: float, bw: float, bx: float, b
     out[o + 1] = aw * bx + ax * bw + ay * bz - az * by
     out[o + 2] = aw * by - ax * bz + ay * bw + az * bx
     out[o + 3] = aw * bz + ax * by - ay * bx + az * bw
-
-
-def norm3(x: float, y: float, z: float) -> float:
-    return math.sqrt(x * x + y * y + z * z)

@@ -236,7 +236,7 @@ def test_two_controllers_do_not_share_state() -> None:
 def test_param_table_rows_are_well_formed() -> None:
     names = [r[prm.NAME] for r in PARAMS]
     assert len(names) == len(set(names))
-    assert len(names) == ParamStore().count()
+    assert len(names) == len(ParamStore().values)
     for name, typ, default, lo, hi, unit, desc in PARAMS:
         assert isinstance(name, str) and 0 < len(name) <= 16 and name.isascii(), name  # MAVLink id
         assert typ in ("i", "f"), name
@@ -469,7 +469,6 @@ def test_forget_excludes_a_neighbour_until_heard_again() -> None:
 def test_rate_divider_runs_on_multiples_and_holds_in_between() -> None:
     over = dict(LINEAR, FTA_RATE_DIV=4, FTA_BASE_HZ=1000.0)
     c = _ctrl(over, [(1, 1.0)])
-    assert c.period == 4 / 1000.0
     assert c.set_attitude(1.0, 0.0, 0.0, 0.0)
     cmds = []
     for k in range(24):
@@ -484,13 +483,32 @@ def test_rate_divider_runs_on_multiples_and_holds_in_between() -> None:
     assert changes == [4, 8, 12, 16, 20]
     # a new divider from the parameter table takes effect at once
     c.params.set("FTA_RATE_DIV", 5)
-    assert c.period == 5 / 1000.0
     c.step(24)
     assert c.runs == 6
     c.step(25)
     assert c.runs == 7
+
+
+def test_the_period_follows_the_base_rate_and_the_divider_at_once() -> None:
+    """The implicit step lands on a near neighbour in one period (an agent at the identity,
+    its neighbour ``gap`` rad away about x): the command is ``gap / h``, so it shows the
+    period ``h = FTA_RATE_DIV / FTA_BASE_HZ``, re-derived as soon as either changes."""
+    gap = 1e-4
+    c = _ctrl({"FTA_DISC": prm.DISC_IMPLICIT, "FTA_BASE_HZ": 100.0}, [(1, 1.0)])
+
+    def command(k: int) -> float:
+        assert c.set_attitude(1.0, 0.0, 0.0, 0.0)
+        c.table.update(1, gap, 0.0, 0.0, k)
+        w = c.step(k)
+        assert w[1] == 0.0 and w[2] == 0.0
+        return w[0]
+
+    assert command(0) == pytest.approx(gap / 0.01, rel=1e-9)
     c.params.set("FTA_BASE_HZ", 250.0)
-    assert c.period == 5 / 250.0
+    assert command(1) == pytest.approx(gap / 0.004, rel=1e-9)
+    c.params.set("FTA_RATE_DIV", 5)
+    assert command(5) == pytest.approx(gap / 0.02, rel=1e-9)
+    assert c.runs == 3
 
 
 # ====================================================================== controller: sign(0)
