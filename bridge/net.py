@@ -6,6 +6,7 @@ anything else is refused here, before a socket exists, with the field and value 
 
 from __future__ import annotations
 
+import contextlib
 import ipaddress
 import socket
 from dataclasses import dataclass
@@ -96,6 +97,25 @@ class UdpLink:
     @property
     def port(self) -> int:
         return int(self.sock.getsockname()[1])
+
+    def fileno(self) -> int:
+        """The socket's descriptor, for ``select``/``poll``/``epoll`` (reads stay with this
+        link: :meth:`recv_all`, :meth:`recv_one`)."""
+        return self.sock.fileno()
+
+    def set_buffer_sizes(self, nbytes: int) -> None:
+        """Ask for ``nbytes`` of kernel receive and send buffer (best effort: Linux caps them
+        at ``net.core.rmem_max`` / ``wmem_max``; a refusal leaves the size as it was)."""
+        for opt in (socket.SO_RCVBUF, socket.SO_SNDBUF):
+            with contextlib.suppress(OSError):
+                self.sock.setsockopt(socket.SOL_SOCKET, opt, nbytes)
+
+    def send_to(self, data: bytes, port: int) -> None:
+        """Send ``data`` to ``port`` on this link's own (loopback) host, whoever the link's
+        peer is (a test or fuzzer aiming at several ports from one socket). Unlike
+        :meth:`send`, an error is raised: the caller sent on purpose."""
+        self.sock.sendto(data, (self.local.host, port))
+        self.sent += 1
 
     def send(self, data: bytes) -> None:
         if self._peer is None:

@@ -200,7 +200,6 @@ class MavlinkVehicle:
         if bad_links:
             raise ValueError(f"stream_links = {stream_links!r}; allowed: 'offboard' and/or 'gcs'")
         self._stream_links = stream_links
-        self.links: list[_Link] = []
         self.offboard_lost = True  # no setpoint yet
         self.time_s = 0.0
         self._interval = dict(_STREAMS)
@@ -209,11 +208,15 @@ class MavlinkVehicle:
         # cost evenly instead of paying for every vehicle's HEARTBEAT in the same tick
         self._phase = ((sysid - 1) * 0.6180339887498949) % 1.0
         self._next_due = {mid: self._phase / hz for mid, hz in _STREAMS.items()}
+        #: both links, offboard first (what close() closes: the links opened so far)
+        self.links: tuple[_Link, ...] = ()
         try:
-            for name, local, remote in (("offboard", ports.offboard_local, ports.offboard_remote),
-                                        ("gcs", ports.gcs_local, ports.gcs_remote)):
-                udp = UdpLink(local, remote)
-                self.links.append(_Link(name, udp, self._new_mav(len(self.links))))
+            #: the controller's link (signing link id 0) and the ground station's (link id 1)
+            self.offboard = _Link("offboard", UdpLink(ports.offboard_local, ports.offboard_remote),
+                                  self._new_mav(0))
+            self.links = (self.offboard,)
+            self.gcs = _Link("gcs", UdpLink(ports.gcs_local, ports.gcs_remote), self._new_mav(1))
+            self.links = (self.offboard, self.gcs)
         except Exception:
             self.close()
             raise
@@ -275,7 +278,7 @@ class MavlinkVehicle:
             base |= mav2.MAV_MODE_FLAG_SAFETY_ARMED
         status = mav2.MAV_STATE_ACTIVE if not self.offboard_lost else mav2.MAV_STATE_STANDBY
         if self._signing_key is not None:
-            self._send(self.links[0].mav.heartbeat_encode(
+            self._send(self.offboard.mav.heartbeat_encode(
                 mav2.MAV_TYPE_QUADROTOR, mav2.MAV_AUTOPILOT_GENERIC, base, 0, status))
             return
         sysid = self.sysid
@@ -284,7 +287,7 @@ class MavlinkVehicle:
 
     def send_sys_status(self) -> None:
         sensors = mav2.MAV_SYS_STATUS_SENSOR_3D_GYRO | mav2.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL
-        m = self.links[0].mav.sys_status_encode(sensors, sensors, sensors, 0, 0, -1, -1, 0,
+        m = self.offboard.mav.sys_status_encode(sensors, sensors, sensors, 0, 0, -1, -1, 0,
                                                 self.counters.bad_frames % 65536, 0, 0, 0, 0)
         self._send(m)
 
@@ -292,7 +295,7 @@ class MavlinkVehicle:
         w, x, y, z = self.state.attitude()
         p, q, r = self.state.body_rates()
         if self._signing_key is not None:
-            m = self.links[0].mav.attitude_quaternion_encode(self._time_boot_ms(), w, x, y, z, p, q, r)
+            m = self.offboard.mav.attitude_quaternion_encode(self._time_boot_ms(), w, x, y, z, p, q, r)
             self._send(m, only=only)
             return
         ms = round(self.time_s * 1000.0) & 0xFFFFFFFF
@@ -308,7 +311,7 @@ class MavlinkVehicle:
         p, q, r = self.state.body_rates()
         ms = self._time_boot_ms()
         if self._signing_key is not None:
-            self._send(self.links[0].mav.attitude_encode(ms, roll, pitch, yaw, p, q, r))
+            self._send(self.offboard.mav.attitude_encode(ms, roll, pitch, yaw, p, q, r))
             return
         sysid = self.sysid
         self._send_encoded(lambda seq: encode_attitude(seq, sysid, _COMP, ms, roll, pitch, yaw,
@@ -319,7 +322,7 @@ class MavlinkVehicle:
         p, q, r = self.applied_rates()
         ms = self._time_boot_ms()
         if self._signing_key is not None:
-            self._send(self.links[0].mav.attitude_target_encode(
+            self._send(self.offboard.mav.attitude_target_encode(
                 ms, TYPE_MASK_BODY_RATES, [w, x, y, z], p, q, r, 0.0))
             return
         sysid = self.sysid
@@ -330,7 +333,7 @@ class MavlinkVehicle:
         """STATUSTEXT on every link (``text`` cut to its 50 bytes)."""
         raw = text.encode()[:50]
         if self._signing_key is not None:
-            self._send(self.links[0].mav.statustext_encode(severity, raw))
+            self._send(self.offboard.mav.statustext_encode(severity, raw))
             return
         sysid = self.sysid
         self._send_encoded(lambda seq: encode_statustext(seq, sysid, _COMP, severity, raw))
@@ -434,7 +437,7 @@ class MavlinkVehicle:
         sp = self.setpoint
         if sp.time_boot_ms == time_boot_ms:
             return True
-        link = self.links[0]
+        link = self.offboard
         recv = link.udp.recv_one
         single = link.parser.single
         fast = self._verifier is None
@@ -560,7 +563,7 @@ class MavlinkVehicle:
         else:
             ptype = mav2.MAV_PARAM_TYPE_REAL32
             wire = v
-        return self.links[0].mav.param_value_encode(name.encode(), wire, ptype, len(PARAMS), k)
+        return self.offboard.mav.param_value_encode(name.encode(), wire, ptype, len(PARAMS), k)
 
     def _on_param_request_list(self, link: _Link, msg: Any, now: float) -> None:
         for k in range(len(PARAMS)):

@@ -105,8 +105,8 @@ def _controllers(spec: FleetSpec, ready: Path, seconds: float) -> int:
                 ctrl.add_neighbour(j, float(w))
             bus.attach(i, nb)
             off = OffboardLink(mavlink_address(i)[0], ports.offboard_remote, ports.offboard_local)
-            links[off.udp.sock.fileno()] = (i, off, ctrl)
-            poller.register(off.udp.sock.fileno())
+            links[off.udp.fileno()] = (i, off, ctrl)
+            poller.register(off.udp.fileno())
         ready.write_text(str(os.getpid()))
         ms_per_tick = spec.dt * 1000.0
         end = time.monotonic() + seconds
@@ -199,7 +199,7 @@ def _plant_loop(spec: FleetSpec, agents: list[Agent], steps: int) -> dict[str, A
     poller = _Poller()
     by_fd = {}
     for r, a in enumerate(agents):
-        fd = a.vehicle.links[0].udp.sock.fileno()
+        fd = a.vehicle.offboard.udp.fileno()
         poller.register(fd)
         by_fd[fd] = r
     lat: list[float] = []

@@ -109,7 +109,7 @@ class LockstepWorker:
         self._gcs_poller = select.poll()
         self._gcs_of: dict[int, Agent] = {}
         for a in self.agents:
-            fd = a.vehicle.links[1].udp.sock.fileno()
+            fd = a.vehicle.gcs.udp.fileno()
             self._gcs_poller.register(fd, select.POLLIN)
             self._gcs_of[fd] = a
         self.q = np.empty((spec.steps + 1, len(self.agents), 4))

@@ -37,7 +37,6 @@ timing, which the counts do not depend on).
 
 from __future__ import annotations
 
-import contextlib
 import math
 import random
 import socket
@@ -607,10 +606,8 @@ class _StaticState:
         return (0.1, -0.2, 0.3)
 
 
-def _bigbuf(sock: socket.socket) -> None:
-    for opt in (socket.SO_RCVBUF, socket.SO_SNDBUF):
-        with contextlib.suppress(OSError):  # capped by net.core.rmem_max: best effort
-            sock.setsockopt(socket.SOL_SOCKET, opt, 4 << 20)
+#: kernel buffers asked for the fuzzed sockets (bytes; capped by net.core.rmem_max)
+_BIG_BUFFERS = 4 << 20
 
 
 class _Peer:
@@ -618,7 +615,7 @@ class _Peer:
 
     def __init__(self, sysid: int = 255, compid: int = 190) -> None:
         self.link = UdpLink(Endpoint("127.0.0.1", free_udp_port()))
-        _bigbuf(self.link.sock)
+        self.link.set_buffer_sizes(_BIG_BUFFERS)
         self.mav = mav2.MAVLink(None, srcSystem=sysid, srcComponent=compid)
         self.mav.robust_parsing = True
         self.parser = FastParser()
@@ -629,7 +626,7 @@ class _Peer:
         return self.link.port
 
     def send_to(self, port: int, data: bytes) -> None:
-        self.link.sock.sendto(data, ("127.0.0.1", port))
+        self.link.send_to(data, port)
 
     def drain(self) -> int:
         """Read what arrived and check that it parses cleanly; return the datagrams read."""
@@ -682,10 +679,9 @@ def fuzz_vehicle(frames: int, seed: int, *, link: str = "offboard", batch: int =
                          Endpoint("127.0.0.1", free_udp_port()), Endpoint("127.0.0.1", gcs.port))
     store = ParamStore()
     v = MavlinkVehicle(sysid, ports, store, _StaticState())
-    li = 0 if link == "offboard" else 1
-    vlink = v.links[li]
+    vlink = v.offboard if link == "offboard" else v.gcs
     for lk in v.links:
-        _bigbuf(lk.udp.sock)
+        lk.udp.set_buffer_sizes(_BIG_BUFFERS)
     port = vlink.udp.port
     sender = off if link == "offboard" else gcs
     c = v.counters
@@ -851,7 +847,7 @@ def fuzz_offboard(frames: int, seed: int, *, batch: int = 32, sysid: int = 2) ->
     fz = MavFuzzer(rng, sysid, role="offboard")
     veh = _Peer(sysid, 1)
     ob = OffboardLink(sysid, Endpoint("127.0.0.1", free_udp_port()), Endpoint("127.0.0.1", veh.port))
-    _bigbuf(ob.udp.sock)
+    ob.udp.set_buffer_sizes(_BIG_BUFFERS)
     port = ob.udp.port
     exp_samples = exp_hb = corrupt_dgrams = 0
     kinds: Counter[str] = Counter()
@@ -1293,9 +1289,9 @@ def fuzz_fleet(ticks: int, seed: int, *, per_tick: int = 4) -> TargetReport:
     try:
         with LockstepWorker(spec, [0, 1, 2], cast(Any, bus)) as w:
             fz = [MavFuzzer(rng, a.i + 1, safe=True, params=a.store) for a in w.agents]
-            ports = [a.vehicle.links[1].udp.port for a in w.agents]
+            ports = [a.vehicle.gcs.udp.port for a in w.agents]
             for a in w.agents:
-                _bigbuf(a.vehicle.links[1].udp.sock)
+                a.vehicle.gcs.udp.set_buffer_sizes(_BIG_BUFFERS)
             for r, a in enumerate(w.agents):
                 w.q[0, r] = a.plant.q
             for _ in range(spec.steps):

@@ -37,6 +37,7 @@ from fta_hil.core.protocols import Discretisation
 from fta_hil.core.scenarios import build_scenario
 from fta_hil.fleet.launch import run_fleet
 from fta_hil.fleet.spec import PortPlan, spec_from_scenario
+from tests.helpers import until
 
 KEY = hashlib.sha256(b"fta-hil test passphrase").digest()  # as MAVProxy `signing key PASS`
 WRONG = hashlib.sha256(b"not the passphrase").digest()
@@ -77,18 +78,18 @@ class Peer:
         return buf
 
     def send_raw(self, buf: bytes, to: int) -> None:
-        self.link._peer = ("127.0.0.1", to)
-        self.link.send(buf)
+        self.link.send_to(buf, to)
 
-    def recv_raw(self, vehicle: MavlinkVehicle, rounds: int = 50) -> list[bytes]:
+    def recv_raw(self, sender: UdpLink) -> list[bytes]:
+        """The datagrams waiting from ``sender`` (a vehicle's link whose only peer this is),
+        read until this peer has read as many as ``sender`` has sent."""
         out: list[bytes] = []
-        for _ in range(rounds):
-            vehicle.poll()
-            got = self.link.recv_all()
-            out += got
-            if not got and out:
-                break
-            time.sleep(0.001)
+
+        def all_read() -> bool:
+            out.extend(self.link.recv_all())
+            return self.link.received >= sender.sent
+
+        until(all_read, 5.0, f"the {sender.sent} datagrams sent to this peer")
         return out
 
     def close(self) -> None:
@@ -125,13 +126,15 @@ def _param(p: Peer, value: float) -> bytes:
     return p.pack(p.mav.param_set_encode(3, 1, b"FTA_GAIN", value, mav2.MAV_PARAM_TYPE_REAL32))
 
 
-def _deliver(v: MavlinkVehicle, peer: Peer, *bufs: bytes, link: int = 0) -> None:
+def _deliver(v: MavlinkVehicle, peer: Peer, *bufs: bytes, link: str = "offboard") -> None:
+    """Send each of ``bufs`` (one datagram each) to the vehicle's ``link`` and poll until that
+    link has read them all (every datagram read by a poll is handled in it)."""
+    lk = v.offboard if link == "offboard" else v.gcs
+    want = lk.udp.received + len(bufs)
     for b in bufs:
-        peer.send_raw(b, v.links[link].udp.port)
-    time.sleep(0.01)
-    for _ in range(20):
-        if v.poll() == 0:
-            break
+        peer.send_raw(b, lk.udp.port)
+    until(lambda: v.poll() >= 0 and lk.udp.received >= want, 5.0,
+          f"{len(bufs)} datagram(s) read on the {link} link")
 
 
 def _rejections(v: MavlinkVehicle) -> tuple[int, int, int]:
@@ -143,7 +146,7 @@ def _accept_baseline(rig: Rig) -> None:
     """A known accepted state: setpoint (0.1, 0.2, 0.3), FTA_GAIN 2, nothing rejected."""
     v, peers, store = rig
     _deliver(v, peers["off"], _rates(peers["off"], (0.1, 0.2, 0.3)))
-    _deliver(v, peers["good"], _param(peers["good"], 2.0), link=1)
+    _deliver(v, peers["good"], _param(peers["good"], 2.0), link="gcs")
     assert v.setpoint.omega == pytest.approx((0.1, 0.2, 0.3)) and store.get("FTA_GAIN") == 2.0
     assert v.setpoint.count == 1 and _rejections(v) == (0, 0, 0)
 
@@ -155,13 +158,13 @@ def test_signed_setpoint_and_param_set_from_a_keyed_peer_are_accepted(rig: Rig) 
     assert v.setpoint.count == 0 and store.get("FTA_GAIN") == 1.0
     _deliver(v, off, _rates(off, (0.1, 0.2, 0.3)))
     assert v.setpoint.count == 1 and v.setpoint.omega == pytest.approx((0.1, 0.2, 0.3))
-    _deliver(v, good, _param(good, 2.5), link=1)
+    _deliver(v, good, _param(good, 2.5), link="gcs")
     assert store.get("FTA_GAIN") == 2.5 and v.counters.params_set == 1
     assert _rejections(v) == (0, 0, 0)
     # the answer (PARAM_VALUE) and the telemetry are signed, and verify with the key in the peer
     for k in range(100):  # one second: every stream is due once (each at its vehicle's phase)
         v.service(k * 0.01)
-    bufs = good.recv_raw(v)
+    bufs = good.recv_raw(v.gcs.udp)
     msgs = [m for b in bufs for m in good.mav.parse_buffer(b) or []]
     types = {m.get_type() for m in msgs}
     assert {"PARAM_VALUE", "HEARTBEAT", "ATTITUDE"} <= types, types
@@ -180,8 +183,8 @@ def test_unsigned_frames_are_rejected_and_counted_as_unsigned(rig: Rig) -> None:
     _accept_baseline(rig)
     bad = peers["unsigned"]
     count = v.setpoint.count
-    _deliver(v, bad, _rates(bad, (-1.0, -1.0, -1.0)), _param(bad, 9.0), link=1)
-    _deliver(v, bad, _rates(bad, (-1.0, -1.0, -1.0)), link=0)  # the hot-path message, offboard
+    _deliver(v, bad, _rates(bad, (-1.0, -1.0, -1.0)), _param(bad, 9.0), link="gcs")
+    _deliver(v, bad, _rates(bad, (-1.0, -1.0, -1.0)))  # the hot-path message, offboard
     assert _rejections(v) == (3, 0, 0)
     assert v.setpoint.count == count and v.setpoint.omega == pytest.approx((0.1, 0.2, 0.3))
     assert store.get("FTA_GAIN") == 2.0 and v.counters.params_set == 1
@@ -193,7 +196,7 @@ def test_frames_signed_with_a_wrong_key_are_bad_signatures(rig: Rig) -> None:
     _accept_baseline(rig)
     bad = peers["wrong"]
     count = v.setpoint.count
-    _deliver(v, bad, _rates(bad, (-1.0, -1.0, -1.0)), _param(bad, 9.0), link=1)
+    _deliver(v, bad, _rates(bad, (-1.0, -1.0, -1.0)), _param(bad, 9.0), link="gcs")
     assert _rejections(v) == (0, 2, 0)
     assert v.setpoint.count == count and v.setpoint.omega == pytest.approx((0.1, 0.2, 0.3))
     assert store.get("FTA_GAIN") == 2.0
@@ -203,7 +206,7 @@ def test_frames_signed_with_a_wrong_key_are_bad_signatures(rig: Rig) -> None:
     raw[10 + 1] ^= 0x01  # a byte of param_value (the payload's first field)
     crcbuf = bytes(raw[1:-15]) + bytes([mav2.MAVLink_param_set_message.crc_extra])
     struct.pack_into("<H", raw, len(raw) - 15, mav2.x25crc(crcbuf).crc)
-    _deliver(v, good, bytes(raw), link=1)
+    _deliver(v, good, bytes(raw), link="gcs")
     assert _rejections(v) == (0, 3, 0) and store.get("FTA_GAIN") == 2.0
 
 
@@ -231,19 +234,19 @@ def test_replayed_frames_are_rejected_and_counted_as_replays(rig: Rig) -> None:
     first_rates = _rates(off, (0.1, 0.2, 0.3))
     first_param = _param(good, 2.0)
     _deliver(v, off, first_rates)
-    _deliver(v, good, first_param, link=1)
+    _deliver(v, good, first_param, link="gcs")
     _deliver(v, off, _rates(off, (0.4, 0.5, 0.6)))
-    _deliver(v, good, _param(good, 3.0), link=1)
+    _deliver(v, good, _param(good, 3.0), link="gcs")
     count = v.setpoint.count
     assert count == 2 and store.get("FTA_GAIN") == 3.0 and _rejections(v) == (0, 0, 0)
     # byte-identical resends of frames accepted before
     _deliver(v, off, first_rates)
-    _deliver(v, good, first_param, link=1)
+    _deliver(v, good, first_param, link="gcs")
     assert _rejections(v) == (0, 0, 2)
     assert v.setpoint.count == count and v.setpoint.omega == pytest.approx((0.4, 0.5, 0.6))
     assert store.get("FTA_GAIN") == 3.0
     # ... on the other link (the streams are the vehicle's, not a link's)
-    _deliver(v, off, first_rates, link=1)
+    _deliver(v, off, first_rates, link="gcs")
     assert _rejections(v) == (0, 0, 3) and v.setpoint.count == count
     # a correctly signed frame whose timestamp went backwards
     off.mav.signing.timestamp -= 50
@@ -253,10 +256,10 @@ def test_replayed_frames_are_rejected_and_counted_as_replays(rig: Rig) -> None:
     old = Peer(9, 1, KEY)
     try:
         old.mav.signing.timestamp = _now_ts() - 2 * 6_000_000
-        _deliver(v, old, _param(old, 5.0), link=1)
+        _deliver(v, old, _param(old, 5.0), link="gcs")
         assert _rejections(v) == (0, 0, 5) and store.get("FTA_GAIN") == 3.0
         old.mav.signing.timestamp = _now_ts()  # the same sender, current clock: accepted
-        _deliver(v, old, _param(old, 5.0), link=1)
+        _deliver(v, old, _param(old, 5.0), link="gcs")
         assert _rejections(v) == (0, 0, 5) and store.get("FTA_GAIN") == 5.0
     finally:
         old.close()

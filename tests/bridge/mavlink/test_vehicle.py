@@ -110,7 +110,7 @@ def test_stream_rates_and_set_message_interval(rig: Rig) -> None:
     assert counts["ATTITUDE"] == 15
     cmd = gcs.mav.command_long_encode(3, 1, mav2.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
                                       mav2.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, 40_000, 0, 0, 0, 0, 0)
-    gcs.send(cmd, v.links[1].udp.port)
+    gcs.send(cmd, v.gcs.udp.port)
     ack = _of(gcs.recv(v), "COMMAND_ACK")
     assert ack[0].command == mav2.MAV_CMD_SET_MESSAGE_INTERVAL and ack[0].result == mav2.MAV_RESULT_ACCEPTED
     counts = {}
@@ -122,13 +122,13 @@ def test_stream_rates_and_set_message_interval(rig: Rig) -> None:
     assert counts["ATTITUDE"] == 45  # unchanged
     assert counts["HEARTBEAT"] == 3
     bad = gcs.mav.command_long_encode(3, 1, mav2.MAV_CMD_SET_MESSAGE_INTERVAL, 0, 9999, 1000, 0, 0, 0, 0, 0)
-    gcs.send(bad, v.links[1].udp.port)
+    gcs.send(bad, v.gcs.udp.port)
     assert _of(gcs.recv(v), "COMMAND_ACK")[0].result == mav2.MAV_RESULT_DENIED
 
 
 def test_param_protocol(rig: Rig) -> None:
     v, gcs, _, store = rig
-    port = v.links[1].udp.port
+    port = v.gcs.udp.port
     gcs.send(gcs.mav.param_request_list_encode(3, 1), port)
     vals = _of(gcs.recv(v), "PARAM_VALUE")
     assert [p.param_index for p in vals] == list(range(len(PARAMS)))
@@ -165,7 +165,7 @@ def test_param_protocol(rig: Rig) -> None:
 
 def test_commands_autopilot_version_unsupported_and_ftp(rig: Rig) -> None:
     v, gcs, _, _ = rig
-    port = v.links[1].udp.port
+    port = v.gcs.udp.port
     gcs.send(gcs.mav.command_long_encode(3, 1, mav2.MAV_CMD_REQUEST_MESSAGE, 0,
                                          mav2.MAVLINK_MSG_ID_AUTOPILOT_VERSION, 0, 0, 0, 0, 0, 0), port)
     msgs = gcs.recv(v)
@@ -189,7 +189,7 @@ def test_setpoints_offboard_loss_and_recovery(rig: Rig, reader: str) -> None:
     """The same checks whichever way the setpoint is read: poll() (the general path) or
     take_setpoint() (the real-time loop's single-frame fast path)."""
     v, gcs, off, _ = rig
-    port = v.links[0].udp.port
+    port = v.offboard.udp.port
 
     def setpoint(t: float, rates: tuple[float, float, float], mask: int = TYPE_MASK_BODY_RATES) -> None:
         ms = int(t * 1000)
@@ -238,7 +238,7 @@ def test_take_setpoint_counts_and_logs_as_poll_does(rig: Rig) -> None:
     """take_setpoint's fast path: a setpoint for another system is counted and not applied,
     a corrupt datagram is counted, and every datagram read is in the tlog."""
     v, _, off, _ = rig
-    port = v.links[0].udp.port
+    port = v.offboard.udp.port
     sent = []
 
     def put(data: bytes) -> None:
@@ -269,7 +269,7 @@ def test_take_setpoint_counts_and_logs_as_poll_does(rig: Rig) -> None:
 
 def test_garbage_is_counted_and_the_tlog_records_traffic(rig: Rig) -> None:
     v, gcs, _, _ = rig
-    gcs.link._peer = ("127.0.0.1", v.links[1].udp.port)
+    gcs.link._peer = ("127.0.0.1", v.gcs.udp.port)
     gcs.link.send(b"\xfd\x09\x00\x00\x00garbage-frame-with-bad-crc")
     gcs.link.send(bytes(range(256)))
     for _ in range(20):

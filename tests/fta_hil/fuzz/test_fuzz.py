@@ -21,7 +21,7 @@ from bridge.mesh.can_bus import CanBus, CanConfig, open_can, state_frame
 from bridge.net import Endpoint, UdpLink, free_udp_port
 from firmware_model.params import PARAMS, ParamStore
 from fta_hil.cli import main
-from fta_hil.fuzz.targets import targets as fuzz
+from fta_hil.fuzz import targets as fuzz
 
 
 class _State:
@@ -48,13 +48,13 @@ class _Rig:
         self.mav.robust_parsing = True
 
     def send(self, data: bytes) -> None:
-        self.gcs.sock.sendto(data, ("127.0.0.1", self.v.links[1].udp.port))
+        self.gcs.send_to(data, self.v.gcs.udp.port)
 
     def pump(self, datagrams: int) -> None:
         """Poll until the vehicle's GCS link has read ``datagrams`` more (bounded)."""
-        want = self.v.links[1].udp.received + datagrams
+        want = self.v.gcs.udp.received + datagrams
         deadline = time.monotonic() + 5.0
-        while self.v.links[1].udp.received < want:
+        while self.v.gcs.udp.received < want:
             self.v.poll()
             assert time.monotonic() < deadline, "datagrams not read within 5 s"
 
@@ -170,7 +170,7 @@ def test_known_bad_frames_are_counted_by_kind(rig: _Rig) -> None:
     for d in sent:
         rig.send(d)
     rig.pump(len(sent))
-    st = rig.v.links[1].parser.stats
+    st = rig.v.gcs.parser.stats
     assert (st.bad_crc, st.truncated, st.bad_incompat, st.bad_magic) == (5, 3, 2, 4)
     c = rig.v.counters
     assert c.bad_frames == 14 and c.setpoints == 6 and c.setpoints_rejected == 3
