@@ -162,7 +162,7 @@ def main(argv: list[str] | None = None) -> int:
         bus = _bus(spec, a.zenoh_router, a.zenoh_listen, a.zenoh_connect)
         t0 = time.perf_counter()
         try:
-            w: LockstepWorker
+            w: LockstepWorker | RealtimeWorker
             if spec.mode == "realtime":
                 w = RealtimeWorker(spec, ids, bus, tlog_dir=a.tlog_dir,  # type: ignore[arg-type]
                                    first_tick=a.first_tick, traj_path=a.traj)

@@ -33,7 +33,7 @@ import select
 import time
 from collections.abc import Iterator, Sequence
 from pathlib import Path
-from typing import Any, BinaryIO, Protocol
+from typing import Any, BinaryIO, Protocol, Self
 
 import numpy as np
 from numpy.typing import NDArray
@@ -62,18 +62,19 @@ class MeshBus(Protocol):
     def close(self) -> None: ...
 
 
-class LockstepWorker:
-    """Runs agents ``agent_ids`` of ``spec`` in lockstep over ``bus``."""
+class _Worker:
+    """What both workers share: agents ``agent_ids`` of ``spec`` built (plant, vehicle,
+    controller, offboard link; ``tlog_dir``: one ``.tlog`` each) and attached to ``bus``, one
+    ``poll(2)`` over their ground-station sockets, the trajectory ``q`` / ``omega``, the plants'
+    advance over one period and ``close``. Each worker keeps its own tick loop."""
 
     def __init__(self, spec: FleetSpec, agent_ids: Sequence[int], bus: MeshBus,
-                 tlog_dir: Path | None = None) -> None:
-        if spec.mode != "lockstep":
-            raise ConfigError("mode", spec.mode, "lockstep for LockstepWorker")
+                 tlog_dir: Path | None) -> None:
         if not (math.isfinite(spec.speed_factor) and spec.speed_factor >= 0):
             raise ConfigError("speed_factor", spec.speed_factor, "a finite number >= 0")
         if spec.idle not in ("sleep", "spin"):
             raise ConfigError("idle", spec.idle, "sleep | spin")
-        if spec.dt < 1e-3:
+        if spec.dt < 1e-3:  # in real time too: its ticks travel as time_boot_ms as well
             raise ConfigError("dt", spec.dt, ">= 0.001 s in lockstep (ticks travel as "
                               "MAVLink time_boot_ms)")
         self.spec = spec
@@ -95,16 +96,7 @@ class LockstepWorker:
         except Exception:
             self.close()
             raise
-        self.tick = 0
         self._ids = [a.i for a in self.agents]
-        # boundary agents (a neighbour in another worker) go first in every phase of a lockstep
-        # tick: their states leave early, and the interior's work hides the mesh's latency
-        here = set(self._ids)
-        self._boundary = [a for a in self.agents if any(j not in here for j in a.neighbours)]
-        self._interior = [a for a in self.agents if all(j in here for j in a.neighbours)]
-        self._order = self._boundary + self._interior
-        self._published: dict[int, tuple[float, float, float]] = {}
-        self.republished = 0
         # one poll(2) call per tick tells which ground-station sockets have anything waiting
         self._gcs_poller = select.poll()
         self._gcs_of: dict[int, Agent] = {}
@@ -114,9 +106,62 @@ class LockstepWorker:
             self._gcs_of[fd] = a
         self.q = np.empty((spec.steps + 1, len(self.agents), 4))
         self.omega = np.zeros((spec.steps, len(self.agents), 3))
+        #: time spent waiting (s, whole run): for the mesh's states and the neighbours' (the
+        #: barrier), for the vehicles' setpoints; and states said again after a wait. Lockstep
+        #: waits; in real time nothing waits and these stay 0
         self.t_wait_mesh = 0.0
         self.t_barrier = 0.0  # of which: waiting for the neighbours' states (lockstep)
         self.t_wait_mav = 0.0
+        self.republished = 0
+
+    def _gcs_ready(self) -> list[Agent]:
+        return [self._gcs_of[fd] for fd, _ in self._gcs_poller.poll(0)]
+
+    def _advance_plants(self, k: int) -> None:
+        """Every plant holds its vehicle's applied rates for one period: rows ``omega[k]`` and
+        ``q[k + 1]``."""
+        h = self.spec.dt
+        omegas = []
+        qs = []
+        for a in self.agents:
+            w = a.vehicle.applied_rates()
+            omegas.append(w)
+            a.plant.step(h, w)
+            qs.append(a.plant.q)
+        self.omega[k] = omegas
+        self.q[k + 1] = qs
+
+    def close(self) -> None:
+        for a in self.agents:
+            a.close()
+        self.agents = []
+        for f in self._tlogs:
+            f.close()
+        self._tlogs = []
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+class LockstepWorker(_Worker):
+    """Runs agents ``agent_ids`` of ``spec`` in lockstep over ``bus``."""
+
+    def __init__(self, spec: FleetSpec, agent_ids: Sequence[int], bus: MeshBus,
+                 tlog_dir: Path | None = None) -> None:
+        if spec.mode != "lockstep":
+            raise ConfigError("mode", spec.mode, "lockstep for LockstepWorker")
+        super().__init__(spec, agent_ids, bus, tlog_dir)
+        self.tick = 0
+        # boundary agents (a neighbour in another worker) go first in every phase of a lockstep
+        # tick: their states leave early, and the interior's work hides the mesh's latency
+        here = set(self._ids)
+        self._boundary = [a for a in self.agents if any(j not in here for j in a.neighbours)]
+        self._interior = [a for a in self.agents if all(j in here for j in a.neighbours)]
+        self._order = self._boundary + self._interior
+        self._published: dict[int, tuple[float, float, float]] = {}
 
     def _wait_neighbours(self, k: int, timeout: float, agents: Sequence[Agent]
                          ) -> dict[int, dict[int, Any]]:
@@ -148,9 +193,6 @@ class LockstepWorker:
             self.bus.publish_many(k, list(self._published.items()))
             time.sleep(0.002)
             pause = min(2 * pause, 0.5)
-
-    def _gcs_ready(self) -> list[Agent]:
-        return [self._gcs_of[fd] for fd, _ in self._gcs_poller.poll(0)]
 
     def _ms(self, k: int) -> int:
         return round(k * self.spec.dt * 1000.0)
@@ -237,41 +279,13 @@ class LockstepWorker:
         self.t_wait_mav += time.perf_counter() - t0
         self.tick = k + 1
 
-    def _advance_plants(self, k: int) -> None:
-        """Every plant holds its vehicle's applied rates for one period: rows ``omega[k]`` and
-        ``q[k + 1]``."""
-        h = self.spec.dt
-        omegas = []
-        qs = []
-        for a in self.agents:
-            w = a.vehicle.applied_rates()
-            omegas.append(w)
-            a.plant.step(h, w)
-            qs.append(a.plant.q)
-        self.omega[k] = omegas
-        self.q[k + 1] = qs
-
-    def close(self) -> None:
-        for a in self.agents:
-            a.close()
-        self.agents = []
-        for f in self._tlogs:
-            f.close()
-        self._tlogs = []
-
-    def __enter__(self) -> LockstepWorker:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
 
 #: Real time, ``idle = "sleep"``: a tick's wait ends in a spin this long (s), for the start
 #: jitter of a sleep's wake-up
 _SPIN_TAIL = 3e-4
 
 
-class RealtimeWorker(LockstepWorker):
+class RealtimeWorker(_Worker):
     """Runs agents in real time: a wall-clock loop at the control rate, nothing waits for anyone.
 
     Tick ``k`` is scheduled at ``t0 + k h`` (sleep, then a short spin; with several workers,
@@ -298,8 +312,7 @@ class RealtimeWorker(LockstepWorker):
 
             bus = FaultyBus(bus, drop=faults.drop, delay=faults.delay,  # type: ignore[arg-type]
                             seed=faults.seed * 100003 + min(agent_ids))
-        super().__init__(_as_lockstep(spec), agent_ids, bus, tlog_dir)
-        self.spec = spec
+        super().__init__(spec, agent_ids, bus, tlog_dir)
         n = spec.steps
         if not 0 <= first_tick < n:
             raise ConfigError("first_tick", first_tick, f"0 .. {n - 1}")
@@ -501,9 +514,3 @@ def _frozen_heap() -> Iterator[None]:
         yield
     finally:
         gc.unfreeze()
-
-
-def _as_lockstep(spec: FleetSpec) -> FleetSpec:
-    from dataclasses import replace
-
-    return replace(spec, mode="lockstep")
