@@ -144,15 +144,38 @@ def write_fleet_plots(res: Any, out: Path) -> PlotPaths:
     the paths with ``.data`` the numbers plotted (e.g. ``latency_hist_total``, the samples the
     histogram counts, equal to ``latency_samples``)."""
     from fta_hil.core import so3
-    from fta_hil.core.metrics import lyapunov_v, max_pairwise_disagreement
 
     out.mkdir(parents=True, exist_ok=True)
     spec = res.spec
-    q = res.q
     dt = spec.dt
-    x = so3.quat_log(q, libm=True)
+    x = so3.quat_log(res.q, libm=True)
     t = np.arange(len(x)) * dt
     paths = PlotPaths()
+    paths.append(_fleet_norms(t, x, out / "fleet_norms.png"))
+    summary = res.summary
+    T = summary.get("convergence_time")
+    bound = summary.get("theory", {}).get("bound")
+    paths.append(_fleet_disagreement(t, x, summary, out / "fleet_disagreement.png"))
+    path, V0 = _fleet_lyapunov(t, x, spec, out / "fleet_lyapunov.png", paths.data)
+    paths.append(path)
+    paths.data.update(samples=len(t), agents=int(x.shape[1]), bound=bound, convergence_time=T,
+                      V0=V0)
+    omega = np.asarray(res.omega)
+    if omega.size:
+        paths.append(_rates_figure(t, omega, out / "fleet_rates.png", title="fleet",
+                                   data=paths.data, label="vehicle"))
+    if spec.mode == "realtime":
+        lat = np.asarray(getattr(res, "latency", np.zeros(0)), dtype=np.float64) * 1e3
+        jit = np.asarray(getattr(res, "jitter", np.zeros(0)), dtype=np.float64) * 1e3
+        for name, vals, what in (("latency", lat, "attitude sent -> its rate command received"),
+                                 ("jitter", jit, "tick start - scheduled start")):
+            paths.append(_fleet_histogram(name, vals, what, dt, out / f"fleet_{name}.png",
+                                          paths.data))
+    return paths
+
+
+def _fleet_norms(t: Array, x: Array, path: Path) -> Path:
+    """Each vehicle's attitude angle ``|x_i|`` (the first 12 vehicles), and pi."""
     fig, ax = plt.subplots(figsize=(7, 4))
     norms = np.linalg.norm(x, axis=2)
     for i in range(min(norms.shape[1], 12)):
@@ -162,9 +185,14 @@ def write_fleet_plots(res: Any, out: Path) -> PlotPaths:
     ax.set_ylabel("|x_i| [rad]")
     ax.set_title("fleet: attitude angle per vehicle")
     ax.legend(loc="best", fontsize=8)
-    paths.append(_save(fig, out / "fleet_norms.png"))
+    return _save(fig, path)
 
-    summary = res.summary
+
+def _fleet_disagreement(t: Array, x: Array, summary: dict[str, Any], path: Path) -> Path:
+    """The largest pairwise disagreement (log), with the summary's tolerance, measured
+    convergence time and bound."""
+    from fta_hil.core.metrics import max_pairwise_disagreement
+
     T = summary.get("convergence_time")
     bound = summary.get("theory", {}).get("bound")
     fig, ax = plt.subplots(figsize=(7, 4))
@@ -180,7 +208,14 @@ def write_fleet_plots(res: Any, out: Path) -> PlotPaths:
     ax.set_ylabel("disagreement [rad]")
     ax.set_title("fleet: disagreement")
     ax.legend(loc="best", fontsize=8)
-    paths.append(_save(fig, out / "fleet_disagreement.png"))
+    return _save(fig, path)
+
+
+def _fleet_lyapunov(t: Array, x: Array, spec: Any, path: Path, data: dict[str, Any]
+                    ) -> tuple[Path, float]:
+    """``V`` over the run and the straight line Theorem 1 guarantees it stays under (its
+    slope into ``data["lyapunov_slope"]``), saved to ``path``; return the path and ``V(0)``."""
+    from fta_hil.core.metrics import lyapunov_v
 
     g = spec.graph()
     V = np.array([lyapunov_v(g, xk) for xk in x])
@@ -192,47 +227,38 @@ def write_fleet_plots(res: Any, out: Path) -> PlotPaths:
         slope = verdict.kappa * verdict.gain * verdict.c1 * np.sqrt(verdict.lambda2)
         tb = np.array([0.0, verdict.bound])
         ax.plot(tb, verdict.V0 - slope * tb, "r--", lw=1, label="guaranteed V(0) - rate t")
-        paths.data["lyapunov_slope"] = float(slope)
+        data["lyapunov_slope"] = float(slope)
     ax.set_xlabel("t [s]")
     ax.set_ylabel("V [rad]")
     ax.set_title("fleet: Lyapunov function and Theorem 1 bound")
     ax.legend(loc="best", fontsize=8)
     ax.set_ylim(bottom=0)
-    paths.append(_save(fig, out / "fleet_lyapunov.png"))
-    paths.data.update(samples=len(t), agents=int(x.shape[1]), bound=bound, convergence_time=T,
-                      V0=float(V[0]))
+    return _save(fig, path), float(V[0])
 
-    omega = np.asarray(res.omega)
-    if omega.size:
-        paths.append(_rates_figure(t, omega, out / "fleet_rates.png", title="fleet",
-                                   data=paths.data, label="vehicle"))
 
-    if spec.mode == "realtime":
-        lat = np.asarray(getattr(res, "latency", np.zeros(0)), dtype=np.float64) * 1e3
-        jit = np.asarray(getattr(res, "jitter", np.zeros(0)), dtype=np.float64) * 1e3
-        for name, vals, what in (("latency", lat, "attitude sent -> its rate command received"),
-                                 ("jitter", jit, "tick start - scheduled start")):
-            fig, ax = plt.subplots(figsize=(7, 4))
-            finite = vals[np.isfinite(vals)]
-            if finite.size:
-                counts, edges, _ = ax.hist(finite, bins=min(60, max(5, finite.size // 5)),
-                                           color="tab:blue" if name == "latency" else "tab:orange")
-                p50, p99 = np.percentile(finite, [50, 99])
-                ax.axvline(p50, color="k", lw=1, label=f"p50 {p50:.3f} ms")
-                ax.axvline(p99, color="tab:red", lw=1, ls="--", label=f"p99 {p99:.3f} ms")
-                ax.legend(loc="best", fontsize=8)
-                paths.data.update({f"{name}_p50_ms": float(p50), f"{name}_p99_ms": float(p99)})
-            else:
-                counts, edges = np.zeros(0), np.zeros(0)
-                ax.text(0.5, 0.5, "no samples", ha="center", transform=ax.transAxes)
-            ax.set_xlabel(f"{name} [ms]: {what}")
-            ax.set_ylabel("samples")
-            ax.set_title(f"fleet, real time at {1 / dt:g} Hz: {name}, {finite.size} samples")
-            paths.data.update({f"{name}_samples": int(vals.size),
-                               f"{name}_hist_total": int(np.sum(counts)),
-                               f"{name}_hist_bins": int(max(0, len(edges) - 1))})
-            paths.append(_save(fig, out / f"fleet_{name}.png"))
-    return paths
+def _fleet_histogram(name: str, vals: Array, what: str, dt: float, path: Path,
+                     data: dict[str, Any]) -> Path:
+    """Histogram of a real-time run's ``name`` samples (ms) with p50 and p99; its counts into
+    ``data`` (``{name}_samples``, ``_hist_total``, ``_hist_bins``, ``_p50_ms``, ``_p99_ms``)."""
+    fig, ax = plt.subplots(figsize=(7, 4))
+    finite = vals[np.isfinite(vals)]
+    if finite.size:
+        counts, edges, _ = ax.hist(finite, bins=min(60, max(5, finite.size // 5)),
+                                   color="tab:blue" if name == "latency" else "tab:orange")
+        p50, p99 = np.percentile(finite, [50, 99])
+        ax.axvline(p50, color="k", lw=1, label=f"p50 {p50:.3f} ms")
+        ax.axvline(p99, color="tab:red", lw=1, ls="--", label=f"p99 {p99:.3f} ms")
+        ax.legend(loc="best", fontsize=8)
+        data.update({f"{name}_p50_ms": float(p50), f"{name}_p99_ms": float(p99)})
+    else:
+        counts, edges = np.zeros(0), np.zeros(0)
+        ax.text(0.5, 0.5, "no samples", ha="center", transform=ax.transAxes)
+    ax.set_xlabel(f"{name} [ms]: {what}")
+    ax.set_ylabel("samples")
+    ax.set_title(f"fleet, real time at {1 / dt:g} Hz: {name}, {finite.size} samples")
+    data.update({f"{name}_samples": int(vals.size), f"{name}_hist_total": int(np.sum(counts)),
+                 f"{name}_hist_bins": int(max(0, len(edges) - 1))})
+    return _save(fig, path)
 
 
 def _fleet_verdict(spec: Any) -> Verdict | None:
