@@ -235,37 +235,82 @@ def simulate(
     every = cfg.record_every or max(1, math.ceil(steps / _MAX_RECORDS))
     nrec = -(-steps // every) + 1  # a trailing partial chunk is recorded too
     keep = cfg.record_states and nrec * graph.n * 6 <= _MAX_STATE_FLOATS
-    ts = np.empty(nrec)
-    dis = np.empty(nrec)
-    mx = np.empty(nrec)
-    V = np.empty(nrec)
-    mean = np.empty((nrec, 3))
-    xs = np.empty((nrec, graph.n, 3)) if keep else None
-    ws = np.empty((nrec, graph.n, 3)) if keep else None
-
+    samples = _Samples(graph, cfg.dt, nrec, keep)
     q0 = so3.quat_exp(x_init, libm=True)
     engine = _make_engine(graph, protocol, q0, cfg)
     tol = cfg.tol if cfg.tol is not None else default_tolerance(
         graph, protocol, cfg.dt, max_pairwise_disagreement(x_init)
     )
-
-    def record(r: int, step: int) -> None:
-        x = engine.x
-        ts[r] = step * cfg.dt
-        dis[r] = max_pairwise_disagreement(x)
-        mx[r] = float(np.max(np.linalg.norm(x, axis=1)))
-        V[r] = lyapunov_v(graph, x)
-        mean[r] = x.mean(axis=0)
-        if xs is not None and ws is not None:
-            xs[r] = x
-            ws[r] = engine.omega
-
     t_start = time.perf_counter()
-    record(0, 0)
+    step, r, left = _run(engine, samples, cfg, every, tol, progress)
+    if r < nrec or left is not None:
+        samples.keep_first(r)
+    if progress is not None:
+        progress(1.0)
+    return SimResult(
+        t=samples.ts,
+        disagreement=samples.dis,
+        max_norm=samples.mx,
+        V=samples.V,
+        mean=samples.mean,
+        tol=tol,
+        steps=step,
+        x=samples.xs,
+        omega=samples.ws,
+        final_x=engine.x.copy(),
+        final_q=engine.q.copy(),
+        left_ball=left,
+        wall_time=time.perf_counter() - t_start,
+    )
+
+
+class _Samples:
+    """The samples of a run, allocated for ``nrec`` records up front: time, disagreement,
+    largest angle, ``V``, mean state and (``keep``) every agent's ``x`` and ``omega``."""
+
+    def __init__(self, graph: Graph, dt: float, nrec: int, keep: bool) -> None:
+        self.graph = graph
+        self.dt = dt
+        self.ts = np.empty(nrec)
+        self.dis = np.empty(nrec)
+        self.mx = np.empty(nrec)
+        self.V = np.empty(nrec)
+        self.mean = np.empty((nrec, 3))
+        self.xs = np.empty((nrec, graph.n, 3)) if keep else None
+        self.ws = np.empty((nrec, graph.n, 3)) if keep else None
+
+    def record(self, r: int, step: int, engine: NumpyEngine) -> None:
+        """Record ``r``: the engine's state after ``step`` steps."""
+        x = engine.x
+        self.ts[r] = step * self.dt
+        self.dis[r] = max_pairwise_disagreement(x)
+        self.mx[r] = float(np.max(np.linalg.norm(x, axis=1)))
+        self.V[r] = lyapunov_v(self.graph, x)
+        self.mean[r] = x.mean(axis=0)
+        if self.xs is not None and self.ws is not None:
+            self.xs[r] = x
+            self.ws[r] = engine.omega
+
+    def keep_first(self, r: int) -> None:
+        """Drop the records from ``r`` on (a run that stopped early)."""
+        self.ts, self.dis, self.mx, self.V = self.ts[:r], self.dis[:r], self.mx[:r], self.V[:r]
+        self.mean = self.mean[:r]
+        if self.xs is not None and self.ws is not None:
+            self.xs, self.ws = self.xs[:r], self.ws[:r]
+
+
+def _run(engine: NumpyEngine, samples: _Samples, cfg: SimConfig, every: int, tol: float,
+         progress: Progress | None) -> tuple[int, int, dict[str, float] | None]:
+    """Step ``engine`` in chunks of ``every`` steps, recording after each (and after a
+    trailing partial chunk), until ``cfg.steps``, an agent leaves the ball, or the
+    disagreement has stayed within ``tol`` for ``cfg.settle`` s. Return the steps taken, the
+    records made and, after a ball exit, when and which agent."""
+    steps = cfg.steps
+    samples.record(0, 0, engine)
     r = 1
     step = 0
     left: dict[str, float] | None = None
-    inside_since: float | None = None if dis[0] > tol else 0.0
+    inside_since: float | None = None if samples.dis[0] > tol else 0.0
     while step < steps:
         n = min(every, steps - step)
         exit_ = engine.advance(cfg.dt, n)
@@ -275,46 +320,26 @@ def simulate(
             left = {"t": (step + k + 1) * cfg.dt, "agent": float(agent)}
             step += k
             if k > 0:
-                record(r, step)
+                samples.record(r, step, engine)
                 r += 1
             break
         step += n
         if n == every or step == steps:
-            record(r, step)
+            samples.record(r, step, engine)
             r += 1
-            if dis[r - 1] > tol:
+            if samples.dis[r - 1] > tol:
                 inside_since = None
             elif inside_since is None:
-                inside_since = float(ts[r - 1])
+                inside_since = float(samples.ts[r - 1])
             if (
                 cfg.settle is not None
                 and inside_since is not None
-                and ts[r - 1] - inside_since >= cfg.settle
+                and samples.ts[r - 1] - inside_since >= cfg.settle
             ):
                 break
         if progress is not None:
             progress(step / steps)
-    if r < nrec or left is not None:
-        ts, dis, mx, V, mean = ts[:r], dis[:r], mx[:r], V[:r], mean[:r]
-        if xs is not None and ws is not None:
-            xs, ws = xs[:r], ws[:r]
-    if progress is not None:
-        progress(1.0)
-    return SimResult(
-        t=ts,
-        disagreement=dis,
-        max_norm=mx,
-        V=V,
-        mean=mean,
-        tol=tol,
-        steps=step,
-        x=xs,
-        omega=ws,
-        final_x=engine.x.copy(),
-        final_q=engine.q.copy(),
-        left_ball=left,
-        wall_time=time.perf_counter() - t_start,
-    )
+    return step, r, left
 
 
 class ProgressBar:
