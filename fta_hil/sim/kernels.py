@@ -268,6 +268,10 @@ def _compose(
 # The body of the parallel loop is written out by hand, without tuples and without numba-level
 # inlining of array-taking helpers: numba's alias analysis then finds nothing, marks the arrays
 # ``noalias`` and LLVM vectorises the sign-agent loop (check: the assembly has vsqrtpd).
+# Longer than ~80 lines on purpose: the same kernel with its three steps (gather, sign loop,
+# general agents) as njit helpers called per block kept the trajectory bit for bit but lost
+# half of the vectorised code (4 ymm vsqrtpd in the assembly instead of 8) and measured 2-4 %
+# slower per agent-step (one thread, n = 2e3 and 2e4, protocols 1 and 2, best of 100 runs).
 @numba.njit(parallel=True, cache=True, error_model="numpy")
 def _step_fast(
     xa0: Array, xa1: Array, xa2: Array, qa0: Array, qa1: Array, qa2: Array, qa3: Array,
