@@ -271,7 +271,8 @@ def _compose(
 # Longer than ~80 lines on purpose: the same kernel with its three steps (gather, sign loop,
 # general agents) as njit helpers called per block kept the trajectory bit for bit but lost
 # half of the vectorised code (4 ymm vsqrtpd in the assembly instead of 8) and measured 2-4 %
-# slower per agent-step (one thread, n = 2e3 and 2e4, protocols 1 and 2, best of 100 runs).
+# slower per agent-step (one thread, n = 2e3 and 2e4, protocols 1 and 2; CPU time, the best
+# of 7 interleaved runs of 25 batches each against the original).
 @numba.njit(parallel=True, cache=True, error_model="numpy")
 def _step_fast(
     xa0: Array, xa1: Array, xa2: Array, qa0: Array, qa1: Array, qa2: Array, qa3: Array,
