@@ -500,9 +500,17 @@ class TestContract:
         expected = backend.inject_malformed(0)
         until(lambda: n_counted(b, 1, before) >= sum(expected.values()), 5.0,
               "every malformed message counted")
-        time.sleep(0.05)  # let anything unexpected arrive too, then compare exactly
-        b.poll(1)
-        assert delta(b.counters, before) == expected
+        # a sentinel behind them on the same wire (a repeat of the accepted state: counted as a
+        # duplicate, no change to the sender's sequence): once it is counted, anything
+        # unexpected the malformed traffic caused has arrived too, and the count is exact
+        backend.inject(0, 0, 0, (0.1, 0.1, 0.1))
+
+        def sentinel_counted() -> bool:
+            b.poll(1)
+            return delta(b.counters, before).get("duplicate", 0) >= 1
+
+        until(sentinel_counted, 5.0, "the sentinel counted")
+        assert delta(b.counters, before) == {**expected, "duplicate": 1}
         assert b.poll(1) == []  # nothing malformed got through
         a.publish(0, 1, (0.2, 0.2, 0.2))  # and the bus still works
         got = until(lambda: b.poll(1), 5.0, "state after the bad input")
