@@ -11,7 +11,7 @@ from typing import Any, cast
 
 from fta_hil.fuzz.frames import MavFuzzer
 from fta_hil.fuzz.report import BATCH_BOUND_S, TargetReport
-from fta_hil.fuzz.udp import bigbuf, param_violations
+from fta_hil.fuzz.udp import BIG_BUFFERS, param_violations
 
 __all__ = ["fuzz_fleet"]
 
@@ -57,9 +57,9 @@ def _fuzzed_ticks(w: Any, sender: socket.socket, rng: random.Random, steps: int,
     """Step the fleet ``steps`` times, ``per_tick`` fuzz datagrams to every vehicle's
     ground-station port before each tick."""
     fz = [MavFuzzer(rng, a.i + 1, safe=True, params=a.store) for a in w.agents]
-    ports = [a.vehicle.links[1].udp.port for a in w.agents]
+    ports = [a.vehicle.gcs.udp.port for a in w.agents]
     for a in w.agents:
-        bigbuf(a.vehicle.links[1].udp.sock)
+        a.vehicle.gcs.udp.set_buffer_sizes(BIG_BUFFERS)
     for r, a in enumerate(w.agents):
         w.q[0, r] = a.plant.q
     for _ in range(steps):

@@ -4,10 +4,8 @@
 
 from __future__ import annotations
 
-import contextlib
 import math
 import random
-import socket
 import struct
 import time
 from collections import Counter
@@ -23,7 +21,7 @@ from firmware_model.params import PARAMS
 from fta_hil.fuzz.frames import HANDLED, Datagram, MavFuzzer
 from fta_hil.fuzz.report import BATCH_BOUND_S, TargetReport
 
-__all__ = ["bigbuf", "fuzz_offboard", "fuzz_vehicle", "param_violations"]
+__all__ = ["BIG_BUFFERS", "fuzz_offboard", "fuzz_vehicle", "param_violations"]
 
 _S_F32 = struct.Struct("<f")
 
@@ -36,11 +34,9 @@ class _StaticState:
         return (0.1, -0.2, 0.3)
 
 
-def bigbuf(sock: socket.socket) -> None:
-    """Ask for 4 MiB socket buffers, so that a batch of fuzz datagrams is not dropped."""
-    for opt in (socket.SO_RCVBUF, socket.SO_SNDBUF):
-        with contextlib.suppress(OSError):  # capped by net.core.rmem_max: best effort
-            sock.setsockopt(socket.SOL_SOCKET, opt, 4 << 20)
+#: kernel buffers asked for the fuzzed sockets (bytes; capped by net.core.rmem_max): a batch
+#: of fuzz datagrams is not dropped
+BIG_BUFFERS = 4 << 20
 
 
 class _Peer:
@@ -48,7 +44,7 @@ class _Peer:
 
     def __init__(self, sysid: int = 255, compid: int = 190) -> None:
         self.link = UdpLink(Endpoint("127.0.0.1", free_udp_port()))
-        bigbuf(self.link.sock)
+        self.link.set_buffer_sizes(BIG_BUFFERS)
         self.mav = mav2.MAVLink(None, srcSystem=sysid, srcComponent=compid)
         self.mav.robust_parsing = True
         self.parser = FastParser()
@@ -59,7 +55,7 @@ class _Peer:
         return self.link.port
 
     def send_to(self, port: int, data: bytes) -> None:
-        self.link.sock.sendto(data, ("127.0.0.1", port))
+        self.link.send_to(data, port)
 
     def drain(self) -> int:
         """Read what arrived and check that it parses cleanly; return the datagrams read."""
@@ -143,9 +139,9 @@ def fuzz_vehicle(frames: int, seed: int, *, link: str = "offboard", batch: int =
                          Endpoint("127.0.0.1", free_udp_port()), Endpoint("127.0.0.1", gcs.port))
     v = MavlinkVehicle(sysid, ports, ParamStore(), _StaticState())
     try:
-        vlink = v.links[0 if link == "offboard" else 1]
+        vlink = v.offboard if link == "offboard" else v.gcs
         for lk in v.links:
-            bigbuf(lk.udp.sock)
+            lk.udp.set_buffer_sizes(BIG_BUFFERS)
         sender = off if link == "offboard" else gcs
         c = v.counters
         bt0 = dict(c.by_type)
@@ -319,7 +315,7 @@ def fuzz_offboard(frames: int, seed: int, *, batch: int = 32, sysid: int = 2) ->
             rep.fail(f"poll raised {type(exc).__name__}: {exc}")
 
     try:
-        bigbuf(ob.udp.sock)
+        ob.udp.set_buffer_sizes(BIG_BUFFERS)
         t0 = time.perf_counter()
         while rep.frames < frames:
             n, read, _ = _send_batch(fz, veh, ob.udp.port, ob.udp, batch, pump, rep, sent)
