@@ -415,12 +415,12 @@ def _refuse_unimplemented(protocol: Protocol) -> None:
     if protocol.number not in (fw.PROTO_DIRECTION, fw.PROTO_COMPONENT):
         raise ConfigError("protocol", protocol.number, where)
     if protocol.number == fw.PROTO_DIRECTION:
-        for law in protocol.laws:
-            if _LAW_CODE[law.kind] not in _IMPLEMENTED_LAWS:
-                raise ConfigError("law.kind", law.kind, where)
-    for d in protocol.discs:
-        if _DISC_CODE[d.kind] not in _IMPLEMENTED_DISCS:
-            raise ConfigError("discretisation", d.kind, where)
+        for kind in sorted({law.kind for law in protocol.laws}):
+            if _LAW_CODE[kind] not in _IMPLEMENTED_LAWS:
+                raise ConfigError("law.kind", kind, where)
+    for disc in sorted({d.kind for d in protocol.discs}):
+        if _DISC_CODE[disc] not in _IMPLEMENTED_DISCS:
+            raise ConfigError("discretisation", disc, where)
 
 
 def compute_rates(
