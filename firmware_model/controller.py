@@ -24,8 +24,10 @@ The output is saturated to ``FTA_RATE_MAX`` per axis (scaled, so the direction i
 quantised as an actuator interface would be (none, int16 counts, a few levels, float32); a
 non-finite result is never output (zeros, counted as a fault).
 
-Every code of the law tables (``laws``) has its branch here; codes it does not know (a row added
-to the tables before its branch) give zero commands, counted as faults, never another law.
+Every code of the law tables (``laws``, read here through their re-export in ``params``: a
+compiled build then looks them up in a compiled module) has its branch here; codes it does not
+know (a row added to the tables before its branch) give zero commands, counted as faults, never
+another law.
 
 Portable: imports only ``array`` and ``math``; no module-level state, no clock, no I/O; the
 step allocates no containers. Runs unchanged under MicroPython.
@@ -34,7 +36,6 @@ step allocates no containers. Runs unchanged under MicroPython.
 import array
 import math
 
-from . import laws as lw
 from . import params as prm
 from .neighbours import NeighbourTable
 from .so3lite import quat_mul, quat_to_rotvec, rotvec_to_quat
@@ -52,15 +53,15 @@ def _round_half_away(s: float) -> float:
 
 def _implements(protocol: int, law: int, disc: int, quant: int) -> bool:
     """Whether :meth:`Controller.step` has a branch for these codes of the law tables."""
-    if protocol == lw.PROTO_DIRECTION:
-        if law != lw.LAW_SIGN and law != lw.LAW_LINEAR and law != lw.LAW_SATURATED:
+    if protocol == prm.PROTO_DIRECTION:
+        if law != prm.LAW_SIGN and law != prm.LAW_LINEAR and law != prm.LAW_SATURATED:
             return False
-    elif protocol != lw.PROTO_COMPONENT:
+    elif protocol != prm.PROTO_COMPONENT:
         return False
-    if disc != lw.DISC_PLAIN and disc != lw.DISC_BOUNDARY and disc != lw.DISC_IMPLICIT:
+    if disc != prm.DISC_PLAIN and disc != prm.DISC_BOUNDARY and disc != prm.DISC_IMPLICIT:
         return False
-    return (quant == lw.QUANT_NONE or quant == lw.QUANT_INT16 or quant == lw.QUANT_LEVELS
-            or quant == lw.QUANT_FLOAT32)
+    return (quant == prm.QUANT_NONE or quant == prm.QUANT_INT16 or quant == prm.QUANT_LEVELS
+            or quant == prm.QUANT_FLOAT32)
 
 
 class Controller:
@@ -190,7 +191,7 @@ class Controller:
             cmd[1] = 0.0
             cmd[2] = 0.0
             return cmd
-        component = self._protocol == lw.PROTO_COMPONENT
+        component = self._protocol == prm.PROTO_COMPONENT
         d = self._component_sum(t) if component else self._neighbour_sum(t)
         if d <= 0.0:
             self.isolated += 1
@@ -199,22 +200,22 @@ class Controller:
             cmd[2] = 0.0
             return cmd
         u = self._u
-        if self._protocol == lw.PROTO_COMPONENT:
+        if self._protocol == prm.PROTO_COMPONENT:
             g = self._g
-            if self._disc == lw.DISC_IMPLICIT and self._implicit(d, g * d * math.sqrt(3.0)):
+            if self._disc == prm.DISC_IMPLICIT and self._implicit(d, g * d * math.sqrt(3.0)):
                 pass
             else:
                 cmd[0] = g * u[0]
                 cmd[1] = g * u[1]
                 cmd[2] = g * u[2]
-        elif self._law == lw.LAW_SIGN:
+        elif self._law == prm.LAW_SIGN:
             self._sign(d)
         else:
             k = self._k
             c0 = k * u[0]
             c1 = k * u[1]
             c2 = k * u[2]
-            if self._law == lw.LAW_SATURATED:
+            if self._law == prm.LAW_SATURATED:
                 nc = math.sqrt(c0 * c0 + c1 * c1 + c2 * c2)
                 if nc > self._lim:
                     s = self._lim / nc
@@ -317,14 +318,14 @@ class Controller:
         cmd = self.cmd
         g = self._g
         nu = math.sqrt(u[0] * u[0] + u[1] * u[1] + u[2] * u[2])
-        if self._disc == lw.DISC_IMPLICIT:
+        if self._disc == prm.DISC_IMPLICIT:
             e = self._e
             e[0] = u[0]
             e[1] = u[1]
             e[2] = u[2]
             if self._implicit(d, g):
                 return
-        if self._disc == lw.DISC_BOUNDARY:
+        if self._disc == prm.DISC_BOUNDARY:
             s = g / (nu if nu > self._width else self._width)
         elif nu > self._zero and nu > 0.0:
             s = g / nu
@@ -390,17 +391,17 @@ class Controller:
             c1 *= s
             c2 *= s
         qm = self._quant
-        if qm == lw.QUANT_INT16:
+        if qm == prm.QUANT_INT16:
             f = _INT16 / rmax
             c0 = _round_half_away(c0 * f) / f
             c1 = _round_half_away(c1 * f) / f
             c2 = _round_half_away(c2 * f) / f
-        elif qm == lw.QUANT_LEVELS:
+        elif qm == prm.QUANT_LEVELS:
             f = self._levels / rmax
             c0 = _round_half_away(c0 * f) / f
             c1 = _round_half_away(c1 * f) / f
             c2 = _round_half_away(c2 * f) / f
-        elif qm == lw.QUANT_FLOAT32:
+        elif qm == prm.QUANT_FLOAT32:
             b = self._f32
             b[0] = c0
             c0 = b[0]
