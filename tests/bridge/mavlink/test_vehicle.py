@@ -5,7 +5,6 @@ from __future__ import annotations
 import io
 import math
 import struct
-import time
 from collections.abc import Iterator
 from typing import Any
 
@@ -15,6 +14,7 @@ from pymavlink.dialects.v20 import common as mav2
 from bridge.mavlink.vehicle import TYPE_MASK_BODY_RATES, MavlinkVehicle, VehiclePorts, euler_zyx
 from bridge.net import Endpoint, UdpLink, free_udp_port
 from firmware_model.params import PARAMS, ParamStore
+from tests.helpers import until
 
 
 class StaticState:
@@ -38,19 +38,22 @@ class Peer:
         self.mav.robust_parsing = True
 
     def send(self, msg: Any, to: int) -> None:
-        self.link._peer = ("127.0.0.1", to)
-        self.link.send(msg.pack(self.mav))
+        self.link.send_to(msg.pack(self.mav), to)
 
-    def recv(self, vehicle: MavlinkVehicle, t: float | None = None, rounds: int = 50) -> list[Any]:
+    def recv(self, vehicle: MavlinkVehicle, t: float | None = None) -> list[Any]:
+        """What the vehicle has sent this peer, answers included: polls the vehicle until it has
+        read every datagram this peer sent it (each is handled by the poll that reads it) and
+        reads until this peer has every datagram the vehicle's link to it has sent."""
+        link = vehicle.offboard if vehicle.offboard.udp.remote == self.link.local else vehicle.gcs
         out: list[Any] = []
-        for _ in range(rounds):  # bounded: datagrams on loopback arrive within microseconds
+
+        def all_in() -> bool:
             vehicle.poll(t)
-            got = self.link.recv_all()
-            for d in got:
-                out += [m for m in self.mav.parse_buffer(d) or [] if m.get_type() != "BAD_DATA"]
-            if not got and out:
-                break
-            time.sleep(0.001)
+            for d in self.link.recv_all():
+                out.extend(m for m in self.mav.parse_buffer(d) or [] if m.get_type() != "BAD_DATA")
+            return link.udp.received >= self.link.sent and self.link.received >= link.udp.sent
+
+        until(all_in, 5.0, f"the exchange with the vehicle's {link.name} link")
         return out
 
     def close(self) -> None:
@@ -160,7 +163,7 @@ def test_param_protocol(rig: Rig) -> None:
     gcs.send(gcs.mav.param_request_read_encode(3, 1, b"FTA_GAIN", -1), port)
     assert _of(gcs.recv(v), "PARAM_VALUE")[0].param_value == 2.5
     gcs.send(gcs.mav.param_set_encode(7, 1, b"FTA_GAIN", 3.0, mav2.MAV_PARAM_TYPE_REAL32), port)
-    assert not _of(gcs.recv(v, rounds=5), "PARAM_VALUE") and store.get("FTA_GAIN") == 2.5
+    assert not _of(gcs.recv(v), "PARAM_VALUE") and store.get("FTA_GAIN") == 2.5
 
 
 def test_commands_autopilot_version_unsupported_and_ftp(rig: Rig) -> None:
@@ -196,14 +199,15 @@ def test_setpoints_offboard_loss_and_recovery(rig: Rig, reader: str) -> None:
         msg = off.mav.set_attitude_target_encode(ms, 3, 1, mask, [1, 0, 0, 0], *rates, 0.0)
         off.send(msg, port)
         if reader == "poll":
-            off.recv(v, t=t, rounds=3)
+            off.recv(v, t=t)
             return
         handled = v.counters.setpoints + v.counters.setpoints_rejected
-        for _ in range(50):  # bounded: a loopback datagram arrives within microseconds
+
+        def read() -> bool:
             v.take_setpoint(ms, t)
-            if v.counters.setpoints + v.counters.setpoints_rejected > handled:
-                break
-            time.sleep(0.001)
+            return v.counters.setpoints + v.counters.setpoints_rejected > handled
+
+        until(read, 5.0, "the setpoint read by take_setpoint")
 
     v.service(0.0)
     assert v.offboard_lost and v.applied_rates() == (0.0, 0.0, 0.0)
@@ -242,8 +246,7 @@ def test_take_setpoint_counts_and_logs_as_poll_does(rig: Rig) -> None:
     sent = []
 
     def put(data: bytes) -> None:
-        off.link._peer = ("127.0.0.1", port)
-        off.link.send(data)
+        off.link.send_to(data, port)
         sent.append(data)
 
     def sat(ms: int, target: int, p: float) -> bytes:
@@ -256,10 +259,7 @@ def test_take_setpoint_counts_and_logs_as_poll_does(rig: Rig) -> None:
     bad[-3] ^= 0x10
     put(bytes(bad))
     put(sat(30, 0, 0.75))  # target 0: broadcast, ours too
-    for _ in range(50):
-        if v.take_setpoint(30, 0.03):
-            break
-        time.sleep(0.001)
+    until(lambda: v.take_setpoint(30, 0.03), 5.0, "the setpoint stamped 30 ms")
     c = v.counters
     assert (c.wrong_target, c.bad_frames, c.setpoints, c.received) == (1, 1, 1, 2)
     assert v.setpoint.time_boot_ms == 30 and v.applied_rates()[0] == pytest.approx(0.75)
@@ -269,12 +269,9 @@ def test_take_setpoint_counts_and_logs_as_poll_does(rig: Rig) -> None:
 
 def test_garbage_is_counted_and_the_tlog_records_traffic(rig: Rig) -> None:
     v, gcs, _, _ = rig
-    gcs.link._peer = ("127.0.0.1", v.gcs.udp.port)
-    gcs.link.send(b"\xfd\x09\x00\x00\x00garbage-frame-with-bad-crc")
-    gcs.link.send(bytes(range(256)))
-    for _ in range(20):
-        v.poll()
-        time.sleep(0.001)
+    gcs.link.send_to(b"\xfd\x09\x00\x00\x00garbage-frame-with-bad-crc", v.gcs.udp.port)
+    gcs.link.send_to(bytes(range(256)), v.gcs.udp.port)
+    until(lambda: v.poll() >= 0 and v.gcs.udp.received == 2, 5.0, "both datagrams read")
     assert v.counters.bad_frames >= 1 and v.counters.received == 0
     v.service(0.0)
     buf = v.tlog.getvalue()  # type: ignore[union-attr]

@@ -6,7 +6,6 @@ from __future__ import annotations
 import math
 import random
 import struct
-import time
 import uuid
 from collections.abc import Iterator
 from typing import Any
@@ -22,6 +21,7 @@ from bridge.net import Endpoint, UdpLink, free_udp_port
 from firmware_model.params import PARAMS, ParamStore
 from fta_hil.cli import main
 from fta_hil.fuzz import targets as fuzz
+from tests.helpers import until
 
 
 class _State:
@@ -51,22 +51,23 @@ class _Rig:
         self.gcs.send_to(data, self.v.gcs.udp.port)
 
     def pump(self, datagrams: int) -> None:
-        """Poll until the vehicle's GCS link has read ``datagrams`` more (bounded)."""
+        """Poll until the vehicle's GCS link has read ``datagrams`` more."""
         want = self.v.gcs.udp.received + datagrams
-        deadline = time.monotonic() + 5.0
-        while self.v.gcs.udp.received < want:
-            self.v.poll()
-            assert time.monotonic() < deadline, "datagrams not read within 5 s"
+        until(lambda: self.v.poll() >= 0 and self.v.gcs.udp.received >= want, 5.0,
+              f"{datagrams} datagrams read")
 
     def replies(self, typ: str) -> list[Any]:
+        """The vehicle's answers of type ``typ``: polled until there is one."""
         out: list[Any] = []
-        for _ in range(200):
+
+        def answered() -> bool:
             for d in self.gcs.recv_all(1000):
-                out += [m for m in self.mav.parse_buffer(d) or [] if m.get_type() == typ]
-            if out:
-                return out
-            self.v.poll()
-            time.sleep(0.001)
+                out.extend(m for m in self.mav.parse_buffer(d) or [] if m.get_type() == typ)
+            if not out:
+                self.v.poll()
+            return bool(out)
+
+        until(answered, 5.0, f"a {typ}")
         return out
 
     def close(self) -> None:
