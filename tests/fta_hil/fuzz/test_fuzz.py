@@ -6,7 +6,6 @@ from __future__ import annotations
 import math
 import random
 import struct
-import time
 import uuid
 from collections.abc import Iterator
 from typing import Any
@@ -26,6 +25,7 @@ from fta_hil.fuzz.fleet import fuzz_fleet
 from fta_hil.fuzz.frames import MavFuzzer, accepted_end, defuse, mav1_frame, mav2_frame
 from fta_hil.fuzz.udp import fuzz_offboard, fuzz_vehicle
 from fta_hil.fuzz.zenoh import fuzz_zenoh, fuzz_zenoh_decode
+from tests.helpers import until
 
 
 class _State:
@@ -55,22 +55,23 @@ class _Rig:
         self.gcs.send_to(data, self.v.gcs.udp.port)
 
     def pump(self, datagrams: int) -> None:
-        """Poll until the vehicle's GCS link has read ``datagrams`` more (bounded)."""
+        """Poll until the vehicle's GCS link has read ``datagrams`` more."""
         want = self.v.gcs.udp.received + datagrams
-        deadline = time.monotonic() + 5.0
-        while self.v.gcs.udp.received < want:
-            self.v.poll()
-            assert time.monotonic() < deadline, "datagrams not read within 5 s"
+        until(lambda: self.v.poll() >= 0 and self.v.gcs.udp.received >= want, 5.0,
+              f"{datagrams} datagrams read")
 
     def replies(self, typ: str) -> list[Any]:
+        """The vehicle's answers of type ``typ``: polled until there is one."""
         out: list[Any] = []
-        for _ in range(200):
+
+        def answered() -> bool:
             for d in self.gcs.recv_all(1000):
-                out += [m for m in self.mav.parse_buffer(d) or [] if m.get_type() == typ]
-            if out:
-                return out
-            self.v.poll()
-            time.sleep(0.001)
+                out.extend(m for m in self.mav.parse_buffer(d) or [] if m.get_type() == typ)
+            if not out:
+                self.v.poll()
+            return bool(out)
+
+        until(answered, 5.0, f"a {typ}")
         return out
 
     def close(self) -> None:
