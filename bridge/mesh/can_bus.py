@@ -66,6 +66,7 @@ from bridge.mesh.base import (
     Vec3,
     check_int,
 )
+from bridge.mesh.registry import MeshSite
 
 PREFIX = 0x1FA
 KIND_STATE = 0
@@ -335,6 +336,18 @@ class CanBus(NeighbourBus):
         self._set_alive(sender, True)
 
 
+def open_bus(site: MeshSite) -> CanBus:
+    """The registry's factory: a worker's bus on python-can's ``virtual`` channel
+    ``fta-<fleet>``. Real time: a silent neighbour is dead after 2.5 control periods
+    (heartbeat every period); lockstep, whose ticks do not follow the wall clock: the defaults
+    (0.5 s)."""
+    channel = f"fta-{site.fleet}"
+    if site.realtime:
+        return CanBus(CanConfig(interface="virtual", channel=channel, heartbeat_s=site.dt,
+                                timeout_s=2.5 * site.dt))
+    return CanBus(CanConfig(interface="virtual", channel=channel))
+
+
 __all__ = [
     "HEARTBEAT",
     "KIND_HEARTBEAT",
@@ -345,6 +358,7 @@ __all__ = [
     "CanConfig",
     "can_id",
     "heartbeat_frame",
+    "open_bus",
     "open_can",
     "state_frame",
 ]

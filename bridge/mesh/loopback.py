@@ -18,6 +18,7 @@ from collections import deque
 from collections.abc import Sequence
 
 from bridge.mesh.base import EXACT, IGNORED, Codec, ConfigError, NeighbourBus, Vec3
+from bridge.mesh.registry import MeshSite
 
 _STATE = 0
 _ALIVE = 1
@@ -133,3 +134,9 @@ class LoopbackBus(NeighbourBus):
     def _close_hook(self) -> None:
         self.hub._leave(self)
         self._inbox.clear()
+
+
+def open_bus(site: MeshSite) -> LoopbackBus:
+    """The registry's factory: a worker's bus on a hub of its own (the loopback mesh lives in
+    one process, so that worker serves every agent)."""
+    return LoopbackBus(LoopbackHub())

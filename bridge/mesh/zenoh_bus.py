@@ -57,6 +57,7 @@ from typing import Any
 import zenoh
 
 from bridge.mesh.base import EXACT, ConfigError, MeshError, NeighbourBus, Vec3, check_int
+from bridge.mesh.registry import MeshSite
 
 PAYLOAD = struct.Struct("<BBHIq3d")
 PAYLOAD_SIZE = PAYLOAD.size  # 40
@@ -367,6 +368,25 @@ class ZenohBus(NeighbourBus):
         self._session.close()  # type: ignore[no-untyped-call]
 
 
+def open_bus(site: MeshSite) -> ZenohBus:
+    """The registry's factory: a worker's session, a peer listening on ``site.listen`` and
+    connected to ``site.connect`` when it has a listen address, else a client of
+    ``site.router``. Lockstep must not lose a state (a lost one stalls the fleet): block on
+    congestion; and a peer waits for each state, so it goes out at once (express, no
+    batching). Real time prefers the newest state to an old one: drop, and batch."""
+    cc = "drop" if site.realtime else "block"
+    express = not site.realtime
+    if site.listen is not None:  # peer mode: listen here, connect to the neighbour workers
+        peers = tuple(f"tcp/{p}" for p in site.connect)
+        return ZenohBus(site.fleet, ZenohConfig(mode="peer", listen=(f"tcp/{site.listen}",),
+                                                connect=peers, congestion=cc, express=express))
+    if site.router is None:
+        raise ConfigError("router = None, listen = None: a Zenoh bus needs a router's endpoint "
+                          "(tcp/127.0.0.1:PORT) or an address to listen on (127.0.0.1:PORT)")
+    return ZenohBus(site.fleet, ZenohConfig(mode="client", listen=(), connect=(site.router,),
+                                            congestion=cc, express=express))
+
+
 class Router:
     """A Zenoh session in router mode (see :func:`run_router`)."""
 
@@ -454,6 +474,7 @@ __all__ = [
     "encode_state",
     "endpoint",
     "main",
+    "open_bus",
     "run_router",
     "state_key",
 ]
