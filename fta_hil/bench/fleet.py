@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from bridge.mesh.registry import mesh_backend
 from fta_hil.core.graphs import Graph
 from fta_hil.core.protocols import Discretisation, Protocol
 from fta_hil.core.scenarios import Scenario, random_rotvecs
@@ -118,7 +119,7 @@ def _scenario(n: int, seed: int = 0) -> Scenario:
 def _run(n: int, transport: str, workers: int, mode: str, duration: float,
          zenoh_mode: str = "peer", idle: str = "sleep") -> dict[str, Any]:
     sc = _scenario(n)
-    spec = spec_from_scenario(sc, duration=duration, dt=0.01, transport=transport,  # type: ignore[arg-type]
+    spec = spec_from_scenario(sc, duration=duration, dt=0.01, transport=transport,
                               mode=mode, ports=PortPlan.free(n), protocol=sc.protocol,  # type: ignore[arg-type]
                               tlog=False, idle=idle)  # type: ignore[arg-type]
     with tempfile.TemporaryDirectory() as d:
@@ -156,7 +157,7 @@ def run_bench_fleet(*, quick: bool = False, out: Callable[[str], None] = print,
         r = dict(runs[0], agent_ticks_per_s=rates[-1], median_agent_ticks_per_s=rates[len(rates) // 2],
                  all_agent_ticks_per_s=rates, equal=all(x["equal"] for x in runs))
         figs["lockstep"].append(r)
-        how = f"{tr} ({zm})" if tr == "zenoh" else tr
+        how = f"{tr} ({zm})" if mesh_backend(tr).endpoints else tr
         out(f"  {n:4d} agents  {how:15s} {w} worker(s)  {rates[-1]:9.0f} / "
             f"{rates[len(rates) // 2]:9.0f} agent-ticks/s  equal to reference: {r['equal']}")
     out("real time at 100 Hz on 2 workers (zenoh peers); latency in-worker; busy: the worker's "

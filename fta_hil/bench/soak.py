@@ -32,7 +32,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 
@@ -142,7 +142,7 @@ def interval_for(minutes: float) -> float:
 
 
 def run_bench_soak(minutes: float, *, agents: int = 32, workers: int = 2,
-                   transport: Literal["zenoh", "loopback", "can"] = "zenoh",
+                   transport: str = "zenoh",
                    zenoh_mode: str = "peer", rate: float = 100.0, interval: float | None = None,
                    seed: int = 0, out: Callable[[str], None] = print) -> dict[str, Any]:
     """Run the soak; print the table through ``out`` and return every figure."""
@@ -164,7 +164,7 @@ def run_bench_soak(minutes: float, *, agents: int = 32, workers: int = 2,
                               protocol=sc.protocol, tlog=False)
     sampler = Sampler(period=min(1.0, per * dt / 5.0))
     out(f"soak: {agents} agents ({sc.graph.describe()}), {transport}"
-        f"{f' ({zenoh_mode})' if transport == 'zenoh' else ''}, {workers} worker(s), real time "
+        f"{f' ({zenoh_mode})' if spec.mesh.endpoints else ''}, {workers} worker(s), real time "
         f"{rate:g} Hz, {steps * dt / 60:.3g} min; report every {per * dt:g} s")
     with tempfile.TemporaryDirectory(prefix="fta-soak-") as d:
         try:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 
+from bridge.mesh.registry import mesh_names
 from fta_hil.cli.args import positive_float
 from fta_hil.errors import ConfigError
 
@@ -42,7 +43,7 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
                      help="how long the fleet runs (wall minutes)")
     bso.add_argument("--agents", type=int, default=32, help="fleet size, a ring (default 32)")
     bso.add_argument("--workers", type=int, default=2, help="worker processes (default 2)")
-    bso.add_argument("--transport", choices=("zenoh", "loopback", "can"), default="zenoh",
+    bso.add_argument("--transport", choices=mesh_names(), default="zenoh",
                      help="the neighbour mesh (default zenoh)")
     bso.add_argument("--zenoh-mode", choices=("peer", "router"), default="peer",
                      help="Zenoh peers or one router (default peer)")

@@ -8,12 +8,23 @@ import math
 from collections.abc import Sequence
 from pathlib import Path
 
+from bridge.mesh.registry import MESH_BACKENDS, mesh_names
 from fta_hil.cli.args import agent_list, int_in, nonneg_float, positive_float, subparser
 from fta_hil.cli.simulate import scenario_from_args
 from fta_hil.core.scenarios import SCENARIOS
 from fta_hil.errors import ConfigError
 
 __all__ = ["add_parser", "load_fleet_toml", "reparse", "run", "signing_key_file"]
+
+
+def _media() -> str:
+    """What carries each mesh backend's states: ``"a, b, or c"`` (registry order)."""
+    media = [b.medium for b in MESH_BACKENDS.values()]
+    return media[0] if len(media) == 1 else ", ".join(media[:-1]) + ", or " + media[-1]
+
+
+def _spanning() -> str:
+    return " | ".join(mesh_names(lambda b: b.spans_processes))
 
 
 def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -42,9 +53,8 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     f.add_argument("--seed", type=int, help="seed of random graphs and attitudes (default 0)")
     f.add_argument("--init-angle", type=positive_float("--init-angle"), default=0.8 * math.pi,
                    help="largest initial rotation angle of a custom fleet (rad, < pi)")
-    f.add_argument("--transport", choices=("loopback", "zenoh", "can"), default="loopback",
-                   help="the neighbour mesh: in-process loopback, Zenoh over tcp/127.0.0.1, or "
-                   "python-can's virtual bus (default loopback)")
+    f.add_argument("--transport", choices=mesh_names(), default="loopback",
+                   help=f"the neighbour mesh: {_media()} (default loopback)")
     f.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep",
                    help="lockstep: time advances when every controller answered (deterministic, "
                    "equals the reference bit for bit); realtime: wall-clock loops at --rate, "
@@ -59,7 +69,7 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
                    help="real time: between ticks each worker sleeps (the default) or spins "
                    "(a whole core per worker: see docs/fleet.md)")
     f.add_argument("--workers", type=int_in("--workers", 1), default=1,
-                   help="worker processes (zenoh for > 1; default 1)")
+                   help=f"worker processes ({_spanning()} for > 1; default 1)")
     f.add_argument("--zenoh-mode", choices=("peer", "router"), default="peer",
                    help="peer: workers connect to the workers of their neighbours; router: "
                    "one router session in the launcher (default peer)")
@@ -74,7 +84,8 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     f.add_argument("--fault-delay", type=float, default=0.0, metavar="S",
                    help="real time: deliver mesh state messages S seconds late")
     f.add_argument("--fault-kill", action="append", default=None, metavar="K@T[:T2]",
-                   help="real time, zenoh: SIGKILL agent K's process at T s, restart it at T2 s "
+                   help=f"real time, {' | '.join(mesh_names(lambda b: b.kills))}: SIGKILL "
+                   "agent K's process at T s, restart it at T2 s "
                    "(repeatable)")
     f.add_argument("--fault-seed", type=int, default=0,
                    help="seed of the message-loss draws (default 0)")

@@ -6,8 +6,9 @@ worker process, and the launcher SIGKILLs that process at ``at`` seconds of flee
 Zenoh session and sockets die with it, so neighbours see its liveliness token vanish). While it
 is down its body keeps the attitude it had (rates zero). At ``restart`` a new process takes the
 agent over from that attitude, on the same ports and mesh keys, and its neighbours accept it as
-a new incarnation (a new sequence). Kills need the Zenoh mesh: python-can's ``virtual`` bus and
-the loopback mesh live inside one process.
+a new incarnation (a new sequence). Kills need a mesh that spans processes and carries
+liveliness (:attr:`bridge.mesh.registry.MeshBackend.kills`: Zenoh): python-can's ``virtual`` bus
+and the loopback mesh live inside one process.
 
 Spelled on the command line as ``--fault-drop P``, ``--fault-delay S``,
 ``--fault-kill K@T[:T2]`` (agent ``K``, 0-based, killed at ``T`` s and restarted at ``T2`` s),
@@ -20,6 +21,7 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
+from bridge.mesh.registry import MESH_BACKENDS, mesh_names, one_of
 from fta_hil.core.graphs import Graph
 from fta_hil.errors import ConfigError
 
@@ -108,9 +110,12 @@ class Faults:
                                               and k.at < k.restart < duration):
                 raise ConfigError("--fault-kill", str(k),
                                   f"a restart time in ({k.at:g}, {duration:g}) s")
-        if self.kills and transport != "zenoh":
-            raise ConfigError("--transport", transport, "zenoh when agents are killed (a kill "
-                              "stops a process; the loopback and CAN virtual meshes are in-process)")
+        mesh = MESH_BACKENDS.get(transport)
+        if self.kills and (mesh is None or not mesh.kills):
+            in_process = " and ".join(mesh_names(lambda b: not b.spans_processes))
+            raise ConfigError("--transport", transport,
+                              f"{one_of(mesh_names(lambda b: b.kills))} when agents are killed",
+                              f"a kill stops a process; the {in_process} meshes are in-process")
         if len(seen) >= n:
             raise ConfigError("--fault-kill", ",".join(map(str, self.kills)),
                               "at most n - 1 agents killed")

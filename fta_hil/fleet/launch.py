@@ -1,11 +1,15 @@
 """Launch a virtual fleet as worker processes, stop them all, collect and check the result.
 
 ``run_fleet`` writes the spec, starts ``K`` worker processes (``python -m fta_hil.fleet.process``), each
-running a contiguous block of agents, plus a Zenoh router session when the transport is Zenoh
-and there is more than one worker; it waits for them, and stops every process it started (by
-PID) if one fails, on a timeout or on Ctrl-C. The workers' trajectories are merged and compared
-with the in-process reference fleet under the same wire model; the summary says whether they
-are equal bit for bit.
+running a contiguous block of agents, plus a router session in the launcher when the mesh
+(:mod:`bridge.mesh.registry`) is joined through one (Zenoh, ``zenoh_mode="router"``); it waits
+for them, and stops every process it started (by PID) if one fails, on a timeout or on Ctrl-C.
+The workers' trajectories are merged and compared with the in-process reference fleet under the
+same wire model; the summary says whether they are equal bit for bit.
+
+Ctrl-C stops a fleet at any moment of its start-up and run: the launcher takes SIGINT at its own
+checkpoints (:class:`_Interrupts`), and its workers start with SIGINT blocked, so the Ctrl-C a
+terminal sends to the whole process group is acted on once, by the launcher, which stops them.
 """
 
 from __future__ import annotations
@@ -17,11 +21,14 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Sequence
+from contextlib import AbstractContextManager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from types import TracebackType
+from typing import IO, Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -29,6 +36,7 @@ from numpy.typing import NDArray
 from fta_hil.core import so3
 from fta_hil.core.metrics import convergence_time, lyapunov_v, max_pairwise_disagreement
 from fta_hil.errors import ConfigError, FleetError
+from fta_hil.fleet.fault_plan import Faults, Kill, remaining_components
 from fta_hil.fleet.spec import FleetSpec
 
 __all__ = ["FleetResult", "reference_for", "run_fleet", "split_agents"]
@@ -72,14 +80,6 @@ def _free_tcp_port() -> int:
         return int(s.getsockname()[1])
 
 
-@contextlib.contextmanager
-def _router(port: int) -> Iterator[None]:
-    from bridge.mesh.zenoh_bus import run_router
-
-    with run_router(f"tcp/127.0.0.1:{port}"):
-        yield
-
-
 def _stop(procs: list[subprocess.Popen[bytes]]) -> None:
     """Stop every child we started, by PID: SIGTERM, then SIGKILL after 3 s."""
     for p in procs:
@@ -106,13 +106,118 @@ def _agents_arg(block: list[int]) -> str:
 def plan_workers(spec: FleetSpec, workers: int) -> list[list[int]]:
     """The agents of each worker process: ``workers`` blocks of the agents that are never killed,
     then one process per agent that is (so its kill stops nothing else)."""
-    from fta_hil.fleet.fault_plan import Faults
-
     faults = Faults.from_dict(spec.faults)
     killed = [k.agent for k in faults.kills]
     rest = [i for i in range(spec.n) if i not in killed]
     blocks = [[rest[j] for j in b] for b in split_agents(len(rest), workers)]
     return blocks + [[k] for k in killed]
+
+
+def _checked_faults(spec: FleetSpec, workers: int, zenoh_mode: str) -> Faults:
+    """Refuse what cannot run (naming the field, the value and what is allowed); the faults."""
+    from bridge.mesh.registry import mesh_names, one_of
+
+    if zenoh_mode not in ("peer", "router"):
+        raise ConfigError("zenoh_mode", zenoh_mode, "peer | router")
+    mesh = spec.mesh
+    if not mesh.spans_processes and workers != 1:
+        raise ConfigError("workers", workers, f"1 for transport {mesh.name!r} (its bus is "
+                          f"in-process: {mesh.medium}); use "
+                          f"{one_of(mesh_names(lambda b: b.spans_processes))} for more")
+    faults = Faults.from_dict(spec.faults)
+    faults.check(n=spec.n, duration=spec.steps * spec.dt, mode=spec.mode, transport=spec.transport)
+    return faults
+
+
+def _prepare_out(spec: FleetSpec, out: Path) -> Path:
+    """The output folder without a previous run's hand-over files; the spec written in it."""
+    out.mkdir(parents=True, exist_ok=True)
+    for stale in [*out.glob("worker*.ready"), out / "go", *out.glob("worker*.traj.npy"),
+                  *out.glob("restart*.traj.npy")]:
+        stale.unlink(missing_ok=True)
+    spec_path = out / "spec.json"
+    spec_path.write_text(spec.to_json())
+    return spec_path
+
+
+def _mesh_args(spec: FleetSpec, blocks: list[list[int]], zenoh_mode: str
+               ) -> tuple[list[list[str]], int | None]:
+    """Each worker's mesh endpoints (its command-line arguments) and the launcher's router port
+    (None: no router). A mesh that needs endpoints gets either one router that every worker
+    joins (``"router"``) or a listen port per worker, each connecting to the workers that host
+    its agents' graph neighbours (``"peer"``: Zenoh 1.x peers do not relay)."""
+    if not spec.mesh.endpoints:
+        return [[] for _ in blocks], None
+    if zenoh_mode == "router":
+        port = _free_tcp_port()
+        return [["--zenoh-router", f"tcp/127.0.0.1:{port}"] for _ in blocks], port
+    wports = [_free_tcp_port() for _ in blocks]
+    owner = {i: w for w, b in enumerate(blocks) for i in b}
+    A = spec.graph().adjacency
+    args: list[list[str]] = []
+    for w, b in enumerate(blocks):
+        peers = sorted({owner[int(j)] for i in b
+                        for j in A.indices[A.indptr[i]:A.indptr[i + 1]]} - {w})
+        # connect from the higher-numbered worker only: one link per pair (a killed agent's
+        # process comes last, so its restart connects to the others again)
+        conn = [f"127.0.0.1:{wports[p]}" for p in peers if p < w]
+        args.append(["--zenoh-listen", f"127.0.0.1:{wports[w]}"] + (
+            ["--zenoh-connect", ",".join(conn)] if conn else []))
+    return args, None
+
+
+class _Interrupts:
+    """Ctrl-C (SIGINT) during a launch, taken at the launch's own checkpoints.
+
+    While the launch starts, runs and stops its processes, SIGINT only sets :attr:`pending`;
+    :meth:`check` (before each worker is started, every pass of the wait loop) raises
+    :class:`KeyboardInterrupt`, and so does the exit of the ``with`` block if it came later. A
+    KeyboardInterrupt raised anywhere else could fall between starting a worker and recording
+    it (nothing would stop that worker), or inside ``Popen.poll`` once it holds its lock (the
+    ``wait`` that reaps the process would then block forever), and a second Ctrl-C would cut
+    the stopping short. Installed only over Python's default handler and from the main thread:
+    an ignored SIGINT (a background job of a script) stays ignored, an application's own
+    handler stays in charge.
+    """
+
+    def __init__(self) -> None:
+        self.pending = False
+        self._previous: Any = None
+
+    def __enter__(self) -> _Interrupts:
+        if (threading.current_thread() is threading.main_thread()
+                and signal.getsignal(signal.SIGINT) is signal.default_int_handler):
+            self._previous = signal.signal(signal.SIGINT, self._on_sigint)
+        return self
+
+    def _on_sigint(self, signum: int, frame: object) -> None:
+        self.pending = True
+
+    def check(self) -> None:
+        if self.pending:
+            raise KeyboardInterrupt
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        if self._previous is not None:
+            signal.signal(signal.SIGINT, self._previous)
+            self._previous = None
+        if self.pending and not isinstance(exc, KeyboardInterrupt):
+            raise KeyboardInterrupt from exc  # Ctrl-C wins over what it interrupted
+
+
+def _spawn(cmd: list[str], log: IO[bytes]) -> subprocess.Popen[bytes]:
+    """Start ``cmd`` with SIGINT blocked (the child inherits the mask, before its interpreter
+    runs a line): a terminal's Ctrl-C goes to the whole process group, and a worker interrupted
+    while it imports or opens its mesh session would exit with a traceback or leave the session
+    open; the launcher acts on it alone, and stops the workers by PID."""
+    if not hasattr(signal, "pthread_sigmask"):  # not POSIX: no process groups to worry about
+        return subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT)
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    try:
+        return subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT)
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
 
 
 @dataclass
@@ -121,9 +226,149 @@ class _Proc:
     agents: list[int]
     result: Path
     traj: Path | None
-    log: Any
+    log: IO[bytes]
     role: str = "worker"  # or "restart"
     killed_at: float | None = None
+
+
+#: A restarted agent's process is started at the kill, loads its modules, and joins the mesh
+#: (sockets, Zenoh session, liveliness token) this long before its restart time.
+_RESTART_LEAD_S = 0.15
+
+
+class _Launch:
+    """The processes of one fleet run, as steps: :meth:`run` starts the router (if any) and the
+    workers, waits for them (handing out the start time, killing and restarting agents on
+    schedule) and stops every one it started, whatever happens."""
+
+    def __init__(self, spec: FleetSpec, out: Path, spec_path: Path, blocks: list[list[int]],
+                 faults: Faults, mesh_args: list[list[str]], router_port: int | None,
+                 limit: float) -> None:
+        self.spec, self.out, self.spec_path, self.blocks = spec, out, spec_path, blocks
+        self.faults, self.mesh_args, self.router_port, self.limit = (
+            faults, mesh_args, router_port, limit)
+        self.realtime = spec.mode == "realtime"
+        self.go = out / "go"
+        self.procs: list[_Proc] = []
+        self.fleet_t0: float | None = None
+        self.kills_done: dict[int, dict[str, Any]] = {}
+        self.interrupts = _Interrupts()
+
+    def run(self, on_start: Callable[[Sequence[int]], None] | None) -> None:
+        with self.interrupts, self._router():
+            try:
+                for w, block in enumerate(self.blocks):
+                    self.interrupts.check()
+                    self._launch(w, block)
+                if on_start is not None:
+                    on_start([p.popen.pid for p in self.procs])
+                self._wait()
+            finally:  # the workers first, then the router they may still be joined to
+                _stop([p.popen for p in self.procs])
+                for p in self.procs:
+                    p.log.close()
+
+    def _router(self) -> AbstractContextManager[object]:
+        if self.router_port is None:
+            return contextlib.nullcontext()
+        return self.spec.mesh.serve_router(f"tcp/127.0.0.1:{self.router_port}")
+
+    def _launch(self, w: int, block: list[int], *, role: str = "worker",
+                extra: tuple[str, ...] = (), spec_file: Path | None = None) -> _Proc:
+        out = self.out
+        name = f"worker{w}" if role == "worker" else f"restart{block[0]}"
+        traj = out / f"{name}.traj.npy" if self.realtime else None
+        cmd = [sys.executable, "-m", "fta_hil.fleet.process",
+               "--spec", str(spec_file or self.spec_path),
+               "--agents", _agents_arg(block), "--result", str(out / f"{name}.npz"),
+               "--tlog-dir", str(out / "tlog"), "--die-with-parent", str(os.getpid()),
+               *self.mesh_args[w], *extra]
+        if traj is not None:
+            cmd += ["--traj", str(traj)]
+        if self.realtime and role == "worker":
+            cmd += ["--ready-file", str(out / f"{name}.ready"), "--go-file", str(self.go)]
+        log = open(out / f"{name}.log", "wb")  # noqa: SIM115 (closed by run)
+        try:
+            popen = _spawn(cmd, log)
+        except BaseException:
+            log.close()
+            raise
+        pr = _Proc(popen, block, out / f"{name}.npz", traj, log, role)
+        self.procs.append(pr)
+        return pr
+
+    def _wait(self) -> None:
+        """Until every process has finished (and every kill is done); raise
+        :class:`FleetError` if one fails or on the time limit."""
+        deadline = time.monotonic() + self.limit
+        pause = 0.001 if self.faults.kills else 0.02
+        while True:
+            self.interrupts.check()
+            self._raise_on_failure()
+            if all(p.killed_at is not None or p.popen.poll() == 0 for p in self.procs) and (
+                    len(self.kills_done) == len(self.faults.kills)):
+                return
+            now = time.monotonic()
+            if now > deadline:
+                raise FleetError(f"fleet did not finish within {self.limit:.0f} s")
+            if self.realtime and self.fleet_t0 is None:
+                self._go_when_ready(now)
+            if self.fleet_t0 is not None:
+                for kl in self.faults.kills:
+                    if kl.agent not in self.kills_done and now >= self.fleet_t0 + kl.at:
+                        self.kills_done[kl.agent] = self._kill_and_restart(kl, self.fleet_t0)
+            time.sleep(pause)
+
+    def _raise_on_failure(self) -> None:
+        failed = [p for p in self.procs if p.killed_at is None and p.popen.poll() not in (None, 0)]
+        if failed:
+            p = failed[0]
+            tail = Path(p.log.name).read_text(errors="replace")[-1500:]
+            who = (f"worker {self.procs.index(p)}" if p.role == "worker"
+                   else f"the restart of agent {p.agents[0]}")
+            raise FleetError(f"{who} (agents {_agents_arg(p.agents)}) exited with "
+                             f"{p.popen.returncode}:\n{tail}")
+
+    def _go_when_ready(self, now: float) -> None:
+        """Real time: once every worker is ready, hand out the fleet's start time (0.2 s on)."""
+        if all((self.out / f"worker{w}.ready").exists() for w in range(len(self.blocks))):
+            self.fleet_t0 = now + 0.2
+            tmp = self.out / "go.tmp"
+            tmp.write_text(repr(self.fleet_t0))
+            tmp.replace(self.go)
+
+    def _kill_and_restart(self, kill: Kill, fleet_t0: float) -> dict[str, Any]:
+        """SIGKILL the process of ``kill.agent``; start its replacement (which sleeps until
+        shortly before the restart time, then joins from the attitude the body kept)."""
+        from dataclasses import replace
+
+        spec = self.spec
+        p = next(pr for pr in self.procs if pr.agents == [kill.agent] and pr.role == "worker")
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(p.popen.pid, signal.SIGKILL)
+        t_kill = time.monotonic()
+        p.popen.wait()
+        p.killed_at = t_kill
+        rep: dict[str, Any] = {"agent": kill.agent, "at": kill.at, "restart": kill.restart,
+                               "pid": p.popen.pid, "killed_s": t_kill - fleet_t0}
+        if kill.restart is None:
+            return rep
+        assert p.traj is not None
+        qk = np.load(p.traj)[:, 0]
+        done = np.flatnonzero(~np.isnan(qk[:, 0]))
+        last = qk[done[-1]]
+        rep["ticks_before_kill"] = int(done[-1])
+        x0 = [list(r) for r in spec.x0]
+        x0[kill.agent] = [float(v) for v in so3.quat_log(last[None, :], libm=True)[0]]
+        rpath = self.out / f"spec_restart{kill.agent}.json"
+        rpath.write_text(replace(spec, x0=x0).to_json())
+        first = round(kill.restart / spec.dt)
+        w = next(i for i, b in enumerate(self.blocks) if b == [kill.agent])
+        self._launch(w, [kill.agent], role="restart", spec_file=rpath,
+                     extra=("--start-at", repr(fleet_t0), "--first-tick", str(first),
+                            "--not-before", repr(fleet_t0 + kill.restart - _RESTART_LEAD_S)))
+        rep["restart_tick"] = first
+        return rep
 
 
 def run_fleet(spec: FleetSpec, out: Path, *, workers: int = 1, timeout: float | None = None,
@@ -141,108 +386,24 @@ def run_fleet(spec: FleetSpec, out: Path, *, workers: int = 1, timeout: float | 
     once every worker is ready). Faults (``spec.faults``, :mod:`fta_hil.fleet.fault_plan`): killed agents
     run in processes of their own, SIGKILLed on schedule and restarted from the attitude they
     had; the summary's ``faults`` section says who noticed, when, and whether the remaining graph
-    stayed connected."""
-    from fta_hil.fleet.fault_plan import Faults
-
-    if zenoh_mode not in ("peer", "router"):
-        raise ConfigError("zenoh_mode", zenoh_mode, "peer | router")
-    if spec.transport in ("loopback", "can") and workers != 1:
-        raise ConfigError("workers", workers, f"1 for transport {spec.transport!r} (its bus is "
-                          "in-process: python-can 'virtual' / loopback); use zenoh for more")
-    faults = Faults.from_dict(spec.faults)
-    faults.check(n=spec.n, duration=spec.steps * spec.dt, mode=spec.mode, transport=spec.transport)
+    stayed connected. Ctrl-C (:class:`KeyboardInterrupt`) at any moment stops every process
+    started, then propagates."""
+    faults = _checked_faults(spec, workers, zenoh_mode)
     blocks = plan_workers(spec, workers)
-    realtime = spec.mode == "realtime"
-    out.mkdir(parents=True, exist_ok=True)
-    for stale in [*out.glob("worker*.ready"), out / "go", *out.glob("worker*.traj.npy"),
-                  *out.glob("restart*.traj.npy")]:
-        stale.unlink(missing_ok=True)
-    spec_path = out / "spec.json"
-    spec_path.write_text(spec.to_json())
-    extra_of: list[list[str]] = [[] for _ in blocks]
-    router_port = None
-    if spec.transport == "zenoh" and zenoh_mode == "router":
-        router_port = _free_tcp_port()
-        extra_of = [["--zenoh-router", f"tcp/127.0.0.1:{router_port}"] for _ in blocks]
-    elif spec.transport == "zenoh":
-        wports = [_free_tcp_port() for _ in blocks]
-        owner = {i: w for w, b in enumerate(blocks) for i in b}
-        A = spec.graph().adjacency
-        for w, b in enumerate(blocks):
-            peers = sorted({owner[int(j)] for i in b
-                            for j in A.indices[A.indptr[i]:A.indptr[i + 1]]} - {w})
-            # connect from the higher-numbered worker only: one link per pair (a killed agent's
-            # process comes last, so its restart connects to the others again)
-            conn = [f"127.0.0.1:{wports[p]}" for p in peers if p < w]
-            extra_of[w] = ["--zenoh-listen", f"127.0.0.1:{wports[w]}"] + (
-                ["--zenoh-connect", ",".join(conn)] if conn else [])
+    spec_path = _prepare_out(spec, out)
+    mesh_args, router_port = _mesh_args(spec, blocks, zenoh_mode)
     limit = timeout if timeout is not None else 120.0 + spec.steps * spec.n * 2e-3
-    procs: list[_Proc] = []
-    go = out / "go"
-    fleet_t0: float | None = None
-    kill_of = {k.agent: k for k in faults.kills}
-    kills_done: dict[int, dict[str, Any]] = {}
-
-    def launch(w: int, block: list[int], *, role: str = "worker",
-               extra: tuple[str, ...] = (), spec_file: Path = spec_path) -> _Proc:
-        name = f"worker{w}" if role == "worker" else f"restart{block[0]}"
-        log = open(out / f"{name}.log", "wb")  # noqa: SIM115 (closed below)
-        traj = out / f"{name}.traj.npy" if realtime else None
-        cmd = [sys.executable, "-m", "fta_hil.fleet.process", "--spec", str(spec_file),
-               "--agents", _agents_arg(block), "--result", str(out / f"{name}.npz"),
-               "--tlog-dir", str(out / "tlog"), "--die-with-parent", str(os.getpid()),
-               *extra_of[w], *extra]
-        if traj is not None:
-            cmd += ["--traj", str(traj)]
-        if realtime and role == "worker":
-            cmd += ["--ready-file", str(out / f"{name}.ready"), "--go-file", str(go)]
-        pr = _Proc(subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT), block,
-                   out / f"{name}.npz", traj, log, role)
-        procs.append(pr)
-        return pr
-
+    launch = _Launch(spec, out, spec_path, blocks, faults, mesh_args, router_port, limit)
     t0 = time.perf_counter()
-    ctx: contextlib.AbstractContextManager[None] = (
-        _router(router_port) if router_port is not None else contextlib.nullcontext())
-    try:
-        with ctx:
-            for w, block in enumerate(blocks):
-                launch(w, block)
-            if on_start is not None:
-                on_start([p.popen.pid for p in procs])
-            deadline = time.monotonic() + limit
-            while True:
-                failed = [p for p in procs if p.killed_at is None and p.popen.poll() not in (None, 0)]
-                if failed:
-                    p = failed[0]
-                    tail = Path(p.log.name).read_text(errors="replace")[-1500:]
-                    who = (f"worker {procs.index(p)}" if p.role == "worker"
-                           else f"the restart of agent {p.agents[0]}")
-                    raise FleetError(f"{who} (agents {_agents_arg(p.agents)}) exited with "
-                                     f"{p.popen.returncode}:\n{tail}")
-                if all(p.killed_at is not None or p.popen.poll() == 0 for p in procs) and (
-                        len(kills_done) == len(kill_of)):
-                    break
-                now = time.monotonic()
-                if now > deadline:
-                    raise FleetError(f"fleet did not finish within {limit:.0f} s")
-                if realtime and fleet_t0 is None and all(
-                        (out / f"worker{w}.ready").exists() for w in range(len(blocks))):
-                    fleet_t0 = now + 0.2
-                    tmp = out / "go.tmp"
-                    tmp.write_text(repr(fleet_t0))
-                    tmp.replace(go)
-                if fleet_t0 is not None:
-                    for kl in faults.kills:
-                        if kl.agent not in kills_done and now >= fleet_t0 + kl.at:
-                            kills_done[kl.agent] = _kill_and_restart(
-                                spec, kl, procs, blocks, out, fleet_t0, launch)
-                time.sleep(0.001 if kill_of else 0.02)
-    finally:
-        _stop([p.popen for p in procs])
-        for p in procs:
-            p.log.close()
+    launch.run(on_start)
     wall = time.perf_counter() - t0
+    return _results(launch, wall, workers, compare)
+
+
+def _merge(spec: FleetSpec, procs: list[_Proc]
+           ) -> tuple[Array, Array, list[dict[str, Any]], Array, Array]:
+    """The workers' results as one fleet: quaternions, rates, each worker's statistics, and
+    (real time) every latency and jitter sample."""
     q = np.full((spec.steps + 1, spec.n, 4), np.nan)
     omega = np.zeros((spec.steps, spec.n, 3))
     stats: list[dict[str, Any]] = []
@@ -269,6 +430,15 @@ def run_fleet(spec: FleetSpec, out: Path, *, workers: int = 1, timeout: float | 
         gap = np.isnan(q[row, :, 0])
         if gap.any():
             q[row, gap] = q[row - 1, gap]
+    latency = np.concatenate(lat_parts) if lat_parts else np.zeros(0)
+    jitter = np.concatenate(jit_parts) if jit_parts else np.zeros(0)
+    return q, omega, stats, latency, jitter
+
+
+def _results(launch: _Launch, wall: float, workers: int, compare: bool) -> FleetResult:
+    """Merge, compare with the reference, summarise, and write the run's files."""
+    spec, out, faults = launch.spec, launch.out, launch.faults
+    q, omega, stats, latency, jitter = _merge(spec, launch.procs)
     eq = diff = None
     if compare and not faults.active:
         ref = reference_for(spec)
@@ -278,62 +448,18 @@ def run_fleet(spec: FleetSpec, out: Path, *, workers: int = 1, timeout: float | 
         eq = bool(np.array_equal(ref, q))
     summary = _summary(spec, q, wall, stats, eq, diff, workers)
     if faults.active:
-        summary["faults"] = _fault_report(spec, faults, kills_done, stats, fleet_t0)
+        summary["faults"] = _fault_report(spec, faults, launch.kills_done, stats, launch.fleet_t0)
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     np.savez_compressed(out / "trajectory.npz", q=q, omega=omega,
                         x=so3.quat_log(q, libm=True), t=np.arange(spec.steps + 1) * spec.dt)
-    latency = np.concatenate(lat_parts) if lat_parts else np.zeros(0)
-    jitter = np.concatenate(jit_parts) if jit_parts else np.zeros(0)
-    if realtime:
+    if launch.realtime:
         np.savez_compressed(out / "timing.npz", latency=latency, jitter=jitter)
     return FleetResult(spec, q, omega, wall, eq, diff, summary, latency, jitter)
 
 
-#: A restarted agent's process is started at the kill, loads its modules, and joins the mesh
-#: (sockets, Zenoh session, liveliness token) this long before its restart time.
-_RESTART_LEAD_S = 0.15
-
-
-def _kill_and_restart(spec: FleetSpec, kill: Any, procs: list[_Proc], blocks: list[list[int]],
-                      out: Path, fleet_t0: float, launch: Any) -> dict[str, Any]:
-    """SIGKILL the process of ``kill.agent``; start its replacement (which sleeps until shortly
-    before the restart time, then joins from the attitude the body kept)."""
-    from dataclasses import replace
-
-    p = next(pr for pr in procs if pr.agents == [kill.agent] and pr.role == "worker")
-    with contextlib.suppress(ProcessLookupError):
-        os.kill(p.popen.pid, signal.SIGKILL)
-    t_kill = time.monotonic()
-    p.popen.wait()
-    p.killed_at = t_kill
-    rep: dict[str, Any] = {"agent": kill.agent, "at": kill.at, "restart": kill.restart,
-                           "pid": p.popen.pid, "killed_s": t_kill - fleet_t0}
-    if kill.restart is None:
-        return rep
-    assert p.traj is not None
-    qk = np.load(p.traj)[:, 0]
-    done = np.flatnonzero(~np.isnan(qk[:, 0]))
-    last = qk[done[-1]]
-    rep["ticks_before_kill"] = int(done[-1])
-    x0 = [list(r) for r in spec.x0]
-    x0[kill.agent] = [float(v) for v in so3.quat_log(last[None, :], libm=True)[0]]
-    rspec = replace(spec, x0=x0)
-    rpath = out / f"spec_restart{kill.agent}.json"
-    rpath.write_text(rspec.to_json())
-    first = round(kill.restart / spec.dt)
-    w = next(i for i, b in enumerate(blocks) if b == [kill.agent])
-    launch(w, [kill.agent], role="restart", spec_file=rpath,
-           extra=("--start-at", repr(fleet_t0), "--first-tick", str(first),
-                  "--not-before", repr(fleet_t0 + kill.restart - _RESTART_LEAD_S)))
-    rep["restart_tick"] = first
-    return rep
-
-
-def _fault_report(spec: FleetSpec, faults: Any, kills: dict[int, dict[str, Any]],
+def _fault_report(spec: FleetSpec, faults: Faults, kills: dict[int, dict[str, Any]],
                   stats: list[dict[str, Any]], fleet_t0: float | None) -> dict[str, Any]:
     """Who noticed each death and return, when (in control periods), and the remaining graph."""
-    from fta_hil.fleet.fault_plan import remaining_components
-
     g = spec.graph()
     A = g.adjacency
     h = spec.dt
@@ -377,14 +503,15 @@ def _fault_report(spec: FleetSpec, faults: Any, kills: dict[int, dict[str, Any]]
 
 
 def reference_for(spec: FleetSpec) -> Array:
-    """The in-process reference's quaternions for ``spec`` under its wire model."""
-    from bridge.mesh.base import INT16
+    """The in-process reference's quaternions for ``spec`` under its wire model (MAVLink's
+    float32 attitudes and commands; the mesh backend's codec on neighbour states)."""
     from firmware_model.params import ParamStore
     from fta_hil.fleet.reference import ReferenceFleet, WireModel
 
     g = spec.graph()
     stores = [ParamStore(p) for p in spec.params]
-    rt = INT16.roundtrip if spec.transport == "can" else None
+    codec = spec.mesh.codec
+    rt = None if codec.step == 0.0 else codec.roundtrip  # exact: states pass untouched
 
     def roundtrip(a: float, b: float, c: float) -> tuple[float, float, float]:
         assert rt is not None

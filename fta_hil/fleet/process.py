@@ -19,41 +19,24 @@ from typing import Any
 import numpy as np
 
 from bridge.accel import status as accel_status
+from bridge.mesh.base import NeighbourBus
+from bridge.mesh.registry import MeshSite
 from fta_hil.errors import FleetError, FtaHilError
 from fta_hil.fleet.spec import FleetSpec
 from fta_hil.fleet.workers import LockstepWorker, RealtimeWorker, vehicle_counts
 
 
-def _bus(spec: FleetSpec, router: str | None, listen: str | None = None,
-         connect: str | None = None) -> object:
-    if spec.transport == "loopback":
-        from bridge.mesh.loopback import LoopbackBus, LoopbackHub
-
-        return LoopbackBus(LoopbackHub())
-    if spec.transport == "can":
-        from bridge.mesh.can_bus import CanBus, CanConfig
-
-        if spec.mode == "realtime":  # a silent neighbour is dead after 2.5 control periods
-            return CanBus(CanConfig(interface="virtual", channel=f"fta-{spec.fleet}",
-                                    heartbeat_s=spec.dt, timeout_s=2.5 * spec.dt))
-        # lockstep: ticks do not follow the wall clock, keep the default (0.5 s)
-        return CanBus(CanConfig(interface="virtual", channel=f"fta-{spec.fleet}"))
-    from bridge.mesh.zenoh_bus import ZenohBus, ZenohConfig
-
-    # lockstep must not lose a state (a lost one stalls the fleet): block on congestion; and a
-    # peer is waiting for each state, so it goes out at once (express, no batching). Real time
-    # prefers the newest state to an old one: drop, and batch
-    cc = "block" if spec.mode == "lockstep" else "drop"
-    express = spec.mode == "lockstep"
-    if listen is not None:  # peer mode: listen here, connect to the neighbour workers
-        peers = tuple(f"tcp/{p}" for p in (connect or "").split(",") if p)
-        return ZenohBus(spec.fleet, ZenohConfig(mode="peer", listen=(f"tcp/{listen}",),
-                                                 connect=peers, congestion=cc, express=express))
-    if router is None:
-        raise FtaHilError("transport zenoh needs --zenoh-router tcp/127.0.0.1:PORT or "
+def _open_bus(spec: FleetSpec, ids: list[int], a: argparse.Namespace) -> NeighbourBus:
+    """This worker's bus, opened by the spec's mesh backend (:mod:`bridge.mesh.registry`) with
+    the endpoints the launcher gave (``--zenoh-router``, or ``--zenoh-listen`` and
+    ``--zenoh-connect``)."""
+    mesh = spec.mesh
+    if mesh.endpoints and a.zenoh_router is None and a.zenoh_listen is None:
+        raise FtaHilError(f"transport {mesh.name} needs --zenoh-router tcp/127.0.0.1:PORT or "
                           "--zenoh-listen 127.0.0.1:PORT")
-    return ZenohBus(spec.fleet, ZenohConfig(mode="client", listen=(), connect=(router,),
-                                            congestion=cc, express=express))
+    connect = tuple(p for p in (a.zenoh_connect or "").split(",") if p)
+    return mesh.open(MeshSite(spec.fleet, tuple(ids), spec.dt, spec.mode == "realtime",
+                              router=a.zenoh_router, listen=a.zenoh_listen, connect=connect))
 
 
 def _prefault(w: RealtimeWorker) -> None:
@@ -125,7 +108,7 @@ def _wait_go(go: Path, timeout: float) -> float:
         time.sleep(0.002)
 
 
-def main(argv: list[str] | None = None) -> int:
+def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="fta_hil.fleet.process")
     ap.add_argument("--spec", type=Path, required=True)
     ap.add_argument("--agents", required=True, help="A-B (inclusive, 0-based)")
@@ -145,71 +128,97 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--traj", type=Path, help="real time: write the trajectory here row by row")
     ap.add_argument("--signing-key", type=Path, metavar="FILE",
                     help="MAVLink 2 signing key file (overrides the spec's signing_key_file)")
-    a = ap.parse_args(argv)
+    return ap
+
+
+def _load_spec(a: argparse.Namespace) -> FleetSpec:
+    spec = FleetSpec.from_json(a.spec.read_text())
+    if a.signing_key is not None:
+        from dataclasses import replace
+
+        spec = replace(spec, signing_key_file=str(a.signing_key.resolve()))
+    return spec
+
+
+def _new_worker(spec: FleetSpec, ids: list[int], bus: NeighbourBus, a: argparse.Namespace
+                ) -> LockstepWorker:
+    if spec.mode == "realtime":
+        return RealtimeWorker(spec, ids, bus, tlog_dir=a.tlog_dir, first_tick=a.first_tick,
+                              traj_path=a.traj)
+    return LockstepWorker(spec, ids, bus, tlog_dir=a.tlog_dir)
+
+
+def _get_ready(w: LockstepWorker, bus: NeighbourBus, spec: FleetSpec, a: argparse.Namespace
+               ) -> None:
+    """Every neighbour outside this worker reachable, then (real time) the start time: from
+    the launcher's go file once this worker said it is ready, or given (a restart)."""
+    for ag in w.agents:
+        bus.wait_alive(ag.i, spec.peer_timeout)
+    if isinstance(w, RealtimeWorker):
+        _prefault(w)
+        if a.ready_file is not None and a.go_file is not None:
+            a.ready_file.write_text(str(os.getpid()))
+            w.start_at = _wait_go(a.go_file, spec.peer_timeout + 30.0)
+        elif a.start_at is not None:
+            w.start_at = a.start_at
+
+
+def _run_and_save(w: LockstepWorker, spec: FleetSpec, ids: list[int], result: Path,
+                  t0: float) -> None:
+    """Run the worker; write its trajectory, statistics and (real time) timing to ``result``
+    (``t0``: ``perf_counter`` when the bus was open, for the set-up time)."""
+    t_run = time.perf_counter()
+    run_start_monotonic = time.monotonic()  # comparable across processes (Linux)
+    cpu0 = time.thread_time()
+    w.run()
+    t_end = time.perf_counter()
+    stats = {"agents": ids, "setup_s": t_run - t0, "run_s": t_end - t_run,
+             # CPU time of the loop's thread (not Zenoh's): with idle "spin" about run_s, with
+             # "sleep" the ticks' work only
+             "loop_cpu_s": time.thread_time() - cpu0,
+             "mesh_wait_s": w.t_wait_mesh, "barrier_wait_s": w.t_barrier,
+             "mavlink_wait_s": w.t_wait_mav,
+             "republished": w.republished,
+             "mesh": getattr(w.bus, "counters", {}),
+             "signing": spec.signing_key_file is not None,
+             "vehicles": vehicle_counts(w.agents),
+             "run_start_monotonic": run_start_monotonic,
+             "compiled": bool(accel_status()["compiled"])}
+    arrays: dict[str, Any] = {}
+    if isinstance(w, RealtimeWorker):
+        stats["timing"] = w.timing()
+        stats["liveliness"] = w.liveliness
+        stats["start_at"] = w.start_at
+        arrays = _per_tick(w)
+        # the raw samples behind the timing statistics (for the plots)
+        arrays["latency"] = np.asarray(w.latency, dtype=np.float64)
+    arrays.update(q=w.q, omega=w.omega, stats=json.dumps(stats, default=str))
+    np.savez(result, **arrays)
+
+
+def _serve(a: argparse.Namespace) -> None:
+    """Load the spec, join the mesh, run the agents, write the result; close the bus."""
+    spec = _load_spec(a)
+    ids = parse_agents(a.agents)
+    if a.not_before is not None:  # a restart: load everything, join the mesh just in time
+        spec.mesh.load()
+        time.sleep(max(0.0, a.not_before - time.monotonic()))
+    bus = _open_bus(spec, ids, a)
+    t0 = time.perf_counter()
+    try:
+        with _new_worker(spec, ids, bus, a) as w:
+            _get_ready(w, bus, spec, a)
+            _run_and_save(w, spec, ids, a.result, t0)
+    finally:
+        bus.close()
+
+
+def main(argv: list[str] | None = None) -> int:
+    a = _parser().parse_args(argv)
     if a.die_with_parent is not None:
         _die_with_parent(a.die_with_parent)
     try:
-        spec = FleetSpec.from_json(a.spec.read_text())
-        if a.signing_key is not None:
-            from dataclasses import replace
-
-            spec = replace(spec, signing_key_file=str(a.signing_key.resolve()))
-        ids = parse_agents(a.agents)
-        if a.not_before is not None:  # a restart: load everything, join the mesh just in time
-            if spec.transport == "zenoh":
-                import bridge.mesh.zenoh_bus  # noqa: F401
-            time.sleep(max(0.0, a.not_before - time.monotonic()))
-        bus = _bus(spec, a.zenoh_router, a.zenoh_listen, a.zenoh_connect)
-        t0 = time.perf_counter()
-        try:
-            w: LockstepWorker
-            if spec.mode == "realtime":
-                w = RealtimeWorker(spec, ids, bus, tlog_dir=a.tlog_dir,  # type: ignore[arg-type]
-                                   first_tick=a.first_tick, traj_path=a.traj)
-            else:
-                w = LockstepWorker(spec, ids, bus, tlog_dir=a.tlog_dir)  # type: ignore[arg-type]
-            with w:
-                # every neighbour outside this worker must be reachable before tick 0
-                wait_alive = getattr(bus, "wait_alive", None)
-                if wait_alive is not None:
-                    for ag in w.agents:
-                        wait_alive(ag.i, spec.peer_timeout)
-                if isinstance(w, RealtimeWorker):
-                    _prefault(w)
-                    if a.ready_file is not None and a.go_file is not None:
-                        a.ready_file.write_text(str(os.getpid()))
-                        w.start_at = _wait_go(a.go_file, spec.peer_timeout + 30.0)
-                    elif a.start_at is not None:
-                        w.start_at = a.start_at
-                t_run = time.perf_counter()
-                run_start_monotonic = time.monotonic()  # comparable across processes (Linux)
-                cpu0 = time.thread_time()
-                w.run()
-                t_end = time.perf_counter()
-                stats = {"agents": ids, "setup_s": t_run - t0, "run_s": t_end - t_run,
-                         # CPU time of the loop's thread (not Zenoh's): with idle "spin" about
-                         # run_s, with "sleep" the ticks' work only
-                         "loop_cpu_s": time.thread_time() - cpu0,
-                         "mesh_wait_s": w.t_wait_mesh, "barrier_wait_s": w.t_barrier,
-                         "mavlink_wait_s": w.t_wait_mav,
-                         "republished": w.republished,
-                         "mesh": getattr(w.bus, "counters", {}),
-                         "signing": spec.signing_key_file is not None,
-                         "vehicles": vehicle_counts(w.agents),
-                         "run_start_monotonic": run_start_monotonic,
-                         "compiled": bool(accel_status()["compiled"])}
-                arrays: dict[str, Any] = {}
-                if isinstance(w, RealtimeWorker):
-                    stats["timing"] = w.timing()
-                    stats["liveliness"] = w.liveliness
-                    stats["start_at"] = w.start_at
-                    arrays = _per_tick(w)
-                    # the raw samples behind the timing statistics (for the plots)
-                    arrays["latency"] = np.asarray(w.latency, dtype=np.float64)
-                arrays.update(q=w.q, omega=w.omega, stats=json.dumps(stats, default=str))
-                np.savez(a.result, **arrays)
-        finally:
-            bus.close()  # type: ignore[attr-defined]
+        _serve(a)
     except FleetError as e:
         print(f"fta_hil.fleet.process: {e}", file=sys.stderr)
         return 3

@@ -16,6 +16,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from bridge.mavlink.vehicle import VehiclePorts
+from bridge.mesh.registry import MESH_BACKENDS, MeshBackend, one_of
 from fta_hil.core.graphs import Graph
 from fta_hil.errors import ConfigError, FleetError
 
@@ -148,7 +149,8 @@ class FleetSpec:
     dt: float
     steps: int
     mode: Literal["lockstep", "realtime"] = "lockstep"
-    transport: Literal["loopback", "zenoh", "can"] = "loopback"
+    #: the neighbour mesh, a name in :data:`bridge.mesh.registry.MESH_BACKENDS` (see :attr:`mesh`)
+    transport: str = "loopback"
     ports: PortPlan = field(default_factory=PortPlan)
     fleet: str = "fta"
     offboard_timeout: float = 1.0
@@ -161,6 +163,15 @@ class FleetSpec:
     #: MAVLink 2 signing: the key file (see :mod:`bridge.mavlink.signing`; the key itself never goes
     #: into the spec); None: unsigned
     signing_key_file: str | None = None
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.transport, str) or self.transport not in MESH_BACKENDS:
+            raise ConfigError("transport", self.transport, one_of(MESH_BACKENDS))
+
+    @property
+    def mesh(self) -> MeshBackend:
+        """The mesh backend of :attr:`transport` (its factory, codec, reach)."""
+        return MESH_BACKENDS[self.transport]
 
     def graph(self) -> Graph:
         return Graph.from_edges(self.n, self.edges, self.weights)
@@ -194,7 +205,7 @@ def load_signing_key(spec: FleetSpec) -> bytes | None:
 
 def spec_from_scenario(sc: Any, *, duration: float | None = None, dt: float | None = None,
                        mode: Literal["lockstep", "realtime"] = "lockstep",
-                       transport: Literal["loopback", "zenoh", "can"] = "loopback",
+                       transport: str = "loopback",
                        ports: PortPlan | None = None, protocol: Any = None,
                        tlog: bool = True, speed_factor: float = 0.0,
                        idle: Literal["sleep", "spin"] = "sleep",
