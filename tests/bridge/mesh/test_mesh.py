@@ -1,9 +1,13 @@
-"""bridge.mesh: one contract test class run against every NeighbourBus backend, then the
-backend-specific parts (configuration refusals, wire formats, liveliness of killed and frozen
-processes) and the benchmark.
+"""bridge.mesh: one contract test class run against every entry of the backend registry
+(``bridge.mesh.registry.MESH_BACKENDS``), then the registry itself, the backend-specific parts
+(configuration refusals, wire formats, liveliness of killed and frozen processes) and the
+benchmark.
 
-Backends: in-process loopback (the reference), Zenoh peers connected along the graph, Zenoh
-clients of one router (``run_router``), python-can ``virtual``. Malformed and out-of-order input
+Harnesses (how the contract makes connected buses of an entry and writes raw messages on its
+wire): in-process loopback (the reference), Zenoh peers connected along the graph, Zenoh
+clients of one router (``run_router``), python-can ``virtual``; an entry without a harness
+fails the contract. Zenoh and CAN buses are opened by the registry's factories, as a worker
+opens them. Malformed and out-of-order input
 is injected with a raw transport write (a raw Zenoh put, a raw CAN frame, ``LoopbackHub.inject``).
 Every wait is a polling loop on a condition with a generous deadline; nothing relies on a bare
 sleep. Ports come from binding 127.0.0.1:0. All randomness is seeded.
@@ -43,6 +47,7 @@ from bridge.mesh.can_bus import (
     open_can,
     state_frame,
 )
+from bridge.mesh.registry import MESH_BACKENDS, MeshBackend, MeshSite, mesh_backend
 from bridge.mesh.zenoh_bus import (
     PAYLOAD,
     PAYLOAD_SIZE,
@@ -106,14 +111,21 @@ Graph = dict[int, Sequence[int]]
 
 
 class Backend(abc.ABC):
+    """The contract's harness of one registry entry (``entry``): its codec is the entry's."""
+
     name: str
-    codec: Codec
     seq_modulus: int
     #: a closed bus's agents disappear from the others' alive() within this many seconds
     gone_bound: float
 
-    def __init__(self) -> None:
+    def __init__(self, entry: MeshBackend) -> None:
+        self.entry = entry
         self.buses: list[NeighbourBus] = []
+
+    @property
+    def codec(self) -> Codec:
+        """What the registry says the wire does (the reference's wire model applies it)."""
+        return self.entry.codec
 
     def make(self, graph: Graph, placement: Sequence[Sequence[int]], *, wait: bool = True
              ) -> list[NeighbourBus]:
@@ -155,17 +167,18 @@ class Backend(abc.ABC):
 
 
 class LoopbackBackend(Backend):
+    """Buses on one hub (the registry's factory gives a worker process a hub of its own)."""
+
     name = "loopback"
-    codec = EXACT
     seq_modulus = 1 << 64
     gone_bound = 0.1
 
-    def __init__(self) -> None:
-        super().__init__()
+    def __init__(self, entry: MeshBackend) -> None:
+        super().__init__(entry)
         self.hub = LoopbackHub()
 
     def new_bus(self, index: int, linked: Sequence[int]) -> NeighbourBus:
-        return LoopbackBus(self.hub)
+        return LoopbackBus(self.hub, codec=self.entry.codec)
 
     def inject(self, sender: int, seq: int, tick: int, x: tuple[float, float, float]) -> None:
         self.hub.inject(sender, seq, tick, x)
@@ -178,12 +191,14 @@ class LoopbackBackend(Backend):
 
 
 class ZenohBackend(Backend):
-    codec = EXACT
+    """Sessions opened by the registry's factory as a real-time worker's (drop on congestion,
+    batching: Zenoh's defaults), peers connected along the graph or clients of one router."""
+
     seq_modulus = 1 << 32
     gone_bound = 0.5  # the lease; a clean close is seen in a few ms
 
-    def __init__(self, routed: bool) -> None:
-        super().__init__()
+    def __init__(self, entry: MeshBackend, routed: bool) -> None:
+        super().__init__(entry)
         self.routed = routed
         self.name = "zenoh-router" if routed else "zenoh-peer"
         self.fleet = "t" + uuid.uuid4().hex[:8]
@@ -198,10 +213,13 @@ class ZenohBackend(Backend):
 
     def new_bus(self, index: int, linked: Sequence[int]) -> NeighbourBus:
         if self.routed:
-            return ZenohBus(self.fleet, ZenohConfig.client(self.router_port))
+            return self.entry.open(MeshSite(self.fleet, realtime=True,
+                                            router=endpoint(self.router_port)))
         port = free_port()
         self.ports.append(port)
-        return ZenohBus(self.fleet, ZenohConfig.peer(port, [self.ports[b] for b in linked]))
+        return self.entry.open(MeshSite(self.fleet, realtime=True, listen=f"127.0.0.1:{port}",
+                                        connect=tuple(f"127.0.0.1:{self.ports[b]}"
+                                                      for b in linked)))
 
     def raw_publisher(self, sender: int) -> zenoh.Publisher:
         if self._raw is None:
@@ -247,18 +265,21 @@ class ZenohBackend(Backend):
 
 
 class CanBackend(Backend):
+    """Buses opened by the registry's factory as a lockstep worker's (python-can ``virtual``
+    channel ``fta-<fleet>``, heartbeat 0.1 s, timeout 0.5 s)."""
+
     name = "can-virtual"
-    codec = INT16
     seq_modulus = 32
     gone_bound = 0.5  # the goodbye heartbeat is immediate; the timeout is 0.5 s
 
-    def __init__(self) -> None:
-        super().__init__()
-        self.channel = "t" + uuid.uuid4().hex
+    def __init__(self, entry: MeshBackend) -> None:
+        super().__init__(entry)
+        self.fleet = "t" + uuid.uuid4().hex
+        self.channel = f"fta-{self.fleet}"
         self._raw: can.BusABC | None = None
 
     def new_bus(self, index: int, linked: Sequence[int]) -> NeighbourBus:
-        return CanBus(CanConfig(interface="virtual", channel=self.channel))
+        return self.entry.open(MeshSite(self.fleet))
 
     @property
     def raw(self) -> can.BusABC:
@@ -301,17 +322,31 @@ class CanBackend(Backend):
                 self._raw.shutdown()
 
 
-BACKENDS: dict[str, Callable[[], Backend]] = {
-    "loopback": LoopbackBackend,
-    "zenoh-peer": lambda: ZenohBackend(routed=False),
-    "zenoh-router": lambda: ZenohBackend(routed=True),
-    "can-virtual": CanBackend,
+#: The contract's harnesses of each registry entry, by label (an entry joined in several
+#: ways has several). A new entry of the registry is run through the contract with its
+#: harness, and fails it without one.
+HARNESSES: dict[str, dict[str, Callable[[MeshBackend], Backend]]] = {
+    "loopback": {"loopback": LoopbackBackend},
+    "zenoh": {"zenoh-peer": lambda e: ZenohBackend(e, routed=False),
+              "zenoh-router": lambda e: ZenohBackend(e, routed=True)},
+    "can": {"can-virtual": CanBackend},
 }
 
 
-@pytest.fixture(params=list(BACKENDS))
+def _contract_params() -> list[Any]:
+    """One parameter per harness of every registry entry (one for an entry without any)."""
+    return [pytest.param((name, label), id=label) for name in MESH_BACKENDS
+            for label in (HARNESSES.get(name) or {f"{name}-without-harness": None})]
+
+
+@pytest.fixture(params=_contract_params())
 def backend(request: pytest.FixtureRequest) -> Iterator[Backend]:
-    b = BACKENDS[request.param]()
+    name, label = request.param
+    make = HARNESSES.get(name, {}).get(label)
+    if make is None:
+        pytest.fail(f"mesh backend {name!r} of bridge.mesh.registry has no contract harness: "
+                    f"add one to HARNESSES in {Path(__file__).name}")
+    b = make(MESH_BACKENDS[name])
     try:
         yield b
     finally:
@@ -356,7 +391,7 @@ class TestContract:
         until(newest_is_last, 5.0, "tick 9")
         assert [m.seq for m in got] == sorted({m.seq for m in got})  # increasing, no repeats
         assert got[-1] == StateMsg(0, 9, 9, backend.codec.roundtrip(xs[9]))
-        if backend.name in ("loopback", "can-virtual"):  # everything was there at the first poll
+        if not backend.entry.spans_processes:  # in-process: everything was there at the first poll
             assert len(got) == 1
         assert b.poll(1) == []  # nothing new
         assert a.poll(0) == []  # a hears nothing from itself
@@ -575,6 +610,80 @@ class TestContract:
                 bad()
         assert bus.poll(1) == []
         assert bus.publish(1, 0, (0.0, 0.0, 0.0)) == 0  # nothing was consumed by the failures
+
+
+# ---------------------------------------------------------------------------------------------
+# The registry
+
+
+def test_every_registry_entry_has_a_contract_harness() -> None:
+    assert set(HARNESSES) == set(MESH_BACKENDS)
+    assert all(b.name == n for n, b in MESH_BACKENDS.items())
+    with pytest.raises(ConfigError, match=r"^transport = 'udp' is not allowed; allowed: "
+                       r"loopback \| zenoh \| can$"):
+        mesh_backend("udp")
+
+
+@pytest.mark.parametrize("name", list(MESH_BACKENDS))
+def test_registry_factory_opens_a_bus_on_the_stated_wire(name: str) -> None:
+    """Each entry's factory opens, for a lockstep and a real-time worker, a bus whose codec is
+    the entry's (what the reference's wire model applies); two agents on it hear each other
+    through that codec."""
+    entry = MESH_BACKENDS[name]
+    fleet = "r" + uuid.uuid4().hex[:8]
+    x = (0.123456789012345, -1.0, 2.0)
+    for realtime in (False, True):
+        listen = f"127.0.0.1:{free_port()}" if entry.endpoints else None
+        with entry.open(MeshSite(fleet, (0, 1), 0.02, realtime, listen=listen)) as bus:
+            assert isinstance(bus, NeighbourBus) and bus.codec is entry.codec
+            bus.attach(0, [1])
+            bus.attach(1, [0])
+            bus.publish(1, 0, x)
+            assert bus.poll(0) == [StateMsg(1, 0, 0, entry.codec.roundtrip(x))]
+
+
+def test_worker_buses_follow_the_time_mode() -> None:
+    """Zenoh: lockstep blocks on congestion and sends at once, real time drops and batches; a
+    session needs an endpoint. CAN: real time heartbeats every period and gives a neighbour 2.5
+    periods, lockstep keeps the defaults."""
+    zen, cn = mesh_backend("zenoh"), mesh_backend("can")
+    p1, pr = free_port(), free_port()
+    with run_router(endpoint(pr)), \
+            zen.open(MeshSite("tm", listen=f"127.0.0.1:{p1}")) as lock, \
+            zen.open(MeshSite("tm", realtime=True, router=endpoint(pr))) as rt:
+        assert isinstance(lock, ZenohBus) and isinstance(rt, ZenohBus)
+        assert (lock.config.mode, lock.config.congestion, lock.config.express) == (
+            "peer", "block", True)
+        assert lock.config.listen == (endpoint(p1),)
+        assert (rt.config.mode, rt.config.congestion, rt.config.express) == ("client", "drop", False)
+    with pytest.raises(ConfigError, match="needs a router's endpoint"):
+        zen.open(MeshSite("tm"))
+    with cn.open(MeshSite("tm", dt=0.02, realtime=True)) as a, cn.open(MeshSite("tm")) as b:
+        assert isinstance(a, CanBus) and isinstance(b, CanBus)
+        assert (a.config.channel, a.config.heartbeat_s, a.config.timeout_s) == ("fta-tm", 0.02, 0.05)
+        assert (b.config.heartbeat_s, b.config.timeout_s) == (CanConfig().heartbeat_s,
+                                                            CanConfig().timeout_s)
+
+
+_LAZY = """
+import sys
+import bridge.mesh, fta_hil.cli, fta_hil.fleet.launch, fta_hil.fleet.process
+from bridge.mesh.registry import MESH_BACKENDS
+facts = [(b.codec, b.kills, b.endpoints) for b in MESH_BACKENDS.values()]
+print(sorted(m for m in ("zenoh", "can", "bridge.mesh.zenoh_bus", "bridge.mesh.can_bus")
+             if m in sys.modules))
+MESH_BACKENDS["can"].load()
+print("can" in sys.modules, "zenoh" in sys.modules)
+"""
+
+
+def test_the_registry_loads_no_transport_before_it_is_used() -> None:
+    """The CLI, the launcher and the worker read the registry without importing Zenoh or
+    python-can; a backend's module is loaded when one of its buses is opened (or loaded)."""
+    r = subprocess.run([sys.executable, "-c", _LAZY], capture_output=True, text=True, cwd=REPO,
+                       timeout=120, check=False)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.split("\n")[:2] == ["[]", "True False"], r.stdout
 
 
 # ---------------------------------------------------------------------------------------------
