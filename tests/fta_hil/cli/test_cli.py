@@ -128,3 +128,22 @@ def test_parameter_reference_is_generated_from_the_table() -> None:
     assert (ROOT / "docs" / "parameters.md").read_text() == params_markdown()
     p = fta("params")
     assert p.returncode == 0 and "FTA_GAIN" in p.stdout and "rad/s" in p.stdout
+
+
+def test_transport_choices_are_the_mesh_registry() -> None:
+    """``--transport`` of ``fleet`` and ``bench soak``, and a spec's ``transport``, accept
+    exactly the registry's backends (adding one there adds it here)."""
+    from bridge.mesh.registry import MESH_BACKENDS
+    from fta_hil.cli import build_parser, subparser
+    from fta_hil.errors import ConfigError
+    from fta_hil.fleet.spec import FleetSpec
+
+    parser = build_parser()
+    soak = subparser(subparser(parser, "bench"), "soak")
+    for p in (subparser(parser, "fleet"), soak):
+        act = next(a for a in p._actions if a.dest == "transport")
+        assert tuple(act.choices or ()) == tuple(MESH_BACKENDS)
+    with pytest.raises(ConfigError, match=r"^transport = 'udp' is not allowed; allowed: "
+                       r"loopback \| zenoh \| can$"):
+        FleetSpec(n=1, edges=[], weights=[], x0=[[0.0, 0.0, 0.0]], params=[{}], dt=0.01, steps=1,
+                  transport="udp")

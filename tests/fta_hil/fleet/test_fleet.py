@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import subprocess
 import sys
 import threading
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -252,37 +254,218 @@ def test_toml_fleet_spec(tmp_path: Path) -> None:
         load_fleet_toml(f)
 
 
-@pytest.mark.parametrize("sig", ["SIGINT", "SIGKILL"])
-def test_stopping_the_launcher_stops_every_worker(sig: str, tmp_path: Path) -> None:
-    """Ctrl-C: the launcher stops its workers and exits 130. SIGKILL: the kernel stops them
-    (PR_SET_PDEATHSIG), so nothing outlives the fleet."""
+def _spec_written(out: Path, launcher: int) -> bool:
+    return (out / "spec.json").exists()
+
+
+def _first_log(out: Path, launcher: int) -> bool:
+    return (out / "worker0.log").exists()  # opened just before worker 0 is started
+
+
+def _a_worker(out: Path, launcher: int) -> bool:
+    return len(_children_of(launcher)) >= 1  # it runs its imports (about a second)
+
+
+def _both_workers(out: Path, launcher: int) -> bool:
+    return len(_children_of(launcher)) >= 2
+
+
+def _both_ready(out: Path, launcher: int) -> bool:
+    return all((out / f"worker{w}.ready").exists() for w in (0, 1))
+
+
+#: Moments of a 2-worker Zenoh fleet's start-up, each with the options it needs and the
+#: condition (on the output folder and the launcher's PID) that says it has come.
+_MOMENTS: dict[str, tuple[list[str], Callable[[Path, int], bool]]] = {
+    "router-opening": (["--zenoh-mode", "router"], _spec_written),
+    "worker0-starting": ([], _first_log),
+    "a-worker-importing": ([], _a_worker),
+    "every-worker-started": ([], _both_workers),
+    "every-worker-ready": (["--mode", "realtime"], _both_ready),
+}
+
+
+@pytest.mark.parametrize(("sig", "moment"), [
+    *[("SIGINT", m) for m in _MOMENTS], ("SIGKILL", "every-worker-started"),
+    ("group-SIGINT", "a-worker-importing")])
+def test_stopping_the_launcher_stops_every_worker(sig: str, moment: str, tmp_path: Path,
+                                                  sigint_default: None) -> None:
+    """Ctrl-C (SIGINT to the launcher) at each moment of the start-up: the launcher stops its
+    workers and exits 130 within seconds, with one line and no traceback. A terminal's Ctrl-C
+    (SIGINT to the whole process group) while a worker imports: no worker is interrupted (it
+    would die with a traceback, or in a Zenoh call), the launcher stops them. SIGKILL: the
+    kernel stops the workers (PR_SET_PDEATHSIG). Afterwards no process of the run is left,
+    seen by the test or not, and no log holds a traceback."""
     import signal
     import time
 
+    opts, reached = _MOMENTS[moment]
     ports = PortPlan.free(3)
+    out = tmp_path / "run"
     p = subprocess.Popen([sys.executable, "-m", "fta_hil.cli", "fleet", "--transport", "zenoh",
                           "--workers", "2", "--speed-factor", "1", "--duration", "60",
                           "--gcs-port", str(ports.gcs_port),
                           "--port-offset", str(ports.base_offboard - 14580),
-                          "--out", str(tmp_path)], cwd=ROOT, stderr=subprocess.PIPE, text=True)
+                          "--out", str(out), *opts], cwd=ROOT, stderr=subprocess.PIPE, text=True,
+                         start_new_session=sig == "group-SIGINT")
     try:
         deadline = time.monotonic() + 60
-        workers: list[int] = []
-        while time.monotonic() < deadline and len(workers) < 2:
-            workers = _children_of(p.pid)
-            time.sleep(0.05)
-        assert len(workers) == 2
-        os.kill(p.pid, getattr(signal, sig))
-        rc = p.wait(timeout=30)
-        assert rc == (130 if sig == "SIGINT" else -9)
-        deadline = time.monotonic() + 15
-        while time.monotonic() < deadline and any(_alive(w) for w in workers):
-            time.sleep(0.05)
-        assert not any(_alive(w) for w in workers)
+        while not reached(out, p.pid):
+            assert p.poll() is None and time.monotonic() < deadline, f"{moment} never came"
+            time.sleep(0.001)
+        if sig == "group-SIGINT":
+            _ctrl_c_reaches_no_worker(p.pid)
+        else:
+            os.kill(p.pid, getattr(signal, sig))
+        rc = p.wait(timeout=20)
+        err = p.stderr.read() if p.stderr is not None else ""
+        assert rc == (-9 if sig == "SIGKILL" else 130), err
+        if sig != "SIGKILL":
+            assert err == "fta-hil: interrupted\n"
+        assert _until_gone(out) == []
+        logs = {f.name: f.read_text(errors="replace") for f in out.glob("*.log")}
+        assert not [n for n, t in logs.items() if "Traceback" in t], logs
     finally:
         if p.poll() is None:
             p.kill()
             p.wait()
+        if p.stderr is not None:
+            p.stderr.close()
+        for pid in _of_run(out):
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, 9)
+
+
+def _ctrl_c_reaches_no_worker(launcher: int) -> None:
+    """A terminal's Ctrl-C (SIGINT to the launcher's process group) while the launcher is
+    stopped, so it cannot act first: every worker keeps running with the SIGINT pending
+    (blocked, as it started), none is interrupted; then the launcher goes on and acts on it."""
+    import signal
+    import time
+
+    os.kill(launcher, signal.SIGSTOP)
+    try:
+        workers = _children_of(launcher)
+        assert workers
+        os.killpg(launcher, signal.SIGINT)
+        deadline = time.monotonic() + 15
+        while not all(not _alive(w) or _sigint_pending(w) for w in workers):
+            assert time.monotonic() < deadline, "a worker neither ended nor holds the SIGINT"
+            time.sleep(0.001)
+        assert [w for w in workers if not _alive(w)] == []  # none was interrupted
+    finally:
+        os.kill(launcher, signal.SIGCONT)
+
+
+def _sigint_pending(pid: int) -> bool:
+    """SIGINT is pending for process ``pid`` (its ShdPnd mask, /proc/PID/status)."""
+    try:
+        status = (Path("/proc") / str(pid) / "status").read_text()
+    except OSError:
+        return False
+    pnd = next(ln for ln in status.splitlines() if ln.startswith("ShdPnd:")).split()[1]
+    return bool(int(pnd, 16) & (1 << (2 - 1)))
+
+
+def _of_run(out: Path) -> list[int]:
+    """Live processes whose command line names ``out`` (the launcher and its workers)."""
+    needle = str(out).encode()
+    return [int(d.name) for d in Path("/proc").iterdir()
+            if d.name.isdigit() and _alive(int(d.name)) and needle in _cmdline(d)]
+
+
+def _cmdline(d: Path) -> bytes:
+    try:
+        return (d / "cmdline").read_bytes()
+    except OSError:
+        return b""
+
+
+def _until_gone(out: Path, timeout: float = 15.0) -> list[int]:
+    """Wait until no process of the run is left; return those still there after ``timeout``."""
+    import time
+
+    deadline = time.monotonic() + timeout
+    while (left := _of_run(out)) and time.monotonic() < deadline:
+        time.sleep(0.01)
+    return left
+
+
+_WINDOW = r"""
+import json, os, signal, subprocess, sys, threading, time
+from pathlib import Path
+from fta_hil.core.scenarios import build_scenario
+from fta_hil.fleet.launch import run_fleet
+from fta_hil.fleet.spec import PortPlan, spec_from_scenario
+
+window, out = sys.argv[1], Path(sys.argv[2])
+started = []
+
+
+class InterruptingLock:
+    # Popen's waitpid lock: Ctrl-C comes the first time poll() has just taken it
+    def __init__(self):
+        self.lock, self.fired = threading.Lock(), False
+
+    def acquire(self, blocking=True, timeout=-1):
+        got = self.lock.acquire(blocking, timeout)
+        if got and not blocking and not self.fired:
+            self.fired = True
+            os.kill(os.getpid(), signal.SIGINT)
+        return got
+
+    def release(self):
+        self.lock.release()
+
+    def __enter__(self):
+        self.acquire()
+        return self
+
+    def __exit__(self, *exc):
+        self.release()
+
+
+class Popen(subprocess.Popen):
+    def __init__(self, *args, **kw):
+        super().__init__(*args, **kw)
+        started.append(self.pid)
+        if window == "recording":  # Ctrl-C between starting a worker and recording it
+            os.kill(os.getpid(), signal.SIGINT)
+        else:
+            self._waitpid_lock = InterruptingLock()
+
+
+subprocess.Popen = Popen
+spec = spec_from_scenario(build_scenario("paper-global"), duration=60.0, dt=0.01,
+                          ports=PortPlan.free(3), speed_factor=1.0)
+t0 = time.monotonic()
+try:
+    run_fleet(spec, out)
+    outcome = "returned"
+except KeyboardInterrupt:
+    outcome = "interrupted"
+print(json.dumps({"outcome": outcome, "s": time.monotonic() - t0, "started": started,
+                  "left": [p for p in started if Path(f"/proc/{p}").exists()]}))
+"""
+
+
+@pytest.mark.parametrize("window", ["recording", "poll-lock"])
+def test_ctrl_c_in_the_launchers_narrow_windows(window: str, tmp_path: Path,
+                                                sigint_default: None) -> None:
+    """Ctrl-C at the two moments where a KeyboardInterrupt raised by the signal itself breaks
+    the stop: right after a worker is started, before the launcher has recorded it (it would
+    never be stopped), and inside ``Popen.poll`` just after it took its lock (the ``wait``
+    that reaps the worker would block forever). The launcher (in a child process, a bounded
+    run) must raise KeyboardInterrupt within seconds, having stopped and reaped its worker."""
+    import json
+
+    r = subprocess.run([sys.executable, "-c", _WINDOW, window, str(tmp_path / "run")],
+                       capture_output=True, text=True, cwd=ROOT, timeout=90, check=False)
+    assert r.returncode == 0, r.stderr[-3000:]
+    res = json.loads(r.stdout.strip().splitlines()[-1])
+    assert res["outcome"] == "interrupted" and len(res["started"]) == 1, res
+    assert res["left"] == [], res  # stopped and reaped, not left running or a zombie
+    assert res["s"] < 20.0, res
 
 
 def _children_of(pid: int) -> list[int]:

@@ -150,27 +150,35 @@ def _alive(pid: int, needle: str) -> bool:
         return False
 
 
-def _stop_fleet(proc: subprocess.Popen[bytes]) -> list[int]:
-    """Stop ``fta-hil fleet`` by PID: Ctrl-C (SIGINT), on which it stops its workers by PID;
-    SIGKILL after 15 s. Then SIGKILL any worker it left behind. Returns the survivors (none)."""
-    workers = _children(proc.pid)
+def _stop_fleet(proc: subprocess.Popen[bytes]) -> list[str]:
+    """Stop ``fta-hil fleet`` as a user does: Ctrl-C (SIGINT, by PID), on which it must stop
+    its workers by PID and exit 130 within 15 s. What it failed to do is then done here (SIGKILL
+    to it after 15 s, and to any worker it left) and returned as problems (none)."""
+    problems: list[str] = []
+    workers = [pid for pid in _children(proc.pid) if _alive(pid, "fta_hil.fleet.process")]
     if proc.poll() is None:
         with contextlib.suppress(ProcessLookupError):
             os.kill(proc.pid, signal.SIGINT)
         try:
-            proc.wait(timeout=15)
+            rc = proc.wait(timeout=15)
+            if rc != 130:
+                problems.append(f"fleet exited with {rc} on Ctrl-C (expected 130)")
         except subprocess.TimeoutExpired:
+            problems.append("fleet still running 15 s after Ctrl-C")
             proc.kill()
             proc.wait()
-    for pid in workers:
-        if _alive(pid, "fta_hil.fleet.process"):
-            with contextlib.suppress(ProcessLookupError):
-                os.kill(pid, signal.SIGKILL)
+    # the launcher reaps its workers before it exits: none may be left
+    left = [pid for pid in workers if _alive(pid, "fta_hil.fleet.process")]
+    if left:
+        problems.append(f"fleet workers still running after the fleet exited: {left}")
+    for pid in left:
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(pid, signal.SIGKILL)
     deadline = time.monotonic() + 5
-    while ((left := [pid for pid in workers if _alive(pid, "fta_hil.fleet.process")])
+    while ([pid for pid in left if _alive(pid, "fta_hil.fleet.process")]
            and time.monotonic() < deadline):
         time.sleep(0.01)
-    return left
+    return problems
 
 
 # ----------------------------------------------------------------------------- the fleet
@@ -188,7 +196,7 @@ class Fleet:
 
 
 @pytest.fixture
-def fleet(tmp_path: Path) -> Iterator[Fleet]:
+def fleet(tmp_path: Path, sigint_default: None) -> Iterator[Fleet]:
     """The guide's fleet command, for ``FLEET_S`` s, on free ports; running when yielded."""
     cmd = _guide_command("fta-hil fleet", "--speed-factor 1")
     args = cmd[2:]
@@ -220,9 +228,9 @@ def fleet(tmp_path: Path) -> Iterator[Fleet]:
         assert senders == {18570 + off + i for i in range(N)}  # vehicle i sends from 18570 + off + i
         yield Fleet(proc, gcs, out, time.monotonic() - t0)
     finally:
-        survivors = _stop_fleet(proc)
+        problems = _stop_fleet(proc)
         log.close()
-    assert survivors == [], f"fleet workers still running: {survivors}"
+    assert problems == [], problems
 
 
 # ----------------------------------------------------------------------------- MAVSDK
