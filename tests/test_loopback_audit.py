@@ -455,8 +455,9 @@ def test_zenoh_configs_of_the_fleet_have_multicast_scouting_off(
     """The sessions the fleet opens (router in the launcher, worker clients and peers), built
     by the fleet's own code paths and captured on their way to ``zenoh.open``."""
     from bridge.mesh import zenoh_bus
-    from fta_hil import fleet_run, worker
     from fta_hil.core.scenarios import build_scenario
+    from fta_hil.fleet.launch import _free_tcp_port
+    from fta_hil.fleet.process import _open_bus, _parser
     from fta_hil.fleet.spec import PortPlan, spec_from_scenario
 
     captured: list[tuple[Any, str]] = []
@@ -469,15 +470,23 @@ def test_zenoh_configs_of_the_fleet_have_multicast_scouting_off(
     monkeypatch.setattr(zenoh_bus, "_open_session", spy)
     sc = build_scenario("paper-global", dt=0.01)
     spec = spec_from_scenario(sc, duration=0.1, dt=0.01, transport="zenoh", ports=PortPlan.free(3))
-    router_port = fleet_run._free_tcp_port()
-    peer_port = fleet_run._free_tcp_port()
-    with fleet_run._router(router_port):
-        client = worker._bus(spec, f"tcp/127.0.0.1:{router_port}")
+    router_port = _free_tcp_port()
+    peer_port = _free_tcp_port()
+
+    def worker_args(*mesh: str) -> Any:  # a worker's command line, as the launcher writes it
+        return _parser().parse_args(["--spec", "spec.json", "--agents", "0", "--result", "r.npz",
+                                     *mesh])
+
+    with spec.mesh.serve_router(f"tcp/127.0.0.1:{router_port}"):  # the launcher's router
+        client = _open_bus(spec, [0], worker_args("--zenoh-router",
+                                                  f"tcp/127.0.0.1:{router_port}"))
         try:
-            peer = worker._bus(spec, None, f"127.0.0.1:{peer_port}", f"127.0.0.1:{router_port}")
-            peer.close()  # type: ignore[attr-defined]
+            peer = _open_bus(spec, [0], worker_args("--zenoh-listen", f"127.0.0.1:{peer_port}",
+                                                    "--zenoh-connect",
+                                                    f"127.0.0.1:{router_port}"))
+            peer.close()
         finally:
-            client.close()  # type: ignore[attr-defined]
+            client.close()
     # the default configurations too
     cfgs = [(c, w) for c, w in captured] + [
         (zenoh_bus.ZenohConfig(listen=(zenoh_bus.endpoint(peer_port),)).to_zenoh(), "default"),

@@ -19,7 +19,7 @@ from fta_hil.core.protocols import Discretisation
 from fta_hil.core.scenarios import build_scenario
 from fta_hil.errors import ConfigError, FleetError
 from fta_hil.fleet.launch import run_fleet, split_agents
-from fta_hil.fleet.spec import PortPlan, spec_from_scenario
+from fta_hil.fleet.spec import FleetSpec, PortPlan, spec_from_scenario
 from tests.helpers import ROOT
 
 
@@ -152,13 +152,36 @@ def test_more_than_254_vehicles_are_a_second_mavlink_network(tmp_path: Path) -> 
 
 
 def test_fleet_configuration_errors() -> None:
-    with pytest.raises(ConfigError, match="workers = 2"):
-        run_fleet(_spec("loopback"), Path("/tmp/unused-fleet"), workers=2)
+    for transport in ("loopback", "can"):  # in-process buses: one worker
+        with pytest.raises(ConfigError, match=rf"workers = 2 .*1 for transport '{transport}'"
+                           r".*use zenoh for more"):
+            run_fleet(_spec(transport), Path("/tmp/unused-fleet"), workers=2)
+    with pytest.raises(ConfigError, match=r"transport = 'udp' is not allowed; allowed: "
+                       r"loopback \| zenoh \| can"):
+        FleetSpec.from_json(_spec("loopback").to_json().replace('"loopback"', '"udp"'))
     with pytest.raises(ConfigError, match="workers = 5"):
         split_agents(3, 5)
     assert split_agents(7, 3) == [[0, 1, 2], [3, 4], [5, 6]]
     with pytest.raises(ConfigError, match=r"ports\.base_offboard_remote"):
         PortPlan(base_offboard=14580, base_offboard_remote=14581).check(3)
+
+
+def test_the_reference_applies_the_registrys_codec(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The reference's wire model is the mesh backend's codec object, not a name: a loopback
+    stated to quantise as CAN does gives CAN's reference, which differs from the exact one."""
+    import dataclasses
+
+    from bridge.mesh.base import INT16
+    from bridge.mesh.registry import MESH_BACKENDS
+    from fta_hil.fleet.launch import reference_for
+
+    exact = _spec("loopback")
+    as_can = dataclasses.replace(exact, transport="can")
+    ref_exact, ref_can = reference_for(exact), reference_for(as_can)
+    assert not np.array_equal(ref_exact, ref_can)
+    monkeypatch.setitem(MESH_BACKENDS, "loopback",
+                        dataclasses.replace(MESH_BACKENDS["loopback"], codec=INT16))
+    assert np.array_equal(reference_for(exact), ref_can)
 
 
 def test_fleet_cli_default_run(tmp_path: Path) -> None:
@@ -213,7 +236,6 @@ def test_agents_started_by_hand_join_through_a_router(tmp_path: Path) -> None:
                         "--write-spec", str(spec_file)],
                        capture_output=True, text=True, timeout=120, check=False, cwd=ROOT)
     assert w.returncode == 0, w.stderr
-    from fta_hil.fleet.spec import FleetSpec
 
     spec = FleetSpec.from_json(spec_file.read_text())
     router_ep = f"tcp/127.0.0.1:{_free_tcp_port()}"
