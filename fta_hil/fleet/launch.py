@@ -121,8 +121,8 @@ def _checked_faults(spec: FleetSpec, workers: int, zenoh_mode: str) -> Faults:
         raise ConfigError("zenoh_mode", zenoh_mode, "peer | router")
     mesh = spec.mesh
     if not mesh.spans_processes and workers != 1:
-        raise ConfigError("workers", workers, f"1 for transport {mesh.name!r} (its bus is "
-                          f"in-process: {mesh.medium}); use "
+        raise ConfigError("workers", workers, f"1 for transport {mesh.name!r} (its bus, "
+                          f"{mesh.medium}, lives in one process); use "
                           f"{one_of(mesh_names(lambda b: b.spans_processes))} for more")
     faults = Faults.from_dict(spec.faults)
     faults.check(n=spec.n, duration=spec.steps * spec.dt, mode=spec.mode, transport=spec.transport)
