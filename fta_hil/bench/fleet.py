@@ -33,6 +33,7 @@ from typing import Any
 
 import numpy as np
 
+from bridge.mesh.registry import mesh_backend
 from fta_hil.bench.floor import in_reference_iterations, reference_loop, reference_text
 from fta_hil.core.graphs import Graph
 from fta_hil.core.protocols import Discretisation, Protocol
@@ -135,7 +136,7 @@ def _scenario(n: int, seed: int = 0) -> Scenario:
 def _run(n: int, transport: str, workers: int, mode: str, duration: float,
          zenoh_mode: str = "peer", idle: str = "sleep") -> dict[str, Any]:
     sc = _scenario(n)
-    spec = spec_from_scenario(sc, duration=duration, dt=0.01, transport=transport,  # type: ignore[arg-type]
+    spec = spec_from_scenario(sc, duration=duration, dt=0.01, transport=transport,
                               mode=mode, ports=PortPlan.free(n), protocol=sc.protocol,  # type: ignore[arg-type]
                               tlog=False, idle=idle)  # type: ignore[arg-type]
     with tempfile.TemporaryDirectory() as d:
@@ -281,7 +282,7 @@ def _lockstep(quick: bool, reps: int, ref: dict[str, float], out: Out) -> list[d
                  all_agent_ticks_per_s=rates, equal=all(x["equal"] for x in runs),
                  agent_tick_reference_iterations=it)
         rows.append(r)
-        how = f"{tr} ({zm})" if tr == "zenoh" else tr
+        how = f"{tr} ({zm})" if mesh_backend(tr).endpoints else tr
         out(f"  {n:4d} agents  {how:15s} {w} worker(s)  {rates[-1]:9.0f} / "
             f"{rates[len(rates) // 2]:9.0f} agent-ticks/s  {it:7.0f} ref. it.  "
             f"equal to reference: {r['equal']}")
