@@ -37,6 +37,7 @@ from fta_hil.core import so3
 from fta_hil.core.metrics import convergence_time, lyapunov_v, max_pairwise_disagreement
 from fta_hil.errors import ConfigError, FleetError
 from fta_hil.fleet.fault_plan import Faults, Kill, remaining_components
+from fta_hil.fleet.plant import Plant
 from fta_hil.fleet.spec import FleetSpec
 
 __all__ = ["FleetResult", "reference_for", "run_fleet", "split_agents"]
@@ -425,6 +426,10 @@ def _merge(spec: FleetSpec, procs: list[_Proc]
             jit_parts.append(np.asarray(z["jitter"], dtype=np.float64)[first:])  # ticks it ran
         q[first:, p.agents] = z["q"][first:]
         omega[first:, p.agents] = z["omega"][first:]
+    # a worker that came up after tick 0 was due (a loaded host) joined at a later tick: until
+    # then its bodies sat at their initial attitudes, exactly what its plants start from
+    for i in np.flatnonzero(np.isnan(q[0, :, 0])):
+        q[0, i] = Plant(tuple(spec.x0[i])).q  # type: ignore[arg-type]
     # an agent that was down: its body kept the attitude it had (rates zero)
     for row in range(1, spec.steps + 1):
         gap = np.isnan(q[row, :, 0])

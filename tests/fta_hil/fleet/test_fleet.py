@@ -586,3 +586,31 @@ def test_a_stall_skips_the_ticks_whose_period_passed() -> None:
     finally:
         w.close()
         bus.close()
+
+
+def test_a_worker_that_joined_late_leaves_no_hole_in_the_trajectory(tmp_path: Path) -> None:
+    """A real-time worker that came up after tick 0 was due (a loaded host) joins at a later
+    tick and has no row 0: its bodies sat at their initial attitudes until it joined, and the
+    merged trajectory says so instead of holding NaN (which the summary would refuse)."""
+    import json
+    from typing import Any, cast
+
+    from fta_hil.fleet.launch import _merge, _Proc
+    from fta_hil.fleet.plant import Plant
+
+    sc = build_scenario("paper-global", dt=0.01)
+    spec = spec_from_scenario(sc, duration=0.05, mode="realtime", ports=PortPlan.free(3))
+    first = 3  # the worker's first tick
+    q = np.full((spec.steps + 1, 3, 4), np.nan)
+    later = np.array([[0.5, 0.5, 0.5, 0.5]] * 3)
+    q[first:] = later
+    np.savez(tmp_path / "w.npz", q=q, omega=np.zeros((spec.steps, 3, 3)),
+             stats=json.dumps({"timing": {"first_tick": first}}))
+    proc = _Proc(popen=cast(Any, None), agents=[0, 1, 2], result=tmp_path / "w.npz", traj=None,
+                 log=cast(Any, None))
+    merged = _merge(spec, [proc])[0]
+    assert not np.isnan(merged).any()
+    for i in range(3):
+        start = Plant(tuple(spec.x0[i])).q  # type: ignore[arg-type]
+        assert all(tuple(merged[k, i]) == start for k in range(first))
+    assert (merged[first:] == later).all()
