@@ -1,12 +1,15 @@
 """Compiled hot path: which modules run as mypyc-compiled C extensions, and the way back to
 pure Python.
 
-The modules of :data:`HOT_MODULES` (the firmware step, the plant, the MAVLink codec, the UDP
-links, the vehicle and the offboard link: everything one agent does per tick) are ordinary,
-fully typed Python. ``pip install`` compiles them with mypyc when it can (``setup.py``; the
-way mypy and black ship): the same source, about 45 % less CPU per agent-tick
-(``fta-hil bench fleet`` measures both side by side). Nothing else changes: the firmware's
-source still runs unchanged under MicroPython, and the pure-Python modules are always there.
+The hot modules (everything one agent does per tick: the firmware step, the plant, the MAVLink
+codec, the UDP links, the vehicle and the offboard link) are ordinary, fully typed Python. Which
+ones they are is the build's business: ``pyproject.toml`` lists them (``[tool.fta-hil]
+hot-modules``), ``pip install`` compiles them with mypyc when it can (``setup.py``; the way mypy
+and black ship) and writes the list into its record beside this file (:data:`SOURCES_FILE`),
+which is where this guard reads it (:data:`HOT_MODULES`): no record, nothing compiled. The same
+source, about 45 % less CPU per agent-tick (``fta-hil bench fleet`` measures both side by side).
+Nothing else changes: the firmware's source still runs unchanged under MicroPython, and the
+pure-Python modules are always there.
 
 Pure Python is used instead, for all of these modules together (compiled modules call each
 other directly, so a mix is not allowed), when
@@ -39,28 +42,54 @@ from typing import Any
 __all__ = ["ENV_PURE", "HOT_MODULES", "SOURCES_FILE", "environ", "run_python", "source_digest",
            "status"]
 
-#: The modules ``setup.py`` compiles (a test keeps the two lists equal).
-HOT_MODULES: tuple[str, ...] = (
-    "firmware_model.params",
-    "firmware_model.neighbours",
-    "firmware_model.so3lite",
-    "firmware_model.controller",
-    "fta_hil.fleet.plant",
-    "fta_hil.fleet.agent",
-    "bridge.net",
-    "bridge.mavlink.codec",
-    "bridge.mavlink.offboard",
-    "bridge.mavlink.vehicle",
-)
-
 #: Set to 1 (or any value but 0 / empty): pure Python, at install time and at run time.
 ENV_PURE = "FTA_HIL_PURE_PYTHON"
 
-#: Written by ``setup.py`` beside this file after a successful compilation: the SHA-256 of
-#: each compiled module's source, by module name.
+#: Written by ``setup.py`` beside this file after a successful compilation: the compiled
+#: modules (in the order ``pyproject.toml`` lists them), each with the SHA-256 of its source.
 SOURCES_FILE = "_compiled_sources.json"
 
 _ROOT = Path(__file__).resolve().parent.parent  # the directory holding the three packages
+
+
+def _read_record() -> dict[str, str] | None:
+    """The build's record (module name -> SHA-256 of the source it was compiled from), or None
+    when there is none or it is unreadable."""
+    try:
+        rec = json.loads(Path(__file__).with_name(SOURCES_FILE).read_text())
+    except (OSError, ValueError):
+        return None
+    if not isinstance(rec, dict) or not all(isinstance(k, str) and isinstance(v, str)
+                                            for k, v in rec.items()):
+        return None
+    return rec
+
+
+def _listed_in_pyproject() -> tuple[str, ...]:
+    """``[tool.fta-hil] hot-modules`` of the source tree's ``pyproject.toml`` (a checkout or an
+    editable install); ``()`` where there is none (an installed wheel: it always has a record
+    when it has extensions)."""
+    try:
+        text = (_ROOT / "pyproject.toml").read_text()
+    except OSError:
+        return ()
+    if sys.version_info >= (3, 11):
+        import tomllib
+    else:  # pragma: no cover - Python 3.10
+        import tomli as tomllib
+    try:
+        mods = tomllib.loads(text)["tool"]["fta-hil"]["hot-modules"]
+    except (ValueError, KeyError, TypeError):
+        return ()
+    return tuple(str(m) for m in mods)
+
+
+_RECORD = _read_record()
+
+#: The modules the build compiled, as its record lists them; without a record (nothing was
+#: compiled, or the record was lost), the list of ``pyproject.toml``, so that extensions left
+#: without their record are still refused (a test keeps the two lists equal).
+HOT_MODULES: tuple[str, ...] = tuple(_RECORD) if _RECORD is not None else _listed_in_pyproject()
 
 
 def _source(name: str) -> Path:
@@ -111,16 +140,12 @@ def run_python(code: str, *args: str, pure: bool, timeout: float = 600) -> Any:
 def _stale() -> list[str]:
     """The hot modules whose source no longer matches the compiled build (or all of them when
     the record of the build is missing or unreadable)."""
-    try:
-        recorded = json.loads((Path(__file__).with_name(SOURCES_FILE)).read_text())
-        if not isinstance(recorded, dict):
-            raise ValueError("not an object")
-    except (OSError, ValueError):
+    if _RECORD is None:
         return list(HOT_MODULES)
     out = []
     for name in HOT_MODULES:
         try:
-            if recorded.get(name) != source_digest(_source(name)):
+            if _RECORD.get(name) != source_digest(_source(name)):
                 out.append(name)
         except OSError:
             out.append(name)
@@ -190,7 +215,7 @@ def status() -> dict[str, Any]:
         else:
             built = use_build and _extension(name) is not None
             mods[name] = "compiled, not imported" if built else "source, not imported"
-    compiled = all(v.startswith("compiled") for v in mods.values())
+    compiled = bool(mods) and all(v.startswith("compiled") for v in mods.values())
     reason = _REASON
     if use_build and not compiled:
         reason = "compiled build, but some modules were imported as pure Python"

@@ -42,13 +42,44 @@ _COMPILED = accel.status()["compiled"]
 needs_build = pytest.mark.skipif(not _COMPILED, reason="this install is not compiled")
 
 
-def test_the_hot_modules_exist_and_setup_compiles_those() -> None:
-    for name in accel.HOT_MODULES:
+def _pyproject_hot_modules() -> list[str]:
+    """``[tool.fta-hil] hot-modules`` of pyproject.toml: the list setup.py compiles."""
+    try:
+        import tomllib
+    except ModuleNotFoundError:  # Python 3.10
+        import tomli as tomllib
+    return list(tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["fta-hil"]["hot-modules"])
+
+
+def test_the_build_and_the_guard_name_the_same_hot_modules() -> None:
+    """The list lives with the build (pyproject.toml, read by setup.py); the build's record
+    carries it; the runtime guard reads it from the record (from pyproject.toml when there is
+    no record). All three agree, in order, and every module has its source."""
+    listed = _pyproject_hot_modules()
+    assert listed and len(set(listed)) == len(listed)
+    assert list(accel.HOT_MODULES) == listed
+    for name in listed:
         assert (SRC / Path(*name.split("."))).with_suffix(".py").is_file(), name
-    # setup.py reads the list from bridge/accel.py; the build's record names exactly these
     if _COMPILED:
         rec = json.loads((SRC / "bridge" / accel.SOURCES_FILE).read_text())
-        assert sorted(rec) == sorted(accel.HOT_MODULES)
+        assert list(rec) == listed  # `pip install -e .` again after editing the list
+        for name, digest in rec.items():
+            assert digest == accel.source_digest((SRC / Path(*name.split("."))).with_suffix(".py"))
+
+
+def test_the_build_switch_names_no_module_of_a_package_above_it() -> None:
+    """bridge/accel.py (in ``bridge``, below ``fta_hil``) holds no module name of ``fta_hil``:
+    no string in its code (docstrings aside) starts with ``fta_hil``."""
+    import ast
+
+    tree = ast.parse(Path(accel.__file__).read_text())
+    docstrings = {id(n.body[0].value) for n in ast.walk(tree)
+                  if isinstance(n, (ast.Module, ast.FunctionDef, ast.ClassDef)) and n.body
+                  and isinstance(n.body[0], ast.Expr) and isinstance(n.body[0].value, ast.Constant)}
+    strings = [n.value for n in ast.walk(tree) if isinstance(n, ast.Constant)
+               and isinstance(n.value, str) and id(n) not in docstrings]
+    assert strings  # not vacuous
+    assert not [s for s in strings if s.startswith("fta_hil")]
 
 
 def test_the_install_is_compiled_where_a_c_compiler_exists() -> None:
@@ -77,24 +108,44 @@ def test_the_pure_python_switch_loads_every_hot_module_from_source(tmp_path: Pat
     assert p.returncode == 0 and "(compiled: no" in p.stdout
 
 
-@needs_build
-def test_a_stale_build_is_ignored_with_a_warning(tmp_path: Path) -> None:
-    """A source edited after compiling (an editable install being worked on) must not run the
-    old compiled code: every hot module then loads from source, and a warning says why."""
+def _copy_of_the_build(tmp_path: Path) -> Path:
+    """The three packages, their extensions, the build's record and pyproject.toml, copied."""
     tree = tmp_path / "tree"
     for pkg in ("bridge", "firmware_model", "fta_hil"):
         shutil.copytree(SRC / pkg, tree / pkg, ignore=shutil.ignore_patterns("__pycache__"))
     for lib in SRC.glob("*__mypyc*"):  # the shared library the compiled modules live in
         shutil.copy2(lib, tree / lib.name)
+    shutil.copy2(ROOT / "pyproject.toml", tree / "pyproject.toml")
+    return tree
+
+
+@needs_build
+def test_a_stale_build_is_ignored_with_a_warning(tmp_path: Path) -> None:
+    """A source edited after compiling (an editable install being worked on) must not run the
+    old compiled code: every hot module then loads from source, and a warning says why."""
+    tree = _copy_of_the_build(tmp_path)
     st, _ = _status_in_subprocess(False, tmp_path, pythonpath=tree)
     assert st["compiled"] is True  # the copy as built
-    plant = tree / "fta_hil" / "plant.py"
+    plant = tree / "fta_hil" / "fleet" / "plant.py"
     plant.write_text(plant.read_text() + "\n# edited after the build\n")
     st, err = _status_in_subprocess(False, tmp_path, pythonpath=tree)
     assert st["compiled"] is False
     assert set(st["modules"].values()) == {"pure"}
     assert "fta_hil.fleet.plant" in st["reason"] and "pip install -e ." in st["reason"]
     assert "running pure Python" in err and "fta_hil.fleet.plant" in err
+
+
+@needs_build
+def test_extensions_without_the_record_of_their_build_are_refused(tmp_path: Path) -> None:
+    """The guard reads the compiled modules from the build's record; with the record gone,
+    the extensions are still there, and pyproject.toml's list tells the guard what to refuse."""
+    tree = _copy_of_the_build(tmp_path)
+    (tree / "bridge" / accel.SOURCES_FILE).unlink()
+    st, err = _status_in_subprocess(False, tmp_path, pythonpath=tree)
+    assert st["compiled"] is False
+    assert sorted(st["modules"]) == sorted(accel.HOT_MODULES)
+    assert set(st["modules"].values()) == {"pure"}
+    assert "running pure Python" in err
 
 
 def _fleet(out: Path, pure: bool, *args: str) -> tuple[dict[str, Any], Any]:
@@ -125,14 +176,28 @@ def test_compiled_and_pure_python_fleets_agree_bit_for_bit(tmp_path: Path) -> No
     assert s_c["final_disagreement"] < 0.01 * s_c["initial_disagreement"]  # converged
 
 
-def test_the_pure_python_build_passes_the_hot_modules_own_tests() -> None:
+#: The hot modules' own tests, run again on the pure-Python build. One child pytest per suite,
+#: so that the two cores share them. The reference suite runs its whole matrix on the
+#: installed build; here every discretisation with the ideal actuator and every actuator with
+#: the implicit step (7 of the 15 cases: each code path of the firmware once, in pure Python).
+_PURE_SUITES = {
+    "codec": ["tests/bridge/mavlink/test_codec.py"],
+    "firmware": ["tests/firmware_model/test_firmware.py"],
+    "vehicle": ["tests/bridge/mavlink/test_vehicle.py"],
+    "reference": ["tests/fta_hil/fleet/test_reference.py",
+                  "-k", "not test_reference_equals_simulator_example2 or ideal or implicit"],
+    "fuzz": ["tests/fta_hil/fuzz/test_fuzz.py"],
+}
+
+
+@pytest.mark.parametrize("suite", list(_PURE_SUITES))
+def test_the_pure_python_build_passes_the_hot_modules_own_tests(suite: str) -> None:
     """The fallback is a build too: the hot modules' own tests (codec against pymavlink,
-    firmware against MicroPython, vehicle, reference, fuzzers) run again on pure Python."""
-    files = ["test_mavcodec.py", "test_firmware.py", "test_vehicle.py", "test_reference.py",
-             "test_fuzz.py"]
-    p = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider",
-                        *(str(ROOT / "tests" / f) for f in files)],
+    firmware against MicroPython, vehicle, reference, fuzzers) run again on pure Python (in a
+    child pytest on one core: ``-n 0``)."""
+    p = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-n", "0",
+                        *_PURE_SUITES[suite]],
                        cwd=ROOT, env=accel.environ(True), capture_output=True, text=True, timeout=600,
                        check=False)
     assert p.returncode == 0, p.stdout[-3000:]
-    assert " passed" in p.stdout and " failed" not in p.stdout
+    assert " passed" in p.stdout and " failed" not in p.stdout  # (conftest.py checks it is pure)
