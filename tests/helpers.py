@@ -1,9 +1,144 @@
 """Helpers shared by the tests: the repository root, free ports, waiting on a condition, and
-subprocesses that are reaped even when a test fails."""
+subprocesses that are reaped even when a test fails.
+
+The suite runs on several cores (pytest-xdist: ``-n 2`` in pyproject.toml), so nothing here
+hands out a fixed or seeded port: two tests, or two engineers' suites on one machine, must not
+pick the same one. Ports are bound (and released) to check they were free a moment ago.
+"""
 
 from __future__ import annotations
 
+import contextlib
+import os
+import random
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
+from typing import TypeVar
+
+T = TypeVar("T")
 
 #: The repository root (where pyproject.toml, docs/ and the three packages are).
 ROOT = Path(__file__).resolve().parents[1]
+
+#: ``fta-hil`` as a user types it: the console script next to this interpreter, else the module.
+_SCRIPT = Path(sys.executable).with_name("fta-hil")
+FTA_HIL: list[str] = [str(_SCRIPT)] if _SCRIPT.exists() else [sys.executable, "-m", "fta_hil.cli"]
+
+# ----------------------------------------------------------------------------- free ports
+
+
+def _free_port(kind: socket.SocketKind) -> int:
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        port: int = s.getsockname()[1]
+        return port
+
+
+def free_udp_port() -> int:
+    """A UDP port on 127.0.0.1 that the kernel just found free."""
+    return _free_port(socket.SOCK_DGRAM)
+
+
+def free_tcp_port() -> int:
+    """A TCP port on 127.0.0.1 that the kernel just found free."""
+    return _free_port(socket.SOCK_STREAM)
+
+
+def udp_port_is_free(port: int) -> bool:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        try:
+            s.bind(("127.0.0.1", port))
+        except OSError:
+            return False
+    return True
+
+
+#: Vehicle ``i`` of ``fta-hil fleet --port-offset OFF`` (up to 10 agents) binds UDP
+#: ``base + OFF + i`` for each of these bases (offboard vehicle side, offboard controller
+#: side, ground-station local): see ``fta_hil.fleet.spec.PortPlan.for_fleet``.
+FLEET_PORT_BASES = (14580, 14540, 18570)
+
+
+def free_fleet_ports(n: int = 10) -> tuple[int, int]:
+    """``(port_offset, gcs_port)`` for ``fta-hil fleet`` of up to ``n`` (<= 10) agents: every
+    UDP port it will bind on 127.0.0.1, and the ground-station port, were free a moment ago.
+    Unseeded on purpose (see the module's docstring)."""
+    assert n <= 10, "fleets above 10 agents take ports from 30000 + offset"
+    rng = random.SystemRandom()
+    for _ in range(500):
+        off = rng.randrange(1000, 40000)
+        gcs = rng.randrange(20000, 60000)
+        ports = [base + off + i for base in FLEET_PORT_BASES for i in range(n)]
+        if gcs not in ports and all(udp_port_is_free(p) for p in [*ports, gcs]):
+            return off, gcs
+    raise AssertionError("no free UDP ports on 127.0.0.1")
+
+
+# ----------------------------------------------------------------------------- waiting
+
+
+def until(cond: Callable[[], T | None], timeout: float = 5.0, what: str = "condition",
+          poll: float = 0.005) -> T:
+    """Poll ``cond`` until it returns something truthy and return that; fail after ``timeout``
+    s. A wait on a condition the test states (a count reached, a file written), never a fixed
+    sleep standing in for one."""
+    deadline = time.monotonic() + timeout
+    while True:
+        v = cond()
+        if v:
+            return v
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+        time.sleep(poll)
+
+
+# ----------------------------------------------------------------------------- processes
+
+
+def session_of(pid: int) -> int | None:
+    """The session id of ``pid`` (from /proc), or None when it is gone."""
+    try:
+        return int((Path("/proc") / str(pid) / "stat").read_text().rsplit(")", 1)[1].split()[4])
+    except (OSError, IndexError, ValueError):
+        return None
+
+
+def reap(proc: subprocess.Popen[bytes] | subprocess.Popen[str], seen: Iterable[int] = (),
+         *, grace: float = 5.0) -> None:
+    """Stop ``proc``, started with ``start_new_session=True`` (its own session and process
+    group), and every descendant PID in ``seen``: SIGTERM to its group, SIGKILL after ``grace``
+    s, then SIGKILL to each PID of ``seen`` still in that session (a PID is only signalled while
+    it belongs to the session: a reused PID is never hit). Waits until they are gone."""
+    if proc.poll() is None:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGTERM)
+        try:
+            proc.wait(timeout=grace)
+        except subprocess.TimeoutExpired:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    rest = [p for p in seen if p != proc.pid]
+    for pid in rest:
+        if session_of(pid) == proc.pid:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
+    with contextlib.suppress(AssertionError):
+        until(lambda: not any(session_of(p) == proc.pid for p in rest), timeout=grace,
+              what="the session's processes to exit", poll=0.02)
+
+
+@contextlib.contextmanager
+def reaped(proc: subprocess.Popen[bytes] | subprocess.Popen[str], seen: Iterable[int] = ()
+           ) -> Iterator[None]:
+    """``with reaped(Popen(..., start_new_session=True)):`` the process and its session are
+    stopped (:func:`reap`) when the block ends, whether it passed or failed."""
+    try:
+        yield
+    finally:
+        reap(proc, seen)

@@ -16,12 +16,11 @@ from typing import Any
 import numpy as np
 import pytest
 
-from tests.helpers import ROOT
+from tests.helpers import FTA_HIL, ROOT
 
 DOCS = ROOT / "docs"
 
-_SCRIPT = Path(sys.executable).with_name("fta-hil")
-_CMD = [str(_SCRIPT)] if _SCRIPT.exists() else [sys.executable, "-m", "fta_hil.cli"]
+_CMD = FTA_HIL
 
 
 def fta(*args: str, cwd: Path | None = None, timeout: float = 120) -> subprocess.CompletedProcess[str]:

@@ -34,8 +34,6 @@ import contextlib
 import ipaddress
 import json
 import os
-import random
-import signal
 import socket
 import subprocess
 import sys
@@ -47,7 +45,7 @@ from typing import Any
 
 import pytest
 
-from tests.helpers import ROOT
+from tests.helpers import FLEET_PORT_BASES, ROOT, free_fleet_ports, reaped
 
 INET_TABLES = ("tcp", "tcp6", "udp", "udp6")
 #: sockets that are not IP at all (local IPC, kernel messages): allowed, counted
@@ -245,56 +243,6 @@ def violations(socks: Iterable[Sock]) -> list[str]:
 # --------------------------------------------------------------------------- running fleets
 
 
-def _udp_free(port: int) -> bool:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        try:
-            s.bind(("127.0.0.1", port))
-        except OSError:
-            return False
-    return True
-
-
-def _free_ports(n: int, seed: int) -> tuple[int, int]:
-    """``(port_offset, gcs_port)`` for ``fta-hil fleet`` whose UDP ports were all free."""
-    rng = random.Random(seed)
-    for _ in range(500):
-        off = rng.randrange(1000, 40000)
-        gcs = rng.randrange(20000, 60000)
-        ports = [base + off + i for base in (14580, 14540, 18570) for i in range(n)]
-        if gcs not in ports and all(_udp_free(p) for p in [*ports, gcs]):
-            return off, gcs
-    raise AssertionError("no free UDP ports on 127.0.0.1")
-
-
-def _session_of(pid: int) -> int | None:
-    try:
-        return int((Path("/proc") / str(pid) / "stat").read_text().rsplit(")", 1)[1].split()[4])
-    except (OSError, IndexError, ValueError):
-        return None
-
-
-def _reap(proc: subprocess.Popen[bytes], seen: Iterable[int]) -> None:
-    """Stop the launcher (its own session and process group) and every descendant seen, by PID
-    (a PID is only signalled while it still belongs to that session: no reused PID is hit)."""
-    if proc.poll() is None:
-        with contextlib.suppress(ProcessLookupError):
-            os.killpg(proc.pid, signal.SIGTERM)
-        try:
-            proc.wait(timeout=5)
-        except subprocess.TimeoutExpired:
-            with contextlib.suppress(ProcessLookupError):
-                os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait()
-    for pid in seen:
-        if pid != proc.pid and _session_of(pid) == proc.pid:
-            with contextlib.suppress(ProcessLookupError):
-                os.kill(pid, signal.SIGKILL)
-    deadline = time.monotonic() + 5
-    while time.monotonic() < deadline and any(
-            _session_of(p) == proc.pid for p in seen if p != proc.pid):
-        time.sleep(0.02)
-
-
 @dataclass
 class AuditRun:
     rc: int
@@ -317,9 +265,9 @@ def _is_worker(pid: int) -> bool:
 
 
 @contextlib.contextmanager
-def _fleet(args: list[str], out: Path, n: int, seed: int) -> Iterator[tuple[subprocess.Popen[bytes],
-                                                                           set[int], int]]:
-    off, gcs = _free_ports(n, seed)
+def _fleet(args: list[str], out: Path, n: int) -> Iterator[tuple[subprocess.Popen[bytes], set[int],
+                                                                 int]]:
+    off, gcs = free_fleet_ports(n)
     cmd = [sys.executable, "-m", "fta_hil.cli", "fleet", *args, "--port-offset", str(off),
            "--gcs-port", str(gcs), "--out", str(out), "--no-plots", "--no-tlog", "--json"]
     out.mkdir(parents=True, exist_ok=True)
@@ -327,17 +275,15 @@ def _fleet(args: list[str], out: Path, n: int, seed: int) -> Iterator[tuple[subp
     with open(out / "launcher.log", "wb") as log:
         proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, cwd=ROOT,
                                 start_new_session=True)
-        try:
+        with reaped(proc, seen):
             yield proc, seen, off
-        finally:
-            _reap(proc, seen)
 
 
-def audit_fleet(args: list[str], out: Path, *, n: int = 3, seed: int = 0, period: float = 0.2,
+def audit_fleet(args: list[str], out: Path, *, n: int = 3, period: float = 0.2,
                 timeout: float = 60.0) -> tuple[AuditRun, int]:
     samples: list[Snapshot] = []
     workers: set[int] = set()
-    with _fleet(args, out, n, seed) as (proc, seen, off):
+    with _fleet(args, out, n) as (proc, seen, off):
         deadline = time.monotonic() + timeout
         while proc.poll() is None and time.monotonic() < deadline:
             tree = descendants(proc.pid)
@@ -365,7 +311,7 @@ def _check_common(run: AuditRun, n: int, off: int) -> None:
     # not vacuous: every agent's MAVLink sockets (vehicle offboard, controller side, vehicle
     # ground-station link) were seen, on 127.0.0.1
     udp_ports = {s.local[1] for s in run.socks if s.proto.startswith("udp")}
-    want = {base + off + i for base in (14580, 14540, 18570) for i in range(n)}
+    want = {base + off + i for base in FLEET_PORT_BASES for i in range(n)}
     assert want <= udp_ports, sorted(want - udp_ports)
 
 
@@ -503,7 +449,7 @@ def test_zenoh_configs_of_the_fleet_have_multicast_scouting_off(
 
 def test_loopback_mesh_fleet_uses_loopback_udp_only(tmp_path: Path) -> None:
     run, off = audit_fleet(["--transport", "loopback", "--speed-factor", "1", "--duration", "2.5"],
-                           tmp_path, seed=1)
+                           tmp_path)
     _check_common(run, 3, off)
     assert not _tcp(run)  # MAVLink over UDP, the mesh in-process: no TCP at all
     assert run.summary is not None and run.summary["equal_to_reference"] is True
@@ -511,7 +457,7 @@ def test_loopback_mesh_fleet_uses_loopback_udp_only(tmp_path: Path) -> None:
 
 def test_zenoh_peer_fleet_stays_on_loopback(tmp_path: Path) -> None:
     run, off = audit_fleet(["--transport", "zenoh", "--workers", "2", "--mode", "realtime",
-                            "--duration", "2.5"], tmp_path, seed=2)
+                            "--duration", "2.5"], tmp_path)
     _check_common(run, 3, off)
     assert len(run.worker_pids) == 2
     tcp = _tcp(run)
@@ -521,7 +467,7 @@ def test_zenoh_peer_fleet_stays_on_loopback(tmp_path: Path) -> None:
 
 def test_zenoh_router_fleet_stays_on_loopback(tmp_path: Path) -> None:
     run, off = audit_fleet(["--transport", "zenoh", "--workers", "2", "--zenoh-mode", "router",
-                            "--speed-factor", "1", "--duration", "2.5"], tmp_path, seed=3)
+                            "--speed-factor", "1", "--duration", "2.5"], tmp_path)
     _check_common(run, 3, off)
     tcp = _tcp(run)
     # the router listens in the launcher; every worker is its client (an established link)
@@ -533,6 +479,6 @@ def test_zenoh_router_fleet_stays_on_loopback(tmp_path: Path) -> None:
 
 def test_can_fleet_stays_on_loopback(tmp_path: Path) -> None:
     run, off = audit_fleet(["--transport", "can", "--mode", "realtime", "--duration", "2.5"],
-                           tmp_path, seed=4)
+                           tmp_path)
     _check_common(run, 3, off)
     assert not _tcp(run)  # the virtual CAN bus is in-process

@@ -17,11 +17,10 @@ import numpy as np
 import pytest
 
 from bridge import accel
-from tests.helpers import ROOT
+from tests.helpers import FTA_HIL, ROOT
 
 SRC = Path(accel.__file__).resolve().parents[1]  # where the packages were imported from
-_SCRIPT = Path(sys.executable).with_name("fta-hil")
-_CMD = [str(_SCRIPT)] if _SCRIPT.exists() else [sys.executable, "-m", "fta_hil.cli"]
+_CMD = FTA_HIL
 
 _STATUS = ("import importlib, json, fta_hil, bridge.accel as a; "
            "[importlib.import_module(m) for m in a.HOT_MODULES]; print(json.dumps(a.status()))")

@@ -10,7 +10,6 @@ import json
 import math
 import struct
 import subprocess
-import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -37,11 +36,11 @@ from fta_hil.core.protocols import Discretisation
 from fta_hil.core.scenarios import build_scenario
 from fta_hil.fleet.launch import run_fleet
 from fta_hil.fleet.spec import PortPlan, spec_from_scenario
+from tests.helpers import FTA_HIL, free_fleet_ports
 
 KEY = hashlib.sha256(b"fta-hil test passphrase").digest()  # as MAVProxy `signing key PASS`
 WRONG = hashlib.sha256(b"not the passphrase").digest()
-_SCRIPT = Path(sys.executable).with_name("fta-hil")
-_CMD = [str(_SCRIPT)] if _SCRIPT.exists() else [sys.executable, "-m", "fta_hil.cli"]
+_CMD = FTA_HIL
 
 
 def _now_ts() -> int:
@@ -329,28 +328,6 @@ def _tlog_frames(path: Path) -> list[Any]:
     return frames
 
 
-def _free_offset(n: int) -> tuple[int, int]:
-    """``(port_offset, gcs_port)`` for ``fta-hil fleet`` whose every UDP port (14580/14540/18570
-    + offset + i, the ground-station port) was free on 127.0.0.1 a moment ago."""
-    import random
-    import socket
-
-    rng = random.Random()
-    for _ in range(500):
-        off, gcs = rng.randrange(1000, 40000), rng.randrange(20000, 60000)
-        ports = [b + off + i for b in (14580, 14540, 18570) for i in range(n)]
-        if gcs in ports:
-            continue
-        try:
-            for p in [*ports, gcs]:
-                with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-                    s.bind(("127.0.0.1", p))
-        except OSError:
-            continue
-        return off, gcs
-    raise AssertionError("no free UDP ports on 127.0.0.1")
-
-
 def test_signed_lockstep_fleet_equals_the_reference_bit_for_bit(tmp_path: Path) -> None:
     key = tmp_path / "fleet.key"
     key.write_text(KEY.hex() + "\n")
@@ -410,7 +387,7 @@ def test_bad_key_file_is_exit_2_and_one_clear_line(content: bytes | None, tmp_pa
 
 def test_cli_signed_fleet_from_a_toml_spec(tmp_path: Path) -> None:
     (tmp_path / "k.bin").write_bytes(KEY)
-    off, gcs = _free_offset(3)
+    off, gcs = free_fleet_ports(3)
     (tmp_path / "fleet.toml").write_text(
         f'[fleet]\nduration = 0.2\nsigning_key = "k.bin"\nno_plots = true\nout = "o"\n'
         f"port_offset = {off}\ngcs_port = {gcs}\n")

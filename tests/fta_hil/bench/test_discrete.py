@@ -7,13 +7,23 @@ import pytest
 
 from fta_hil.bench.discrete import discretisation_table, example2_states, quantiser_table
 
+#: The tests of the module's table run on one worker of the parallel run: it is computed once.
+on_the_table = pytest.mark.xdist_group("discrete-table")
+
 
 @pytest.fixture(scope="module")
 def table() -> dict[tuple[float, str, str], object]:
-    rows = discretisation_table(periods=(1e-2, 1e-3), consensus=(None, 2.9))
+    """The rows of ``fta-hil bench discrete --quick``, its runs at h = 1 ms shortened from 8 s to
+    4 s of simulated time (half this module's cost): every figure asserted on them has settled
+    by 3 s (T(1e-9) <= 2.5 s; the residual is the last second's), and they equal the 8 s run's
+    to the digits ``bench discrete`` prints. The boundary layer at h = 10 ms needs the 8 s
+    (T(1e-9) = 6.04 s)."""
+    rows = [*discretisation_table(periods=(1e-2,), consensus=(None, 2.9)),
+            *discretisation_table(periods=(1e-3,), consensus=(None, 2.9), duration=4.0)]
     return {(r.h, "ex2" if r.consensus < 1 else "2.9", r.kind): r for r in rows}
 
 
+@on_the_table
 @pytest.mark.parametrize("h", [1e-2, 1e-3])
 @pytest.mark.parametrize("where", ["ex2", "2.9"])
 def test_implicit_step_reaches_rounding_within_60_steps_of_the_band(
@@ -26,6 +36,7 @@ def test_implicit_step_reaches_rounding_within_60_steps_of_the_band(
     assert r.meets_target
 
 
+@on_the_table
 @pytest.mark.parametrize("h", [1e-2, 1e-3])
 def test_plain_sign_chatters_at_about_g_h_and_more_at_large_attitudes(table: dict, h: float) -> None:  # type: ignore[type-arg]
     small = table[(h, "ex2", "plain")]
@@ -35,6 +46,7 @@ def test_plain_sign_chatters_at_about_g_h_and_more_at_large_attitudes(table: dic
     assert small.t_1e9 is None and large.t_1e9 is None
 
 
+@on_the_table
 def test_boundary_layer_is_slow_and_fails_at_large_attitudes(table: dict) -> None:  # type: ignore[type-arg]
     bl = table[(1e-2, "ex2", "boundary")]
     imp = table[(1e-2, "ex2", "implicit")]
@@ -50,7 +62,8 @@ def test_example2_states_are_near_the_requested_attitude() -> None:
 
 
 def test_quantiser_floors() -> None:
-    rows = {(r.quantiser, r.kind): r for r in quantiser_table(levels=(7,), duration=4.0)}
+    # 3.5 s simulated: the floors are reached by ~2.2 s, and the residual is the last second's
+    rows = {(r.quantiser, r.kind): r for r in quantiser_table(levels=(7,), duration=3.5)}
     h = 1e-3
     assert rows[("none", "implicit")].residual < 1e-12
     assert rows[("float32", "implicit")].residual < 1e-12  # relative rounding: no floor

@@ -2,21 +2,21 @@
 
 from __future__ import annotations
 
+import argparse
+import contextlib
+import io
 import json
 import re
 import shlex
 import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from tests.helpers import ROOT
+from tests.helpers import FTA_HIL, ROOT, free_fleet_ports
 
-# the installed console script next to this interpreter (what a user types), else the module
-_SCRIPT = Path(sys.executable).with_name("fta-hil")
-_CMD = [str(_SCRIPT)] if _SCRIPT.exists() else [sys.executable, "-m", "fta_hil.cli"]
+_CMD = FTA_HIL  # the installed console script (what a user types), else the module
 
 
 def fta(*args: str, cwd: Path | None = None, timeout: float = 300) -> subprocess.CompletedProcess[str]:
@@ -106,8 +106,82 @@ def test_readme_test_command_is_what_ci_runs() -> None:
     assert "pip install -e . && fta-hil fleet" in text
 
 
+#: Documented commands that are full benchmarks or long runs, and the smaller scale this test
+#: runs them at: ``fta-hil bench ...`` is where their figures are measured, at full size, and
+#: each bench has its own tests (tests/fta_hil/bench/); here the point is that the command a
+#: reader copies works. So the exact documented line must parse, and then its reduced version
+#: (the same command and options, fewer trials, ``--quick``, a shorter run) must run to the end
+#: and print what the full one prints (``_PRINTS``).
+_MAX_TRIALS = 20  # check theorem: 20 random configurations instead of 1000
+_MAX_SIMULATED_S = 4.0  # simulate: the runs of the docs converge within ~3.1 s
+_PRINTS = {
+    ("bench", "discrete"): ("Command quantisers", "implicit"),
+    ("bench", "sim"): ("numba engine", "agent-steps/s"),
+    ("bench", "faults"): ("clean", "rejoined: True"),
+    ("bench", "firmware"): ("protocol 1 sign, implicit SO(3)", "MicroPython"),
+    ("check", "theorem"): ("converged within bound",),
+    ("simulate",): ("measured T",),
+}
+
+
+def _has_option(args: list[str], option: str) -> bool:
+    """Whether the (sub)command of ``args`` accepts ``option``."""
+    from fta_hil.cli import build_parser
+
+    parser = build_parser()
+    for word in args:
+        sub = next((a for a in parser._actions if isinstance(a, argparse._SubParsersAction)), None)
+        if sub is None or word not in sub.choices:
+            break
+        parser = sub.choices[word]
+    return any(option in a.option_strings for a in parser._actions)
+
+
+def _set(args: list[str], option: str, value: str) -> list[str]:
+    if option in args:
+        k = args.index(option)
+        return [*args[:k + 1], value, *args[k + 2:]]
+    return [*args, option, value]
+
+
+def _smaller(args: list[str]) -> list[str]:
+    """``args`` at the scale this test runs it (see :data:`_PRINTS`)."""
+    if args[0] == "bench" and "--quick" not in args and _has_option(args[:2], "--quick"):
+        args = [*args, "--quick"]
+    if args[:2] == ["check", "theorem"] and "--trials" in args:
+        trials = int(args[args.index("--trials") + 1])
+        args = _set(args, "--trials", str(min(trials, _MAX_TRIALS)))
+    if args[0] == "simulate" and "--duration" in args:
+        duration = float(args[args.index("--duration") + 1])
+        args = _set(args, "--duration", str(min(duration, _MAX_SIMULATED_S)))
+    return args
+
+
+def _prints(args: list[str]) -> tuple[str, ...]:
+    if "--help" in args:
+        return ("usage: fta-hil",)
+    return _PRINTS.get(tuple(args[:2]), _PRINTS.get(tuple(args[:1]), ()))
+
+
+def _parses(args: list[str]) -> None:
+    """The documented line, as typed, is a valid command (``--help``/``--version`` exit 0)."""
+    from fta_hil.cli import build_parser
+
+    try:
+        with contextlib.redirect_stdout(io.StringIO()):
+            a = build_parser().parse_args(args)
+    except SystemExit as e:
+        assert e.code == 0 and ({"--help", "--version"} & set(args)), args
+        return
+    assert a.command == args[0]
+
+
 @pytest.mark.parametrize("cmd", _readme_commands())
 def test_every_readme_command_runs(cmd: str, tmp_path: Path) -> None:
+    """Every command of README.md and docs/*.md: the documented line parses, and its reduced
+    version (:func:`_smaller`: benchmarks and long runs are measured at full size by
+    ``fta-hil bench`` and by their own tests) exits 0 and prints what the command prints.
+    Fleets run on ports that were free a moment ago (the suite runs on two cores)."""
     args = shlex.split(cmd)[1:]
     if "NAME" in args:  # the table's placeholder: run every scenario name
         names = ["paper-sliding", "paper-global", "paper-modified", "protocol2-local", "random"]
@@ -115,11 +189,30 @@ def test_every_readme_command_runs(cmd: str, tmp_path: Path) -> None:
     else:
         runs = [args]
     for a in runs:
+        _parses(a)
+        a = _smaller(a)
         if a[0] in ("simulate", "fleet") and "--help" not in a:
             a = [*a, "--out", str(tmp_path / "out"), "--no-plots"]
+        if a[0] == "fleet" and "--port-offset" not in a:
+            off, gcs = free_fleet_ports()
+            a = [*a, "--port-offset", str(off), "--gcs-port", str(gcs)]
         p = fta(*a, cwd=tmp_path)
         assert p.returncode == 0, f"{cmd}: {p.stderr[-2000:]}"
         assert p.stdout.strip()
+        assert "Traceback" not in p.stderr
+        for needle in _prints(a):
+            assert needle in p.stdout, (a, needle, p.stdout[-2000:])
+
+
+def test_the_reduced_commands_are_the_documented_ones_smaller() -> None:
+    """What :func:`_smaller` does to the commands of the docs: only scale options change."""
+    assert _smaller(["bench", "sim"]) == ["bench", "sim", "--quick"]
+    assert _smaller(["bench", "fleet", "--quick"]) == ["bench", "fleet", "--quick"]
+    assert _smaller(["check", "theorem", "--trials", "1000"]) == ["check", "theorem", "--trials", "20"]
+    assert _smaller(["simulate", "--graph", "ring", "--duration", "10", "--seed", "3"]) == [
+        "simulate", "--graph", "ring", "--duration", "4.0", "--seed", "3"]
+    assert _smaller(["fleet", "--duration", "2"]) == ["fleet", "--duration", "2"]
+    assert not _has_option(["params"], "--quick")
 
 
 def test_parameter_reference_is_generated_from_the_table() -> None:

@@ -18,7 +18,7 @@ from fta_hil.core.scenarios import build_scenario
 from fta_hil.errors import ConfigError, FleetError
 from fta_hil.fleet.launch import run_fleet, split_agents
 from fta_hil.fleet.spec import PortPlan, spec_from_scenario
-from tests.helpers import ROOT
+from tests.helpers import ROOT, free_fleet_ports
 
 
 def _spec(transport: str, duration: float = 0.5, n_name: str = "paper-global", **kw: object):  # type: ignore[no-untyped-def]
@@ -160,8 +160,9 @@ def test_fleet_configuration_errors() -> None:
 
 
 def test_fleet_cli_default_run(tmp_path: Path) -> None:
+    off, gcs = free_fleet_ports(3)
     p = subprocess.run([sys.executable, "-m", "fta_hil.cli", "fleet", "--duration", "3",
-                        "--port-offset", "7000", "--gcs-port", str(PortPlan.free(3).gcs_port),
+                        "--port-offset", str(off), "--gcs-port", str(gcs),
                         "--out", str(tmp_path), "--json"],
                        capture_output=True, text=True, timeout=300, check=False, cwd=ROOT)
     assert p.returncode == 0, p.stderr

@@ -19,7 +19,6 @@ import itertools
 import json
 import math
 import os
-import random
 import re
 import shlex
 import signal
@@ -41,13 +40,12 @@ from pymavlink.dialects.v20 import common as mav2
 from pymavlink.generator.mavcrc import x25crc
 
 from firmware_model.params import PARAMS
-from tests.helpers import ROOT
+from tests.helpers import FLEET_PORT_BASES, FTA_HIL, ROOT, free_fleet_ports, until
 
 GUIDE = ROOT / "docs" / "ground-station.md"
 N = 3
 FLEET_S = 30  # wall seconds each fleet lives (each test needs well under that)
-_SCRIPT = Path(sys.executable).with_name("fta-hil")
-_FTA = [str(_SCRIPT)] if _SCRIPT.exists() else [sys.executable, "-m", "fta_hil.cli"]
+_FTA = FTA_HIL
 _MAVPROXY = [sys.executable, "-u", "-m", "MAVProxy.mavproxy"]  # -u: its output as it comes
 
 T = TypeVar("T")
@@ -82,43 +80,6 @@ def _mavproxy_args(cmd: list[str], port: int, state: Path) -> list[str]:
 
 
 # ----------------------------------------------------------------------------- helpers
-def _until(check: Callable[[], T | None], timeout: float, what: str) -> T:
-    """Poll ``check`` until it returns something other than None/False, or fail after ``timeout``."""
-    deadline = time.monotonic() + timeout
-    while True:
-        got = check()
-        if got is not None and got is not False:
-            return got
-        if time.monotonic() > deadline:
-            raise AssertionError(f"no {what} within {timeout} s")
-        time.sleep(0.01)
-
-
-def _udp_free(port: int) -> bool:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        try:
-            s.bind(("127.0.0.1", port))
-        except OSError:
-            return False
-    return True
-
-
-def _free_ports(n: int) -> tuple[int, int]:
-    """``(port_offset, gcs_port)`` for ``fta-hil fleet``: every UDP port it will bind on
-    127.0.0.1 (offboard 14580/14540 + offset + i, ground station 18570 + offset + i) and the
-    ground-station port were free a moment ago."""
-    rng = random.Random()
-    for _ in range(500):
-        off = rng.randrange(1000, 40000)
-        gcs = rng.randrange(20000, 60000)
-        ports = [base + off + i for base in (14580, 14540, 18570) for i in range(n)]
-        if gcs in ports:
-            continue
-        if all(_udp_free(p) for p in [*ports, gcs]):
-            return off, gcs
-    raise AssertionError("no free UDP ports on 127.0.0.1")
-
-
 def _bound_udp_hosts(port: int) -> list[str]:
     """The local IPv4 addresses UDP sockets are bound to on ``port`` (from /proc/net/udp)."""
     hosts = []
@@ -194,7 +155,7 @@ def fleet(tmp_path: Path) -> Iterator[Fleet]:
     args = cmd[2:]
     assert "--duration" in args and "--gain" in args, cmd
     args[args.index("--duration") + 1] = str(FLEET_S)
-    off, gcs = _free_ports(N)
+    off, gcs = free_fleet_ports(N)
     out = tmp_path / "fleet"
     args += ["--gcs-port", str(gcs), "--port-offset", str(off), "--out", str(out), "--no-plots",
              "--no-tlog"]
@@ -217,7 +178,7 @@ def fleet(tmp_path: Path) -> Iterator[Fleet]:
                     raise AssertionError(f"fleet not up (exit {proc.poll()}, heard {senders}):\n{tail}")
                 with contextlib.suppress(TimeoutError):
                     senders.add(probe.recvfrom(4096)[1][1])
-        assert senders == {18570 + off + i for i in range(N)}  # vehicle i sends from 18570 + off + i
+        assert senders == {FLEET_PORT_BASES[2] + off + i for i in range(N)}  # ground-station links
         yield Fleet(proc, gcs, out, time.monotonic() - t0)
     finally:
         survivors = _stop_fleet(proc)
@@ -252,7 +213,7 @@ def test_mavsdk_discovers_every_vehicle_streams_sets_a_rate_and_edits_params(fle
             ss = m.get_systems()
             return ss if len(ss) == N and all(s.is_connected() for s in ss) else None
 
-        systems = _until(all_connected, 10, f"{N} connected MAVSDK systems")
+        systems = until(all_connected, 10, f"{N} connected MAVSDK systems")
         discovery_s = time.monotonic() - t0
         sys_ = {s.get_system_id(): s for s in systems}
         assert sorted(sys_) == [1, 2, 3]
@@ -265,7 +226,7 @@ def test_mavsdk_discovers_every_vehicle_streams_sets_a_rate_and_edits_params(fle
         quats: dict[int, list[Any]] = {i: [] for i in sys_}
         for i in sys_:
             tel[i].subscribe_attitude_quaternion(lambda q, *_, i=i: quats[i].append(q))
-        _until(lambda: all(len(v) >= 25 for v in quats.values()), 10, "25 attitudes per vehicle")
+        until(lambda: all(len(v) >= 25 for v in quats.values()), 10, "25 attitudes per vehicle")
         for i, qs in quats.items():
             qs = list(qs)
             for q in qs:
@@ -280,7 +241,7 @@ def test_mavsdk_discovers_every_vehicle_streams_sets_a_rate_and_edits_params(fle
         assert statistics.median(_steps_us(quats[2][-10:])) == 100_000  # 10 Hz (PX4 normal mode)
         tel[2].set_rate_attitude_quaternion(5.0)
         k2, k1 = len(quats[2]), len(quats[1])
-        _until(lambda: len(quats[2]) >= k2 + 8, 10, "8 attitudes at 5 Hz")
+        until(lambda: len(quats[2]) >= k2 + 8, 10, "8 attitudes at 5 Hz")
         assert statistics.median(_steps_us(quats[2][k2 + 2:])) == 200_000  # now 5 Hz
         assert statistics.median(_steps_us(quats[1][k1:])) == 100_000  # vehicle 1 unchanged
 
@@ -302,12 +263,12 @@ def test_mavsdk_discovers_every_vehicle_streams_sets_a_rate_and_edits_params(fle
         # a float edit that takes effect on the vehicle it addresses: cap vehicle 3's body rates
         rates: list[Any] = []
         tel[3].subscribe_attitude_angular_velocity_body(lambda w, *_: rates.append(w))
-        _until(lambda: len(rates) >= 5, 10, "body rates of vehicle 3")
+        until(lambda: len(rates) >= 5, 10, "body rates of vehicle 3")
         assert max(_max_axis(w) for w in rates) > 0.03  # the sign law at 0.1 rad/s, uncapped
         prm[3].set_param_float("FTA_RATE_MAX", 0.02)
         assert prm[3].get_param_float("FTA_RATE_MAX") == pytest.approx(0.02)
         k = len(rates)
-        _until(lambda: len(rates) >= k + 10, 10, "body rates after the edit")
+        until(lambda: len(rates) >= k + 10, 10, "body rates after the edit")
         assert max(_max_axis(w) for w in rates[k + 5 :]) <= 0.02 + 1e-6
         for i in (1, 2):
             assert prm[i].get_param_float("FTA_RATE_MAX") == pytest.approx(fleet.params(i)["FTA_RATE_MAX"])
@@ -568,7 +529,7 @@ def test_mavproxy_headless_fetches_the_addressed_vehicles_params_after_an_ftp_na
             d = _tlog_exchange(state / "mav.tlog", 2)
             return d if "all_values" in d else None
 
-        t = _until(complete, 10, "the whole exchange in mav.tlog")
+        t = until(complete, 10, "the whole exchange in mav.tlog")
     finally:
         mp.stop(eof=False)  # SIGTERM: MAVProxy's handler for headless runs
     p2 = _parm_file(state / "mav_2_1.parm")
