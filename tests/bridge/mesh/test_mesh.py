@@ -21,7 +21,6 @@ import math
 import os
 import random
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -62,28 +61,11 @@ from bridge.mesh.zenoh_bus import (
 )
 from fta_hil.bench.mesh import bench_mesh
 from tests.helpers import ROOT as REPO
+from tests.helpers import free_tcp_port as free_port
+from tests.helpers import until
 
 T = TypeVar("T")
 PI = math.pi
-
-
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        port: int = s.getsockname()[1]
-        return port
-
-
-def until(cond: Callable[[], T], timeout: float = 5.0, what: str = "condition") -> T:
-    """Poll ``cond`` until it returns something truthy; fail after ``timeout`` s."""
-    deadline = time.monotonic() + timeout
-    while True:
-        v = cond()
-        if v:
-            return v
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout} s waiting for {what}")
-        time.sleep(0.001)
 
 
 def delta(after: dict[str, int], before: dict[str, int]) -> dict[str, int]:
