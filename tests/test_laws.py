@@ -204,9 +204,8 @@ class Run(NamedTuple):
     omega: Array  # (STEPS, N, 3) rad/s: the command held over each period
 
 
-@functools.cache
-def _numpy(case: Case) -> Run:
-    eng = NumpyEngine(_graph(), _protocol(case), so3.quat_exp(_x0(), libm=True), "so3")
+def _stepped(eng: Any) -> Run:
+    """``STEPS`` steps of a simulator engine (numpy or numba): its states, attitudes, rates."""
     eng.start(H)
     xs, qs, ws = [eng.x], [eng.q], []
     for _ in range(STEPS):
@@ -215,20 +214,18 @@ def _numpy(case: Case) -> Run:
         xs.append(eng.x)
         qs.append(eng.q)
     return Run(np.array(xs), np.array(qs), np.array(ws))
+
+
+@functools.cache
+def _numpy(case: Case) -> Run:
+    return _stepped(NumpyEngine(_graph(), _protocol(case), so3.quat_exp(_x0(), libm=True), "so3"))
 
 
 def _numba_exact(case: Case) -> Run:
     from fta_hil.sim.kernels import NumbaEngine
 
-    eng = NumbaEngine(_graph(), _protocol(case), so3.quat_exp(_x0(), libm=True), exact=True)
-    eng.start(H)
-    xs, qs, ws = [eng.x], [eng.q], []
-    for _ in range(STEPS):
-        ws.append(eng.omega)
-        assert eng.advance(H, 1) is None
-        xs.append(eng.x)
-        qs.append(eng.q)
-    return Run(np.array(xs), np.array(qs), np.array(ws))
+    return _stepped(NumbaEngine(_graph(), _protocol(case), so3.quat_exp(_x0(), libm=True),
+                                exact=True))
 
 
 def _firmware(case: Case, q: Array) -> tuple[Array, Array, list[Controller]]:
