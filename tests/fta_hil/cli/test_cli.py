@@ -6,6 +6,7 @@ import argparse
 import contextlib
 import io
 import json
+import math
 import re
 import shlex
 import subprocess
@@ -113,7 +114,7 @@ def test_readme_test_command_is_what_ci_runs() -> None:
 #: (the same command and options, fewer trials, ``--quick``, a shorter run) must run to the end
 #: and print what the full one prints (``_PRINTS``).
 _MAX_TRIALS = 20  # check theorem: 20 random configurations instead of 1000
-_MAX_SIMULATED_S = 4.0  # simulate: the runs of the docs converge within ~3.1 s
+_MAX_SIMULATED_S = 4.0  # simulate: the runs of the docs that converge do so within ~3.4 s
 _PRINTS = {
     ("bench", "discrete"): ("Command quantisers", "implicit"),
     ("bench", "sim"): ("numba engine", "agent-steps/s"),
@@ -151,8 +152,8 @@ def _smaller(args: list[str]) -> list[str]:
     if args[:2] == ["check", "theorem"] and "--trials" in args:
         trials = int(args[args.index("--trials") + 1])
         args = _set(args, "--trials", str(min(trials, _MAX_TRIALS)))
-    if args[0] == "simulate" and "--duration" in args:
-        duration = float(args[args.index("--duration") + 1])
+    if args[0] == "simulate" and "--help" not in args:  # the scenarios run 8 to 10 s
+        duration = float(args[args.index("--duration") + 1]) if "--duration" in args else math.inf
         args = _set(args, "--duration", str(min(duration, _MAX_SIMULATED_S)))
     return args
 
@@ -211,6 +212,9 @@ def test_the_reduced_commands_are_the_documented_ones_smaller() -> None:
     assert _smaller(["check", "theorem", "--trials", "1000"]) == ["check", "theorem", "--trials", "20"]
     assert _smaller(["simulate", "--graph", "ring", "--duration", "10", "--seed", "3"]) == [
         "simulate", "--graph", "ring", "--duration", "4.0", "--seed", "3"]
+    assert _smaller(["simulate", "--scenario", "random"]) == [
+        "simulate", "--scenario", "random", "--duration", "4.0"]
+    assert _smaller(["simulate", "--help"]) == ["simulate", "--help"]
     assert _smaller(["fleet", "--duration", "2"]) == ["fleet", "--duration", "2"]
     assert not _has_option(["params"], "--quick")
 
