@@ -163,7 +163,8 @@ def test_kill_and_restart_over_zenoh(tmp_path: Path) -> None:
     it within 3 control periods, the rest stays connected (a line), the body holds its attitude
     while down, the restarted process rejoins, and the fleet still reaches consensus."""
     before = _children()
-    spec = _spec(5, 4.5, Faults(kills=(Kill(2, 1.0, 2.2),)))
+    # 6.5 s: a restart that comes up late on a loaded machine (seen: 1.8 s) still has 1.9 s
+    spec = _spec(5, 6.5, Faults(kills=(Kill(2, 1.0, 2.2),)))
     res = run_fleet(spec, tmp_path, workers=1, zenoh_mode="peer")  # type: ignore[arg-type]
     assert _children() <= before  # the killed, the restarted and the others: all reaped
     fr = res.summary["faults"]
@@ -179,7 +180,7 @@ def test_kill_and_restart_over_zenoh(tmp_path: Path) -> None:
     # it runs from its restart tick, or joins at the current one if it came up late (a slow
     # machine: it loads its modules from the kill on); its token appears up to 0.15 s early
     k1 = int(restart[0]["timing"]["first_tick"])
-    assert 220 <= k1 <= 260 and restart[0]["timing"]["late_start_ticks"] == k1 - 220
+    assert 220 <= k1 <= spec.steps - 190 and restart[0]["timing"]["late_start_ticks"] == k1 - 220
     late = k1 - 220
     assert all(v is not None and -20 < v < 10 + late
                for v in k["rejoin_seen_after_restart_periods"].values())

@@ -218,9 +218,10 @@ def test_realtime_fleet_converges_and_reports_timing(tmp_path: Path, idle: str) 
     assert 0.0 < rt["latency_p50_s"] < spec.dt
     assert 0 <= rt["deadline_misses"] <= spec.steps
     # three agents' ticks take a few percent of each period: a sleeping loop uses little of
-    # its thread's CPU, a spinning one all of it (unless the machine preempts it often)
+    # its thread's CPU (about 0.05 here), a spinning one all it is given (about 1 on an idle
+    # machine, 0.5 when the other test process and its fleets share the two cores)
     share = s["workers_stats"][0]["loop_cpu_s"] / s["workers_stats"][0]["run_s"]
-    assert (share > 0.6) if idle == "spin" else (share < 0.3), share
+    assert (share > 0.3) if idle == "spin" else (share < 0.15), share
 
 
 def test_agents_started_by_hand_join_through_a_router(tmp_path: Path) -> None:
