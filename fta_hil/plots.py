@@ -263,18 +263,10 @@ def _fleet_histogram(name: str, vals: Array, what: str, dt: float, path: Path,
 
 def _fleet_verdict(spec: Any) -> Verdict | None:
     """What the theory says about the fleet's configuration (as its summary does)."""
-    from firmware_model import laws as fwl
     from fta_hil.core.protocols import Protocol
     from fta_hil.core.theory import assess
 
-    params = spec.params
-    gain = min(float(p["FTA_GAIN"]) for p in params)
-    if int(params[0].get("FTA_PROTOCOL", 1)) == fwl.PROTO_DIRECTION:
-        lip = [i for i, p in enumerate(params) if fwl.flag(
-            fwl.LAWS, fwl.name_of(fwl.LAWS, int(p.get("FTA_LAW", fwl.LAW_SIGN))), fwl.LIPSCHITZ)]
-        proto = Protocol.protocol1(spec.n, lipschitz_agents=lip, gain=gain)
-    else:
-        proto = Protocol.protocol2(spec.n, gain=gain)
+    proto = Protocol.of_firmware(spec.params)
     try:
         return assess(spec.graph(), proto, np.asarray(spec.x0))
     except ValueError:

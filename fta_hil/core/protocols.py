@@ -253,6 +253,18 @@ class Protocol:
         """Protocol 2 with the same per-edge gain on every agent."""
         return cls(2, gains=(float(gain),) * n)
 
+    @classmethod
+    def of_firmware(cls, params: Sequence[dict[str, float]]) -> Protocol:
+        """The protocol the theory sees in a fleet's firmware parameters (one dict per agent):
+        protocol 1 with the agents whose law is Lipschitz in the law table, or protocol 2; the
+        smallest gain of the fleet."""
+        gain = min(float(p["FTA_GAIN"]) for p in params)
+        if int(params[0].get("FTA_PROTOCOL", fw.PROTO_DIRECTION)) == fw.PROTO_DIRECTION:
+            lip = [i for i, p in enumerate(params) if fw.flag(
+                fw.LAWS, fw.name_of(fw.LAWS, int(p.get("FTA_LAW", fw.LAW_SIGN))), fw.LIPSCHITZ)]
+            return cls.protocol1(len(params), lipschitz_agents=lip, gain=gain)
+        return cls.protocol2(len(params), gain=gain)
+
     # ---------------------------------------------------------------- properties
     @property
     def n(self) -> int:

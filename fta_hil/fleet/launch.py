@@ -564,14 +564,7 @@ def _summary(spec: FleetSpec, q: Array, wall: float, stats: list[dict[str, Any]]
     t = np.arange(spec.steps + 1, dtype=np.float64) * spec.dt
     dis = np.array([max_pairwise_disagreement(xk) for xk in x], dtype=np.float64)
     V = np.array([lyapunov_v(g, xk) for xk in x])
-    laws = [int(p.get("FTA_LAW", 0)) for p in spec.params]
-    proto_n = int(spec.params[0].get("FTA_PROTOCOL", 1))
-    if proto_n == 1:
-        lip = [i for i, law in enumerate(laws) if law != 0]
-        proto = Protocol.protocol1(g.n, lipschitz_agents=lip,
-                                   gain=min(p["FTA_GAIN"] for p in spec.params))
-    else:
-        proto = Protocol.protocol2(g.n, gain=min(p["FTA_GAIN"] for p in spec.params))
+    proto = Protocol.of_firmware(spec.params)
     verdict = assess(g, proto, np.asarray(spec.x0))
     gmax = max(p["FTA_GAIN"] for p in spec.params)
     tol = 20.0 * spec.dt * gmax
