@@ -58,6 +58,28 @@ def _jobs() -> int:
         return max(1, os.cpu_count() or 1)
 
 
+# The type analysis mypyc compiles from. Not `mypy`'s strict configuration (`mypy` checks the
+# whole tree, in CI): the modules the hot ones import from firmware_model, bridge and
+# fta_hil.errors (stdlib only) are analysed for their types but not reported on; every other
+# import (fta_hil's numpy modules, pymavlink, numpy itself) is taken as Any. Following numpy's
+# stubs costs 40 s of a 47 s analysis and types nothing the compiled code runs on.
+MYPYC_CONFIG = """\
+[mypy]
+ignore_missing_imports = True
+follow_imports = skip
+
+[mypy-firmware_model.*,bridge.*,fta_hil.errors]
+follow_imports = silent
+"""
+
+
+def _mypyc_config() -> Path:
+    path = HERE / "build" / "mypyc.ini"
+    path.parent.mkdir(exist_ok=True)
+    path.write_text(MYPYC_CONFIG)
+    return path
+
+
 def ext_modules() -> list[Any]:
     if set(sys.argv[1:2]) & {"egg_info", "dist_info"}:
         return []  # metadata only (pip asks for it before it builds): no need to type-check
@@ -70,12 +92,9 @@ def ext_modules() -> list[Any]:
         _note("mypyc not available: pure Python")
         return []
     os.chdir(HERE)  # mypyc wants the sources relative to the project
-    # --follow-imports=silent: the modules the hot ones import are analysed for their types but
-    # not reported on (the build environment lacks numba, say: `mypy` checks them, in CI)
-    flags = ["--ignore-missing-imports", "--follow-imports=silent"]
     try:
-        exts = mypycify([*flags, *(str(_source(m)) for m in hot_modules())], opt_level="3",
-                        multi_file=True)
+        exts = mypycify(["--config-file", str(_mypyc_config()), *(str(_source(m)) for m in hot_modules())],
+                        opt_level="3", multi_file=True)
     except (Exception, SystemExit) as e:  # mypyc reports type errors by exiting
         _note(f"mypyc failed ({e!r}): pure Python")
         return []

@@ -35,17 +35,20 @@ from .laws import QUANT_INT16 as QUANT_INT16
 from .laws import QUANT_LEVELS as QUANT_LEVELS
 from .laws import QUANT_NONE as QUANT_NONE
 
-# name, type, default, min, max, unit, description
-PARAMS = (
-    ("FTA_PROTOCOL", "i", 1, PROTOCOLS[0][CODE], PROTOCOLS[-1][CODE], "",
+# name, type, default, min, max, unit, description. Typed as a tuple of rows of one shape so
+# that the compiler indexes it as one (inferred, it is 17 distinct row types, and every
+# PARAMS[k] becomes a switch over them all: most of the compile time of the hot path).
+# MicroPython parses the annotation and ignores it.
+PARAMS: tuple[tuple[str, str, int | float, int | float, int | float, str, str], ...] = (
+    ("FTA_PROTOCOL", "i", 1, int(PROTOCOLS[0][CODE]), int(PROTOCOLS[-1][CODE]), "",
      "Protocol: 1 direction-preserving f_i of the neighbour sum, 2 component-wise sign per edge"),
-    ("FTA_LAW", "i", 0, LAWS[0][CODE], LAWS[-1][CODE], "",
+    ("FTA_LAW", "i", 0, int(LAWS[0][CODE]), int(LAWS[-1][CODE]), "",
      "Protocol 1 map f_i: 0 sign (agent not in I_c), 1 linear, 2 saturated linear (in I_c)"),
     ("FTA_GAIN", "f", 1.0, 1e-6, 100.0, "rad/s",
      "Sign gain g: rate of a sign agent (protocol 1) or per edge and axis (protocol 2)"),
     ("FTA_LIN_GAIN", "f", 1.0, 1e-6, 1000.0, "1/s", "Slope k of the linear and saturated maps"),
     ("FTA_LIN_LIMIT", "f", 10.0, 1e-6, 100.0, "rad/s", "Rate limit of the saturated map"),
-    ("FTA_DISC", "i", 0, DISCS[0][CODE], DISCS[-1][CODE], "",
+    ("FTA_DISC", "i", 0, int(DISCS[0][CODE]), int(DISCS[-1][CODE]), "",
      "Discretisation of the sign: 0 plain (chatters ~g*h), 1 boundary layer, 2 implicit SO(3) step"),
     ("FTA_BL_WIDTH", "f", 0.01, 1e-9, 10.0, "rad",
      "Boundary-layer width: g*u/max(|u|, width) (asymptotic inside the layer)"),
@@ -57,7 +60,7 @@ PARAMS = (
     ("FTA_ZERO_TOL", "f", 0.0, 0.0, 1.0, "rad", "Plain sign: sign(u) = 0 for |u| <= this"),
     ("FTA_RATE_MAX", "f", 8.0, 1e-3, 100.0, "rad/s",
      "Actuator full scale: commands are saturated (direction preserved) to this norm per axis"),
-    ("FTA_QUANT", "i", 0, QUANTS[0][CODE], QUANTS[-1][CODE], "",
+    ("FTA_QUANT", "i", 0, int(QUANTS[0][CODE]), int(QUANTS[-1][CODE]), "",
      "Command quantiser: 0 none, 1 int16 counts of RATE_MAX, 2 QUANT_LVL levels, 3 float32"),
     ("FTA_QUANT_LVL", "i", 7, 3, 65535, "", "Levels per axis for FTA_QUANT = 2 (odd: includes 0)"),
     ("FTA_RATE_DIV", "i", 1, 1, 10000, "ticks", "Control period in base ticks (runs when tick % DIV == 0)"),
