@@ -87,8 +87,9 @@ _DECORATORS = {"property", "staticmethod", "classmethod"}
 def _is_constant(node: ast.expr, known: set[str]) -> bool:
     """A module-level constant: numbers, strings, tuples of constants, arithmetic on them, items
     of constants, ``math.<name>`` and names of constants already defined (or imported from a
-    firmware module, whose own module level is checked the same way). Lists, dicts, sets, calls,
-    comprehensions are (possibly mutable) state and are refused."""
+    firmware module, whose own module level is checked the same way), and ``int`` or ``float``
+    of one constant. Lists, dicts, sets, other calls, comprehensions are (possibly mutable) state
+    and are refused."""
     if isinstance(node, ast.Constant):
         return isinstance(node.value, (int, float, str)) or node.value is None
     if isinstance(node, ast.Tuple):
@@ -99,6 +100,9 @@ def _is_constant(node: ast.expr, known: set[str]) -> bool:
         return _is_constant(node.left, known) and _is_constant(node.right, known)
     if isinstance(node, ast.Subscript):
         return _is_constant(node.value, known) and _is_constant(node.slice, known)
+    if isinstance(node, ast.Call):  # int(T[0][CODE]): a number of a constant
+        return (isinstance(node.func, ast.Name) and node.func.id in ("int", "float")
+                and len(node.args) == 1 and not node.keywords and _is_constant(node.args[0], known))
     if isinstance(node, ast.Attribute):
         return isinstance(node.value, ast.Name) and node.value.id == "math"
     if isinstance(node, ast.Name):
@@ -133,6 +137,10 @@ def _body_problems(body: list[ast.stmt], where: str, known: set[str], in_class: 
                 if st.bases or st.keywords:
                     out.append(f"{line}: class {st.name} has bases (keep classes plain)")
                 out += _body_problems(st.body, where, set(known), True)
+            continue
+        if (isinstance(st, ast.AnnAssign) and isinstance(st.target, ast.Name)
+                and st.value is not None and _is_constant(st.value, known)):
+            known.add(st.target.id)  # a typed constant (MicroPython ignores the annotation)
             continue
         if isinstance(st, ast.Assign):
             names = [_target_names(t) for t in st.targets]
@@ -197,10 +205,14 @@ def test_firmware_package_has_the_expected_files() -> None:
     "S = {1, 2}\n",
     "X = make()\n",
     "X = make()[0]\n",
+    "X = int(make())\n",
+    "X = round(1.5)\n",
     "T = (1, 2)\nX = T[make()]\n",
     "from os import sep\nX = sep[0]\n",
     "X = (1, [2])\n",
     "X = [i for i in range(3)]\n",
+    "X: list[int] = []\n",
+    "X: int\n",
     "for i in range(3):\n    pass\n",
     "class C:\n    cache = []\n",
     "def f():\n    global X\n    X = 1\n",
@@ -213,8 +225,9 @@ def test_portability_checker_flags_what_it_should(snippet: str) -> None:
 
 def test_portability_checker_accepts_constants() -> None:
     ok = ('"""doc"""\nimport math\nfrom . import params as prm\nfrom .neighbours import X\n'
-          "_PI = math.pi\nA, B = 0, 1\nT = ((\"a\", 1, -2.5), (\"b\", 2, _PI * 2))\n"
-          "F = (T[0][A], T[-1][B], X[0])\n"
+          "_PI = math.pi\nA, B = 0, 1\n"
+          "T: tuple[tuple[str, int, float], ...] = ((\"a\", 1, -2.5), (\"b\", 2, _PI * 2))\n"
+          "F = (T[0][A], int(T[-1][B]), float(X[0]))\n"
           "class C:\n    K = 3\n    @property\n    def p(self):\n        return 1\n")
     assert portability_problems(ok, "ok.py") == []
 
