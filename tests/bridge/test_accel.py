@@ -6,6 +6,7 @@ from __future__ import annotations
 import importlib
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -176,15 +177,18 @@ def test_compiled_and_pure_python_fleets_agree_bit_for_bit(tmp_path: Path) -> No
 
 
 #: The hot modules' own tests, run again on the pure-Python build. One child pytest per suite,
-#: so that the two cores share them. The reference suite runs its whole matrix on the
-#: installed build; here every discretisation with the ideal actuator and every actuator with
-#: the implicit step (7 of the 15 cases: each code path of the firmware once, in pure Python).
+#: so that the two cores share them. The reference suite runs its whole matrix (5 actuators x 3
+#: discretisations) on the installed build; here each actuator once, with each discretisation at
+#: least once (the firmware's code paths, in pure Python, at a third of the matrix's cost).
+_MATRIX = "test_reference_equals_simulator_example2"
+_PURE_CASES = ("ideal-plain", "saturating-boundary", "int16-implicit", "levels-implicit",
+               "float32-boundary")
 _PURE_SUITES = {
     "codec": ["tests/bridge/mavlink/test_codec.py"],
     "firmware": ["tests/firmware_model/test_firmware.py"],
     "vehicle": ["tests/bridge/mavlink/test_vehicle.py"],
     "reference": ["tests/fta_hil/fleet/test_reference.py",
-                  "-k", "not test_reference_equals_simulator_example2 or ideal or implicit"],
+                  "-k", " or ".join([f"not {_MATRIX}", *_PURE_CASES])],
     "fuzz": ["tests/fta_hil/fuzz/test_fuzz.py"],
 }
 
@@ -193,10 +197,13 @@ _PURE_SUITES = {
 def test_the_pure_python_build_passes_the_hot_modules_own_tests(suite: str) -> None:
     """The fallback is a build too: the hot modules' own tests (codec against pymavlink,
     firmware against MicroPython, vehicle, reference, fuzzers) run again on pure Python (in a
-    child pytest on one core: ``-n 0``)."""
-    p = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-n", "0",
+    child pytest on one core: ``-n 0``; conftest.py checks the child's hot path is pure)."""
+    p = subprocess.run([sys.executable, "-m", "pytest", "-v", "-p", "no:cacheprovider", "-n", "0",
                         *_PURE_SUITES[suite]],
                        cwd=ROOT, env=accel.environ(True), capture_output=True, text=True, timeout=600,
                        check=False)
     assert p.returncode == 0, p.stdout[-3000:]
-    assert " passed" in p.stdout and " failed" not in p.stdout  # (conftest.py checks it is pure)
+    assert " PASSED" in p.stdout and " FAILED" not in p.stdout
+    if suite == "reference":  # the selection is the one intended, not an empty one
+        ran = sorted(re.findall(rf"{_MATRIX}\[([\w-]+)\] PASSED", p.stdout))
+        assert ran == sorted(_PURE_CASES), ran
