@@ -103,8 +103,13 @@ def _parallel(compiler: Any, jobs: int) -> None:
             return serial_compile(sources, *args, **kwargs)
         order = sorted(sources, key=lambda s: -os.path.getsize(s) if os.path.exists(s) else 0)
         with ThreadPoolExecutor(max_workers=jobs) as pool:
-            objs = pool.map(lambda s: serial_compile([s], *args, **kwargs), order)
-            done = dict(zip(order, objs, strict=True))
+            futures = [pool.submit(serial_compile, [s], *args, **kwargs) for s in order]
+            try:
+                done = {s: f.result() for s, f in zip(order, futures, strict=True)}
+            except BaseException:  # the first failure ends the build: nothing more is started
+                for f in futures:
+                    f.cancel()
+                raise
         return [obj for s in sources for obj in done[s]]
 
     compiler.spawn = spawn
