@@ -31,16 +31,20 @@ def _sim(a: argparse.Namespace) -> tuple[Any, int]:
 def _discrete(a: argparse.Namespace) -> tuple[Any, int]:
     from fta_hil.bench.discrete import discretisation_table, format_disc, format_quant, quantiser_table
 
+    # --quick: one period, the two ends of the consensus attitudes, one level count, and the
+    # quantisers at h = 5 ms for 4 s (their floors scale with h; reached by ~2 s)
     if a.quick:
-        rows = discretisation_table(periods=(1e-2, 1e-3), consensus=(None, 2.9))
+        rows = discretisation_table(periods=(1e-2,), consensus=(None, 2.9))
+        quant = quantiser_table(h=5e-3, duration=4.0, levels=(7,))
     else:
         rows = discretisation_table()
+        quant = quantiser_table()
     print("Example 2 (g = 1 rad/s) at a fixed period: residual = max disagreement over the "
           "last second; boundary layer width 10 g h")
     print(format_disc(rows))
     print()
-    print("Command quantisers (Example 2, h = 1 ms, full scale 2 rad/s)")
-    print(format_quant(quantiser_table(levels=(7,) if a.quick else (7, 15, 255))))
+    print(f"Command quantisers (Example 2, h = {quant[0].h * 1e3:g} ms, full scale 2 rad/s)")
+    print(format_quant(quant))
     return None, 0 if all(r.meets_target for r in rows if r.kind == "implicit") else 1
 
 

@@ -62,9 +62,11 @@ def test_example2_states_are_near_the_requested_attitude() -> None:
 
 
 def test_quantiser_floors() -> None:
-    # 3.5 s simulated: the floors are reached by ~2.2 s, and the residual is the last second's
-    rows = {(r.quantiser, r.kind): r for r in quantiser_table(levels=(7,), duration=3.5)}
-    h = 1e-3
+    # h = 5 ms, 4 s simulated (a quarter of the steps at 1 ms): the floors scale with h and are
+    # reached by ~2 s, and the residual is the last second's. Measured: int16 0.82 and
+    # levels(7) 2.40 of (resolution * h); at 1 ms, 3.5 s: the same within the bounds below
+    h = 5e-3
+    rows = {(r.quantiser, r.kind): r for r in quantiser_table(h=h, levels=(7,), duration=4.0)}
     assert rows[("none", "implicit")].residual < 1e-12
     assert rows[("float32", "implicit")].residual < 1e-12  # relative rounding: no floor
     q = rows[("int16", "implicit")]
