@@ -32,7 +32,7 @@ import math
 import struct
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, BinaryIO, ClassVar, Protocol
+from typing import Any, BinaryIO, ClassVar, NamedTuple, Protocol
 
 from pymavlink.dialects.v20 import common as mav2
 
@@ -56,6 +56,7 @@ from firmware_model.params import PARAMS, ParamStore, check_value, param_index
 __all__ = [
     "TYPE_MASK_BODY_RATES",
     "MavlinkVehicle",
+    "ParamChange",
     "RateSetpoint",
     "VehiclePorts",
     "VehicleState",
@@ -119,6 +120,21 @@ class RateSetpoint:
     count: int = 0
 
 
+class ParamChange(NamedTuple):
+    """A PARAM_SET the vehicle accepted (what ``on_param_set`` is called with): the parameter,
+    its value before and after, the vehicle's time when it took it (s, as given to ``poll``),
+    the link it came on (``"gcs"`` or ``"offboard"``) and the sender's system and component
+    ids (from the MAVLink frame). A NamedTuple: immutable, and plain under mypyc."""
+
+    name: str
+    old: float
+    new: float
+    time_s: float
+    link: str
+    sender_sysid: int
+    sender_compid: int
+
+
 @dataclass
 class Counters:
     received: int = 0
@@ -167,7 +183,7 @@ class MavlinkVehicle:
         signing_key: bytes | None = None,
         tlog: BinaryIO | None = None,
         wall_clock_us: Callable[[], int] | None = None,
-        on_param_set: Callable[[str, float], None] | None = None,
+        on_param_set: Callable[[ParamChange], None] | None = None,
         stream_links: tuple[str, ...] = ("offboard", "gcs"),
     ) -> None:
         if isinstance(sysid, bool) or not isinstance(sysid, int) or not 1 <= sysid <= 255:
@@ -594,16 +610,19 @@ class MavlinkVehicle:
             value = raw
         try:
             check_value(name, value)
+            old = self.params.values[k]
             self.params.set(name, value)
             self.counters.params_set += 1
-            if self._param_hook is not None:
-                self._param_hook(name, value)
         except (KeyError, ValueError):
             self.counters.params_rejected += 1
             row = PARAMS[k]
             # STATUSTEXT holds 50 characters: name, value and the allowed range, tersely
             self.statustext(mav2.MAV_SEVERITY_WARNING,
                             f"{name}={value:.6g} refused: [{row[3]:g},{row[4]:g}]"[:50])
+        else:  # outside the try: a failing hook is not a refused value
+            if self._param_hook is not None:
+                self._param_hook(ParamChange(name, old, self.params.values[k], now, link.name,
+                                             msg.get_srcSystem(), msg.get_srcComponent()))
         # PARAM_SET is always answered with the value now in force (unchanged on rejection)
         self._send(self._param_value(k))
 

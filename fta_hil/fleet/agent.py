@@ -11,7 +11,7 @@ from collections.abc import Callable
 from typing import Any, BinaryIO
 
 from bridge.mavlink.offboard import OffboardLink
-from bridge.mavlink.vehicle import MavlinkVehicle
+from bridge.mavlink.vehicle import MavlinkVehicle, ParamChange
 from bridge.mesh.base import StateMsg
 from firmware_model.controller import Controller
 from firmware_model.params import ParamStore
@@ -95,9 +95,11 @@ def realtime_chunk(chunk: list[Agent], k: int, h: float, ms: int,
 
 
 def build_agent(i: int, spec: FleetSpec, graph: Graph, tlog: BinaryIO | None, *,
-               signing_key: bytes | None = None) -> Agent:
+               signing_key: bytes | None = None,
+               on_param_set: Callable[[ParamChange], None] | None = None) -> Agent:
     """Plant + MAVLink vehicle + offboard link + firmware controller of agent ``i`` of
-    ``spec`` (an :class:`fta_hil.fleet.agent.Agent`)."""
+    ``spec`` (an :class:`fta_hil.fleet.agent.Agent`); ``on_param_set``: called with every
+    parameter change its vehicle accepts."""
     plant = Plant(tuple(spec.x0[i]))  # type: ignore[arg-type]
     store = ParamStore(spec.params[i])
     A = graph.adjacency
@@ -113,7 +115,8 @@ def build_agent(i: int, spec: FleetSpec, graph: Graph, tlog: BinaryIO | None, *,
     sysid = mavlink_address(i)[0]
     vehicle = MavlinkVehicle(sysid, ports, store, plant, tlog=tlog,
                              offboard_timeout=spec.offboard_timeout,
-                             stream_links=streams, signing_key=signing_key)
+                             stream_links=streams, signing_key=signing_key,
+                             on_param_set=on_param_set)
     try:
         offboard = OffboardLink(sysid, ports.offboard_remote, ports.offboard_local,
                                 signing_key=signing_key)

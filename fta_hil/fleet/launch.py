@@ -28,7 +28,7 @@ from contextlib import AbstractContextManager
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import TracebackType
-from typing import IO, Any
+from typing import IO, TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -40,7 +40,11 @@ from fta_hil.fleet.fault_plan import Faults, Kill, remaining_components
 from fta_hil.fleet.plant import Plant
 from fta_hil.fleet.spec import FleetSpec
 
-__all__ = ["FleetResult", "reference_for", "run_fleet", "split_agents"]
+if TYPE_CHECKING:
+    from fta_hil.core.theory import Verdict
+
+__all__ = ["FleetResult", "param_changes", "reference_for", "run_fleet", "split_agents",
+           "theorem_over_run"]
 
 Array = NDArray[np.float64]
 
@@ -444,14 +448,15 @@ def _results(launch: _Launch, wall: float, workers: int, compare: bool) -> Fleet
     """Merge, compare with the reference, summarise, and write the run's files."""
     spec, out, faults = launch.spec, launch.out, launch.faults
     q, omega, stats, latency, jitter = _merge(spec, launch.procs)
+    changes = param_changes(stats)
     eq = diff = None
     if compare and not faults.active:
-        ref = reference_for(spec)
+        ref = reference_for(spec, changes)
         # the same quaternion up to sign (a real-time run may differ by more than rounding)
         sgn = np.where(np.sum(ref * q, axis=-1, keepdims=True) < 0, -1.0, 1.0)
         diff = float(np.max(np.abs(ref - sgn * q)))
         eq = bool(np.array_equal(ref, q))
-    summary = _summary(spec, q, wall, stats, eq, diff, workers)
+    summary = _summary(spec, q, wall, stats, eq, diff, workers, changes)
     if faults.active:
         summary["faults"] = _fault_report(spec, faults, launch.kills_done, stats, launch.fleet_t0)
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
@@ -507,9 +512,11 @@ def _fault_report(spec: FleetSpec, faults: Faults, kills: dict[int, dict[str, An
     return rep
 
 
-def reference_for(spec: FleetSpec) -> Array:
+def reference_for(spec: FleetSpec, changes: Sequence[dict[str, Any]] = ()) -> Array:
     """The in-process reference's quaternions for ``spec`` under its wire model (MAVLink's
-    float32 attitudes and commands; the mesh backend's codec on neighbour states)."""
+    float32 attitudes and commands; the mesh backend's codec on neighbour states), with the
+    run's parameter ``changes`` (:func:`param_changes`) applied at the tick each was first in
+    force."""
     from firmware_model.params import ParamStore
     from fta_hil.fleet.reference import ReferenceFleet, WireModel
 
@@ -526,13 +533,90 @@ def reference_for(spec: FleetSpec) -> Array:
     fleet = ReferenceFleet.build(g, None, np.asarray(spec.x0), dt=spec.dt, stores=stores, wire=wire)
     out = np.empty((spec.steps + 1, g.n, 4))
     out[0] = fleet.q
+    due = sorted(changes, key=lambda c: int(c["tick"]))  # stable: the order they were taken
+    nxt = 0
     for k in range(spec.steps):
+        while nxt < len(due) and int(due[nxt]["tick"]) <= k:
+            ch = due[nxt]
+            stores[int(ch["agent"])].set(str(ch["name"]), float(ch["new"]))
+            nxt += 1
         fleet.step()
         out[k + 1] = fleet.q
     return out
 
 
 _REJECTIONS = ("unsigned_rejected", "bad_signature", "replayed")
+
+
+def param_changes(stats: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Every parameter change the workers' vehicles accepted during the run (see
+    :meth:`fta_hil.fleet.workers._Worker._param_changed`), in time order (then tick, then agent;
+    one vehicle's in the order it took them)."""
+    rows = [dict(c) for st in stats for c in st.get("param_changes", [])]
+    rows.sort(key=lambda c: (float(c["t_s"]), int(c["tick"]), int(c["agent"])))
+    return rows
+
+
+def param_refusals(stats: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The vehicles that refused a PARAM_SET (unknown name or value out of range), with how
+    many."""
+    vehicles = sorted((v for st in stats for v in st.get("vehicles", [])),
+                      key=lambda v: int(v["agent"]))
+    return [{"agent": int(v["agent"]), "sysid": int(v["sysid"]), "network": int(v["network"]),
+             "refused": int(v["params_refused"])}
+            for v in vehicles if int(v.get("params_refused", 0)) > 0]
+
+
+def _verdict_fields(v: Verdict) -> dict[str, Any]:
+    return {"summary": v.summary, "theorem1": v.theorem1, "theorem2": v.theorem2,
+            "bound": v.bound, "gain": v.gain, "n_lipschitz": v.n_lipschitz}
+
+
+def theorem_over_run(spec: FleetSpec, changes: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """What the theory (:func:`fta_hil.core.theory.assess` of ``Protocol.of_firmware``) says of
+    the parameters in force over the run, from ``x(0)``; marks each change with
+    ``alters_theorem`` (the verdict after it differs from the one before).
+
+    ``initial``: from the spec's parameters, valid until the first change that altered the
+    verdict (``valid_until_s``/``valid_until_tick``; None: for the whole run). ``final``: from
+    the parameters in force at the end, since the last such change (``valid_from_s``/
+    ``valid_from_tick``; 0: the initial verdict). ``run_bound``: a bound on the convergence
+    time for the run as it went, the largest of the bounds of the parameter sets in force (each
+    gives ``dV/dt <= -V(0)/bound`` while it is, with the same ball from Lemma 1); None unless
+    Theorem 1 held for every one of them."""
+    from fta_hil.core.protocols import Protocol
+    from fta_hil.core.theory import assess
+
+    g = spec.graph()
+    x0 = np.asarray(spec.x0)
+    params = [dict(p) for p in spec.params]
+    proto = Protocol.of_firmware(params)
+    verdicts = [assess(g, proto, x0)]
+    starts: list[dict[str, Any] | None] = [None]  # the change that started each verdict
+    for ch in changes:
+        params[int(ch["agent"])][str(ch["name"])] = float(ch["new"])
+        p = Protocol.of_firmware(params)
+        altered = False
+        if p != proto:
+            proto = p
+            v = assess(g, proto, x0)
+            if v != verdicts[-1]:
+                altered = True
+                verdicts.append(v)
+                starts.append(ch)
+        ch["alters_theorem"] = altered
+    initial = _verdict_fields(verdicts[0])
+    first = starts[1] if len(starts) > 1 else None
+    initial["valid_until_s"] = None if first is None else float(first["t_s"])
+    initial["valid_until_tick"] = None if first is None else int(first["tick"])
+    final = _verdict_fields(verdicts[-1])
+    last = starts[-1]
+    final["valid_from_s"] = 0.0 if last is None else float(last["t_s"])
+    final["valid_from_tick"] = 0 if last is None else int(last["tick"])
+    bounds = [v.bound for v in verdicts]
+    run_bound = None if any(b is None for b in bounds) else max(b for b in bounds if b is not None)
+    return {"changed": first is not None, "initial": initial, "final": final,
+            "run_bound": run_bound, "verdicts": len(verdicts)}
 
 
 def signing_summary(spec: FleetSpec, stats: list[dict[str, Any]]) -> dict[str, Any]:
@@ -555,17 +639,15 @@ def signing_summary(spec: FleetSpec, stats: list[dict[str, Any]]) -> dict[str, A
 
 
 def _summary(spec: FleetSpec, q: Array, wall: float, stats: list[dict[str, Any]],
-             eq: bool | None, diff: float | None, workers: int) -> dict[str, Any]:
-    from fta_hil.core.protocols import Protocol
-    from fta_hil.core.theory import assess
-
+             eq: bool | None, diff: float | None, workers: int,
+             changes: list[dict[str, Any]]) -> dict[str, Any]:
     x = so3.quat_log(q, libm=True)
     g = spec.graph()
     t = np.arange(spec.steps + 1, dtype=np.float64) * spec.dt
     dis = np.array([max_pairwise_disagreement(xk) for xk in x], dtype=np.float64)
     V = np.array([lyapunov_v(g, xk) for xk in x])
-    proto = Protocol.of_firmware(spec.params)
-    verdict = assess(g, proto, np.asarray(spec.x0))
+    theorem = theorem_over_run(spec, changes)
+    final, bound = theorem["final"], theorem["run_bound"]
     gmax = max(p["FTA_GAIN"] for p in spec.params)
     tol = 20.0 * spec.dt * gmax
     T = convergence_time(t, dis, tol)
@@ -594,11 +676,15 @@ def _summary(spec: FleetSpec, q: Array, wall: float, stats: list[dict[str, Any]]
         "agents": spec.n,
         "dt": spec.dt,
         "steps": spec.steps,
-        "theory": {"summary": verdict.summary, "theorem1": verdict.theorem1,
-                   "theorem2": verdict.theorem2, "bound": verdict.bound},
+        # the verdict for the parameters in force at the end (the spec's, when no change
+        # altered it); theorem: the initial and final verdicts and the bound for the run
+        "theory": {k: final[k] for k in ("summary", "theorem1", "theorem2", "bound")},
+        "theorem": theorem,
+        "param_changes": changes,
+        "param_refusals": param_refusals(stats),
         "tol": tol,
         "convergence_time": T,
-        "within_bound": None if verdict.bound is None or T is None else bool(T <= verdict.bound),
+        "within_bound": None if bound is None or T is None else bool(T <= bound),
         "initial_disagreement": float(dis[0]),
         "final_disagreement": float(dis[-1]),
         "final_V": float(V[-1]),

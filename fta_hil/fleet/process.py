@@ -182,6 +182,7 @@ def _run_and_save(w: LockstepWorker | RealtimeWorker, spec: FleetSpec, ids: list
              "mesh": getattr(w.bus, "counters", {}),
              "signing": spec.signing_key_file is not None,
              "vehicles": vehicle_counts(w.agents),
+             "param_changes": w.param_changes,
              "run_start_monotonic": run_start_monotonic,
              "compiled": bool(accel_status()["compiled"])}
     arrays: dict[str, Any] = {}

@@ -27,6 +27,7 @@ take a dead neighbour out of the sums at once.
 from __future__ import annotations
 
 import contextlib
+import functools
 import gc
 import math
 import select
@@ -38,6 +39,7 @@ from typing import Any, BinaryIO, Protocol, Self
 import numpy as np
 from numpy.typing import NDArray
 
+from bridge.mavlink.vehicle import ParamChange
 from fta_hil.errors import ConfigError, FleetError
 from fta_hil.fleet.agent import Agent, build_agent, realtime_chunk
 from fta_hil.fleet.spec import FleetSpec, load_signing_key, mavlink_address
@@ -82,6 +84,14 @@ class _Worker:
         self.bus = bus
         self.agents: list[Agent] = []
         self._tlogs: list[BinaryIO] = []
+        #: every parameter change the vehicles accepted, in the order taken (see
+        #: :meth:`_param_changed`)
+        self.param_changes: list[dict[str, Any]] = []
+        #: the first tick whose control step sees a change taken now: the tick loop sets it to
+        #: ``k`` while it reads the ground-station links at the start of tick ``k`` and to
+        #: ``k + 1`` after (a change taken later, on an offboard link, meets controllers that
+        #: have stepped already)
+        self._change_tick = 0
         key = load_signing_key(spec)
         try:
             for i in agent_ids:
@@ -90,7 +100,8 @@ class _Worker:
                     tlog_dir.mkdir(parents=True, exist_ok=True)
                     tl = open(tlog_dir / f"agent{i + 1}.tlog", "wb")  # noqa: SIM115 (closed in close())
                     self._tlogs.append(tl)
-                a = build_agent(i, spec, self.graph, tl, signing_key=key)
+                a = build_agent(i, spec, self.graph, tl, signing_key=key,
+                                on_param_set=functools.partial(self._param_changed, i))
                 self.agents.append(a)
                 bus.attach(i, a.neighbours)
         except Exception:
@@ -113,6 +124,16 @@ class _Worker:
         self.t_barrier = 0.0  # of which: waiting for the neighbours' states (lockstep)
         self.t_wait_mav = 0.0
         self.republished = 0
+
+    def _param_changed(self, i: int, ch: ParamChange) -> None:
+        """Record a change agent ``i``'s vehicle accepted: its time (s) and first tick in
+        force, who (agent, sysid, MAVLink network), what (name, old and new value), from whom
+        (the sender's sysid and compid) and on which link (gcs | offboard)."""
+        sysid, network = mavlink_address(i)
+        self.param_changes.append({
+            "t_s": ch.time_s, "tick": self._change_tick, "agent": i, "sysid": sysid,
+            "network": network, "name": ch.name, "old": ch.old, "new": ch.new, "link": ch.link,
+            "sender_sysid": ch.sender_sysid, "sender_compid": ch.sender_compid})
 
     def _gcs_ready(self) -> list[Agent]:
         return [self._gcs_of[fd] for fd, _ in self._gcs_poller.poll(0)]
@@ -219,8 +240,10 @@ class LockstepWorker(_Worker):
         t = k * h
         ms = self._ms(k)
         timeout = self.spec.peer_timeout
+        self._change_tick = k
         for a in self._gcs_ready():
             a.vehicle.poll(t, only="gcs")  # ground-station commands and parameter edits
+        self._change_tick = k + 1
         for a in self._order:
             a.vehicle.service(t)
             a.vehicle.send_attitude_quaternion(only="offboard")
@@ -419,8 +442,10 @@ class RealtimeWorker(_Worker):
         t = k * h
         now = time.perf_counter
         bus = self.bus
+        self._change_tick = k
         for a in self._gcs_ready():  # ground-station commands and parameter edits
             a.vehicle.poll(t, only="gcs")
+        self._change_tick = k + 1
         # neighbour states that arrived since the last tick, for every local agent at once (one
         # drain of the transport; a local neighbour's state of this tick is taken next tick)
         tm0 = now()
@@ -497,6 +522,7 @@ def vehicle_counts(agents: Sequence[Agent]) -> list[dict[str, Any]]:
                     "bad_frames": c.bad_frames, "unsigned_rejected": c.unsigned_rejected,
                     "bad_signature": c.bad_signature, "replayed": c.replayed,
                     "wrong_target": c.wrong_target, "setpoints": c.setpoints,
+                    "params_set": c.params_set, "params_refused": c.params_rejected,
                     "offboard": {"unsigned_rejected": o.unsigned_rejected,
                                  "bad_signature": o.bad_signature, "replayed": o.replayed,
                                  "bad_frames": o.bad}})
