@@ -240,7 +240,7 @@ def summary_rows(s: dict[str, Any], spec: FleetSpec, sc: Scenario,
         ("fleet", f"{spec.n} agents, {sc.graph.describe()}"),
         ("transport", f"{spec.transport}, {a.workers} worker(s), {spec.mode}, "
                       f"{a.rate:g} Hz, {a.discretisation}"),
-        ("theorem", s["theory"]["summary"]),
+        ("theorem", theorem_text(s)),
         ("measured T", "not within tol" if T is None else f"{T:.4g} s (tol {s['tol']:.3g} rad)"),
         ("final disagreement", f"{s['final_disagreement']:.3e} rad"),
         ("equals reference", "not compared" if s["max_abs_diff_to_reference"] is None else
@@ -278,6 +278,51 @@ def summary_rows(s: dict[str, Any], spec: FleetSpec, sc: Scenario,
             if not kr["remaining_graph_connected"]:
                 txt += f"; remaining graph DISCONNECTED: {kr['remaining_components']}"
             rows.append((f"agent {kr['agent']}", txt))
+    rows += param_rows(s)
+    return rows
+
+
+def theorem_text(s: dict[str, Any]) -> str:
+    """The verdict for the parameters in force at the end, and since when they were."""
+    th = s["theorem"]
+    if not th["changed"]:
+        return str(th["final"]["summary"])
+    fin = th["final"]
+    return (f"{fin['summary']} (the parameters at the end, from {fin['valid_from_s']:.4g} s, "
+            f"tick {fin['valid_from_tick']})")
+
+
+#: at most this many parameter changes get a row of the table (all are in summary.json)
+MAX_CHANGE_ROWS = 20
+
+
+def param_rows(s: dict[str, Any]) -> list[tuple[str, str]]:
+    """The table's rows for the parameters changed during the run: the verdict from the
+    initial parameters and until when it held, the bound for the run, each change (time, first
+    tick in force, vehicle, name, old -> new, sender, link) and the refusals per vehicle."""
+    rows: list[tuple[str, str]] = []
+    th = s["theorem"]
+    if th["changed"]:
+        ini, rb = th["initial"], th["run_bound"]
+        rows.append(("theorem, initial", f"{ini['summary']} (the spec's parameters, until "
+                                         f"{ini['valid_until_s']:.4g} s, tick {ini['valid_until_tick']})"))
+        rows.append(("bound for the run", "none" if rb is None else f"T <= {rb:.4g} s"))
+
+    def who(c: dict[str, Any]) -> str:
+        return f"vehicle {c['sysid']}" + (f" (network {c['network']})" if c["network"] else "")
+
+    changes = s["param_changes"]
+    for c in changes[:MAX_CHANGE_ROWS]:
+        rows.append(("param change",
+                     f"{c['t_s']:.4g} s (tick {c['tick']}): {who(c)} {c['name']} {c['old']:.6g} -> "
+                     f"{c['new']:.6g} from {c['sender_sysid']}/{c['sender_compid']} on {c['link']}"
+                     + ("" if c["alters_theorem"] else " (theorem unchanged)")))
+    if len(changes) > MAX_CHANGE_ROWS:
+        rows.append(("param change", f"... and {len(changes) - MAX_CHANGE_ROWS} more "
+                                     "(summary.json: param_changes)"))
+    if s["param_refusals"]:
+        rows.append(("params refused", ", ".join(f"{who(r)}: {r['refused']}"
+                                                 for r in s["param_refusals"])))
     return rows
 
 
