@@ -105,7 +105,7 @@ def _fleet_verdict(w: Any, spec: Any, rep: TargetReport) -> None:
     from fta_hil.fleet.launch import reference_for
 
     q = w.q
-    ref = reference_for(spec)
+    ref = reference_for(spec, w.param_changes)  # any fuzzed PARAM_SET accepted, at its tick
     equal = bool(np.array_equal(q, ref))
     x = so3.quat_log(q, libm=True)
     dis0 = max_pairwise_disagreement(x[0])
