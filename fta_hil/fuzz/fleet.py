@@ -31,7 +31,9 @@ def fuzz_fleet(ticks: int, seed: int, *, per_tick: int = 4) -> TargetReport:
     rng = random.Random(f"fleet/{seed}")
     sc = build_scenario("paper-global")
     proto = sc.protocol.with_discretisation(Discretisation("implicit"))
-    spec = spec_from_scenario(sc, duration=ticks * 0.01, dt=0.01, ports=PortPlan.free(3, seed=seed),
+    # the ports are not part of what the seed reproduces: two runs of one seed side by side
+    # (the test suite's two processes) must not pick the same ones
+    spec = spec_from_scenario(sc, duration=ticks * 0.01, dt=0.01, ports=PortPlan.free(3),
                               protocol=proto, tlog=False)
     bus = LoopbackBus(LoopbackHub())
     sender = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
