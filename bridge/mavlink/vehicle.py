@@ -28,6 +28,7 @@ is due at time ``t`` (simulated or wall-clock seconds; the vehicle has no clock 
 
 from __future__ import annotations
 
+import array
 import math
 import struct
 from collections.abc import Callable
@@ -52,6 +53,7 @@ from bridge.mavlink.extra import PROTOCOL_VERSION_ID, ProtocolVersion
 from bridge.mavlink.signing import SignatureVerdict, SignatureVerifier, WallClockSigning
 from bridge.net import Endpoint, UdpLink
 from firmware_model.params import PARAMS, ParamStore, check_value, param_index
+from firmware_model.so3lite import rotvec_to_quat
 
 __all__ = [
     "TYPE_MASK_BODY_RATES",
@@ -228,6 +230,8 @@ class MavlinkVehicle:
                     lk for lk in self.links if (only is None or lk.name == only)
                     and (not streaming or lk.name in stream_links))
         self._due_min = min(self._next_due.values())  # earliest due of any enabled stream
+        self._relay_q = array.array("d", [1.0, 0.0, 0.0, 0.0])  # relay_state's scratch
+        self._relay_seq: dict[int, int] = {}  # relay_state: sequence number per relayed system
 
     def _new_mav(self, link_id: int) -> Any:
         m = mav2.MAVLink(None, srcSystem=self.sysid, srcComponent=_COMP)
@@ -304,6 +308,35 @@ class MavlinkVehicle:
             seq = link.seq
             link.seq = (seq + 1) & 0xFF
             self._put(link, encode_attitude_quaternion(seq, sysid, _COMP, ms, w, x, y, z, p, q, r))
+
+    def relay_state(self, sysid: int, time_boot_ms: int, x0: float, x1: float, x2: float) -> None:
+        """Forward another system's state on the offboard link as a MAVLink router forwards the
+        systems it hears over a mesh radio: ATTITUDE_QUATERNION from ``sysid`` (component 1),
+        stamped ``time_boot_ms``, its quaternion the rotation vector ``x`` (rad) through the
+        firmware's own exp (:func:`firmware_model.so3lite.rotvec_to_quat`), sent as float32;
+        body rates 0 (the mesh carries none). For an external controller's neighbours
+        (docs/hil.md); each relayed system has its own sequence numbers."""
+        if isinstance(sysid, bool) or not isinstance(sysid, int) or not 1 <= sysid <= 255:
+            raise ValueError(f"relayed sysid = {sysid!r}; allowed: integer in [1, 255]")
+        qb = self._relay_q
+        rotvec_to_quat(x0, x1, x2, qb, 0)
+        ms = time_boot_ms & 0xFFFFFFFF
+        seq = self._relay_seq.get(sysid, 0)
+        self._relay_seq[sysid] = (seq + 1) & 0xFF
+        if self._signing_key is not None:
+            mav = self.offboard.mav
+            own = mav.srcSystem
+            mav.srcSystem = sysid
+            try:
+                mav.seq = seq
+                buf = mav.attitude_quaternion_encode(ms, qb[0], qb[1], qb[2], qb[3], 0.0, 0.0,
+                                                     0.0).pack(mav)
+            finally:
+                mav.srcSystem = own
+            self._put(self.offboard, buf)
+            return
+        self._put(self.offboard, encode_attitude_quaternion(seq, sysid, _COMP, ms, qb[0], qb[1],
+                                                            qb[2], qb[3], 0.0, 0.0, 0.0))
 
     def send_attitude(self) -> None:
         w, x, y, z = self.state.attitude()

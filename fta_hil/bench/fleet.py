@@ -96,7 +96,8 @@ def tick_breakdown(n: int, ticks: int, how: str) -> dict[str, float]:
 
 def _frames_sent(w: Any) -> int:
     """MAVLink frames the worker's vehicles and offboard links have sent (or tried to)."""
-    return sum(a.vehicle.counters.sent + a.offboard.udp.sent + a.offboard.udp.send_errors
+    return sum(a.vehicle.counters.sent
+               + (a.offboard.udp.sent + a.offboard.udp.send_errors if a.offboard else 0)
                for a in w.agents)
 
 

@@ -162,7 +162,8 @@ def measure_split_latency(spec: FleetSpec, *, seconds: float = 3.0) -> dict[str,
             g = spec.graph()
             for i in range(spec.n):
                 a = build_agent(i, spec, g, None)
-                a.offboard.close()  # the controller side owns that port
+                if a.offboard is not None:
+                    a.offboard.close()  # the controller side owns that port
                 agents.append(a)
             child = subprocess.Popen(
                 [sys.executable, "-m", "fta_hil.bench.split", "--spec", str(spec_path), "--ready",

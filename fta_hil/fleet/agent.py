@@ -1,5 +1,10 @@
 """One agent of a worker, and the real-time tick's per-agent chain over a chunk of agents.
 
+An *external* agent (``spec.external``, docs/hil.md) has its plant and vehicle but no offboard
+link: its controller is a program outside the fleet on 127.0.0.1:14540+i. Its firmware
+controller is kept unstepped, only to turn the vehicle's own sample into the ``x_i`` its
+neighbours get (:func:`own_state`), the bits the in-fleet controller would have published.
+
 Part of the compiled hot path (:mod:`bridge.accel`): from here the calls into the vehicle, the
 offboard link, the plant and the firmware are direct calls between compiled modules. The
 workers (:mod:`fta_hil.fleet.workers`) build the agents (:func:`build_agent`) and schedule the ticks.
@@ -7,6 +12,7 @@ workers (:mod:`fta_hil.fleet.workers`) build the agents (:func:`build_agent`) an
 
 from __future__ import annotations
 
+import struct
 from collections.abc import Callable
 from typing import Any, BinaryIO
 
@@ -19,15 +25,20 @@ from fta_hil.core.graphs import Graph
 from fta_hil.fleet.plant import Plant
 from fta_hil.fleet.spec import FleetSpec, mavlink_address
 
-__all__ = ["Agent", "build_agent", "realtime_chunk"]
+__all__ = ["Agent", "build_agent", "build_controller", "external_tick", "own_state",
+           "realtime_chunk", "relay_states"]
+
+_F32X4 = struct.Struct("<4f")
 
 
 class Agent:
     """Plant + MAVLink vehicle + offboard link + firmware controller of agent ``i`` (built by
-    :func:`build_agent`)."""
+    :func:`build_agent`); an external agent (``offboard`` None) has no offboard link, and its
+    controller is never stepped."""
 
     def __init__(self, i: int, plant: Plant, store: ParamStore, ctrl: Controller,
-                 vehicle: MavlinkVehicle, offboard: OffboardLink, neighbours: list[int]) -> None:
+                 vehicle: MavlinkVehicle, offboard: OffboardLink | None,
+                 neighbours: list[int]) -> None:
         self.i = i
         self.plant = plant
         self.store = store
@@ -35,10 +46,54 @@ class Agent:
         self.vehicle = vehicle
         self.offboard = offboard
         self.neighbours = neighbours
+        self.external = offboard is None
+        #: external: the MAVLink system id of each neighbour (what its relayed states come from)
+        self.neighbour_sysids = [mavlink_address(j)[0] for j in neighbours]
+        #: external: the neighbours' states relayed with the current sample (re-sent with it)
+        self.relayed: list[tuple[int, float, float, float]] = []
 
     def close(self) -> None:
-        self.offboard.close()
+        if self.offboard is not None:
+            self.offboard.close()
         self.vehicle.close()
+
+
+def own_state(a: Agent) -> tuple[float, float, float]:
+    """An external agent's ``x_i`` for its neighbours: its vehicle's own attitude as the sample
+    carries it (float32) through the firmware's ``set_attitude``, exactly what an in-fleet
+    controller takes from that sample and publishes."""
+    w, x, y, z = _F32X4.unpack(_F32X4.pack(*a.vehicle.state.attitude()))
+    ctrl = a.ctrl
+    ctrl.set_attitude(w, x, y, z)
+    xv = ctrl.x
+    return (xv[0], xv[1], xv[2])
+
+
+def relay_states(a: Agent, ms: int, states: list[tuple[int, float, float, float]]) -> None:
+    """Send an external agent's neighbours' states ``(agent, x0, x1, x2)`` on its offboard
+    link, each as that neighbour's ATTITUDE_QUATERNION stamped ``ms``; kept for re-sending."""
+    v = a.vehicle
+    for j, x0, x1, x2 in states:
+        v.relay_state(mavlink_address(j)[0], ms, x0, x1, x2)
+    a.relayed = states
+
+
+def external_tick(a: Agent, k: int, h: float, ms: int, heard: list[StateMsg]
+                  ) -> tuple[tuple[float, float, float], tuple[float, float, float, float],
+                             tuple[float, float, float]]:
+    """Real time, an external agent's tick ``k``: its vehicle takes what arrived on the offboard
+    link (the newest setpoint is applied now), its plant advances ``h``, the neighbour states
+    heard this tick are relayed and then the sample stamped ``ms`` goes out (so a controller
+    that steps on its own sample has them). Returns the applied rates, the new attitude and
+    the agent's state for the mesh."""
+    v = a.vehicle
+    v.poll(k * h, only="offboard")
+    w = v.applied_rates()
+    a.plant.step(h, w)
+    v.service(k * h + h)
+    relay_states(a, ms, [(m.sender, m.x[0], m.x[1], m.x[2]) for m in heard])
+    v.send_attitude_quaternion(only="offboard")
+    return w, a.plant.q, own_state(a)
 
 
 def realtime_chunk(chunk: list[Agent], k: int, h: float, ms: int,
@@ -67,6 +122,7 @@ def realtime_chunk(chunk: list[Agent], k: int, h: float, ms: int,
         sent[r] = now()
     for a in chunk:  # the controllers: newest sample and neighbour states, a step, the answer
         off = a.offboard
+        assert off is not None  # external agents tick in external_tick
         sample = off.take(ms)
         ctrl = a.ctrl
         if sample is not None:
@@ -94,18 +150,29 @@ def realtime_chunk(chunk: list[Agent], k: int, h: float, ms: int,
     return nl
 
 
-def build_agent(i: int, spec: FleetSpec, graph: Graph, tlog: BinaryIO | None, *,
-               signing_key: bytes | None = None) -> Agent:
-    """Plant + MAVLink vehicle + offboard link + firmware controller of agent ``i`` of
-    ``spec`` (an :class:`fta_hil.fleet.agent.Agent`)."""
-    plant = Plant(tuple(spec.x0[i]))  # type: ignore[arg-type]
+def build_controller(i: int, spec: FleetSpec, graph: Graph | None = None
+                     ) -> tuple[Controller, ParamStore, list[int]]:
+    """Agent ``i``'s firmware controller as the fleet builds it (its parameter table, its
+    neighbours with their edge weights), its parameter store and its neighbours; what an
+    external controller builds to be the fleet's own (``examples/firmware_over_mavlink.py``)."""
+    g = graph if graph is not None else spec.graph()
     store = ParamStore(spec.params[i])
-    A = graph.adjacency
+    A = g.adjacency
     nbrs = A.indices[A.indptr[i] : A.indptr[i + 1]]
     neighbours = [int(j) for j in nbrs]
     ctrl = Controller(i, store, capacity=max(1, len(neighbours)))
     for j, w in zip(neighbours, A.data[A.indptr[i] : A.indptr[i + 1]], strict=True):
         ctrl.add_neighbour(j, float(w))
+    return ctrl, store, neighbours
+
+
+def build_agent(i: int, spec: FleetSpec, graph: Graph, tlog: BinaryIO | None, *,
+               signing_key: bytes | None = None) -> Agent:
+    """Plant + MAVLink vehicle + offboard link + firmware controller of agent ``i`` of
+    ``spec`` (an :class:`fta_hil.fleet.agent.Agent`); an agent of ``spec.external`` gets no
+    offboard link (its controller is outside the fleet)."""
+    plant = Plant(tuple(spec.x0[i]))  # type: ignore[arg-type]
+    ctrl, store, neighbours = build_controller(i, spec, graph)
     ports = spec.ports.vehicle(i)
     # telemetry streams go to the ground station; the offboard link carries the controller's
     # ATTITUDE_QUATERNION every tick (and HEARTBEAT, as every link)
@@ -114,6 +181,8 @@ def build_agent(i: int, spec: FleetSpec, graph: Graph, tlog: BinaryIO | None, *,
     vehicle = MavlinkVehicle(sysid, ports, store, plant, tlog=tlog,
                              offboard_timeout=spec.offboard_timeout,
                              stream_links=streams, signing_key=signing_key)
+    if i in spec.external:
+        return Agent(i, plant, store, ctrl, vehicle, None, neighbours)
     try:
         offboard = OffboardLink(sysid, ports.offboard_remote, ports.offboard_local,
                                 signing_key=signing_key)

@@ -396,9 +396,57 @@ def run_fleet(spec: FleetSpec, out: Path, *, workers: int = 1, timeout: float | 
     limit = timeout if timeout is not None else 120.0 + spec.steps * spec.n * 2e-3
     launch = _Launch(spec, out, spec_path, blocks, faults, mesh_args, router_port, limit)
     t0 = time.perf_counter()
-    launch.run(on_start)
+    try:
+        launch.run(on_start)
+    except FleetError as e:
+        _failed_results(launch, time.perf_counter() - t0, workers, e)
+        raise
     wall = time.perf_counter() - t0
     return _results(launch, wall, workers, compare)
+
+
+def _failed_results(launch: _Launch, wall: float, workers: int, error: FleetError) -> None:
+    """A run that failed keeps what it did: every lockstep worker writes the ticks it completed
+    (also when the launcher stops it), and the fleet's trajectory is the ticks all of them
+    completed; ``summary.json`` says the run failed, with the error, and whether those ticks
+    equal the reference."""
+    spec, out = launch.spec, launch.out
+    parts: list[tuple[list[int], Any, dict[str, Any]]] = []
+    for p in launch.procs:
+        if p.role != "worker" or not p.result.exists():
+            continue
+        try:
+            z = np.load(p.result)
+            st = json.loads(str(z["stats"]))
+            parts.append((p.agents, z, st))
+        except (OSError, ValueError, KeyError):
+            continue  # a worker killed while it wrote its result
+    covered = {i for agents, _, _ in parts for i in agents}
+    done = min([int(st.get("ticks_done", 0)) for _, _, st in parts]
+               + ([0] if len(covered) < spec.n else []))
+    q = np.empty((done + 1, spec.n, 4))
+    omega = np.zeros((done, spec.n, 3))
+    for i in range(spec.n):
+        q[:, i] = Plant(tuple(spec.x0[i])).q  # type: ignore[arg-type]
+    for agents, z, _ in parts:
+        q[:, agents] = z["q"][:done + 1]
+        omega[:, agents] = z["omega"][:done]
+    errors = [st["error"] for _, _, st in parts if st.get("error") and "SIGTERM" not in st["error"]]
+    ref = reference_for(spec, steps=done) if spec.mode == "lockstep" else None
+    summary: dict[str, Any] = {
+        "failed": True,
+        "error": errors[0] if errors else str(error),
+        "mode": spec.mode, "transport": spec.transport, "workers": workers, "agents": spec.n,
+        "external": list(spec.external), "dt": spec.dt, "steps": spec.steps,
+        "ticks_done": done,
+        "equal_to_reference": None if ref is None else bool(np.array_equal(ref, q)),
+        "max_abs_diff_to_reference": None if ref is None else float(np.max(np.abs(ref - q))),
+        "wall_time_s": wall,
+        "workers_stats": [st for _, _, st in parts],
+    }
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    np.savez_compressed(out / "trajectory.npz", q=q, omega=omega,
+                        x=so3.quat_log(q, libm=True), t=np.arange(done + 1) * spec.dt)
 
 
 def _merge(spec: FleetSpec, procs: list[_Proc]
@@ -507,9 +555,10 @@ def _fault_report(spec: FleetSpec, faults: Faults, kills: dict[int, dict[str, An
     return rep
 
 
-def reference_for(spec: FleetSpec) -> Array:
-    """The in-process reference's quaternions for ``spec`` under its wire model (MAVLink's
-    float32 attitudes and commands; the mesh backend's codec on neighbour states)."""
+def reference_for(spec: FleetSpec, steps: int | None = None) -> Array:
+    """The in-process reference's quaternions for ``spec`` (its first ``steps`` ticks; default
+    all) under its wire model (MAVLink's float32 attitudes and commands; the mesh backend's
+    codec on neighbour states; the relay to external controllers)."""
     from firmware_model.params import ParamStore
     from fta_hil.fleet.reference import ReferenceFleet, WireModel
 
@@ -522,11 +571,12 @@ def reference_for(spec: FleetSpec) -> Array:
         assert rt is not None
         return rt((a, b, c))
 
-    wire = WireModel.mavlink(roundtrip if rt is not None else None)
+    wire = WireModel.mavlink(roundtrip if rt is not None else None, relayed_to=spec.external)
     fleet = ReferenceFleet.build(g, None, np.asarray(spec.x0), dt=spec.dt, stores=stores, wire=wire)
-    out = np.empty((spec.steps + 1, g.n, 4))
+    n_steps = spec.steps if steps is None else steps
+    out = np.empty((n_steps + 1, g.n, 4))
     out[0] = fleet.q
-    for k in range(spec.steps):
+    for k in range(n_steps):
         fleet.step()
         out[k + 1] = fleet.q
     return out
@@ -588,10 +638,13 @@ def _summary(spec: FleetSpec, q: Array, wall: float, stats: list[dict[str, Any]]
                     "SET_ATTITUDE_TARGET received by the vehicle (same worker)",
         }
     return {
+        "failed": False,
         "mode": spec.mode,
         "transport": spec.transport,
         "workers": workers,
         "agents": spec.n,
+        # agents whose controller ran outside the fleet (docs/hil.md)
+        "external": list(spec.external),
         "dt": spec.dt,
         "steps": spec.steps,
         "theory": {"summary": verdict.summary, "theorem1": verdict.theorem1,

@@ -3,7 +3,9 @@
 Runs agents ``A..B`` of the fleet spec in lockstep over the spec's transport and writes their
 trajectory (``q``, ``omega``) and timing to ``R`` (``.npz``; in real time also the raw
 ``latency`` and ``jitter`` samples, s). Exits 0 on success, 2 on bad
-input, 3 when the fleet cannot proceed (a peer never answered).
+input, 3 when the fleet cannot proceed (a peer or an external controller never answered; a
+lockstep worker then still writes ``R`` with the ticks it completed, its statistics saying
+``error`` and ``ticks_done``, and so it does when the launcher stops it with SIGTERM).
 """
 
 from __future__ import annotations
@@ -11,6 +13,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import signal
 import sys
 import time
 from pathlib import Path
@@ -170,7 +173,19 @@ def _run_and_save(w: LockstepWorker | RealtimeWorker, spec: FleetSpec, ids: list
     t_run = time.perf_counter()
     run_start_monotonic = time.monotonic()  # comparable across processes (Linux)
     cpu0 = time.thread_time()
-    w.run()
+    error: FleetError | None = None
+    if isinstance(w, LockstepWorker):
+        # a lockstep run that cannot go on (a controller never answered, the launcher stopped
+        # it after another worker failed) keeps the ticks it has done: saved, then re-raised
+        previous = signal.signal(signal.SIGTERM, _stopped)
+        try:
+            w.run()
+        except FleetError as e:
+            error = e
+        finally:
+            signal.signal(signal.SIGTERM, previous)
+    else:
+        w.run()
     t_end = time.perf_counter()
     stats = {"agents": ids, "setup_s": t_run - t0, "run_s": t_end - t_run,
              # CPU time of the loop's thread (not Zenoh's): with idle "spin" about run_s, with
@@ -192,8 +207,25 @@ def _run_and_save(w: LockstepWorker | RealtimeWorker, spec: FleetSpec, ids: list
         arrays = _per_tick(w)
         # the raw samples behind the timing statistics (for the plots)
         arrays["latency"] = np.asarray(w.latency, dtype=np.float64)
+    if error is not None:
+        assert isinstance(w, LockstepWorker)
+        done = w.tick  # ticks completed: rows q[0 .. done], omega[0 .. done - 1]
+        stats["error"] = str(error)
+        stats["ticks_done"] = done
+        arrays.update(q=w.q[:done + 1], omega=w.omega[:done], stats=json.dumps(stats, default=str))
+        np.savez(result, **arrays)
+        raise error
+    stats["ticks_done"] = spec.steps
     arrays.update(q=w.q, omega=w.omega, stats=json.dumps(stats, default=str))
     np.savez(result, **arrays)
+
+
+class _StoppedError(FleetError):
+    """SIGTERM during a lockstep run: the launcher stops this worker (another one failed)."""
+
+
+def _stopped(signum: int, frame: object) -> None:
+    raise _StoppedError("stopped by the launcher (SIGTERM) while running")
 
 
 def _serve(a: argparse.Namespace) -> None:

@@ -12,7 +12,9 @@ controller steps, and every plant advances one base period under the command it 
 
 from __future__ import annotations
 
+import array
 import math
+import struct
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
@@ -22,13 +24,16 @@ from numpy.typing import NDArray
 from firmware_model import laws as fwl
 from firmware_model import params as fwp
 from firmware_model.controller import Controller
+from firmware_model.so3lite import quat_to_rotvec, rotvec_to_quat
 from fta_hil.core import so3
 from fta_hil.core.graphs import Graph
 from fta_hil.core.protocols import Protocol
 from fta_hil.errors import ConfigError
 from fta_hil.sim.engine import _plant_step
 
-__all__ = ["ReferenceFleet", "WireModel", "params_for_agent", "run_reference"]
+__all__ = ["ReferenceFleet", "WireModel", "params_for_agent", "relay_roundtrip", "run_reference"]
+
+_F32X4 = struct.Struct("<4f")
 
 Array = NDArray[np.float64]
 
@@ -78,16 +83,31 @@ def params_for_agent(protocol: Protocol, i: int, *, base_hz: float, rate_div: in
 class WireModel:
     """What the links between plant, controller and neighbours do to the numbers, so the
     reference can reproduce a networked fleet bit for bit: MAVLink carries attitudes and rate
-    setpoints as float32; a mesh may quantise neighbour states (CAN: int16 counts)."""
+    setpoints as float32; a mesh may quantise neighbour states (CAN: int16 counts); an external
+    controller (agents ``relayed_to``) gets its neighbours' states, as its worker received them,
+    relayed on its offboard link as ATTITUDE_QUATERNION (:func:`relay_roundtrip`)."""
 
     attitude_f32: bool = False
     command_f32: bool = False
     state_roundtrip: Callable[[float, float, float], tuple[float, float, float]] | None = None
+    relayed_to: frozenset[int] = frozenset()
 
     @classmethod
     def mavlink(cls, state_roundtrip: Callable[[float, float, float], tuple[float, float, float]]
-                | None = None) -> WireModel:
-        return cls(True, True, state_roundtrip)
+                | None = None, *, relayed_to: Sequence[int] = ()) -> WireModel:
+        return cls(True, True, state_roundtrip, frozenset(relayed_to))
+
+
+def relay_roundtrip(x0: float, x1: float, x2: float) -> tuple[float, float, float]:
+    """What an external controller takes from a neighbour's relayed state ``x`` (rad): the
+    firmware's exp (:func:`firmware_model.so3lite.rotvec_to_quat`), float32 on the wire, the
+    firmware's log (:func:`firmware_model.so3lite.quat_to_rotvec`, as ``set_attitude``)."""
+    q = array.array("d", [0.0] * 4)
+    rotvec_to_quat(x0, x1, x2, q, 0)
+    w, a, b, c = _F32X4.unpack(_F32X4.pack(q[0], q[1], q[2], q[3]))
+    out = array.array("d", [0.0] * 3)
+    quat_to_rotvec(w, a, b, c, out, 0)
+    return out[0], out[1], out[2]
 
 
 def _f32(v: float) -> float:
@@ -151,8 +171,10 @@ class ReferenceFleet:
             x0, x1, x2 = c.x[0], c.x[1], c.x[2]
             if rt is not None:
                 x0, x1, x2 = rt(x0, x1, x2)
+            relayed = relay_roundtrip(x0, x1, x2) if wire.relayed_to else (x0, x1, x2)
             for j in A.indices[A.indptr[i] : A.indptr[i + 1]]:
-                ctrls[int(j)].table.update(i, x0, x1, x2, k)
+                y0, y1, y2 = relayed if int(j) in wire.relayed_to else (x0, x1, x2)
+                ctrls[int(j)].table.update(i, y0, y1, y2, k)
         omega = np.array([list(c.step(k)) for c in ctrls])
         if wire.command_f32:
             omega = omega.astype(np.float32).astype(np.float64)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import itertools
 import json
+import math
 from dataclasses import dataclass, field
 from typing import Any, ClassVar, Literal
 
@@ -163,10 +164,21 @@ class FleetSpec:
     #: MAVLink 2 signing: the key file (see :mod:`bridge.mavlink.signing`; the key itself never goes
     #: into the spec); None: unsigned
     signing_key_file: str | None = None
+    #: agents whose controller is a program outside the fleet (docs/hil.md): their vehicles keep
+    #: streaming to 127.0.0.1:14540+i, where the fleet binds nothing, and relay the neighbours'
+    #: states there as MAVLink
+    external: list[int] = field(default_factory=list)
+    #: lockstep: how long (s) a vehicle waits for its external controller's answer to one
+    #: sample (re-sending the sample meanwhile) before the run fails naming agent and tick
+    external_timeout: float = 30.0
 
     def __post_init__(self) -> None:
         if not isinstance(self.transport, str) or self.transport not in MESH_BACKENDS:
             raise ConfigError("transport", self.transport, one_of(MESH_BACKENDS))
+        check_external(self.external, self.n)
+        t = self.external_timeout
+        if isinstance(t, bool) or not isinstance(t, (int, float)) or not (0 < t < math.inf):
+            raise ConfigError("external_timeout", t, "a finite number of seconds > 0")
 
     @property
     def mesh(self) -> MeshBackend:
@@ -187,6 +199,46 @@ class FleetSpec:
         d["ports"] = PortPlan(**d["ports"])
         d["edges"] = [tuple(e) for e in d["edges"]]
         return cls(**d)
+
+
+def check_external(agents: object, n: int, field: str = "external") -> list[int]:
+    """``agents`` as a list of distinct agent indices in ``0 .. n-1`` (the external agents), or a
+    :class:`ConfigError` naming ``field``, the value and what is allowed."""
+    allowed = f"distinct agent indices in 0 .. {n - 1}"
+    if not isinstance(agents, (list, tuple)) or not all(
+            isinstance(i, int) and not isinstance(i, bool) for i in agents):
+        raise ConfigError(field, agents, f"a list of {allowed}")
+    for i in agents:
+        if not 0 <= i < n:
+            raise ConfigError(field, agents, allowed, f"agent {i} is out of range: the fleet has "
+                              f"{n} agents")
+    dup = sorted({i for i in agents if list(agents).count(i) > 1})
+    if dup:
+        raise ConfigError(field, agents, allowed, f"agent {dup[0]} is named twice")
+    return [int(i) for i in agents]
+
+
+def parse_agent_set(text: str, n: int, field: str = "--external") -> list[int]:
+    """Agents named as on the command line: ``all``, or a comma list of ``A`` and ``A-B``
+    (0-based, inclusive), e.g. ``1``, ``0,2``, ``0-3``; sorted. Out-of-range, repeated and
+    malformed entries are a :class:`ConfigError` naming ``field``."""
+    t = text.strip()
+    if t == "all":
+        return list(range(n))
+    syntax = f"all, or a comma list of A and A-B (0-based agent indices in 0 .. {n - 1})"
+    ids: list[int] = []
+    for part in t.split(","):
+        lo, dash, hi = part.strip().partition("-")
+        try:
+            a = int(lo)
+            b = int(hi) if dash else a
+        except ValueError:
+            raise ConfigError(field, text, syntax, f"{part.strip()!r} is not A or A-B") from None
+        if a < 0 or b < a:
+            raise ConfigError(field, text, syntax, f"{part.strip()!r} is not A or A-B with "
+                              "0 <= A <= B")
+        ids.extend(range(a, b + 1))
+    return sorted(check_external(ids, n, field))
 
 
 def load_signing_key(spec: FleetSpec) -> bytes | None:
@@ -210,7 +262,9 @@ def spec_from_scenario(sc: Any, *, duration: float | None = None, dt: float | No
                        tlog: bool = True, speed_factor: float = 0.0,
                        idle: Literal["sleep", "spin"] = "sleep",
                        faults: dict[str, Any] | None = None,
-                       signing_key_file: str | None = None) -> FleetSpec:
+                       signing_key_file: str | None = None,
+                       external: list[int] | None = None,
+                       external_timeout: float = 30.0) -> FleetSpec:
     """A :class:`FleetSpec` for a :class:`fta_hil.core.scenarios.Scenario` (firmware parameters from
     :func:`fta_hil.fleet.reference.params_for_agent`)."""
     from fta_hil.fleet.reference import params_for_agent
@@ -233,4 +287,5 @@ def spec_from_scenario(sc: Any, *, duration: float | None = None, dt: float | No
                      x0=[[float(v) for v in row] for row in sc.x0], params=params, dt=h,
                      steps=steps, mode=mode, transport=transport, ports=pp, tlog=tlog,
                      speed_factor=speed_factor, idle=idle, faults=dict(faults or {}),
-                     signing_key_file=signing_key_file)
+                     signing_key_file=signing_key_file, external=list(external or []),
+                     external_timeout=external_timeout)

@@ -39,7 +39,14 @@ import numpy as np
 from numpy.typing import NDArray
 
 from fta_hil.errors import ConfigError, FleetError
-from fta_hil.fleet.agent import Agent, build_agent, realtime_chunk
+from fta_hil.fleet.agent import (
+    Agent,
+    build_agent,
+    external_tick,
+    own_state,
+    realtime_chunk,
+    relay_states,
+)
 from fta_hil.fleet.spec import FleetSpec, load_signing_key, mavlink_address
 
 Array = NDArray[np.float64]
@@ -162,6 +169,8 @@ class LockstepWorker(_Worker):
         self._interior = [a for a in self.agents if all(j in here for j in a.neighbours)]
         self._order = self._boundary + self._interior
         self._published: dict[int, tuple[float, float, float]] = {}
+        #: samples re-sent to external controllers that had not answered yet
+        self.resent = 0
 
     def _wait_neighbours(self, k: int, timeout: float, agents: Sequence[Agent]
                          ) -> dict[int, dict[int, Any]]:
@@ -194,6 +203,18 @@ class LockstepWorker(_Worker):
             time.sleep(0.002)
             pause = min(2 * pause, 0.5)
 
+    def _no_answer(self, k: int, ms: int, late: Sequence[Agent]) -> str:
+        ext = [ag for ag in late if ag.external]
+        if not ext:
+            return (f"tick {k}: the vehicles of agents {[ag.i for ag in late]} got no "
+                    f"setpoint within {self.spec.peer_timeout} s")
+        ports = self.spec.ports
+        who = "; ".join(f"agent {ag.i} (sysid {ag.vehicle.sysid}, offboard "
+                        f"{ports.host}:{ports.base_offboard_remote + ag.i})" for ag in ext)
+        return (f"tick {k}: the external controller of {who} sent no SET_ATTITUDE_TARGET "
+                f"stamped time_boot_ms = {ms} within external_timeout = "
+                f"{self.spec.external_timeout} s")
+
     def _ms(self, k: int) -> int:
         return round(k * self.spec.dt * 1000.0)
 
@@ -225,15 +246,23 @@ class LockstepWorker(_Worker):
             a.vehicle.service(t)
             a.vehicle.send_attitude_quaternion(only="offboard")
         # 2. controllers take their sample and publish x_i (a batch for the boundary agents,
-        # then one for the interior)
+        # then one for the interior); an external agent's x_i comes from its own sample through
+        # the firmware (what its in-fleet controller would have published)
         published = self._published
         for group in (self._boundary, self._interior):
-            pending = group
+            pending = []
+            for a in group:
+                if a.external:
+                    published[a.i] = own_state(a)
+                else:
+                    pending.append(a)
             deadline = time.monotonic() + timeout
             while pending:
                 rest = []
                 for a in pending:
-                    s = a.offboard.take(ms)  # lockstep: exactly one sample is on its way
+                    off = a.offboard
+                    assert off is not None
+                    s = off.take(ms)  # lockstep: exactly one sample is on its way
                     if s is not None and s.time_boot_ms == ms:
                         q = s.q
                         a.ctrl.set_attitude(q[0], q[1], q[2], q[3])
@@ -247,7 +276,8 @@ class LockstepWorker(_Worker):
                                      f"agents {[a.i for a in pending]} within {timeout} s")
             if group:
                 self.bus.publish_many(k, [(a.i, published[a.i]) for a in group])
-        # 3. controllers wait for their neighbours (the interior's are all here), step, answer
+        # 3. controllers wait for their neighbours (the interior's are all here), step, answer;
+        # the vehicle of an external agent relays its neighbours' states to its controller
         t0 = time.perf_counter()
         for group in (self._interior, self._boundary):
             if not group:
@@ -256,29 +286,59 @@ class LockstepWorker(_Worker):
             got = self._wait_neighbours(k, timeout, group)
             self.t_barrier += time.perf_counter() - tb
             for a in group:
+                if a.external:
+                    relay_states(a, ms, [(j, m.x[0], m.x[1], m.x[2])
+                                         for j, m in sorted(got[a.i].items())])
+                    continue
                 update = a.ctrl.table.update
                 for j, m in got[a.i].items():
                     x = m.x
                     update(j, x[0], x[1], x[2], k)
-                a.offboard.send_rates(ms, a.ctrl.step(k))
+                off = a.offboard
+                assert off is not None
+                off.send_rates(ms, a.ctrl.step(k))
         self.t_wait_mesh += time.perf_counter() - t0
-        # 4. vehicles apply the answer to tick k
+        # 4. vehicles apply the answer to tick k (an external controller's: re-sending the
+        # sample and the relayed states now and then, for a controller that started late or
+        # lost a datagram)
         t0 = time.perf_counter()
         waiting = self._order
-        deadline = time.monotonic() + timeout
+        start = time.monotonic()
+        deadline = start + timeout
+        ext_deadline = start + self.spec.external_timeout
+        resend = start + _RESEND_S
         while waiting:
             still: list[Agent] = []
             for ag in waiting:
                 if not ag.vehicle.take_setpoint(ms, t):
                     still.append(ag)
             waiting = still
-            if waiting and time.monotonic() > deadline:
-                raise FleetError(f"tick {k}: the vehicles of agents {[ag.i for ag in waiting]} got no "
-                                 f"setpoint within {timeout} s")
+            if not waiting:
+                break
+            now = time.monotonic()
+            late = [ag for ag in waiting if now > (ext_deadline if ag.external else deadline)]
+            if late:
+                raise FleetError(self._no_answer(k, ms, late))
+            if now > resend and any(ag.external for ag in waiting):
+                for ag in waiting:
+                    if ag.external:
+                        ag.vehicle.send_attitude_quaternion(only="offboard")
+                        relay_states(ag, ms, ag.relayed)
+                        self.resent += 1
+                resend = now + _RESEND_S
+            if any(ag.external for ag in waiting):
+                time.sleep(_EXTERNAL_POLL_S)  # another process's answer: let it run
         self._advance_plants(k)
         self.t_wait_mav += time.perf_counter() - t0
         self.tick = k + 1
 
+
+#: Lockstep: an external controller that has not answered a sample yet gets it again (with
+#: its neighbours' states) every this many seconds
+_RESEND_S = 0.1
+#: Lockstep: while waiting for an external controller, the worker sleeps this long between
+#: looks at its vehicles' sockets (s)
+_EXTERNAL_POLL_S = 5e-5
 
 #: Real time, ``idle = "sleep"``: a tick's wait ends in a spin this long (s), for the start
 #: jitter of a sleep's wake-up
@@ -338,6 +398,15 @@ class RealtimeWorker(_Worker):
         #: controllers, then setpoints): the same code for several agents in a row runs warm,
         #: at the price of a latency of about a chunk's work
         self._chunk = 4
+        #: the agents in their order, in chunks of at most ``_chunk`` in-fleet agents; an
+        #: external agent is a chunk of its own
+        self._chunks: list[list[Agent]] = []
+        for a in self.agents:
+            last = self._chunks[-1] if self._chunks else None
+            if a.external or last is None or last[0].external or len(last) == self._chunk:
+                self._chunks.append([a])
+            else:
+                last.append(a)
         self.liveliness: list[dict[str, Any]] = []
         #: time spent draining the mesh and publishing on it (s, whole run)
         self.t_mesh_rx = 0.0
@@ -437,9 +506,15 @@ class RealtimeWorker(_Worker):
         nl = self.n_latency
         ms = round((t + h) * 1000.0)
         sent = [0.0] * self._chunk
-        agents = self.agents
-        for c0 in range(0, len(agents), self._chunk):
-            nl = realtime_chunk(agents[c0:c0 + self._chunk], k, h, ms, heard, now, omegas, qs,
+        for chunk in self._chunks:
+            if chunk[0].external:  # a chunk of its own: its controller is outside the fleet
+                a = chunk[0]
+                w, q, x = external_tick(a, k, h, ms, heard[a.i])
+                omegas.append(w)
+                qs.append(q)
+                states.append((a.i, x))
+                continue
+            nl = realtime_chunk(chunk, k, h, ms, heard, now, omegas, qs,
                                 states, sent, self._latency, nl, self.t_phases)
         self.n_latency = nl
         # the states go out together (the other workers read them at their next tick anyway)
@@ -493,13 +568,17 @@ def vehicle_counts(agents: Sequence[Agent]) -> list[dict[str, Any]]:
         o = a.offboard
         sysid, network = mavlink_address(a.i)
         out.append({"agent": a.i, "sysid": sysid, "network": network,
+                    "external": a.external,
                     "received": c.received, "sent": c.sent,
                     "bad_frames": c.bad_frames, "unsigned_rejected": c.unsigned_rejected,
                     "bad_signature": c.bad_signature, "replayed": c.replayed,
                     "wrong_target": c.wrong_target, "setpoints": c.setpoints,
-                    "offboard": {"unsigned_rejected": o.unsigned_rejected,
-                                 "bad_signature": o.bad_signature, "replayed": o.replayed,
-                                 "bad_frames": o.bad}})
+                    "setpoints_rejected": c.setpoints_rejected,
+                    # an external agent's offboard side is outside the fleet: nothing counted
+                    "offboard": {"unsigned_rejected": o.unsigned_rejected if o else 0,
+                                 "bad_signature": o.bad_signature if o else 0,
+                                 "replayed": o.replayed if o else 0,
+                                 "bad_frames": o.bad if o else 0}})
     return out
 
 
