@@ -20,7 +20,8 @@ if TYPE_CHECKING:
     from fta_hil.core.scenarios import Scenario
     from fta_hil.fleet.spec import FleetSpec
 
-__all__ = ["add_parser", "load_fleet_toml", "reparse", "run", "signing_key_file"]
+__all__ = ["add_parser", "fleet_spec_from_file", "load_fleet_toml", "reparse", "run",
+           "signing_key_file"]
 
 
 def _media() -> str:
@@ -100,6 +101,14 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
                    "and vehicles refuse unsigned, badly signed and replayed frames. FILE holds "
                    "the 32-byte key: 32 raw bytes or 64 hex characters (a MAVProxy or "
                    "QGroundControl passphrase's key is its SHA-256; see docs/ground-station.md)")
+    f.add_argument("--external", metavar="AGENTS",
+                   help="agents whose controller is your program, not the fleet's (e.g. 1, 0,2, "
+                   "0-3, all): their vehicles stream to 127.0.0.1:14540+i as PX4 SITL does and "
+                   "relay the neighbours' states there; lockstep waits for each answer "
+                   "(docs/hil.md)")
+    f.add_argument("--external-timeout", type=positive_float("--external-timeout"), default=30.0,
+                   metavar="S", help="lockstep: how long a vehicle waits for its external "
+                   "controller's answer to one sample before the run fails (default 30 s)")
     f.add_argument("--no-tlog", action="store_true", help="do not record a .tlog per vehicle")
     f.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     f.add_argument("--out", type=Path, default=Path("runs/fleet"),
@@ -110,7 +119,8 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
 _FLEET_KEYS = {
     "scenario", "graph", "agents", "lipschitz_agents", "gain", "seed", "init_angle", "transport",
     "mode", "rate", "duration", "speed_factor", "idle", "workers", "discretisation", "gcs_port",
-    "port_offset", "no_tlog", "no_plots", "out", "zenoh_mode", "signing_key",
+    "port_offset", "no_tlog", "no_plots", "out", "zenoh_mode", "signing_key", "external",
+    "external_timeout",
 }
 
 
@@ -137,6 +147,13 @@ def load_fleet_toml(path: Path, parser: argparse.ArgumentParser | None = None) -
             raise ConfigError(f"--spec key {k!r}", v, ", ".join(sorted(_FLEET_KEYS)))
         if key in ("out", "signing_key"):  # relative paths: to the working directory
             v = Path(str(v))
+        if key == "external" and isinstance(v, list):  # a list of indices: the option's A,B
+            if not all(isinstance(t, int) and not isinstance(t, bool) for t in v):
+                raise ConfigError(f"--spec key {k!r}", v, "a list of 0-based agent indices, or "
+                                  "a string such as \"0,2\", \"0-3\" or \"all\"")
+            v = ",".join(str(t) for t in v)
+        elif key == "external" and isinstance(v, int) and not isinstance(v, bool):
+            v = str(v)
         if key == "lipschitz_agents" and isinstance(v, list):
             if not all(isinstance(t, int) and not isinstance(t, bool) for t in v):
                 raise ConfigError(f"--spec key {k!r}", v, "a list of 0-based agent indices")
@@ -206,7 +223,7 @@ def fleet_spec_from_args(a: argparse.Namespace) -> tuple[FleetSpec, Scenario]:
     checked here, before anything starts."""
     from fta_hil.core.protocols import Discretisation
     from fta_hil.fleet.fault_plan import Faults, Kill
-    from fta_hil.fleet.spec import PortPlan, spec_from_scenario
+    from fta_hil.fleet.spec import PortPlan, parse_agent_set, spec_from_scenario
 
     if a.rate > 1000.0:
         raise ConfigError("--rate", a.rate, "<= 1000 Hz in lockstep (ticks travel as time_boot_ms)")
@@ -224,12 +241,36 @@ def fleet_spec_from_args(a: argparse.Namespace) -> tuple[FleetSpec, Scenario]:
     faults = Faults(a.fault_drop, a.fault_delay, a.fault_seed,
                     tuple(Kill.parse(k) for k in (a.fault_kill or [])))
     faults.check(n=sc.graph.n, duration=duration, mode=a.mode, transport=a.transport)
+    external = [] if a.external is None else parse_agent_set(a.external, sc.graph.n, "--external")
     spec = spec_from_scenario(sc, duration=duration, dt=dt, transport=a.transport, ports=ports,
                               protocol=proto, tlog=not a.no_tlog, speed_factor=a.speed_factor,
                               idle=a.idle,
                               mode=a.mode, faults=faults.to_dict() if faults.active else None,
-                              signing_key_file=key_file)
+                              signing_key_file=key_file, external=external,
+                              external_timeout=a.external_timeout)
     return spec, sc
+
+
+def fleet_spec_from_file(path: Path) -> FleetSpec:
+    """The fleet spec that ``fta-hil fleet`` runs for ``path``: a TOML fleet spec (``--spec``),
+    the JSON of ``--write-spec``, or a run's output folder (its ``spec.json``). For programs
+    that join a fleet from outside (``examples/firmware_over_mavlink.py``)."""
+    from fta_hil.cli import build_parser
+    from fta_hil.fleet.spec import FleetSpec
+
+    p = path / "spec.json" if path.is_dir() else path
+    if p.suffix == ".toml":
+        parser = build_parser()
+        a = reparse(parser, ["fleet", "--spec", str(p)], parser.parse_args(["fleet", "--spec", str(p)]))
+        return fleet_spec_from_args(a)[0]
+    try:
+        return FleetSpec.from_json(p.read_text())
+    except OSError as e:
+        raise ConfigError("spec", str(p), "a readable TOML or JSON fleet spec, or a run folder",
+                          e.strerror or "") from None
+    except (ValueError, KeyError, TypeError) as e:
+        raise ConfigError("spec", str(p), "a TOML fleet spec or a JSON spec written by fta-hil "
+                          "fleet", f"{type(e).__name__}: {e}") from None
 
 
 def summary_rows(s: dict[str, Any], spec: FleetSpec, sc: Scenario,
@@ -237,7 +278,8 @@ def summary_rows(s: dict[str, Any], spec: FleetSpec, sc: Scenario,
     """The result table of a fleet run: (label, value) rows from its summary."""
     T = s["convergence_time"]
     rows = [
-        ("fleet", f"{spec.n} agents, {sc.graph.describe()}"),
+        ("fleet", f"{spec.n} agents, {sc.graph.describe()}"
+                  + (f"; external controllers: agents {spec.external}" if spec.external else "")),
         ("transport", f"{spec.transport}, {a.workers} worker(s), {spec.mode}, "
                       f"{a.rate:g} Hz, {a.discretisation}"),
         ("theorem", s["theory"]["summary"]),
