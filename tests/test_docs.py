@@ -99,6 +99,11 @@ BAD = [
     (["fleet", "--graph", "ring", "--agents", "300", "--port-offset", "40000"],
      "ports.base_offboard = 70300 is not allowed; allowed: 1024 .. 65236 for 300 agents"),
     (["fleet", "--graph", "0-1,2-3"], "2 components"),
+    (["fleet", "--external", "3"], "--external = [3] is not allowed; allowed: distinct agent "
+                                   "indices in 0 .. 2 (agent 3 is out of range"),
+    (["fleet", "--external", "0-x"], "--external = '0-x' is not allowed; allowed: all, or a comma "
+                                     "list of A and A-B"),
+    (["fleet", "--external-timeout", "0"], "--external-timeout = '0'; allowed: a finite number > 0"),
     (["fleet", "--spec", "{bad_toml}"], "allowed: valid TOML"),
     (["fleet", "--spec", "{unknown_key}"], "--spec key 'agentz' = 3 is not allowed; allowed: agents,"),
     (["fleet", "--spec", "{bad_value}"], "--spec key 'transport' = 'udp' is not allowed; "
