@@ -1,9 +1,16 @@
 """The offboard side of one vehicle: what a companion computer (or MAVSDK) would be.
 
 An :class:`OffboardLink` listens where the vehicle's offboard link sends (PX4 SITL: 14540+i),
-takes the vehicle's ATTITUDE_QUATERNION and HEARTBEAT, and sends SET_ATTITUDE_TARGET with body
-rates (type_mask ignoring attitude and thrust) back to the vehicle (14580+i). It is transport
-only: the control law lives in :mod:`firmware_model`.
+takes the vehicle's ATTITUDE_QUATERNION, HEARTBEAT and COMMAND_ACK, and sends SET_ATTITUDE_TARGET
+with body rates (type_mask ignoring attitude and thrust) back to the vehicle (14580+i). It is
+transport only: the control law lives in :mod:`firmware_model`.
+
+It flies a vehicle the way a PX4 offboard program does (MAVSDK's ``Offboard.start()`` and
+``Action.arm()``): stream setpoints, :meth:`OffboardLink.request_offboard`, then
+:meth:`OffboardLink.arm`. What the vehicle is in comes from its autopilot's (component 1)
+HEARTBEAT (``SAFETY_ARMED``, PX4 ``custom_mode``) and from the COMMAND_ACKs of those requests:
+``armed``, ``custom_mode``, ``in_offboard`` and ``ready`` (armed in OFFBOARD: the one flag a loop
+checks per tick).
 """
 
 from __future__ import annotations
@@ -23,13 +30,28 @@ from bridge.mavlink.codec import (
     encode_set_attitude_target,
 )
 from bridge.mavlink.signing import SignatureVerdict, SignatureVerifier, WallClockSigning
-from bridge.mavlink.vehicle import TYPE_MASK_BODY_RATES
+from bridge.mavlink.vehicle import (
+    ARM_FORCE_MAGIC,
+    CUSTOM_MODE_OFFBOARD,
+    PX4_MAIN_OFFBOARD,
+    TYPE_MASK_BODY_RATES,
+)
 from bridge.net import Endpoint, UdpLink
 
-__all__ = ["AttitudeSample", "OffboardLink"]
+__all__ = ["REQUEST_PERIOD", "AttitudeSample", "OffboardLink"]
+
+#: At most one OFFBOARD / arming request per this many seconds from :meth:`OffboardLink.keep_ready`
+#: (MAVSDK waits 0.5 s for a COMMAND_ACK before it sends a command again)
+REQUEST_PERIOD = 0.5
 
 _ONBOARD = mav2.MAV_COMP_ID_ONBOARD_COMPUTER
 _AUTOPILOT = mav2.MAV_COMP_ID_AUTOPILOT1
+_ACK = mav2.MAVLINK_MSG_ID_COMMAND_ACK
+_SET_MODE_CMD = mav2.MAV_CMD_DO_SET_MODE
+_ARM_CMD = mav2.MAV_CMD_COMPONENT_ARM_DISARM
+_ACCEPTED = mav2.MAV_RESULT_ACCEPTED
+_SAFETY_ARMED = mav2.MAV_MODE_FLAG_SAFETY_ARMED
+_CUSTOM_ENABLED = mav2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
 _NO_ATTITUDE = (1.0, 0.0, 0.0, 0.0)  # ignored (type_mask), sent as the identity
 _AQ = MSG_ID_ATTITUDE_QUATERNION
 _P_AQ = PAYLOAD_ATTITUDE_QUATERNION
@@ -59,8 +81,9 @@ class OffboardLink:
         if signing_key is not None:  # wall-clock timestamps; frames verified as the vehicle does
             self.mav.signing = WallClockSigning(signing_key)
             self._verifier = SignatureVerifier(signing_key)
-            self._rx = mav2.MAVLink(None, srcSystem=target_sysid, srcComponent=_ONBOARD)
-            self._rx.robust_parsing = True
+        # decodes the cold-path frames (COMMAND_ACK; signed: every frame once verified)
+        self._rx = mav2.MAVLink(None, srcSystem=target_sysid, srcComponent=_ONBOARD)
+        self._rx.robust_parsing = True
         # signing on: frames refused as unsigned, with a bad signature, or replayed
         self.unsigned_rejected = 0
         self.bad_signature = 0
@@ -71,6 +94,18 @@ class OffboardLink:
         self.samples = 0
         self.bad = 0
         self.heartbeats = 0
+        #: the vehicle's state as its autopilot's HEARTBEAT (and the ACKs of our requests) say
+        self.armed = False
+        self.custom_mode = -1  # none heard yet
+        self.in_offboard = False
+        #: armed and in OFFBOARD: the vehicle flies the setpoints sent
+        self.ready = False
+        #: the last COMMAND_ACK result per command (MAV_CMD -> MAV_RESULT) addressed to us
+        self.acks: dict[int, int] = {}
+        self.ack_count = 0
+        self.requests = 0  # COMMAND_LONGs sent (OFFBOARD and arming requests)
+        self._asked_at = -math.inf
+        self._arm_sent = 1.0  # param1 of the last ARM_DISARM sent: what its ACCEPTED means
 
     def poll(self, limit: int = 256) -> list[AttitudeSample]:
         """Every attitude sample that arrived since the last poll (reading at most ``limit``
@@ -97,6 +132,16 @@ class OffboardLink:
                 out.append(s)
             elif type(f) is Heartbeat:
                 self.heartbeats += 1
+                if f.compid == _AUTOPILOT:
+                    self._on_heartbeat(f.base_mode, f.custom_mode)
+            elif type(f) is RawFrame and f.msgid == _ACK:
+                try:
+                    msgs = self._rx.parse_buffer(f.data) or []
+                except Exception:  # pymavlink raises on some malformed input
+                    self.bad += 1
+                    continue
+                for m in msgs:
+                    self._take(m, out)
         self.bad += parser.reject_total - before
 
     def take(self, until_ms: int, limit: int = 64) -> AttitudeSample | None:
@@ -166,8 +211,79 @@ class OffboardLink:
             out.append(s)
         elif typ == "HEARTBEAT":
             self.heartbeats += 1
+            if m.get_srcComponent() == _AUTOPILOT:
+                self._on_heartbeat(int(m.base_mode), int(m.custom_mode))
+        elif typ == "COMMAND_ACK":
+            if m.get_srcComponent() == _AUTOPILOT and m.target_component in (0, _ONBOARD):
+                self._on_ack(int(m.command), int(m.result))
         elif typ == "BAD_DATA":
             self.bad += 1
+
+    def _on_heartbeat(self, base_mode: int, custom_mode: int) -> None:
+        self.armed = bool(base_mode & _SAFETY_ARMED)
+        self.custom_mode = custom_mode
+        # MAVSDK's test: CUSTOM_MODE_ENABLED and PX4 main mode OFFBOARD (the sub mode not read)
+        self.in_offboard = bool(base_mode & _CUSTOM_ENABLED) and (
+            custom_mode & 0x00FF0000) == CUSTOM_MODE_OFFBOARD
+        self.ready = self.armed and self.in_offboard
+
+    def _on_ack(self, command: int, result: int) -> None:
+        """A COMMAND_ACK for us; ACCEPTED for one of our requests is in force at once (the next
+        HEARTBEAT says so too, up to a second later)."""
+        self.acks[command] = result
+        self.ack_count += 1
+        if result != _ACCEPTED:
+            return
+        if command == _SET_MODE_CMD:
+            self.in_offboard = True  # the only mode this link asks for
+            self.custom_mode = CUSTOM_MODE_OFFBOARD
+        elif command == _ARM_CMD:
+            self.armed = self._arm_sent == 1.0
+        self.ready = self.armed and self.in_offboard
+
+    # ------------------------------------------------------------------ PX4 handshake
+    def _command(self, command: int, p1: float, p2: float = 0.0, p3: float = 0.0) -> None:
+        """COMMAND_LONG ``command`` from this onboard computer to the vehicle's autopilot
+        (component 1); signed when signing is on."""
+        msg = self.mav.command_long_encode(self.target, _AUTOPILOT, command, 0, p1, p2, p3,
+                                           0.0, 0.0, 0.0, 0.0)
+        if self._is_signed:
+            self.udp.send(msg.pack(self.mav))
+            self.mav.seq = (self.mav.seq + 1) % 256
+        else:  # one sequence number with the fast encoder's setpoints
+            self.mav.seq = self._seq
+            self.udp.send(msg.pack(self.mav))
+            self._seq = (self._seq + 1) & 0xFF
+        self.requests += 1
+
+    def request_offboard(self) -> None:
+        """MAV_CMD_DO_SET_MODE to PX4 OFFBOARD, as MAVSDK's ``Offboard.start()`` sends it (p1 =
+        CUSTOM_MODE_ENABLED, p2 = 6, p3 = 0). PX4 accepts it only while setpoints stream: send
+        one first (:meth:`send_rates`)."""
+        self._command(_SET_MODE_CMD, float(_CUSTOM_ENABLED), float(PX4_MAIN_OFFBOARD), 0.0)
+
+    def arm(self, *, force: bool = False) -> None:
+        """MAV_CMD_COMPONENT_ARM_DISARM p1 = 1 (``force``: p2 = 21196, as MAVSDK)."""
+        self._arm_sent = 1.0
+        self._command(_ARM_CMD, 1.0, float(ARM_FORCE_MAGIC) if force else 0.0)
+
+    def disarm(self) -> None:
+        """MAV_CMD_COMPONENT_ARM_DISARM p1 = 0."""
+        self._arm_sent = 0.0
+        self._command(_ARM_CMD, 0.0)
+
+    def keep_ready(self, now: float) -> bool:
+        """When the vehicle is not ``ready``: ask for what is missing (OFFBOARD, then arming),
+        at most once per :data:`REQUEST_PERIOD` of ``now`` (s, any monotonic clock); True if a
+        request went out. Call it right after a setpoint (PX4's stream check)."""
+        if self.ready or now - self._asked_at < REQUEST_PERIOD:
+            return False
+        self._asked_at = now
+        if not self.in_offboard:
+            self.request_offboard()
+        if not self.armed:
+            self.arm()
+        return True
 
     def send_rates(self, time_boot_ms: int, omega: tuple[float, float, float] | Any) -> None:
         """SET_ATTITUDE_TARGET with body rates ``omega`` (rad/s, FRD); non-finite is refused."""

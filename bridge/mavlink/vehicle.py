@@ -7,20 +7,35 @@ controller reads the attitude and sends ``SET_ATTITUDE_TARGET``, and a *ground-s
 the same telemetry and accept the same commands.
 
 It serves HEARTBEAT (1 Hz), SYS_STATUS (1 Hz), ATTITUDE, ATTITUDE_QUATERNION and ATTITUDE_TARGET
-(rates changeable by MAV_CMD_SET_MESSAGE_INTERVAL), the PARAM protocol over the controller's
-parameter table (:mod:`firmware_model.params`), COMMAND_LONG with COMMAND_ACK
-(SET_MESSAGE_INTERVAL, REQUEST_MESSAGE incl. AUTOPILOT_VERSION and PROTOCOL_VERSION, UNSUPPORTED
-otherwise), an empty mission (MISSION_COUNT 0) to MISSION_REQUEST_LIST, and answers MAVLink FTP
-with a NAK so clients fall back to the PARAM protocol at once.
+(rates changeable by MAV_CMD_SET_MESSAGE_INTERVAL; HEARTBEAT never below 1 Hz: a request for
+slower or off is DENIED, since every client of the link relies on it), the PARAM protocol over
+the controller's parameter table (:mod:`firmware_model.params`; every value as
+MAV_PARAM_TYPE_REAL32, integers exact), COMMAND_LONG with COMMAND_ACK (SET_MESSAGE_INTERVAL,
+REQUEST_MESSAGE incl. AUTOPILOT_VERSION and PROTOCOL_VERSION, DO_SET_MODE, COMPONENT_ARM_DISARM,
+UNSUPPORTED otherwise; COMMAND_INT and SET_MODE for DO_SET_MODE), an empty mission
+(MISSION_COUNT 0) to MISSION_REQUEST_LIST, and answers MAVLink FTP with a NAK so clients fall
+back to the PARAM protocol at once.
+
+It shows PX4's vehicle state, so MAVSDK, QGroundControl and MAVProxy read it as they read a PX4
+SITL vehicle: HEARTBEAT with MAV_AUTOPILOT_PX4, ``custom_mode`` in PX4's encoding
+(``main << 16 | sub << 24``) and ``SAFETY_ARMED`` when armed. It boots disarmed in Hold (AUTO
+LOITER); it serves OFFBOARD and Hold (MAV_CMD_DO_SET_MODE, p1 with CUSTOM_MODE_ENABLED, p2 main
+mode, p3 sub mode) and arming (MAV_CMD_COMPONENT_ARM_DISARM, p1 = 1 or 0). As PX4, it enters
+OFFBOARD only while setpoints stream (the last valid SET_ATTITUDE_TARGET within 0.5 s; else
+TEMPORARILY_REJECTED and a STATUSTEXT saying why). Bad parameters (an unknown mode, NaN, no
+CUSTOM_MODE_ENABLED) are DENIED, counted and change nothing.
+
+Setpoints fly the plant only when the vehicle is ``ready`` (armed and in OFFBOARD); otherwise it
+holds zero rates and counts them as ignored, though they still refresh the offboard signal and
+the stamp :meth:`MavlinkVehicle.take_setpoint` waits on. In OFFBOARD, when setpoints stop for
+longer than ``offboard_timeout`` (PX4's COM_OF_LOSS_T, 1 s), it switches to Hold with zero rates
+and says so in a STATUSTEXT; only a new OFFBOARD request brings it back. Everything that
+arrives malformed, addressed elsewhere or, when signing is on (``signing_key``), unsigned,
+badly signed or replayed is counted (each apart) and dropped, never raised; see
+:mod:`bridge.mavlink.signing`.
 
 Frames: the plant's world frame is NED and its body frame FRD, so the attitude quaternion (body
 to NED, w first) and body rates go on the wire as they are.
-
-The vehicle holds the last body-rate setpoint. When setpoints stop for longer than
-``offboard_timeout`` (PX4's COM_OF_LOSS_T, 1 s) it holds zero rates and says so in a
-STATUSTEXT; it says so again when they come back. Everything that arrives malformed, addressed
-elsewhere or, when signing is on (``signing_key``), unsigned, badly signed or replayed is
-counted (each apart) and dropped, never raised; see :mod:`bridge.mavlink.signing`.
 
 The vehicle is driven by its owner: ``poll()`` handles what arrived, ``service(t)`` sends what
 is due at time ``t`` (simulated or wall-clock seconds; the vehicle has no clock of its own).
@@ -54,6 +69,13 @@ from bridge.net import Endpoint, UdpLink
 from firmware_model.params import PARAMS, ParamStore, check_value, param_index
 
 __all__ = [
+    "ARM_FORCE_MAGIC",
+    "CUSTOM_MODE_HOLD",
+    "CUSTOM_MODE_OFFBOARD",
+    "OFFBOARD_STREAM_AGE",
+    "PX4_MAIN_AUTO",
+    "PX4_MAIN_OFFBOARD",
+    "PX4_SUB_AUTO_LOITER",
     "TYPE_MASK_BODY_RATES",
     "MavlinkVehicle",
     "RateSetpoint",
@@ -69,8 +91,28 @@ _SAT = MSG_ID_SET_ATTITUDE_TARGET
 _P_SAT = PAYLOAD_SET_ATTITUDE_TARGET
 _HEARTBEAT = mav2.MAVLINK_MSG_ID_HEARTBEAT
 _COMP = mav2.MAV_COMP_ID_AUTOPILOT1
+# parameters go as MAV_PARAM_TYPE_REAL32 holding their value (integers exact below 2^24), which
+# every client reads right: C_CAST, not BYTEWISE
 _CAPS = (mav2.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mav2.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
-         | mav2.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE)
+         | mav2.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST)
+_AUTOPILOT = mav2.MAV_AUTOPILOT_PX4
+
+#: PX4's custom modes (px4_custom_mode.h): ``main_mode << 16 | sub_mode << 24``
+PX4_MAIN_AUTO = 4
+PX4_MAIN_OFFBOARD = 6
+PX4_SUB_AUTO_LOITER = 3
+#: HEARTBEAT custom_mode of OFFBOARD (main 6) and of Hold (AUTO main 4, sub LOITER 3)
+CUSTOM_MODE_OFFBOARD = PX4_MAIN_OFFBOARD << 16
+CUSTOM_MODE_HOLD = (PX4_MAIN_AUTO << 16) | (PX4_SUB_AUTO_LOITER << 24)
+#: MAV_CMD_COMPONENT_ARM_DISARM param2 that forces arming/disarming (PX4, MAVSDK's kill)
+ARM_FORCE_MAGIC = 21196
+# HEARTBEAT base_mode flags PX4 sets in both modes served (mavlink_messages.cpp: AUTO_LOITER and
+# OFFBOARD alike), SAFETY_ARMED added when armed
+_BASE_MODE = (mav2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mav2.MAV_MODE_FLAG_AUTO_ENABLED
+              | mav2.MAV_MODE_FLAG_STABILIZE_ENABLED | mav2.MAV_MODE_FLAG_GUIDED_ENABLED)
+#: PX4 enters OFFBOARD only with setpoints streaming (> 2 Hz): the last within this (s)
+OFFBOARD_STREAM_AGE = 0.5
+_ZERO_RATES = (0.0, 0.0, 0.0)
 #: Default stream rates (Hz): PX4's "normal" MAVLink mode, the one its SITL runs on the
 #: ground-station port (mavlink_main.cpp: ATTITUDE 15, ATTITUDE_QUATERNION 10, ATTITUDE_TARGET 2).
 _STREAMS = {
@@ -111,11 +153,16 @@ class VehicleState(Protocol):
 
 @dataclass(slots=True)
 class RateSetpoint:
-    """The body-rate setpoint the plant applies (rad/s, FRD) and when it arrived."""
+    """The body-rate setpoint in force (rad/s, FRD) and the last valid one received.
+
+    ``omega`` is the last setpoint applied (zero after the vehicle stopped being ready: disarmed
+    or out of OFFBOARD). ``received_at``, ``time_boot_ms`` and ``count`` are those of every valid
+    SET_ATTITUDE_TARGET, applied or ignored: the offboard signal (PX4's stream check) and the
+    lockstep barrier (:meth:`MavlinkVehicle.take_setpoint`) read them."""
 
     omega: tuple[float, float, float] = (0.0, 0.0, 0.0)
     received_at: float = -math.inf
-    time_boot_ms: int = -1  # the sender's stamp (lockstep: the tick it answers)
+    time_boot_ms: int = -1  # the sender's stamp (lockstep: the tick it answers); -1: none
     count: int = 0
 
 
@@ -128,8 +175,13 @@ class Counters:
     bad_signature: int = 0  # signing on: a signature that does not verify (wrong key, altered)
     replayed: int = 0  # signing on: a stream's timestamp that did not increase (a replay)
     wrong_target: int = 0
-    setpoints: int = 0
-    setpoints_rejected: int = 0
+    setpoints: int = 0  # valid SET_ATTITUDE_TARGETs, applied or ignored
+    setpoints_rejected: int = 0  # invalid (NaN, too fast, rates masked): refused
+    setpoints_ignored: int = 0  # valid, but the vehicle was disarmed or not in OFFBOARD
+    mode_changes: int = 0  # custom_mode changed (a command, or the offboard-loss failsafe)
+    arms: int = 0  # disarmed -> armed
+    disarms: int = 0  # armed -> disarmed
+    commands_denied: int = 0  # a supported command answered DENIED or TEMPORARILY_REJECTED
     params_set: int = 0
     params_rejected: int = 0
     commands: int = 0
@@ -200,7 +252,13 @@ class MavlinkVehicle:
         if bad_links:
             raise ValueError(f"stream_links = {stream_links!r}; allowed: 'offboard' and/or 'gcs'")
         self._stream_links = stream_links
-        self.offboard_lost = True  # no setpoint yet
+        # PX4's vehicle state: boots disarmed in Hold; flies setpoints only when armed in
+        # OFFBOARD (``ready``). Read through the properties; changed only by commands and the
+        # offboard-loss failsafe
+        self._armed = False
+        self._custom_mode = CUSTOM_MODE_HOLD
+        self._in_offboard = False
+        self._ready = False
         self.time_s = 0.0
         self._interval = dict(_STREAMS)
         # a fleet's vehicles spread their streams over each period (golden-ratio phases by
@@ -272,18 +330,67 @@ class MavlinkVehicle:
     def _time_boot_ms(self) -> int:
         return round(self.time_s * 1000.0) & 0xFFFFFFFF
 
-    def send_heartbeat(self) -> None:
-        base = mav2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mav2.MAV_MODE_FLAG_GUIDED_ENABLED
-        if not self.offboard_lost:
-            base |= mav2.MAV_MODE_FLAG_SAFETY_ARMED
-        status = mav2.MAV_STATE_ACTIVE if not self.offboard_lost else mav2.MAV_STATE_STANDBY
+    # ----------------------------------------------------------------- PX4 state
+    @property
+    def armed(self) -> bool:
+        """Armed (HEARTBEAT ``SAFETY_ARMED``): by MAV_CMD_COMPONENT_ARM_DISARM only."""
+        return self._armed
+
+    @property
+    def custom_mode(self) -> int:
+        """PX4 custom mode in force, as in HEARTBEAT (:data:`CUSTOM_MODE_OFFBOARD` or
+        :data:`CUSTOM_MODE_HOLD`)."""
+        return self._custom_mode
+
+    @property
+    def in_offboard(self) -> bool:
+        """In OFFBOARD mode (armed or not)."""
+        return self._in_offboard
+
+    @property
+    def ready(self) -> bool:
+        """Armed and in OFFBOARD: the only state in which setpoints are applied."""
+        return self._ready
+
+    def _set_state(self, armed: bool, custom_mode: int) -> None:
+        """Arming state and mode; leaving ``ready`` zeroes the rates held (a later return to
+        ``ready`` waits for a new setpoint instead of reviving an old one)."""
+        c = self.counters
+        if custom_mode != self._custom_mode:
+            c.mode_changes += 1
+        if armed and not self._armed:
+            c.arms += 1
+        elif self._armed and not armed:
+            c.disarms += 1
+        self._armed = armed
+        self._custom_mode = custom_mode
+        self._in_offboard = custom_mode == CUSTOM_MODE_OFFBOARD
+        ready = armed and self._in_offboard
+        if self._ready and not ready:
+            self.setpoint.omega = _ZERO_RATES
+        self._ready = ready
+
+    def clear_stamp(self) -> None:
+        """Forget the stamp of the last setpoint received (``setpoint.time_boot_ms = -1``), so
+        that ``take_setpoint`` waits for a new one: the fleet's pre-flight ends with it (its
+        zero setpoints carry the first tick's stamp)."""
+        self.setpoint.time_boot_ms = -1
+
+    def send_heartbeat(self, *, only: str | None = None) -> None:
+        """HEARTBEAT as PX4 sends it: MAV_AUTOPILOT_PX4, the mode in ``custom_mode`` and
+        ``base_mode`` (CUSTOM_MODE_ENABLED, AUTO, STABILIZE, GUIDED; SAFETY_ARMED when armed),
+        system_status ACTIVE when armed, else STANDBY."""
+        armed = self._armed
+        base = _BASE_MODE | (mav2.MAV_MODE_FLAG_SAFETY_ARMED if armed else 0)
+        status = mav2.MAV_STATE_ACTIVE if armed else mav2.MAV_STATE_STANDBY
+        mode = self._custom_mode
         if self._signing_key is not None:
             self._send(self.offboard.mav.heartbeat_encode(
-                mav2.MAV_TYPE_QUADROTOR, mav2.MAV_AUTOPILOT_GENERIC, base, 0, status))
+                mav2.MAV_TYPE_QUADROTOR, _AUTOPILOT, base, mode, status), only=only)
             return
         sysid = self.sysid
         self._send_encoded(lambda seq: encode_heartbeat(
-            seq, sysid, _COMP, mav2.MAV_TYPE_QUADROTOR, mav2.MAV_AUTOPILOT_GENERIC, base, 0, status))
+            seq, sysid, _COMP, mav2.MAV_TYPE_QUADROTOR, _AUTOPILOT, base, mode, status), only)
 
     def send_sys_status(self) -> None:
         sensors = mav2.MAV_SYS_STATUS_SENSOR_3D_GYRO | mav2.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL
@@ -351,8 +458,8 @@ class MavlinkVehicle:
         stream that is due (on the ``stream_links``; in lockstep the offboard link instead gets
         exactly one ATTITUDE_QUATERNION per tick from :meth:`send_attitude_quaternion`)."""
         self.time_s = t
-        if (t - self.setpoint.received_at > self.offboard_timeout) is not self.offboard_lost:
-            self._check_offboard(t)
+        if self._in_offboard and t - self.setpoint.received_at > self.offboard_timeout:
+            self._offboard_loss()
         if t + 1e-9 < self._due_min:
             return  # nothing due (most ticks of a fast control loop)
         due_min = math.inf
@@ -373,20 +480,18 @@ class MavlinkVehicle:
             due_min = min(due_min, self._next_due[mid])
         self._due_min = due_min
 
-    def _check_offboard(self, t: float) -> None:
-        lost = t - self.setpoint.received_at > self.offboard_timeout
-        if lost and not self.offboard_lost:
-            self.offboard_lost = True
-            self.counters.offboard_losses += 1
-            self.statustext(mav2.MAV_SEVERITY_WARNING,
-                            f"offboard lost > {self.offboard_timeout:g} s: holding zero rates")
-        elif not lost and self.offboard_lost:
-            self.offboard_lost = False
-            self.statustext(mav2.MAV_SEVERITY_INFO, "offboard setpoints resumed")
+    def _offboard_loss(self) -> None:
+        """PX4's offboard-loss failsafe (COM_OF_LOSS_T): no setpoint for ``offboard_timeout``
+        in OFFBOARD -> Hold, zero rates. No way back but a new OFFBOARD request."""
+        self.counters.offboard_losses += 1
+        self._set_state(self._armed, CUSTOM_MODE_HOLD)
+        self.statustext(mav2.MAV_SEVERITY_WARNING,
+                        f"offboard lost > {self.offboard_timeout:g} s: Hold, zero rates")
 
     def applied_rates(self) -> tuple[float, float, float]:
-        """The rates the plant must apply now: the last setpoint, or zero after offboard loss."""
-        return (0.0, 0.0, 0.0) if self.offboard_lost else self.setpoint.omega
+        """The rates the plant must apply now: the last setpoint when ``ready`` (armed, in
+        OFFBOARD), else zero."""
+        return self.setpoint.omega if self._ready else _ZERO_RATES
 
     # ----------------------------------------------------------------- incoming
     def poll(self, t: float | None = None, *, only: str | None = None, limit: int = 256) -> int:
@@ -530,9 +635,10 @@ class MavlinkVehicle:
 
     def _setpoint(self, type_mask: int, p: float, q: float, r: float, time_boot_ms: int,
                   now: float) -> None:
-        """A SET_ATTITUDE_TARGET's body rates (rad/s, FRD): in force from ``now``, or refused
-        (counted, and said in a STATUSTEXT) if they are ignored by ``type_mask``, NaN or beyond
-        ``max_body_rate``."""
+        """A SET_ATTITUDE_TARGET's body rates (rad/s, FRD): in force from ``now`` when the
+        vehicle is ``ready``, else ignored (counted; it still refreshes the offboard signal and
+        the stamp); refused (counted, and said in a STATUSTEXT) if they are ignored by
+        ``type_mask``, NaN or beyond ``max_body_rate``."""
         lim = self.max_body_rate
         if type_mask & _IGNORE_RATES or not (-lim <= p <= lim and -lim <= q <= lim
                                              and -lim <= r <= lim):  # False for NaN too
@@ -546,24 +652,21 @@ class MavlinkVehicle:
             self.statustext(mav2.MAV_SEVERITY_WARNING, f"SET_ATT_TGT {why}"[:50])
             return
         sp = self.setpoint  # updated in place (the plant reads it every tick)
-        sp.omega = (p, q, r)
+        if self._ready:
+            sp.omega = (p, q, r)
+        else:  # disarmed or not in OFFBOARD: the signal counts (PX4's stream check), not the rates
+            self.counters.setpoints_ignored += 1
         sp.received_at = now
         sp.time_boot_ms = time_boot_ms
         sp.count += 1
         self.counters.setpoints += 1
-        if self.offboard_lost:
-            self._check_offboard(now)
 
     def _param_value(self, k: int) -> Any:
-        name, typ = PARAMS[k][0], PARAMS[k][1]
-        v = self.params.values[k]
-        if typ == "i":
-            ptype = mav2.MAV_PARAM_TYPE_INT32
-            wire = struct.unpack("<f", struct.pack("<i", int(v)))[0]  # bytewise, as PX4
-        else:
-            ptype = mav2.MAV_PARAM_TYPE_REAL32
-            wire = v
-        return self.offboard.mav.param_value_encode(name.encode(), wire, ptype, len(PARAMS), k)
+        # every parameter as MAV_PARAM_TYPE_REAL32 holding its value (integers: exact, their
+        # maxima are below 2^24): MAVProxy, MAVSDK and QGroundControl all read a REAL32 as the
+        # float it is, whereas each decodes an INT32 its own way (bytewise or not, by autopilot)
+        return self.offboard.mav.param_value_encode(PARAMS[k][0].encode(), self.params.values[k],
+                                                    mav2.MAV_PARAM_TYPE_REAL32, len(PARAMS), k)
 
     def _on_param_request_list(self, link: _Link, msg: Any, now: float) -> None:
         for k in range(len(PARAMS)):
@@ -614,10 +717,89 @@ class MavlinkVehicle:
                                           int(msg.mission_type))
         self._send(m, only=link.name)
 
-    def _ack(self, link: _Link, msg: Any, result: int) -> None:
-        m = link.mav.command_ack_encode(msg.command, result, 0, 0, msg.get_srcSystem(),
-                                        msg.get_srcComponent())
+    def _ack(self, link: _Link, msg: Any, result: int, command: int = -1) -> None:
+        """COMMAND_ACK to the sender of ``msg`` (for ``command``, default ``msg.command``); a
+        refusal of a supported command is counted in ``commands_denied``."""
+        if result in (mav2.MAV_RESULT_DENIED, mav2.MAV_RESULT_TEMPORARILY_REJECTED):
+            self.counters.commands_denied += 1
+        m = link.mav.command_ack_encode(msg.command if command < 0 else command, result, 0, 0,
+                                        msg.get_srcSystem(), msg.get_srcComponent())
         self._send(m, only=link.name)
+
+    def _deny(self, link: _Link, msg: Any, why: str, command: int = -1,
+              result: int = mav2.MAV_RESULT_DENIED) -> None:
+        """A refused command: STATUSTEXT ``why`` (50 characters at most) and the ACK."""
+        self.statustext(mav2.MAV_SEVERITY_WARNING, why[:50])
+        self._ack(link, msg, result, command)
+
+    def _set_mode(self, link: _Link, msg: Any, base_mode: float, main_mode: float,
+                  sub_mode: float, now: float, command: int) -> None:
+        """MAV_CMD_DO_SET_MODE (COMMAND_LONG or COMMAND_INT; SET_MODE is mapped to it, as PX4
+        does): ``base_mode`` must carry CUSTOM_MODE_ENABLED (other bits, e.g. MAVSDK's 128 when
+        armed or 32 with HIL, are ignored), PX4 ``main_mode`` 6 (OFFBOARD, any sub mode) or 4 with
+        ``sub_mode`` 3 (Hold). OFFBOARD needs setpoints streaming: the last valid one within
+        :data:`OFFBOARD_STREAM_AGE` s of ``now``."""
+        vals = (base_mode, main_mode, sub_mode)
+        # DENIED, not UNSUPPORTED: the command is supported (UNSUPPORTED says it is not), the
+        # values given never will be, and PX4 answers DENIED for parameter values it cannot take
+        # (DO_SET_HOME non-finite, MISSION_START out of range); TEMPORARILY_REJECTED is kept for
+        # "not now, ask again", as PX4 and MAVLink mean it: OFFBOARD before setpoints stream
+        if not all(math.isfinite(v) and v == math.floor(v) and 0 <= v <= 255 for v in vals):
+            self._deny(link, msg, "DO_SET_MODE " + "/".join(f"{v:g}" for v in vals)
+                       + ": integers 0-255", command)
+            return
+        base, main, sub = int(base_mode), int(main_mode), int(sub_mode)
+        if not base & mav2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+            self._deny(link, msg, f"DO_SET_MODE base_mode={base}: needs custom bit 1", command)
+            return
+        if main == PX4_MAIN_OFFBOARD:
+            if now - self.setpoint.received_at > OFFBOARD_STREAM_AGE:  # -inf: none yet
+                self._deny(link, msg, "OFFBOARD refused: no setpoint stream (> 2 Hz)", command,
+                           mav2.MAV_RESULT_TEMPORARILY_REJECTED)
+                return
+            mode = CUSTOM_MODE_OFFBOARD
+        elif main == PX4_MAIN_AUTO and sub == PX4_SUB_AUTO_LOITER:
+            mode = CUSTOM_MODE_HOLD
+        else:
+            self._deny(link, msg, f"mode {main}/{sub} unsupported: OFFBOARD 6, Hold 4/3", command)
+            return
+        self._set_state(self._armed, mode)
+        self._ack(link, msg, mav2.MAV_RESULT_ACCEPTED, command)
+
+    def _arm_disarm(self, link: _Link, msg: Any, action: float) -> None:
+        """MAV_CMD_COMPONENT_ARM_DISARM: ``action`` (param1) exactly 1 arms, 0 disarms; param2
+        (21196: forced) changes nothing here, as this vehicle has no pre-arm checks to skip.
+        Anything else is refused (PX4 rounds param1 and would arm on 0.5; refusing it is safer)."""
+        if action == 1.0:
+            self._set_state(True, self._custom_mode)
+        elif action == 0.0:
+            self._set_state(False, self._custom_mode)
+        else:
+            self._deny(link, msg, f"ARM_DISARM param1={action:g}: allowed 0 or 1")
+            return
+        self._ack(link, msg, mav2.MAV_RESULT_ACCEPTED)
+
+    def _on_set_mode(self, link: _Link, msg: Any, now: float) -> None:
+        # SET_MODE (#11, deprecated, some clients still send it): as PX4, a DO_SET_MODE with
+        # custom_mode split into main (bits 16-23) and sub mode (bits 24-31), answered by a
+        # COMMAND_ACK for DO_SET_MODE
+        self.counters.commands += 1
+        cm = int(msg.custom_mode)
+        self._set_mode(link, msg, float(msg.base_mode), float((cm >> 16) & 0xFF),
+                       float((cm >> 24) & 0xFF), now, mav2.MAV_CMD_DO_SET_MODE)
+
+    def _on_command_int(self, link: _Link, msg: Any, now: float) -> None:
+        c = self.counters
+        c.commands += 1
+        if msg.target_component not in (0, _COMP):
+            c.wrong_target += 1
+            return
+        if int(msg.command) == mav2.MAV_CMD_DO_SET_MODE:
+            self._set_mode(link, msg, float(msg.param1), float(msg.param2), float(msg.param3),
+                           now, mav2.MAV_CMD_DO_SET_MODE)
+        else:
+            c.unsupported_commands += 1
+            self._ack(link, msg, mav2.MAV_RESULT_UNSUPPORTED)
 
     def _on_command_long(self, link: _Link, msg: Any, now: float) -> None:
         c = self.counters
@@ -631,6 +813,11 @@ class MavlinkVehicle:
             interval_us = float(msg.param2)
             if mid not in self._interval or not math.isfinite(interval_us):
                 self._ack(link, msg, mav2.MAV_RESULT_DENIED)
+                return
+            # HEARTBEAT is shared by every client of the link: slower than 1 Hz (or off) would
+            # make the others think the vehicle lost (QGroundControl: after 3.5 s)
+            if mid == _HEARTBEAT and (interval_us == -1 or interval_us > 1e6):
+                self._deny(link, msg, f"HEARTBEAT interval {interval_us:g} us: >= 1 Hz only")
                 return
             if interval_us == -1:
                 self._interval[mid] = 0.0
@@ -657,6 +844,11 @@ class MavlinkVehicle:
                 getattr(self, self._SENDERS[mid])()
             else:
                 self._ack(link, msg, mav2.MAV_RESULT_UNSUPPORTED)
+        elif cmd == mav2.MAV_CMD_DO_SET_MODE:
+            self._set_mode(link, msg, float(msg.param1), float(msg.param2), float(msg.param3),
+                           now, cmd)
+        elif cmd == mav2.MAV_CMD_COMPONENT_ARM_DISARM:
+            self._arm_disarm(link, msg, float(msg.param1))
         elif cmd == mav2.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
             self._ack(link, msg, mav2.MAV_RESULT_ACCEPTED)
             self._send(self._autopilot_version(link), only=link.name)
@@ -726,6 +918,8 @@ _HANDLERS: dict[str, Callable[[MavlinkVehicle, _Link, Any, float], None]] = {
     "PARAM_REQUEST_READ": MavlinkVehicle._on_param_request_read,
     "PARAM_SET": MavlinkVehicle._on_param_set,
     "COMMAND_LONG": MavlinkVehicle._on_command_long,
+    "COMMAND_INT": MavlinkVehicle._on_command_int,
+    "SET_MODE": MavlinkVehicle._on_set_mode,
     "FILE_TRANSFER_PROTOCOL": MavlinkVehicle._on_ftp,
     "MISSION_REQUEST_LIST": MavlinkVehicle._on_mission_request_list,
 }

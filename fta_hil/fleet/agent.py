@@ -50,7 +50,8 @@ def realtime_chunk(chunk: list[Agent], k: int, h: float, ms: int,
     """Tick ``k`` (simulated time ``k h``; samples stamped ``ms``) for the agents of ``chunk``,
     phase by phase: each vehicle applies the newest setpoint, its plant advances ``h``, it sends
     ATTITUDE_QUATERNION; each controller takes that sample and the neighbour states heard,
-    steps and answers; each vehicle takes the answer (applied next tick). Appends the applied
+    steps and answers (and, when its vehicle is no longer ready, asks again for OFFBOARD and
+    arming, at most every 0.5 s); each vehicle takes the answer (applied next tick). Appends the applied
     rates, the new attitudes and the controllers' states; writes the attitude -> command
     latencies into ``lat`` from index ``nl`` and returns the new count; adds the phases' times
     (plants, controllers, setpoints) to ``phases``."""
@@ -82,6 +83,8 @@ def realtime_chunk(chunk: list[Agent], k: int, h: float, ms: int,
         latest = off.latest
         if latest is not None:
             off.send_rates(latest.time_boot_ms, cmd)
+            if not off.ready:  # after an offboard loss or a disarm: ask again, every 0.5 s
+                off.keep_ready(p0)
     p2 = now()
     for r, a in enumerate(chunk):  # the vehicles stamp the setpoints' arrival now
         if a.vehicle.take_setpoint(ms):  # the answer to this sample (applied next tick)

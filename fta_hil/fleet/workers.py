@@ -113,6 +113,58 @@ class _Worker:
         self.t_barrier = 0.0  # of which: waiting for the neighbours' states (lockstep)
         self.t_wait_mav = 0.0
         self.republished = 0
+        #: the PX4 handshake done (see :meth:`preflight`), and how many rounds it took
+        self.preflown = False
+        self.preflight_rounds = 0
+
+    def preflight(self, k: int = 0) -> None:
+        """PX4's handshake for every local agent before tick ``k`` (no simulated time passes:
+        the vehicles stay at ``t = k h``), as an offboard program flies a PX4 SITL vehicle:
+        each vehicle sends HEARTBEAT and its tick-``k`` sample on the offboard link; each
+        controller that does not see its vehicle ready yet streams a zero-rate setpoint, asks
+        for OFFBOARD, then arms; the vehicles read that; until every vehicle is ready (armed in
+        OFFBOARD) and every controller has heard so. Loopback UDP keeps each socket's order,
+        so every zero setpoint (ignored: the vehicle is not ready when it arrives) precedes the
+        requests. Last, the vehicles forget the zero setpoints' stamp, so that tick ``k`` waits
+        for its own answer. ``FleetError`` naming the agents after ``spec.peer_timeout`` s."""
+        h = self.spec.dt
+        t = k * h
+        ms = round(t * 1000.0)
+        agents = self.agents
+        deadline = time.monotonic() + self.spec.peer_timeout
+        for a in agents:
+            a.vehicle.time_s = t
+        rounds = 0
+        while True:
+            rounds += 1
+            for a in agents:
+                v = a.vehicle
+                v.send_heartbeat(only="offboard")
+                v.send_attitude_quaternion(only="offboard")
+            for a in agents:
+                a.offboard.poll()
+            waiting = [a for a in agents if not (a.vehicle.ready and a.offboard.ready)]
+            if not waiting:
+                break
+            if time.monotonic() > deadline:
+                raise FleetError(f"pre-flight: the vehicles of agents {[a.i for a in waiting]} "
+                                 f"not armed in OFFBOARD within {self.spec.peer_timeout} s")
+            for a in waiting:
+                off = a.offboard
+                off.send_rates(ms, (0.0, 0.0, 0.0))
+                if not off.in_offboard:
+                    off.request_offboard()
+                if not off.armed:
+                    off.arm()
+            for a in waiting:
+                a.vehicle.poll(t, only="offboard")
+            if rounds > 3:  # not the usual two rounds: let whatever is slow catch up
+                time.sleep(0.001)
+        for a in agents:
+            a.vehicle.poll(t, only="offboard")  # nothing of the handshake left behind
+            a.vehicle.clear_stamp()
+        self.preflight_rounds = rounds
+        self.preflown = True
 
     def _gcs_ready(self) -> list[Agent]:
         return [self._gcs_of[fd] for fd, _ in self._gcs_poller.poll(0)]
@@ -203,6 +255,8 @@ class LockstepWorker(_Worker):
         1 keeps ground stations' 1 Hz heartbeat timing real)."""
         for r, a in enumerate(self.agents):
             self.q[0, r] = a.plant.q
+        if not self.preflown:
+            self.preflight(self.tick)
         sf = self.spec.speed_factor
         t0 = time.monotonic()
         with _frozen_heap():
@@ -215,6 +269,8 @@ class LockstepWorker(_Worker):
 
     def step(self) -> None:
         k = self.tick
+        if not self.preflown:
+            self.preflight(k)
         h = self.spec.dt
         t = k * h
         ms = self._ms(k)
@@ -359,7 +415,11 @@ class RealtimeWorker(_Worker):
         h = self.spec.dt
         now = time.monotonic
         k0 = self.first_tick
+        if self.start_at is None and not self.preflown:
+            self.preflight(k0)
         t0 = (self.start_at if self.start_at is not None else now() + 0.05)
+        if not self.preflown:  # at the tick it will start at (a restart joins late)
+            self.preflight(min(self.spec.steps - 1, max(k0, k0 + int((now() - (t0 + k0 * h)) // h))))
         # "spin": never sleep between ticks (the core stays busy and its caches warm: 6-30 %
         # less work per tick on this machine, at the price of a whole core per worker)
         spin = math.inf if self.spec.idle == "spin" else _SPIN_TAIL
@@ -415,6 +475,8 @@ class RealtimeWorker(_Worker):
     def step_rt(self, k: int) -> None:
         """One real-time tick, agent by agent (each agent's attitude -> command chain runs
         back to back, so its latency is that chain's, not the whole worker's)."""
+        if not self.preflown:
+            self.preflight(k)
         h = self.spec.dt
         t = k * h
         now = time.perf_counter
@@ -497,9 +559,13 @@ def vehicle_counts(agents: Sequence[Agent]) -> list[dict[str, Any]]:
                     "bad_frames": c.bad_frames, "unsigned_rejected": c.unsigned_rejected,
                     "bad_signature": c.bad_signature, "replayed": c.replayed,
                     "wrong_target": c.wrong_target, "setpoints": c.setpoints,
+                    "setpoints_ignored": c.setpoints_ignored, "armed": a.vehicle.armed,
+                    "custom_mode": a.vehicle.custom_mode, "mode_changes": c.mode_changes,
+                    "arms": c.arms, "disarms": c.disarms, "commands_denied": c.commands_denied,
+                    "offboard_losses": c.offboard_losses,
                     "offboard": {"unsigned_rejected": o.unsigned_rejected,
                                  "bad_signature": o.bad_signature, "replayed": o.replayed,
-                                 "bad_frames": o.bad}})
+                                 "bad_frames": o.bad, "requests": o.requests}})
     return out
 
 
