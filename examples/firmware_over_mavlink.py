@@ -6,7 +6,8 @@ where PX4 SITL's offboard API sends (``udpin 127.0.0.1:14540+i``), reads the veh
 ATTITUDE_QUATERNION and its neighbours' states (relayed by the vehicle as the neighbours' own
 ATTITUDE_QUATERNION, each from that neighbour's system id), runs the fleet's own firmware step
 and answers every sample with SET_ATTITUDE_TARGET (body rates) stamped with the sample's
-``time_boot_ms``. Run the fleet with ``--external I`` and this with the same spec::
+``time_boot_ms``. First it flies PX4's handshake: zero-rate setpoints streaming, DO_SET_MODE
+OFFBOARD, arm (:func:`px4_handshake`). Run the fleet with ``--external I`` and this with the same spec::
 
     fta-hil fleet --spec hil.toml --external 1 &
     python examples/firmware_over_mavlink.py --spec hil.toml --agent 1
@@ -45,6 +46,58 @@ from fta_hil.fleet.spec import mavlink_address
 MAV_COMP_ID_ONBOARD_COMPUTER = 191
 #: SET_ATTITUDE_TARGET type_mask: body rates only (ignore thrust 64 and attitude 128)
 BODY_RATES_ONLY = 64 | 128
+MAV_CMD_DO_SET_MODE = 176
+MAV_CMD_COMPONENT_ARM_DISARM = 400
+MAV_MODE_FLAG_CUSTOM_MODE_ENABLED = 1
+PX4_MAIN_MODE_OFFBOARD = 6
+MAV_RESULT_ACCEPTED = 0
+#: a command not acknowledged within this (s) is sent again (MAVSDK: 0.5 s)
+COMMAND_RETRY_S = 0.5
+
+
+def px4_handshake(conn: mavutil.mavfile, sysid: int, own: dict[int, tuple[float, float, float, float]],
+                  timeout: float) -> bool:
+    """Put the vehicle in OFFBOARD and arm it, as a PX4 offboard program does (MAVSDK's
+    ``Offboard.start()`` then ``Action.arm()``): stream zero-rate setpoints (PX4 takes OFFBOARD
+    only while setpoints stream), DO_SET_MODE p1 = CUSTOM_MODE_ENABLED, p2 = 6 (OFFBOARD) until
+    ACCEPTED, then COMPONENT_ARM_DISARM p1 = 1 until ACCEPTED. No placeholder setpoint goes out
+    after the arm command: from then on every setpoint answers a sample. The vehicle's own
+    samples seen meanwhile go into ``own``. False when not armed in OFFBOARD within ``timeout``."""
+    deadline = time.monotonic() + timeout
+    stamp: int | None = None  # the newest own sample's time_boot_ms
+    in_offboard = False
+    next_setpoint = next_request = 0.0
+    while True:
+        now = time.monotonic()
+        if now > deadline:
+            return False
+        if stamp is not None and not in_offboard:
+            if now >= next_setpoint:  # a zero-rate stream, 20 Hz (MAVSDK's rate)
+                conn.mav.set_attitude_target_send(stamp, sysid, 1, BODY_RATES_ONLY,
+                                                  [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, 0.0)
+                next_setpoint = now + 0.05
+            if now >= next_request:
+                conn.mav.command_long_send(sysid, 1, MAV_CMD_DO_SET_MODE, 0,
+                                           MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+                                           PX4_MAIN_MODE_OFFBOARD, 0, 0, 0, 0, 0)
+                next_request = now + COMMAND_RETRY_S
+        elif in_offboard and now >= next_request:
+            conn.mav.command_long_send(sysid, 1, MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0,
+                                       0, 0)
+            next_request = now + COMMAND_RETRY_S
+        msg = conn.recv_match(type=["ATTITUDE_QUATERNION", "COMMAND_ACK"], blocking=True,
+                              timeout=0.02)
+        if msg is None or msg.get_srcSystem() != sysid:
+            continue  # (a neighbour's relayed state: none come before the vehicle is ready)
+        if msg.get_type() == "ATTITUDE_QUATERNION":
+            stamp = int(msg.time_boot_ms)
+            own[stamp] = (msg.q1, msg.q2, msg.q3, msg.q4)
+        elif msg.result == MAV_RESULT_ACCEPTED:
+            if msg.command == MAV_CMD_DO_SET_MODE and not in_offboard:
+                in_offboard = True
+                next_request = 0.0  # arm now
+            elif msg.command == MAV_CMD_COMPONENT_ARM_DISARM and in_offboard:
+                return True
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -55,7 +108,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--idle-exit", type=float, default=5.0, metavar="S",
                     help="exit when no sample came for S seconds (after the first; default 5)")
     ap.add_argument("--first-sample-timeout", type=float, default=60.0, metavar="S",
-                    help="give up when no sample came within S seconds of the start (default 60)")
+                    help="give up when the vehicle is not armed in OFFBOARD within S seconds of "
+                    "the start (default 60)")
     a = ap.parse_args(argv)
 
     spec = fleet_spec_from_file(a.spec)
@@ -78,9 +132,15 @@ def main(argv: list[str] | None = None) -> int:
     answers: dict[int, tuple[float, float, float]] = {}  # stamp -> the rates sent for it
     x = array("d", [0.0, 0.0, 0.0])
     answered = 0
-    started = time.monotonic()
-    last_rx: float | None = None
     done = False
+
+    if not px4_handshake(conn, sysid, own, a.first_sample_timeout):
+        print(f"agent {i}: vehicle not armed in OFFBOARD via {port} within "
+              f"{a.first_sample_timeout} s", file=sys.stderr)
+        return 3
+    if not lockstep:
+        own.clear()  # real time: the next sample is the one to answer
+    last_rx = time.monotonic()
 
     def answer(ms: int, rates: tuple[float, float, float]) -> None:
         conn.mav.set_attitude_target_send(ms, sysid, 1, BODY_RATES_ONLY, [1.0, 0.0, 0.0, 0.0],
@@ -106,12 +166,7 @@ def main(argv: list[str] | None = None) -> int:
             done = True
 
     while True:
-        now = time.monotonic()
-        if last_rx is None and now - started > a.first_sample_timeout:
-            print(f"agent {i}: no sample on {port} within {a.first_sample_timeout} s",
-                  file=sys.stderr)
-            return 3
-        if last_rx is not None and now - last_rx > a.idle_exit:
+        if time.monotonic() - last_rx > a.idle_exit:
             break
         msg = conn.recv_match(type="ATTITUDE_QUATERNION", blocking=True, timeout=0.2)
         if done and (msg is None or msg.get_srcSystem() != sysid):  # linger for a lost answer

@@ -78,22 +78,30 @@ def test_external_firmware_over_mavlink_equals_the_reference_bit_for_bit(
 
 def test_a_silent_external_controller_fails_naming_agent_and_tick_and_keeps_the_ticks_done(
         tmp_path: Path) -> None:
-    """Agent 1's controller (a stand-in on its offboard port) answers ticks 0..2 with zero
-    rates and then falls silent: the run fails after ``external_timeout`` naming agent 1 and
-    tick 3, and keeps those 3 ticks: summary.json marks it failed, trajectory.npz holds 4
-    attitudes per agent, agent 1's body never moved."""
+    """Agent 1's controller (a stand-in on its offboard port) flies PX4's handshake, answers
+    ticks 0..2 with zero rates (each sample seen, again when re-sent) and then falls silent:
+    the run fails after ``external_timeout`` naming agent 1 and tick 3, and keeps those 3
+    ticks: summary.json marks it failed, trajectory.npz holds 4 attitudes per agent, agent 1's
+    body never moved."""
     spec = _spec(external=[1], external_timeout=1.0, duration=0.5)
     ports = spec.ports.vehicle(1)
     off = OffboardLink(2, ports.offboard_remote, ports.offboard_local)
     stop = threading.Event()
-    answered: list[int] = []
+    answered: set[int] = set()
 
     def answer_three() -> None:
+        asked = False
         while not stop.is_set():
             for s in off.poll():
-                if s.time_boot_ms < 30 and s.time_boot_ms not in answered:
+                if not asked:  # PX4's handshake: a setpoint streaming, OFFBOARD, then arm
                     off.send_rates(s.time_boot_ms, (0.0, 0.0, 0.0))
-                    answered.append(s.time_boot_ms)
+                    off.request_offboard()
+                    asked = True
+                elif off.in_offboard and not off.armed:
+                    off.arm()
+                elif off.ready and s.time_boot_ms < 30:
+                    off.send_rates(s.time_boot_ms, (0.0, 0.0, 0.0))
+                    answered.add(s.time_boot_ms)
             stop.wait(0.001)
 
     th = threading.Thread(target=answer_three, daemon=True)
@@ -110,7 +118,7 @@ def test_a_silent_external_controller_fails_naming_agent_and_tick_and_keeps_the_
         stop.set()
         th.join(timeout=5)
         off.close()
-    assert answered == [0, 10, 20]
+    assert answered == {0, 10, 20}
     assert time.monotonic() - t0 < 30  # the timeout, not the launcher's limit
     s = json.loads((out / "summary.json").read_text())
     assert s["failed"] is True and s["ticks_done"] == 3 and s["external"] == [1]
@@ -121,6 +129,26 @@ def test_a_silent_external_controller_fails_naming_agent_and_tick_and_keeps_the_
     assert np.max(np.abs(z["q"][:, 1] - z["q"][0, 1])) < 1e-15
     assert np.all(np.abs(z["omega"][:, [0, 2]]).max(axis=-1) > 0.1)  # the others flew
     assert np.array_equal(z["q"][0], reference_for(spec, steps=0)[0])
+
+
+def test_no_external_controller_fails_in_the_preflight_naming_the_agent(tmp_path: Path) -> None:
+    """Nobody on agent 2's offboard port: the fleet never starts tick 0 (PX4's handshake
+    never came) and fails after ``external_timeout`` naming agent 2; the run keeps its
+    initial attitudes."""
+    spec = _spec(external=[2], external_timeout=0.5)
+    port = spec.ports.vehicle(2).offboard_remote.port
+    out = tmp_path / "run"
+    with pytest.raises(FleetError, match=(
+            r"tick 0, pre-flight: the vehicle of the external controller of agent 2 \(sysid 3, "
+            rf"offboard 127\.0\.0\.1:{port}\) was not armed in OFFBOARD within "
+            r"external_timeout = 0\.5 s")):
+        run_fleet(spec, out)
+    s = json.loads((out / "summary.json").read_text())
+    assert s["failed"] is True and s["ticks_done"] == 0 and "agent 2" in s["error"]
+    z = np.load(out / "trajectory.npz")
+    assert z["q"].shape == (1, 3, 4) and z["omega"].shape == (0, 3, 3)
+    assert np.array_equal(z["q"][0], reference_for(spec, steps=0)[0])
+    assert s["equal_to_reference"] is True
 
 
 def test_external_realtime_is_flown_by_the_example(tmp_path: Path) -> None:
