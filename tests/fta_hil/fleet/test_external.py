@@ -247,3 +247,60 @@ def test_the_vehicle_relays_a_neighbour_as_its_own_attitude_quaternion() -> None
         assert (m.get_srcSystem(), m.get_srcComponent(), m.get_seq()) == (3, 1, seq)
         assert m.time_boot_ms == ms and (m.rollspeed, m.pitchspeed, m.yawspeed) == (0.0, 0.0, 0.0)
         assert np.array_equal([m.q1, m.q2, m.q3, m.q4], q32)
+
+
+def _hil_blocks() -> tuple[str, list[list[str]]]:
+    """docs/hil.md's TOML spec and its command blocks (each a list of lines)."""
+    import re
+
+    text = (ROOT / "docs" / "hil.md").read_text()
+    toml = re.findall(r"```toml\n(.*?)```", text, re.S)
+    blocks = [b.strip().splitlines() for b in re.findall(r"```text\n(.*?)```", text, re.S)
+              if "firmware_over_mavlink" in b]
+    assert len(toml) == 1 and len(blocks) == 2, (toml, blocks)
+    return toml[0], blocks
+
+
+@pytest.mark.parametrize("block", [0, 1])
+def test_the_commands_of_the_hil_page_run(block: int, tmp_path: Path) -> None:
+    """Each command block of docs/hil.md as a user types it (on ports that were free a moment
+    ago): background lines in the background, the last in the foreground; every process exits
+    0 and the fleet equals the reference."""
+    import shlex
+
+    from tests.helpers import FTA_HIL, free_fleet_ports
+
+    toml, blocks = _hil_blocks()
+    off, gcs = free_fleet_ports()
+    # the fleet's ports, for the fleet and the program alike (the spec is what both read)
+    (tmp_path / "hil.toml").write_text(f"{toml}port_offset = {off}\ngcs_port = {gcs}\n")
+    procs: list[subprocess.Popen[str]] = []
+    fleets: list[subprocess.Popen[str]] = []
+    try:
+        for line in blocks[block]:
+            background = line.endswith("&")
+            args = shlex.split(line.rstrip("&"))
+            if args[0] == "fta-hil":
+                args = [*FTA_HIL, *args[1:], "--port-offset", str(off), "--gcs-port", str(gcs)]
+            else:
+                assert args[:2] == ["python", "examples/firmware_over_mavlink.py"], args
+                args = [sys.executable, str(EXAMPLE), *args[2:]]
+            p = subprocess.Popen(args, cwd=tmp_path, stdout=subprocess.PIPE,
+                                 stderr=subprocess.STDOUT, text=True, start_new_session=True)
+            procs.append(p)
+            if "fleet" in args and "--write-spec" not in args:
+                fleets.append(p)
+            if not background:
+                out = p.communicate(timeout=120)[0]
+                assert p.returncode == 0, (line, out[-2000:])
+        outs = [p.communicate(timeout=120)[0] for p in procs]
+    finally:
+        for p in procs:
+            with reaped(p):
+                pass
+    assert all(p.returncode == 0 for p in procs), [o[-1500:] for o in outs]
+    assert len(fleets) == 1
+    table = outs[procs.index(fleets[0])]
+    assert any(ln.startswith("equals reference") and " True (max |diff| 0)" in ln
+               for ln in table.splitlines()), table
+    assert "external controllers: agents" in table
