@@ -168,8 +168,10 @@ def test_external_realtime_is_flown_by_the_example(tmp_path: Path) -> None:
     v = next(v for st in res.summary["workers_stats"] for v in st["vehicles"] if v["agent"] == 1)
     assert v["external"] is True and v["setpoints"] > 0.5 * spec.steps
     assert res.summary["final_disagreement"] < 0.05 * res.summary["initial_disagreement"]
-    # agent 1 flew on the example's rates (the sign law: |omega| = 1 rad/s while far apart)
-    assert np.max(np.abs(res.omega[:50, 1])) > 0.5
+    # agent 1 flew on the example's rates (the sign law: |omega| = 1 rad/s while far apart;
+    # zero until the example has armed it, which real time does not wait for)
+    moving = np.linalg.norm(res.omega[:, 1], axis=-1) > 0.5
+    assert moving.sum() > 0.2 * spec.steps
 
 
 def test_external_agents_are_named_as_on_the_command_line() -> None:
