@@ -275,6 +275,15 @@ def _clean_checks(v: Any, peer: _Peer, port: int, rep: TargetReport, sysid: int)
             0, 0, 0, 0, 0, 0), "COMMAND_ACK")
         if not got or got[0].result != mav2.MAV_RESULT_ACCEPTED:
             rep.fail(f"clean COMMAND_LONG REQUEST_MESSAGE not acknowledged: {got[:1]}")
+        # PX4's handshake (the fuzz may have left it disarmed or in Hold): a setpoint, OFFBOARD, arm
+        peer.send_to(port, m.set_attitude_target_encode(
+            1233, sysid, 1, TYPE_MASK_BODY_RATES, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, 0.0).pack(m))
+        for what, cmd, p1, p2 in (("OFFBOARD", mav2.MAV_CMD_DO_SET_MODE, 1.0, 6.0),
+                                  ("arming", mav2.MAV_CMD_COMPONENT_ARM_DISARM, 1.0, 0.0)):
+            got = _roundtrip(v, peer, port, m.command_long_encode(sysid, 1, cmd, 0, p1, p2, 0, 0, 0, 0, 0),
+                             "COMMAND_ACK")
+            if not got or got[-1].result != mav2.MAV_RESULT_ACCEPTED:
+                rep.fail(f"clean {what} request not accepted: {got[-1:]}")
         before = v.setpoint.count
         peer.send_to(port, m.set_attitude_target_encode(
             1234, sysid, 1, TYPE_MASK_BODY_RATES, [1.0, 0.0, 0.0, 0.0], 0.25, -0.5, 0.75, 0.0
@@ -287,8 +296,8 @@ def _clean_checks(v: Any, peer: _Peer, port: int, rep: TargetReport, sysid: int)
         if v.setpoint.omega != (0.25, -0.5, 0.75) or v.setpoint.time_boot_ms != 1234:
             rep.fail(f"clean SET_ATTITUDE_TARGET not applied: {v.setpoint}")
         else:
-            rep.notes.append("after the fuzz: clean PARAM_REQUEST_READ, PARAM_SET, COMMAND_LONG "
-                             "and SET_ATTITUDE_TARGET all answered/applied")
+            rep.notes.append("after the fuzz: clean PARAM_REQUEST_READ, PARAM_SET, COMMAND_LONG, "
+                             "OFFBOARD, arming and SET_ATTITUDE_TARGET all answered/applied")
     except Exception as exc:
         rep.fail(f"clean check raised {type(exc).__name__}: {exc}")
 

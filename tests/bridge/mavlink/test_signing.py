@@ -108,6 +108,7 @@ def rig() -> Iterator[Rig]:
     store = ParamStore()
     v = MavlinkVehicle(3, ports, store, StaticState(), tlog=io.BytesIO(), signing_key=KEY)
     try:
+        _fly(v, peers["off"])
         yield v, peers, store
     finally:
         v.close()
@@ -118,6 +119,17 @@ def rig() -> Iterator[Rig]:
 def _rates(p: Peer, w: tuple[float, float, float], ms: int = 7) -> bytes:
     return p.pack(p.mav.set_attitude_target_encode(ms, 3, 1, TYPE_MASK_BODY_RATES,
                                                    [1.0, 0.0, 0.0, 0.0], *w, 0.0))
+
+
+def _fly(v: MavlinkVehicle, off: Peer) -> None:
+    """PX4's handshake, signed: a setpoint (ignored: disarmed in Hold), OFFBOARD, arm."""
+    def command(cmd: int, *params: float) -> bytes:
+        return off.pack(off.mav.command_long_encode(3, 1, cmd, 0, *params, *([0.0] * (7 - len(params)))))
+
+    _deliver(v, off, _rates(off, (0.0, 0.0, 0.0), ms=0),
+             command(mav2.MAV_CMD_DO_SET_MODE, 1, 6, 0), command(mav2.MAV_CMD_COMPONENT_ARM_DISARM, 1))
+    assert v.ready and v.setpoint.count == 1 and v.counters.setpoints_ignored == 1
+    assert v.counters.commands_denied == 0 and _rejections(v) == (0, 0, 0)
 
 
 def _param(p: Peer, value: float) -> bytes:
@@ -146,16 +158,16 @@ def _accept_baseline(rig: Rig) -> None:
     _deliver(v, peers["off"], _rates(peers["off"], (0.1, 0.2, 0.3)))
     _deliver(v, peers["good"], _param(peers["good"], 2.0), link="gcs")
     assert v.setpoint.omega == pytest.approx((0.1, 0.2, 0.3)) and store.get("FTA_GAIN") == 2.0
-    assert v.setpoint.count == 1 and _rejections(v) == (0, 0, 0)
+    assert v.setpoint.count == 2 and _rejections(v) == (0, 0, 0)  # the handshake's, this one
 
 
 # --------------------------------------------------------------------------- (a) accepted
 def test_signed_setpoint_and_param_set_from_a_keyed_peer_are_accepted(rig: Rig) -> None:
     v, peers, store = rig
     good, off = peers["good"], peers["off"]
-    assert v.setpoint.count == 0 and store.get("FTA_GAIN") == 1.0
+    assert v.setpoint.count == 1 and store.get("FTA_GAIN") == 1.0  # the handshake's (ignored)
     _deliver(v, off, _rates(off, (0.1, 0.2, 0.3)))
-    assert v.setpoint.count == 1 and v.setpoint.omega == pytest.approx((0.1, 0.2, 0.3))
+    assert v.setpoint.count == 2 and v.setpoint.omega == pytest.approx((0.1, 0.2, 0.3))
     _deliver(v, good, _param(good, 2.5), link="gcs")
     assert store.get("FTA_GAIN") == 2.5 and v.counters.params_set == 1
     assert _rejections(v) == (0, 0, 0)
@@ -236,7 +248,7 @@ def test_replayed_frames_are_rejected_and_counted_as_replays(rig: Rig) -> None:
     _deliver(v, off, _rates(off, (0.4, 0.5, 0.6)))
     _deliver(v, good, _param(good, 3.0), link="gcs")
     count = v.setpoint.count
-    assert count == 2 and store.get("FTA_GAIN") == 3.0 and _rejections(v) == (0, 0, 0)
+    assert count == 3 and store.get("FTA_GAIN") == 3.0 and _rejections(v) == (0, 0, 0)
     # byte-identical resends of frames accepted before
     _deliver(v, off, first_rates)
     _deliver(v, good, first_param, link="gcs")
@@ -344,7 +356,10 @@ def test_signed_lockstep_fleet_equals_the_reference_bit_for_bit(tmp_path: Path) 
     for v in sg["vehicles"]:
         assert (v["unsigned_rejected"], v["bad_signature"], v["replayed"]) == (0, 0, 0)
     stats = s["workers_stats"][0]["vehicles"]
-    assert all(v["setpoints"] == spec.steps for v in stats)  # every tick's setpoint accepted
+    # every tick's setpoint applied, after the pre-flight's zero one (ignored: not armed yet)
+    assert all(v["setpoints"] - v["setpoints_ignored"] == spec.steps for v in stats)
+    assert all(v["setpoints_ignored"] >= 1 and v["armed"] and v["custom_mode"] == 0x00060000
+               and v["commands_denied"] == 0 and v["arms"] == 1 for v in stats)
     # every frame on the wire (sent and received, both links) was signed
     frames = _tlog_frames(tmp_path / "run" / "tlog" / "agent2.tlog")
     assert len(frames) >= 2 * spec.steps

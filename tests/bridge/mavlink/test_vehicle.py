@@ -9,9 +9,8 @@ from collections.abc import Iterator
 from typing import Any
 
 import pytest
-from pymavlink.dialects.v20 import common as mav2
-
 from pymavlink import mavutil
+from pymavlink.dialects.v20 import common as mav2
 
 from bridge.mavlink.vehicle import (
     CUSTOM_MODE_HOLD,

@@ -171,15 +171,24 @@ def test_known_bad_frames_are_counted_by_kind(rig: _Rig) -> None:
     magic = [b"\x00" + sat(k)[1:] for k in range(4)]
     valid = [sat(k) for k in range(6)]
     refused = [sat(10, (math.nan, 0.0, 0.0)), sat(11, (0.0, math.inf, 0.0)), sat(12, mask=1)]
-    sent = bad_crc + truncated + incompat + magic + [b""] + valid + refused
+    def command(cmd: int, p1: float, p2: float = 0.0) -> bytes:
+        data: bytes = rig.mav.command_long_encode(3, 1, cmd, 0, p1, p2, 0, 0, 0, 0, 0).pack(rig.mav)
+        return data
+
+    # PX4's handshake first (a setpoint, OFFBOARD, arm), so that valid setpoints are applied
+    fly = [sat(99, (0.0, 0.0, 0.0)), command(mav2.MAV_CMD_DO_SET_MODE, 1, 6),
+           command(mav2.MAV_CMD_COMPONENT_ARM_DISARM, 1)]
+    sent = fly + bad_crc + truncated + incompat + magic + [b""] + valid + refused
     for d in sent:
         rig.send(d)
     rig.pump(len(sent))
+    assert rig.v.ready
     st = rig.v.gcs.parser.stats
     assert (st.bad_crc, st.truncated, st.bad_incompat, st.bad_magic) == (5, 3, 2, 4)
     c = rig.v.counters
-    assert c.bad_frames == 14 and c.setpoints == 6 and c.setpoints_rejected == 3
-    assert c.by_type["SET_ATTITUDE_TARGET"] == 9 and c.received == 9
+    assert c.bad_frames == 14 and c.setpoints == 7 and c.setpoints_rejected == 3
+    assert c.setpoints_ignored == 1  # the handshake's, before the vehicle was armed in OFFBOARD
+    assert c.by_type["SET_ATTITUDE_TARGET"] == 10 and c.received == 12
     assert rig.v.setpoint.omega == pytest.approx((0.1, 0.2, 0.3), abs=1e-7)
     assert rig.v.setpoint.time_boot_ms == 1005
 
