@@ -84,7 +84,7 @@ def realtime_chunk(chunk: list[Agent], k: int, h: float, ms: int,
         if latest is not None:
             off.send_rates(latest.time_boot_ms, cmd)
             if not off.ready:  # after an offboard loss or a disarm: ask again, every 0.5 s
-                off.keep_ready(p0)
+                off.keep_ready(t)  # the tick's time: on the wall clock's grid
     p2 = now()
     for r, a in enumerate(chunk):  # the vehicles stamp the setpoints' arrival now
         if a.vehicle.take_setpoint(ms):  # the answer to this sample (applied next tick)
