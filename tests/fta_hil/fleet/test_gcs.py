@@ -209,7 +209,7 @@ def test_mavsdk_discovers_every_vehicle_streams_sets_a_rate_and_edits_params(fle
     pytest.importorskip("mavsdk", reason="MAVSDK-Python (pip install mavsdk, in the test extra)")
     from mavsdk import Autopilot, ComponentType, Configuration, Mavsdk, Vehicle
     from mavsdk.plugins.param import Param, ParamError
-    from mavsdk.plugins.telemetry import Telemetry
+    from mavsdk.plugins.telemetry import FlightMode, Telemetry
 
     m = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
     try:
@@ -227,10 +227,13 @@ def test_mavsdk_discovers_every_vehicle_streams_sets_a_rate_and_edits_params(fle
         assert sorted(sys_) == [1, 2, 3]
         for s in systems:
             assert s.has_autopilot() and s.component_ids() == [1]
-            assert s.autopilot_type() == Autopilot.GENERIC and s.vehicle_type() == Vehicle.MULTICOPTER
+            assert s.autopilot_type() == Autopilot.PX4 and s.vehicle_type() == Vehicle.MULTICOPTER
 
         # attitude: unit quaternions, each vehicle its own, moving
         tel = {i: Telemetry(s) for i, s in sys_.items()}
+        # PX4's state from the heartbeat: the fleet's controllers armed them in OFFBOARD
+        until(lambda: all(t.armed() and t.flight_mode() == FlightMode.OFFBOARD for t in tel.values()),
+              10, "every vehicle armed in OFFBOARD, as MAVSDK reads it")
         quats: dict[int, list[Any]] = {i: [] for i in sys_}
         for i in sys_:
             tel[i].subscribe_attitude_quaternion(lambda q, *_, i=i: quats[i].append(q))
@@ -259,14 +262,20 @@ def test_mavsdk_discovers_every_vehicle_streams_sets_a_rate_and_edits_params(fle
             want = fleet.params(i)
             assert prm[i].get_param_float("FTA_GAIN") == pytest.approx(want["FTA_GAIN"], rel=1e-6)
             assert prm[i].get_param_float("FTA_LIN_GAIN") == pytest.approx(want["FTA_LIN_GAIN"], rel=1e-6)
-            assert prm[i].get_param_int("FTA_STALE_TCK") == want["FTA_STALE_TCK"]  # bytewise int
-            assert prm[i].get_param_int("FTA_LAW") == want["FTA_LAW"]
+            # integers as REAL32 holding their value, which MAVSDK reads right
+            assert prm[i].get_param_float("FTA_STALE_TCK") == want["FTA_STALE_TCK"] == 50
+            assert prm[i].get_param_float("FTA_LAW") == want["FTA_LAW"]
         assert fleet.params(2)["FTA_GAIN"] == pytest.approx(0.1)  # the guide's --gain 0.1
         t1 = time.monotonic()
         every = prm[2].get_all_params()
         all_params_s = time.monotonic() - t1
-        names = {p.name for p in every.int_params} | {p.name for p in every.float_params}
-        assert names == {p[0] for p in PARAMS}
+        assert not every.int_params
+        got = {p.name: p.value for p in every.float_params}
+        assert set(got) == {p[0] for p in PARAMS}
+        want2 = fleet.params(2)
+        assert (got["FTA_PROTOCOL"], got["FTA_STALE_TCK"]) == (want2["FTA_PROTOCOL"], 50) == (1, 50)
+        for name in (p[0] for p in PARAMS):
+            assert got[name] == pytest.approx(want2[name], rel=1e-6), name
 
         # a float edit that takes effect on the vehicle it addresses: cap vehicle 3's body rates
         rates: list[Any] = []
@@ -281,10 +290,13 @@ def test_mavsdk_discovers_every_vehicle_streams_sets_a_rate_and_edits_params(fle
         for i in (1, 2):
             assert prm[i].get_param_float("FTA_RATE_MAX") == pytest.approx(fleet.params(i)["FTA_RATE_MAX"])
 
-        # an integer edit (bytewise both ways) on vehicle 2 only
-        prm[2].set_param_int("FTA_QUANT_LVL", 9)
-        assert prm[2].get_param_int("FTA_QUANT_LVL") == 9
-        assert prm[1].get_param_int("FTA_QUANT_LVL") == fleet.params(1)["FTA_QUANT_LVL"]
+        # an integer edit (as the REAL32 it is on the wire) on vehicle 2 only; not integral: refused
+        prm[2].set_param_float("FTA_QUANT_LVL", 9.0)
+        assert prm[2].get_param_float("FTA_QUANT_LVL") == 9.0
+        assert prm[1].get_param_float("FTA_QUANT_LVL") == fleet.params(1)["FTA_QUANT_LVL"]
+        with pytest.raises(ParamError):
+            prm[2].set_param_float("FTA_QUANT_LVL", 9.5)
+        assert prm[2].get_param_float("FTA_QUANT_LVL") == 9.0
 
         # out of range: refused, the vehicle keeps its value
         with pytest.raises(ParamError):
@@ -411,10 +423,6 @@ def _parm_file(path: Path) -> dict[str, float]:
     return {k: float(v) for k, v in (ln.split() for ln in path.read_text().splitlines() if ln.strip())}
 
 
-def _float_params() -> list[str]:
-    return [p[0] for p in PARAMS if p[1] == "f"]
-
-
 def test_mavproxy_sees_every_vehicle_fetches_and_edits_params_of_the_one_it_addresses(
         fleet: Fleet, tmp_path: Path) -> None:
     pytest.importorskip("MAVProxy", reason="MAVProxy (pip install MAVProxy, in the test extra)")
@@ -439,12 +447,17 @@ def test_mavproxy_sees_every_vehicle_fetches_and_edits_params_of_the_one_it_addr
         p1 = _parm_file(state / _parm_name(first))
         want1 = fleet.params(first)
         assert set(p1) == {p[0] for p in PARAMS}
-        for name in _float_params():
+        for name in (p[0] for p in PARAMS):  # integers too: REAL32 holding their value
             assert p1[name] == pytest.approx(want1[name], rel=1e-5, abs=1e-6), name
 
         mp.send("param show FTA_LIN_GAIN")
         i, _, m = mp.expect(r"^(?:\S+> )*FTA_LIN_GAIN\s+(\S+)$", since=i)
         assert float(m[1]) == pytest.approx(want1["FTA_LIN_GAIN"])
+        for name, value in (("FTA_PROTOCOL", 1), ("FTA_STALE_TCK", 50)):
+            assert want1[name] == value
+            mp.send(f"param show {name}")
+            i, _, m = mp.expect(rf"^(?:\S+> )*{name}\s+(\S+)$", since=i)
+            assert float(m[1]) == value  # not 1.4e-45: no bytewise guessing
 
         # the other vehicles, one at a time: their own parameter lists
         fetch_s = [first_fetch_s]
@@ -542,7 +555,7 @@ def test_mavproxy_headless_fetches_the_addressed_vehicles_params_after_an_ftp_na
         mp.stop(eof=False)  # SIGTERM: MAVProxy's handler for headless runs
     p2 = _parm_file(state / "mav_2_1.parm")
     want2 = fleet.params(2)
-    for name in _float_params():
+    for name in (p[0] for p in PARAMS):  # integers too (REAL32)
         assert p2[name] == pytest.approx(want2[name], rel=1e-5, abs=1e-6), name
     assert not (state / "mav.parm").exists()  # only vehicle 2 was asked
     assert list(t) == ["heartbeat", "ftp_request", "ftp_nak", "request_list", "all_values"], t
@@ -644,7 +657,7 @@ def test_qgroundcontrol_connect_sequence_each_vehicle_answers_for_itself(fleet: 
         for s in (1, 2, 3):
             i, hb = qgc.expect(f"HEARTBEAT of {s}", _is(0, s), 0)
             assert hb.msg.get_srcComponent() == 1 and hb.msg.type == mav2.MAV_TYPE_QUADROTOR
-            assert hb.msg.autopilot == mav2.MAV_AUTOPILOT_GENERIC
+            assert hb.msg.autopilot == mav2.MAV_AUTOPILOT_PX4
         i = len(qgc.frames)
         answers = {mav2.MAVLINK_MSG_ID_COMMAND_ACK, mav2.MAVLINK_MSG_ID_AUTOPILOT_VERSION,
                    _PROTOCOL_VERSION[0], mav2.MAVLINK_MSG_ID_PARAM_VALUE, mav2.MAVLINK_MSG_ID_MISSION_COUNT}
@@ -662,7 +675,8 @@ def test_qgroundcontrol_connect_sequence_each_vehicle_answers_for_itself(fleet: 
             i, av = qgc.expect("AUTOPILOT_VERSION", _is(mav2.MAVLINK_MSG_ID_AUTOPILOT_VERSION, s), i)
             caps = av.msg.capabilities
             assert caps & mav2.MAV_PROTOCOL_CAPABILITY_MAVLINK2
-            assert caps & mav2.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE  # QGC decodes bytewise
+            assert caps & mav2.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST  # REAL32 values
+            assert not caps & mav2.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
             assert not caps & (mav2.MAV_PROTOCOL_CAPABILITY_MISSION_FENCE
                                | mav2.MAV_PROTOCOL_CAPABILITY_MISSION_RALLY)  # so QGC skips those
             assert av.msg.uid == s
@@ -684,9 +698,11 @@ def test_qgroundcontrol_connect_sequence_each_vehicle_answers_for_itself(fleet: 
             for k, (name, typ, *_) in enumerate(PARAMS):
                 i, pv = qgc.expect(name, _is(mav2.MAVLINK_MSG_ID_PARAM_VALUE, s, param_index=k), i)
                 assert pv.msg.param_id == name and pv.msg.param_count == len(PARAMS)
-                if typ == "i":  # bytewise, as QGroundControl's mavlink_param_union_t reads it
-                    assert pv.msg.param_type == mav2.MAV_PARAM_TYPE_INT32
-                    assert struct.unpack("<i", struct.pack("<f", pv.msg.param_value))[0] == want[name]
+                # every parameter a REAL32 holding its value (integers exact), which
+                # QGroundControl reads as the float it is
+                assert pv.msg.param_type == mav2.MAV_PARAM_TYPE_REAL32
+                if typ == "i":
+                    assert pv.msg.param_value == want[name]
                 else:
                     assert pv.msg.param_value == pytest.approx(want[name], rel=1e-6)
 
