@@ -41,7 +41,14 @@ from numpy.typing import NDArray
 
 from bridge.mavlink.vehicle import ParamChange
 from fta_hil.errors import ConfigError, FleetError
-from fta_hil.fleet.agent import Agent, build_agent, realtime_chunk
+from fta_hil.fleet.agent import (
+    Agent,
+    build_agent,
+    external_tick,
+    own_state,
+    realtime_chunk,
+    relay_states,
+)
 from fta_hil.fleet.spec import FleetSpec, load_signing_key, mavlink_address
 
 Array = NDArray[np.float64]
@@ -124,6 +131,95 @@ class _Worker:
         self.t_barrier = 0.0  # of which: waiting for the neighbours' states (lockstep)
         self.t_wait_mav = 0.0
         self.republished = 0
+        #: the PX4 handshake done (see :meth:`preflight`), and how many rounds it took
+        self.preflown = False
+        self.preflight_rounds = 0
+
+    def preflight(self, k: int = 0, *, wait_external: bool = False) -> None:
+        """PX4's handshake for every local agent before tick ``k`` (no simulated time passes:
+        the vehicles stay at ``t = k h``), as an offboard program flies a PX4 SITL vehicle:
+        each vehicle sends HEARTBEAT and its tick-``k`` sample on the offboard link; each
+        controller that does not see its vehicle ready yet streams a zero-rate setpoint, asks
+        for OFFBOARD, then arms; the vehicles read that; until every vehicle is ready (armed in
+        OFFBOARD) and every controller has heard so. Loopback UDP keeps each socket's order,
+        so every zero setpoint (ignored: the vehicle is not ready when it arrives) precedes the
+        requests. Last, the vehicles forget the zero setpoints' stamp, so that tick ``k`` waits
+        for its own answer. ``FleetError`` naming the agents after ``spec.peer_timeout`` s.
+
+        An external agent's controller is outside the fleet and flies the handshake itself:
+        with ``wait_external`` (lockstep) its vehicle re-sends HEARTBEAT and the tick-``k``
+        sample every :data:`_RESEND_S` s and answers what comes, until it is ready; after
+        ``spec.external_timeout`` s the error names it. Without (real time), nothing waits for
+        it: its vehicle applies setpoints once its controller has armed it in OFFBOARD."""
+        h = self.spec.dt
+        t = k * h
+        ms = round(t * 1000.0)
+        agents = [a for a in self.agents if not a.external]
+        externals = [a for a in self.agents if a.external] if wait_external else []
+        start = time.monotonic()
+        deadline = start + self.spec.peer_timeout
+        ext_deadline = start + self.spec.external_timeout
+        resend = start
+        for a in self.agents:
+            a.vehicle.time_s = t
+        rounds = 0
+        while True:
+            rounds += 1
+            for a in agents:
+                v = a.vehicle
+                v.send_heartbeat(only="offboard")
+                v.send_attitude_quaternion(only="offboard")
+            now = time.monotonic()
+            ext_waiting = [a for a in externals if not a.vehicle.ready]
+            if ext_waiting and now >= resend:
+                for a in ext_waiting:
+                    a.vehicle.send_heartbeat(only="offboard")
+                    a.vehicle.send_attitude_quaternion(only="offboard")
+                resend = now + _RESEND_S
+            for a in agents:
+                off = a.offboard
+                assert off is not None
+                off.poll()
+            waiting = [a for a in agents if not (a.vehicle.ready and a.offboard is not None
+                                                 and a.offboard.ready)]
+            for a in ext_waiting:
+                a.vehicle.poll(t, only="offboard")  # its controller's setpoints and commands
+            ext_waiting = [a for a in ext_waiting if not a.vehicle.ready]
+            if not waiting and not ext_waiting:
+                break
+            if waiting and now > deadline:
+                raise FleetError(f"pre-flight: the vehicles of agents {[a.i for a in waiting]} "
+                                 f"not armed in OFFBOARD within {self.spec.peer_timeout} s")
+            if ext_waiting and now > ext_deadline:
+                ports = self.spec.ports
+                who = "; ".join(f"agent {a.i} (sysid {a.vehicle.sysid}, offboard "
+                                f"{ports.host}:{ports.base_offboard_remote + a.i})"
+                                for a in ext_waiting)
+                raise FleetError(f"tick {k}, pre-flight: the vehicle of the external controller "
+                                 f"of {who} was not armed in OFFBOARD within external_timeout "
+                                 f"= {self.spec.external_timeout} s (PX4's handshake: stream "
+                                 "setpoints, DO_SET_MODE OFFBOARD, arm)")
+            for a in waiting:
+                off = a.offboard
+                assert off is not None
+                off.send_rates(ms, (0.0, 0.0, 0.0))
+                if not off.in_offboard:
+                    off.request_offboard()
+                if not off.armed:
+                    off.arm()
+            for a in waiting:
+                a.vehicle.poll(t, only="offboard")
+            if ext_waiting:
+                time.sleep(_EXTERNAL_POLL_S)  # another process's handshake: let it run
+            elif rounds > 3:  # not the usual two rounds: let whatever is slow catch up
+                time.sleep(0.001)
+        for a in self.agents:
+            if a.external and not wait_external:
+                continue  # real time: its controller may be mid-handshake, its stamps its own
+            a.vehicle.poll(t, only="offboard")  # nothing of the handshake left behind
+            a.vehicle.clear_stamp()
+        self.preflight_rounds = rounds
+        self.preflown = True
 
     def _param_changed(self, i: int, ch: ParamChange) -> None:
         """Record a change agent ``i``'s vehicle accepted: its time (s) and first tick in
@@ -183,6 +279,8 @@ class LockstepWorker(_Worker):
         self._interior = [a for a in self.agents if all(j in here for j in a.neighbours)]
         self._order = self._boundary + self._interior
         self._published: dict[int, tuple[float, float, float]] = {}
+        #: samples re-sent to external controllers that had not answered yet
+        self.resent = 0
 
     def _wait_neighbours(self, k: int, timeout: float, agents: Sequence[Agent]
                          ) -> dict[int, dict[int, Any]]:
@@ -215,6 +313,18 @@ class LockstepWorker(_Worker):
             time.sleep(0.002)
             pause = min(2 * pause, 0.5)
 
+    def _no_answer(self, k: int, ms: int, late: Sequence[Agent]) -> str:
+        ext = [ag for ag in late if ag.external]
+        if not ext:
+            return (f"tick {k}: the vehicles of agents {[ag.i for ag in late]} got no "
+                    f"setpoint within {self.spec.peer_timeout} s")
+        ports = self.spec.ports
+        who = "; ".join(f"agent {ag.i} (sysid {ag.vehicle.sysid}, offboard "
+                        f"{ports.host}:{ports.base_offboard_remote + ag.i})" for ag in ext)
+        return (f"tick {k}: the external controller of {who} sent no SET_ATTITUDE_TARGET "
+                f"stamped time_boot_ms = {ms} within external_timeout = "
+                f"{self.spec.external_timeout} s")
+
     def _ms(self, k: int) -> int:
         return round(k * self.spec.dt * 1000.0)
 
@@ -224,6 +334,8 @@ class LockstepWorker(_Worker):
         1 keeps ground stations' 1 Hz heartbeat timing real)."""
         for r, a in enumerate(self.agents):
             self.q[0, r] = a.plant.q
+        if not self.preflown:
+            self.preflight(self.tick, wait_external=True)
         sf = self.spec.speed_factor
         t0 = time.monotonic()
         with _frozen_heap():
@@ -236,6 +348,8 @@ class LockstepWorker(_Worker):
 
     def step(self) -> None:
         k = self.tick
+        if not self.preflown:
+            self.preflight(k, wait_external=True)
         h = self.spec.dt
         t = k * h
         ms = self._ms(k)
@@ -248,15 +362,23 @@ class LockstepWorker(_Worker):
             a.vehicle.service(t)
             a.vehicle.send_attitude_quaternion(only="offboard")
         # 2. controllers take their sample and publish x_i (a batch for the boundary agents,
-        # then one for the interior)
+        # then one for the interior); an external agent's x_i comes from its own sample through
+        # the firmware (what its in-fleet controller would have published)
         published = self._published
         for group in (self._boundary, self._interior):
-            pending = group
+            pending = []
+            for a in group:
+                if a.external:
+                    published[a.i] = own_state(a)
+                else:
+                    pending.append(a)
             deadline = time.monotonic() + timeout
             while pending:
                 rest = []
                 for a in pending:
-                    s = a.offboard.take(ms)  # lockstep: exactly one sample is on its way
+                    off = a.offboard
+                    assert off is not None
+                    s = off.take(ms)  # lockstep: exactly one sample is on its way
                     if s is not None and s.time_boot_ms == ms:
                         q = s.q
                         a.ctrl.set_attitude(q[0], q[1], q[2], q[3])
@@ -270,7 +392,8 @@ class LockstepWorker(_Worker):
                                      f"agents {[a.i for a in pending]} within {timeout} s")
             if group:
                 self.bus.publish_many(k, [(a.i, published[a.i]) for a in group])
-        # 3. controllers wait for their neighbours (the interior's are all here), step, answer
+        # 3. controllers wait for their neighbours (the interior's are all here), step, answer;
+        # the vehicle of an external agent relays its neighbours' states to its controller
         t0 = time.perf_counter()
         for group in (self._interior, self._boundary):
             if not group:
@@ -279,29 +402,59 @@ class LockstepWorker(_Worker):
             got = self._wait_neighbours(k, timeout, group)
             self.t_barrier += time.perf_counter() - tb
             for a in group:
+                if a.external:
+                    relay_states(a, ms, [(j, m.x[0], m.x[1], m.x[2])
+                                         for j, m in sorted(got[a.i].items())])
+                    continue
                 update = a.ctrl.table.update
                 for j, m in got[a.i].items():
                     x = m.x
                     update(j, x[0], x[1], x[2], k)
-                a.offboard.send_rates(ms, a.ctrl.step(k))
+                off = a.offboard
+                assert off is not None
+                off.send_rates(ms, a.ctrl.step(k))
         self.t_wait_mesh += time.perf_counter() - t0
-        # 4. vehicles apply the answer to tick k
+        # 4. vehicles apply the answer to tick k (an external controller's: re-sending the
+        # sample and the relayed states now and then, for a controller that started late or
+        # lost a datagram)
         t0 = time.perf_counter()
         waiting = self._order
-        deadline = time.monotonic() + timeout
+        start = time.monotonic()
+        deadline = start + timeout
+        ext_deadline = start + self.spec.external_timeout
+        resend = start + _RESEND_S
         while waiting:
             still: list[Agent] = []
             for ag in waiting:
                 if not ag.vehicle.take_setpoint(ms, t):
                     still.append(ag)
             waiting = still
-            if waiting and time.monotonic() > deadline:
-                raise FleetError(f"tick {k}: the vehicles of agents {[ag.i for ag in waiting]} got no "
-                                 f"setpoint within {timeout} s")
+            if not waiting:
+                break
+            now = time.monotonic()
+            late = [ag for ag in waiting if now > (ext_deadline if ag.external else deadline)]
+            if late:
+                raise FleetError(self._no_answer(k, ms, late))
+            if now > resend and any(ag.external for ag in waiting):
+                for ag in waiting:
+                    if ag.external:
+                        ag.vehicle.send_attitude_quaternion(only="offboard")
+                        relay_states(ag, ms, ag.relayed)
+                        self.resent += 1
+                resend = now + _RESEND_S
+            if any(ag.external for ag in waiting):
+                time.sleep(_EXTERNAL_POLL_S)  # another process's answer: let it run
         self._advance_plants(k)
         self.t_wait_mav += time.perf_counter() - t0
         self.tick = k + 1
 
+
+#: Lockstep: an external controller that has not answered a sample yet gets it again (with
+#: its neighbours' states) every this many seconds
+_RESEND_S = 0.1
+#: Lockstep: while waiting for an external controller, the worker sleeps this long between
+#: looks at its vehicles' sockets (s)
+_EXTERNAL_POLL_S = 5e-5
 
 #: Real time, ``idle = "sleep"``: a tick's wait ends in a spin this long (s), for the start
 #: jitter of a sleep's wake-up
@@ -361,6 +514,15 @@ class RealtimeWorker(_Worker):
         #: controllers, then setpoints): the same code for several agents in a row runs warm,
         #: at the price of a latency of about a chunk's work
         self._chunk = 4
+        #: the agents in their order, in chunks of at most ``_chunk`` in-fleet agents; an
+        #: external agent is a chunk of its own
+        self._chunks: list[list[Agent]] = []
+        for a in self.agents:
+            last = self._chunks[-1] if self._chunks else None
+            if a.external or last is None or last[0].external or len(last) == self._chunk:
+                self._chunks.append([a])
+            else:
+                last.append(a)
         self.liveliness: list[dict[str, Any]] = []
         #: time spent draining the mesh and publishing on it (s, whole run)
         self.t_mesh_rx = 0.0
@@ -382,7 +544,11 @@ class RealtimeWorker(_Worker):
         h = self.spec.dt
         now = time.monotonic
         k0 = self.first_tick
+        if self.start_at is None and not self.preflown:
+            self.preflight(k0)
         t0 = (self.start_at if self.start_at is not None else now() + 0.05)
+        if not self.preflown:  # at the tick it will start at (a restart joins late)
+            self.preflight(min(self.spec.steps - 1, max(k0, k0 + int((now() - (t0 + k0 * h)) // h))))
         # "spin": never sleep between ticks (the core stays busy and its caches warm: 6-30 %
         # less work per tick on this machine, at the price of a whole core per worker)
         spin = math.inf if self.spec.idle == "spin" else _SPIN_TAIL
@@ -438,6 +604,8 @@ class RealtimeWorker(_Worker):
     def step_rt(self, k: int) -> None:
         """One real-time tick, agent by agent (each agent's attitude -> command chain runs
         back to back, so its latency is that chain's, not the whole worker's)."""
+        if not self.preflown:
+            self.preflight(k)
         h = self.spec.dt
         t = k * h
         now = time.perf_counter
@@ -462,9 +630,15 @@ class RealtimeWorker(_Worker):
         nl = self.n_latency
         ms = round((t + h) * 1000.0)
         sent = [0.0] * self._chunk
-        agents = self.agents
-        for c0 in range(0, len(agents), self._chunk):
-            nl = realtime_chunk(agents[c0:c0 + self._chunk], k, h, ms, heard, now, omegas, qs,
+        for chunk in self._chunks:
+            if chunk[0].external:  # a chunk of its own: its controller is outside the fleet
+                a = chunk[0]
+                w, q, x = external_tick(a, k, h, ms, heard[a.i])
+                omegas.append(w)
+                qs.append(q)
+                states.append((a.i, x))
+                continue
+            nl = realtime_chunk(chunk, k, h, ms, heard, now, omegas, qs,
                                 states, sent, self._latency, nl, self.t_phases)
         self.n_latency = nl
         # the states go out together (the other workers read them at their next tick anyway)
@@ -518,14 +692,23 @@ def vehicle_counts(agents: Sequence[Agent]) -> list[dict[str, Any]]:
         o = a.offboard
         sysid, network = mavlink_address(a.i)
         out.append({"agent": a.i, "sysid": sysid, "network": network,
+                    "external": a.external,
                     "received": c.received, "sent": c.sent,
                     "bad_frames": c.bad_frames, "unsigned_rejected": c.unsigned_rejected,
                     "bad_signature": c.bad_signature, "replayed": c.replayed,
                     "wrong_target": c.wrong_target, "setpoints": c.setpoints,
                     "params_set": c.params_set, "params_refused": c.params_rejected,
-                    "offboard": {"unsigned_rejected": o.unsigned_rejected,
-                                 "bad_signature": o.bad_signature, "replayed": o.replayed,
-                                 "bad_frames": o.bad}})
+                    "setpoints_rejected": c.setpoints_rejected,
+                    "setpoints_ignored": c.setpoints_ignored, "armed": a.vehicle.armed,
+                    "custom_mode": a.vehicle.custom_mode, "mode_changes": c.mode_changes,
+                    "arms": c.arms, "disarms": c.disarms, "commands_denied": c.commands_denied,
+                    "offboard_losses": c.offboard_losses,
+                    # an external agent's offboard side is outside the fleet: nothing counted
+                    "offboard": {"unsigned_rejected": o.unsigned_rejected if o else 0,
+                                 "bad_signature": o.bad_signature if o else 0,
+                                 "replayed": o.replayed if o else 0,
+                                 "bad_frames": o.bad if o else 0,
+                                 "requests": o.requests if o else 0}})
     return out
 
 
