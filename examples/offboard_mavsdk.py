@@ -5,7 +5,7 @@ PX4 SITL: fly one agent of a fleet at a constant body rate and read its attitude
 Start a fleet whose agent ``I`` has no controller of its own (``--external I``), then this
 program for that agent::
 
-    fta-hil fleet --external 0 --mode realtime --duration 8 --no-plots --out runs/sdk &
+    fta-hil fleet --external 0 --mode realtime --duration 6 --no-plots --out runs/sdk &
     python examples/offboard_mavsdk.py --agent 0
 
 It does what an offboard program does with a PX4 SITL vehicle: listens where PX4 SITL's
@@ -23,6 +23,11 @@ what it saw. Then, by ``--then``:
 - ``vanish``: it exits without a word, as a crashed program would: the setpoint stream stops,
   and after COM_OF_LOSS_T (1 s) the vehicle's offboard-loss failsafe takes it to Hold with zero
   rates (a STATUSTEXT says so).
+
+Real time only (``--mode realtime``): MAVSDK stamps its setpoints with its own
+``time_boot_ms`` (its host's clock), never with the sample's, so a lockstep fleet, which waits
+for the answer stamped with each sample's time, never gets one and stops after
+``--external-timeout``; this program then says so.
 """
 
 from __future__ import annotations
@@ -118,6 +123,11 @@ async def fly(args: argparse.Namespace) -> None:
             raise SystemExit(f"{who}: {len(window)} attitude samples in {args.fly} s: is the "
                              f"fleet still running?")
         (ta, qa), (tb, qb) = window[0], window[-1]
+        if tb <= ta:  # the same sample again and again: a lockstep fleet waiting for an answer
+            raise SystemExit(f"{who}: the vehicle's time_boot_ms stayed at {ta:.2f} s for "
+                             f"{args.fly} s: a lockstep fleet waits for setpoints stamped with "
+                             f"its samples' time, which MAVSDK does not send; run the fleet "
+                             f"with --mode realtime")
         meas = [math.degrees(v) for v in body_rate(qa, qb, tb - ta)]
         print(f"{who}: commanded body rate (deg/s): roll {roll:+.2f} pitch {pitch:+.2f} "
               f"yaw {yaw:+.2f}", flush=True)

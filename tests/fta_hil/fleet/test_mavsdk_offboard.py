@@ -171,6 +171,16 @@ def test_the_mavsdk_example_of_the_hil_page_flies_and_vanishes(tmp_path: Path) -
     assert "--then" in _page_block()[1] and "vanish" in _page_block()[1]
     rep = _example_report(out, 0)
     assert "agent 0: leaving without Offboard.stop()" in out, out
+    # the page shows what it prints: the same lines (numbers aside), in the same order
+    (shown,) = [b for b in re.findall(r"```text\n(.*?)```", (ROOT / "docs" / "hil.md").read_text(),
+                                      re.S) if b.startswith("agent 0: system 1 on")]
+    assert _example_report(shown, 0)["measured"] == list(RATES_DEG)
+
+    def shape(text: str) -> list[str]:
+        return [re.sub(r"[-+]?\d+(\.\d+)?", "N", ln) for ln in text.splitlines()
+                if ln.startswith("agent 0: ")]
+
+    assert shape(shown) == shape(out), (shown, out)
     run = tmp_path / fleet_args[fleet_args.index("--out") + 1]
     z = np.load(run / "trajectory.npz")
     s = json.loads((run / "summary.json").read_text())
@@ -215,3 +225,67 @@ def test_the_mavsdk_example_of_the_hil_page_flies_and_vanishes(tmp_path: Path) -
           f"{tuple(rep['measured'])}, from the trajectory {tuple(round(float(c), 4) for c in traj)};"
           f" arm() {rep['arm_s']:.3f} s, start() {rep['start_s']:.3f} s; offboard loss "
           f"{t_loss - t_last:.3f} s after the last setpoint")
+
+
+def test_the_mavsdk_example_stops_offboard_and_disarms(tmp_path: Path) -> None:
+    """``--then stop`` on agent 1 (between two fleet agents): Offboard.stop() takes the vehicle
+    to Hold at once (MAVSDK's DO_SET_MODE 4/3), disarm follows, MAVSDK reads HOLD and disarmed;
+    zero rates from then on and no offboard loss counted."""
+    (_, _), (_, out) = _run([
+        "fta-hil fleet --external 1 --mode realtime --duration 4 --no-plots --out run &",
+        "python examples/offboard_mavsdk.py --agent 1"], tmp_path)
+    rep = _example_report(out, 1)
+    assert "agent 1: offboard stopped: flight mode HOLD, armed False" in out, out
+    z = np.load(tmp_path / "run" / "trajectory.npz")
+    s = json.loads((tmp_path / "run" / "summary.json").read_text())
+    msgs = _tlog(tmp_path / "run" / "tlog" / "agent2.tlog")
+    _, last, t_last = _check_flight(rep, z, 1, msgs)
+    hold = [m for m in msgs if m.get_type() == "COMMAND_LONG" and m.command == 176
+            and m.param2 == 4.0]
+    assert hold and (hold[0].param1 % 128, hold[0].param3) == (1.0, 3.0)  # AUTO / LOITER
+    disarm = [m for m in msgs if m.get_type() == "COMMAND_LONG" and m.command == 400
+              and m.param1 == 0.0]
+    assert disarm and disarm[0]._timestamp >= hold[0]._timestamp
+    # the setpoints stopped with the stop, and the plant's rates went to zero on the tick the
+    # vehicle took it (it polls its offboard link before the plant steps)
+    assert t_last <= hold[0]._timestamp
+    assert last == round(hold[0]._timestamp / H) - 1, (last, hold[0]._timestamp)
+    q1 = z["q"][:, 1]
+    assert np.max(np.abs(q1[last + 1:] - q1[last + 1])) < 1e-15
+    assert not [m for m in msgs if m.get_type() == "STATUSTEXT" and "offboard lost" in m.text]
+    v = {v["agent"]: v for st in s["workers_stats"] for v in st["vehicles"]}
+    assert v[1]["offboard_losses"] == 0 and (v[1]["arms"], v[1]["disarms"]) == (1, 1)
+    assert v[1]["armed"] is False and v[1]["custom_mode"] == CUSTOM_MODE_HOLD
+    assert s["failed"] is False and s["external"] == [1]
+
+
+def test_the_mavsdk_example_in_lockstep_is_told_to_use_real_time(tmp_path: Path) -> None:
+    """Lockstep: MAVSDK flies the pre-flight handshake (arm, OFFBOARD: ACCEPTED), but stamps
+    its setpoints with its own clock, so the barrier never gets tick 0's answer: the fleet
+    stops after --external-timeout naming agent 0, and the example says to use real time."""
+    off, gcs = free_fleet_ports(3)
+    fleet = subprocess.Popen(
+        [*FTA_HIL, "fleet", "--external", "0", "--duration", "0.5", "--external-timeout", "2",
+         "--no-plots", "--out", "run", "--port-offset", str(off), "--gcs-port", str(gcs)],
+        cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+        start_new_session=True)
+    ex = subprocess.Popen([sys.executable, str(EXAMPLE), "--agent", "0", "--port-offset",
+                           str(off), "--fly", "0.5"], cwd=tmp_path, stdout=subprocess.PIPE,
+                          stderr=subprocess.PIPE, text=True, start_new_session=True)
+    with reaped(fleet), reaped(ex):
+        table = fleet.communicate(timeout=90)[0]
+        out, err = ex.communicate(timeout=90)
+    assert fleet.returncode != 0 and ex.returncode == 1, (table, out, err[-2000:])
+    assert re.search(r"tick 0: the external controller of agent 0 \(sysid 1, offboard "
+                     rf"127\.0\.0\.1:{14540 + off}\) sent no SET_ATTITUDE_TARGET stamped "
+                     r"time_boot_ms = 0 within external_timeout = 2\.0 s", table), table
+    assert "agent 0: arm() in" in out, out  # the handshake went through
+    assert re.search(r"agent 0: the vehicle's time_boot_ms stayed at 0\.00 s for 0\.5 s: a "
+                     r"lockstep fleet .* run the fleet with --mode realtime", err), err[-2000:]
+    s = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert s["failed"] is True and s["ticks_done"] == 0
+    v = next(v for st in s["workers_stats"] for v in st["vehicles"] if v["agent"] == 0)
+    assert v["armed"] is True and v["custom_mode"] == CUSTOM_MODE_OFFBOARD
+    msgs = _tlog(tmp_path / "run" / "tlog" / "agent1.tlog")
+    stamps = {m.time_boot_ms for m in msgs if m.get_type() == "SET_ATTITUDE_TARGET"}
+    assert stamps and 0 not in stamps  # MAVSDK's own clock, never the sample's 0 ms
