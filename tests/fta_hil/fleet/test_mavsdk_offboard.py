@@ -187,6 +187,13 @@ def test_the_mavsdk_example_of_the_hil_page_flies_and_vanishes(tmp_path: Path) -
     msgs = _tlog(run / "tlog" / "agent1.tlog")
     first, last, t_last = _check_flight(rep, z, 0, msgs)
 
+    # what else MAVSDK asked on connect (docs/hil.md): EXTENDED_SYS_STATE at 1 Hz, DENIED (not
+    # served); HOME_POSITION, UNSUPPORTED
+    asked = {(m.command, m.param1) for m in msgs if m.get_type() == "COMMAND_LONG"}
+    answered = {(m.command, m.result) for m in msgs if m.get_type() == "COMMAND_ACK"}
+    assert (511, 245.0) in asked and (511, 2) in answered
+    assert (512, 242.0) in asked and (512, 3) in answered
+
     # the offboard loss: COM_OF_LOSS_T = 1 s after the last setpoint (the vehicle checks each
     # 10 ms tick), said in a STATUSTEXT; Hold in every heartbeat after it, still armed
     lost = [m for m in msgs if m.get_type() == "STATUSTEXT" and "offboard lost" in m.text]
