@@ -11,7 +11,9 @@ module measures that arrangement on this machine:
 * the *controller side* (``python -m fta_hil.bench.split``, one process) serves every offboard link
   and firmware controller, event-driven: ``epoll`` on all offboard sockets; the samples waiting
   at a wake-up are answered together, phase by phase (read, one mesh batch, step, answer; the
-  controllers share an in-process loopback mesh).
+  controllers share an in-process loopback mesh). Each controller flies PX4's handshake as the
+  fleet's own do (a setpoint, then :meth:`~bridge.mavlink.offboard.OffboardLink.keep_ready`:
+  OFFBOARD, then arming), so the vehicles apply its rates once armed in OFFBOARD.
 
 With two or more CPUs each side keeps a CPU of its own, as two computers would (see
 :func:`_own_cpu`).
@@ -137,6 +139,8 @@ def _controllers(spec: FleetSpec, ready: Path, seconds: float) -> int:
                     xj = m.x
                     update(m.sender, xj[0], xj[1], xj[2], tick)
                 off.send_rates(ms, ctrl.step(tick))
+                if not off.ready:  # PX4's handshake: the setpoint streams, then OFFBOARD, arm
+                    off.keep_ready(time.monotonic())
     finally:
         for _, off, _ in links.values():
             off.close()
@@ -147,7 +151,9 @@ def _controllers(spec: FleetSpec, ready: Path, seconds: float) -> int:
 
 def measure_split_latency(spec: FleetSpec, *, seconds: float = 3.0) -> dict[str, Any]:
     """Run ``spec``'s plants here and its controllers in a child process for ``seconds`` of
-    real time at ``1/spec.dt`` Hz; return latency percentiles (s), misses and counts."""
+    real time at ``1/spec.dt`` Hz; return latency percentiles (s), misses and counts, the
+    fraction of agent-ticks after warm-up whose plant moved (``moving_fraction``: a non-zero
+    rate applied) and how many vehicles were armed in OFFBOARD at the end (``ready_at_end``)."""
     from dataclasses import replace
 
     spec = replace(spec, mode="realtime", tlog=False)
@@ -205,6 +211,7 @@ def _plant_loop(spec: FleetSpec, agents: list[Agent], steps: int) -> dict[str, A
         by_fd[fd] = r
     lat: list[float] = []
     misses = 0
+    moving = 0  # agent-ticks whose plant moved (a non-zero rate applied: armed in OFFBOARD)
     warmup = min(steps // 5, 50)  # the first ticks load caches and the child's code paths
     t0 = now() + 0.1
     for k in range(steps):
@@ -216,7 +223,10 @@ def _plant_loop(spec: FleetSpec, agents: list[Agent], steps: int) -> dict[str, A
         sent = [0.0] * len(agents)
         for r, a in enumerate(agents):
             v = a.vehicle
-            a.plant.step(h, v.applied_rates())
+            w = v.applied_rates()
+            a.plant.step(h, w)
+            if k >= warmup and w != (0.0, 0.0, 0.0):
+                moving += 1
             v.service(t + h)
             v.send_attitude_quaternion(only="offboard")
             sent[r] = now()
@@ -240,6 +250,8 @@ def _plant_loop(spec: FleetSpec, agents: list[Agent], steps: int) -> dict[str, A
     samples = (steps - warmup) * len(agents)
     return {"agents": len(agents), "ticks": steps - warmup, "samples": samples,
             "answered": len(lat), "misses": misses, "miss_fraction": misses / max(1, samples),
+            "moving_fraction": moving / max(1, samples),
+            "ready_at_end": sum(a.vehicle.ready for a in agents),
             "latency_p50_s": float(np.nanpercentile(arr, 50)),
             "latency_p99_s": float(np.nanpercentile(arr, 99)),
             "latency_max_s": float(np.nanmax(arr))}

@@ -517,7 +517,8 @@ def _alive(pid: int) -> bool:
 def test_plants_and_controllers_in_two_processes_answer_every_sample() -> None:
     """fta_hil.bench.split: the controllers run in a child process, event-driven; every sample the
     plants send is answered (same time_boot_ms), the latency is measured on the plant side's
-    clock, and the child is reaped."""
+    clock, and the child is reaped. The controllers fly PX4's handshake, so the vehicles end
+    armed in OFFBOARD and the plants move on their rates."""
     from fta_hil.bench.split import measure_split_latency
 
     before = set(_children())
@@ -531,6 +532,10 @@ def test_plants_and_controllers_in_two_processes_answer_every_sample() -> None:
     assert r["answered"] >= 0.8 * r["samples"]
     assert 1e-5 < r["latency_p50_s"] <= r["latency_p99_s"] <= r["latency_max_s"]
     assert r["latency_p50_s"] < 0.01  # an answer within a period (a stall may exceed it)
+    # the handshake takes a few ticks (each request answered within one); then the sign and
+    # linear laws command non-zero rates (Example 2 takes ~2 s to converge)
+    assert r["ready_at_end"] == 3
+    assert r["moving_fraction"] > 0.5, r
 
 
 def test_tick_breakdown_accounts_for_the_tick() -> None:
