@@ -84,16 +84,17 @@ def external_tick(a: Agent, k: int, h: float, ms: int, heard: list[StateMsg]
     """Real time, an external agent's tick ``k``: its vehicle takes what arrived on the offboard
     link (the newest setpoint is applied now), its plant advances ``h``, the neighbour states
     heard this tick are relayed and then the sample stamped ``ms`` goes out (so a controller
-    that steps on its own sample has them). Returns the applied rates, the new attitude and
-    the agent's state for the mesh."""
+    that steps on its own sample has them), last thing. Returns the applied rates, the new
+    attitude and the agent's state for the mesh."""
     v = a.vehicle
     v.poll(k * h, only="offboard")
     w = v.applied_rates()
     a.plant.step(h, w)
     v.service(k * h + h)
+    x = own_state(a)  # before the sample goes out: the caller stamps its sending on return
     relay_states(a, ms, [(m.sender, m.x[0], m.x[1], m.x[2]) for m in heard])
     v.send_attitude_quaternion(only="offboard")
-    return w, a.plant.q, own_state(a)
+    return w, a.plant.q, x
 
 
 def realtime_chunk(chunk: list[Agent], k: int, h: float, ms: int,

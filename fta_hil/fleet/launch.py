@@ -75,6 +75,9 @@ class FleetResult:
     #: all workers concatenated (also in ``timing.npz``); empty in lockstep
     latency: Array = field(default_factory=lambda: np.zeros(0))
     jitter: Array = field(default_factory=lambda: np.zeros(0))
+    #: real time: the external controllers' attitude -> command latency samples (s; also in
+    #: ``timing.npz``); empty without external agents
+    external_latency: Array = field(default_factory=lambda: np.zeros(0))
 
 
 def _free_tcp_port() -> int:
@@ -457,14 +460,15 @@ def _failed_results(launch: _Launch, wall: float, workers: int, error: FleetErro
 
 
 def _merge(spec: FleetSpec, procs: list[_Proc]
-           ) -> tuple[Array, Array, list[dict[str, Any]], Array, Array]:
+           ) -> tuple[Array, Array, list[dict[str, Any]], Array, Array, Array]:
     """The workers' results as one fleet: quaternions, rates, each worker's statistics, and
-    (real time) every latency and jitter sample."""
+    (real time) every latency and jitter sample, and the external controllers' latencies."""
     q = np.full((spec.steps + 1, spec.n, 4), np.nan)
     omega = np.zeros((spec.steps, spec.n, 3))
     stats: list[dict[str, Any]] = []
     lat_parts: list[Array] = []
     jit_parts: list[Array] = []
+    ext_parts: list[Array] = []
     for p in procs:
         if p.killed_at is not None:
             assert p.traj is not None
@@ -479,6 +483,8 @@ def _merge(spec: FleetSpec, procs: list[_Proc]
         if "latency" in z.files:
             lat_parts.append(np.asarray(z["latency"], dtype=np.float64))
             jit_parts.append(np.asarray(z["jitter"], dtype=np.float64)[first:])  # ticks it ran
+        if "external_latency" in z.files:
+            ext_parts.append(np.asarray(z["external_latency"], dtype=np.float64))
         q[first:, p.agents] = z["q"][first:]
         omega[first:, p.agents] = z["omega"][first:]
     # a worker that came up after tick 0 was due (a loaded host) joined at a later tick: until
@@ -492,13 +498,14 @@ def _merge(spec: FleetSpec, procs: list[_Proc]
             q[row, gap] = q[row - 1, gap]
     latency = np.concatenate(lat_parts) if lat_parts else np.zeros(0)
     jitter = np.concatenate(jit_parts) if jit_parts else np.zeros(0)
-    return q, omega, stats, latency, jitter
+    ext = np.concatenate(ext_parts) if ext_parts else np.zeros(0)
+    return q, omega, stats, latency, jitter, ext
 
 
 def _results(launch: _Launch, wall: float, workers: int, compare: bool) -> FleetResult:
     """Merge, compare with the reference, summarise, and write the run's files."""
     spec, out, faults = launch.spec, launch.out, launch.faults
-    q, omega, stats, latency, jitter = _merge(spec, launch.procs)
+    q, omega, stats, latency, jitter, ext_latency = _merge(spec, launch.procs)
     changes = param_changes(stats)
     eq = diff = None
     if compare and not faults.active:
@@ -514,8 +521,9 @@ def _results(launch: _Launch, wall: float, workers: int, compare: bool) -> Fleet
     np.savez_compressed(out / "trajectory.npz", q=q, omega=omega,
                         x=so3.quat_log(q, libm=True), t=np.arange(spec.steps + 1) * spec.dt)
     if launch.realtime:
-        np.savez_compressed(out / "timing.npz", latency=latency, jitter=jitter)
-    return FleetResult(spec, q, omega, wall, eq, diff, summary, latency, jitter)
+        np.savez_compressed(out / "timing.npz", latency=latency, jitter=jitter,
+                            external_latency=ext_latency)
+    return FleetResult(spec, q, omega, wall, eq, diff, summary, latency, jitter, ext_latency)
 
 
 def _fault_report(spec: FleetSpec, faults: Faults, kills: dict[int, dict[str, Any]],
@@ -722,6 +730,13 @@ def _summary(spec: FleetSpec, q: Array, wall: float, stats: list[dict[str, Any]]
             "note": "worst worker per statistic; latency = ATTITUDE_QUATERNION sent -> its "
                     "SET_ATTITUDE_TARGET received by the vehicle (same worker)",
         }
+        ext = [t_ for t_ in timing if t_.get("external_latency_samples", 0) > 0]
+        # the external controllers' (docs/hil.md), apart: samples sent to a ready vehicle,
+        # those answered before the next tick, and the answers' latency (None: no answer)
+        rt["external_samples"] = int(sum(t_.get("external_samples", 0) for t_ in timing))
+        rt["external_answered"] = int(sum(t_["external_latency_samples"] for t_ in ext))
+        for key in ("external_latency_p50_s", "external_latency_p99_s"):
+            rt[key] = float(max(t_[key] for t_ in ext)) if ext else None
     return {
         "failed": False,
         "mode": spec.mode,

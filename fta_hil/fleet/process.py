@@ -48,7 +48,7 @@ def _prefault(w: RealtimeWorker) -> None:
     compact memory first), and a resident set that does not grow with them (``bench soak``).
     Every element is written by the run anyway (``q`` is NaN until then)."""
     w.q.fill(np.nan)
-    for a in (w.omega, w.jitter, w.busy, w._latency):
+    for a in (w.omega, w.jitter, w.busy, w._latency, w._ext_latency):
         a.fill(0.0)
     w.skipped.fill(False)
 
@@ -193,6 +193,9 @@ def _run_and_save(w: LockstepWorker | RealtimeWorker, spec: FleetSpec, ids: list
              "loop_cpu_s": time.thread_time() - cpu0,
              "mesh_wait_s": w.t_wait_mesh, "barrier_wait_s": w.t_barrier,
              "mavlink_wait_s": w.t_wait_mav,
+             # of run_s: PX4's handshake before the first tick (lockstep: with the wait for
+             # the external controllers to fly it)
+             "preflight_s": w.t_preflight,
              "republished": w.republished,
              "mesh": getattr(w.bus, "counters", {}),
              "signing": spec.signing_key_file is not None,
@@ -208,6 +211,7 @@ def _run_and_save(w: LockstepWorker | RealtimeWorker, spec: FleetSpec, ids: list
         arrays = _per_tick(w)
         # the raw samples behind the timing statistics (for the plots)
         arrays["latency"] = np.asarray(w.latency, dtype=np.float64)
+        arrays["external_latency"] = np.asarray(w.external_latency, dtype=np.float64)
     if error is not None:
         assert isinstance(w, LockstepWorker)
         done = w.tick  # ticks completed: rows q[0 .. done], omega[0 .. done - 1]

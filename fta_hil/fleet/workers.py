@@ -131,9 +131,11 @@ class _Worker:
         self.t_barrier = 0.0  # of which: waiting for the neighbours' states (lockstep)
         self.t_wait_mav = 0.0
         self.republished = 0
-        #: the PX4 handshake done (see :meth:`preflight`), and how many rounds it took
+        #: the PX4 handshake done (see :meth:`preflight`), how many rounds it took and how long
+        #: (s, every pre-flight of the run: a lockstep run's wait for its external controllers)
         self.preflown = False
         self.preflight_rounds = 0
+        self.t_preflight = 0.0
 
     def preflight(self, k: int = 0, *, wait_external: bool = False) -> None:
         """PX4's handshake for every local agent before tick ``k`` (no simulated time passes:
@@ -220,6 +222,7 @@ class _Worker:
             a.vehicle.clear_stamp()
         self.preflight_rounds = rounds
         self.preflown = True
+        self.t_preflight += time.monotonic() - start
 
     def _param_changed(self, i: int, ch: ParamChange) -> None:
         """Record a change agent ``i``'s vehicle accepted: its time (s) and first tick in
@@ -475,6 +478,16 @@ class RealtimeWorker(_Worker):
     Measured per tick: start jitter (actual - scheduled), overrun (a tick that ends after the
     next one should start is a deadline miss), and per sample the attitude -> command latency
     (ATTITUDE_QUATERNION sent -> its SET_ATTITUDE_TARGET received by the vehicle).
+
+    An external agent (docs/hil.md) ticks on its own (:func:`external_tick`): its controller
+    answers from another process, at its own pace, and the vehicle applies the newest setpoint
+    at the next tick. Its attitude -> command latency is measured apart (``external_latency``),
+    on the same clock: from its sample sent to the SET_ATTITUDE_TARGET with the same
+    ``time_boot_ms`` read by its vehicle, which looks for it after each later chunk of the tick
+    (a non-blocking read) and, between ticks, as it arrives (``select`` on the external
+    vehicles' offboard sockets, until the next tick's spin). Only samples sent while the
+    vehicle is armed in OFFBOARD count (the handshake's setpoints carry a sample's stamp too);
+    a sample not answered before the next tick is counted in ``external_samples`` only.
     """
 
     def __init__(self, spec: FleetSpec, agent_ids: Sequence[int], bus: MeshBus,
@@ -510,6 +523,17 @@ class RealtimeWorker(_Worker):
         # loop grows with the run (``fta-hil bench soak``)
         self._latency = np.zeros(n * len(self.agents))
         self.n_latency = 0
+        #: the external agents; per external agent the stamp of the sample it has to answer
+        #: (-1: none) and when it was sent (``perf_counter``, s); their latencies, and how many
+        #: samples went to a ready vehicle (answered or not)
+        self._externals = [a for a in self.agents if a.external]
+        self._ext_row = {a.i: r for r, a in enumerate(self._externals)}
+        self._ext_ms = [-1] * len(self._externals)
+        self._ext_sent = [0.0] * len(self._externals)
+        self._ext_fds = [a.vehicle.offboard.udp.fileno() for a in self._externals]
+        self._ext_latency = np.zeros(n * len(self._externals))
+        self.n_ext_latency = 0
+        self.external_samples = 0
         #: agents whose attitude -> command chains run phase by phase together (plants, then
         #: controllers, then setpoints): the same code for several agents in a row runs warm,
         #: at the price of a latency of about a chunk's work
@@ -561,8 +585,11 @@ class RealtimeWorker(_Worker):
             self.q[k0, r] = a.plant.q
         steps = self.spec.steps
         k = k0
+        ext = bool(self._externals)
         while k < steps:
             due = t0 + k * h
+            if ext:  # the external controllers' answers as they arrive, until the spin
+                self._await_external(due - _SPIN_TAIL, k * h)
             wait = due - now()
             if wait > spin:
                 time.sleep(wait - spin)
@@ -634,12 +661,19 @@ class RealtimeWorker(_Worker):
             if chunk[0].external:  # a chunk of its own: its controller is outside the fleet
                 a = chunk[0]
                 w, q, x = external_tick(a, k, h, ms, heard[a.i])
+                if a.vehicle.ready:  # the sample is out: its answer's latency from now
+                    r = self._ext_row[a.i]
+                    self._ext_sent[r] = now()
+                    self._ext_ms[r] = ms
+                    self.external_samples += 1
                 omegas.append(w)
                 qs.append(q)
                 states.append((a.i, x))
                 continue
             nl = realtime_chunk(chunk, k, h, ms, heard, now, omegas, qs,
                                 states, sent, self._latency, nl, self.t_phases)
+            if self.external_samples:
+                self._external_answers(t + h)
         self.n_latency = nl
         # the states go out together (the other workers read them at their next tick anyway)
         if states:
@@ -649,14 +683,49 @@ class RealtimeWorker(_Worker):
         self.omega[k] = omegas
         self.q[k + 1] = qs
 
+    def _external_answers(self, t: float) -> None:
+        """Each external vehicle that waits for an answer reads its offboard socket (without
+        waiting) until it has it (its latency recorded) or the socket is empty; ``t`` stamps
+        what it reads, as the next tick's poll would."""
+        now = time.perf_counter
+        for r, a in enumerate(self._externals):
+            ms = self._ext_ms[r]
+            if ms >= 0 and a.vehicle.take_setpoint(ms, t):
+                self._ext_latency[self.n_ext_latency] = now() - self._ext_sent[r]
+                self.n_ext_latency += 1
+                self._ext_ms[r] = -1
+
+    def _await_external(self, until: float, t: float) -> None:
+        """Between ticks: wait (``select``) for the answers the external vehicles still wait
+        for, reading each as it arrives, until they are in or the monotonic time ``until``.
+        A sample still unanswered then is given up (its answer, when it comes, is applied
+        all the same)."""
+        mono = time.monotonic
+        while True:
+            fds = [fd for r, fd in enumerate(self._ext_fds) if self._ext_ms[r] >= 0]
+            left = until - mono()
+            if not fds or left <= 0:
+                break
+            ready, _, _ = select.select(fds, [], [], left)
+            if ready:
+                self._external_answers(t)
+        for r in range(len(self._ext_ms)):
+            self._ext_ms[r] = -1
+
     @property
     def latency(self) -> Array:
-        """Attitude -> command latency samples so far (s), in order."""
+        """Attitude -> command latency samples so far (s), in order (in-fleet controllers)."""
         return self._latency[: self.n_latency]
+
+    @property
+    def external_latency(self) -> Array:
+        """The external controllers' attitude -> command latency samples so far (s)."""
+        return self._ext_latency[: self.n_ext_latency]
 
     def timing(self) -> dict[str, float]:
         """Jitter, busy time and latency statistics (s)."""
         lat = self.latency if self.n_latency else np.array([math.nan])
+        ext = self.external_latency if self.n_ext_latency else np.array([math.nan])
         ran = self.spec.steps - self.first_tick
         jit = self.jitter[self.first_tick:]
         busy = self.busy[self.first_tick:]
@@ -675,6 +744,11 @@ class RealtimeWorker(_Worker):
             "latency_p50_s": float(np.nanpercentile(lat, 50)),
             "latency_p99_s": float(np.nanpercentile(lat, 99)),
             "latency_samples": float(self.n_latency),
+            # external controllers (NaN without one): samples sent to a ready vehicle, answered
+            "external_latency_p50_s": float(np.nanpercentile(ext, 50)),
+            "external_latency_p99_s": float(np.nanpercentile(ext, 99)),
+            "external_latency_samples": float(self.n_ext_latency),
+            "external_samples": float(self.external_samples),
             "mesh_rx_mean_s": self.t_mesh_rx / max(1, ran),
             "mesh_tx_mean_s": self.t_mesh_tx / max(1, ran),
             "plants_mean_s": self.t_phases[0] / max(1, ran),

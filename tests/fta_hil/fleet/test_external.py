@@ -172,6 +172,17 @@ def test_external_realtime_is_flown_by_the_example(tmp_path: Path) -> None:
     # zero until the example has armed it, which real time does not wait for)
     moving = np.linalg.norm(res.omega[:, 1], axis=-1) > 0.5
     assert moving.sum() > 0.2 * spec.steps
+    # the example's attitude -> command latency, measured apart from the in-fleet agents': one
+    # sample per answer read before the next tick, of the samples sent to the armed vehicle
+    rt = res.summary["realtime"]
+    lat = res.external_latency
+    assert rt["external_answered"] == lat.size <= rt["external_samples"] <= spec.steps
+    assert lat.size > 0.2 * spec.steps and np.all(np.isfinite(lat)) and np.all(lat > 0)
+    assert rt["external_latency_p50_s"] <= rt["external_latency_p99_s"]
+    assert rt["external_latency_p50_s"] == np.percentile(lat, 50)
+    assert res.latency.size > 0  # the in-fleet agents' (0 and 2), as before
+    z = np.load(tmp_path / "run" / "timing.npz")
+    assert np.array_equal(z["external_latency"], lat)
 
 
 def test_external_agents_are_named_as_on_the_command_line() -> None:
