@@ -7,6 +7,11 @@
 * what a real-time tick costs per agent, phase by phase, in one worker process (loopback mesh):
   ticks back to back, then at 100 Hz sleeping and spinning between ticks (:func:`tick_breakdown`);
 * the attitude -> command latency with plants and controllers in two processes;
+* external controllers (docs/hil.md), each agent's one a pymavlink process
+  (``examples/firmware_over_mavlink.py``), in one worker on the loopback mesh: in real time the
+  external controllers' attitude -> command latency against the in-fleet controllers' of the
+  same run, and lockstep agent-ticks/s with 0, 1 and 2 external agents, side by side
+  (:func:`external_controllers`);
 * the compiled hot path against pure Python (:mod:`bridge.accel`): the back-to-back tick of one
   worker in two fresh processes, one with ``FTA_HIL_PURE_PYTHON=1``, alternating
   (:func:`compiled_vs_pure`);
@@ -24,6 +29,8 @@ from __future__ import annotations
 
 import math
 import socket
+import subprocess
+import sys
 import tempfile
 import time
 import timeit
@@ -39,9 +46,13 @@ from fta_hil.core.graphs import Graph
 from fta_hil.core.protocols import Discretisation, Protocol
 from fta_hil.core.scenarios import Scenario, random_rotvecs
 from fta_hil.fleet.launch import run_fleet
-from fta_hil.fleet.spec import PortPlan, spec_from_scenario
+from fta_hil.fleet.spec import FleetSpec, PortPlan, spec_from_scenario
 
-__all__ = ["bare_agent_tick", "compiled_vs_pure", "run_bench_fleet", "tick_breakdown"]
+__all__ = ["bare_agent_tick", "compiled_vs_pure", "external_controllers", "run_bench_fleet",
+           "tick_breakdown"]
+
+#: the fleet's firmware as an external pymavlink program (docs/hil.md)
+EXAMPLE = Path(__file__).resolve().parents[2] / "examples" / "firmware_over_mavlink.py"
 
 _PHASES = ("mesh", "plants", "controllers", "setpoints")
 
@@ -388,13 +399,176 @@ def _split(quick: bool, out: Out) -> list[dict[str, Any]]:
     return rows
 
 
+def _listening(port: int) -> bool | None:
+    """Whether a UDP socket is bound to ``port`` on 127.0.0.1 (Linux: ``/proc/net/udp``);
+    None where that cannot be read."""
+    try:
+        lines = Path("/proc/net/udp").read_text().splitlines()[1:]
+    except OSError:
+        return None
+    want = f"0100007F:{port:04X}"
+    return any(ln.split()[1] == want for ln in lines if len(ln.split()) > 1)
+
+
+def _stop_all(procs: list[subprocess.Popen[str]]) -> None:
+    """Stop the programs we started, by PID (SIGTERM, then SIGKILL after 5 s), and reap them."""
+    for p in procs:
+        if p.poll() is None:
+            p.terminate()
+    for p in procs:
+        try:
+            p.wait(timeout=5)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
+
+
+def _wait_listening(spec: FleetSpec, external: list[int], procs: list[subprocess.Popen[str]]) -> None:
+    """Until each program of ``procs`` (agent ``external[r]``'s controller) has bound its
+    offboard port (60 s at most)."""
+    deadline = time.monotonic() + 60.0
+    for i, p in zip(external, procs, strict=True):
+        port = spec.ports.vehicle(i).offboard_remote.port
+        while not _listening(port):
+            if _listening(port) is None:  # cannot tell: give it its start-up
+                time.sleep(2.0)
+                break
+            if p.poll() is not None or time.monotonic() > deadline:
+                raise RuntimeError(f"external controller of agent {i} did not start: "
+                                   f"{p.communicate()[0][-800:]}")
+            time.sleep(0.02)
+
+
+def _external_run(n: int, external: list[int], mode: str, duration: float) -> dict[str, Any]:
+    """One launch: a ring of ``n`` (one worker, loopback mesh) whose agents ``external`` are
+    flown by ``examples/firmware_over_mavlink.py``, one process each, started first (in real
+    time: until they listen, so that the fleet does not start without them; a lockstep fleet's
+    pre-flight waits for their handshake anyway). ``agent_ticks_per_s``:
+    over the worker's run phase less its pre-flight (the wait for the external controllers'
+    handshake, which includes their start-up)."""
+    sc = _scenario(n)
+    spec = spec_from_scenario(
+        sc, duration=duration, dt=0.01, transport="loopback", mode=mode,  # type: ignore[arg-type]
+        ports=PortPlan.free(n), protocol=sc.protocol, tlog=False, external=external)
+    procs: list[subprocess.Popen[str]] = []
+    with tempfile.TemporaryDirectory() as d:
+        spec_file = Path(d) / "spec.json"
+        spec_file.write_text(spec.to_json())
+        try:
+            for i in external:
+                procs.append(subprocess.Popen(
+                    [sys.executable, str(EXAMPLE), "--spec", str(spec_file), "--agent", str(i),
+                     "--idle-exit", "5" if mode == "lockstep" else "0.5"],
+                    stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                    start_new_session=True))
+            if mode == "realtime":
+                _wait_listening(spec, external, procs)
+            res = run_fleet(spec, Path(d) / "run", workers=1, compare=(mode == "lockstep"))
+            outs = [p.communicate(timeout=60)[0] for p in procs]
+        finally:
+            _stop_all(procs)
+    for i, p, text in zip(external, procs, outs, strict=True):
+        if p.returncode != 0:
+            raise RuntimeError(f"external controller of agent {i} exited {p.returncode}: "
+                               f"{text[-800:]}")
+    st = res.summary["workers_stats"][0]
+    run_s = st["run_s"] - st["preflight_s"]
+    return {"n": n, "external": list(external), "mode": mode, "ticks": spec.steps,
+            "agent_ticks_per_s": n * spec.steps / run_s, "run_s": run_s,
+            "preflight_s": st["preflight_s"], "equal": res.equal_to_reference,
+            "realtime": res.summary["realtime"]}
+
+
+def _externals_of(n: int, count: int) -> list[int]:
+    """``count`` sign-law agents of a ring of ``n`` apart from each other (agent 0 is the
+    Lipschitz one)."""
+    return [1, n // 2 + 1][:count]
+
+
+def external_controllers(*, quick: bool = False, out: Out = print,
+                         repeats: int = 3) -> dict[str, Any]:
+    """External controllers against in-fleet ones, each measured side by side in one run (a
+    ring, one worker, loopback mesh; each external agent flown by
+    ``examples/firmware_over_mavlink.py``, a pymavlink process):
+
+    * ``realtime``: a 100 Hz fleet with 1 (full run: and 2) external agents; per row the
+      attitude -> command latency p50/p99 of the in-fleet controllers and of the external ones
+      (s), both from the vehicle's sample sent to the SET_ATTITUDE_TARGET with its
+      ``time_boot_ms`` read by the vehicle, on the worker's clock
+      (:class:`fta_hil.fleet.workers.RealtimeWorker`); the samples sent to the external
+      controllers once armed and those answered before the next tick;
+    * ``lockstep``: agent-ticks/s of the same fleet with 0, 1 and 2 external agents (the
+      fleet waits for each external answer), launches interleaved, best and median of
+      ``repeats`` (1 with ``quick``); ``ratio``: best against the best with none; ``equal``:
+      every launch equal to the in-process reference bit for bit."""
+    n = 8 if quick else 32
+    reps = 1 if quick else repeats
+    if not EXAMPLE.is_file():  # an install without the source tree's examples
+        out(f"external controllers: skipped ({EXAMPLE} not found: run from a source checkout)")
+        return {"agents": n, "skipped": f"{EXAMPLE} not found", "realtime": [], "lockstep": []}
+    out(f"external controllers ({EXAMPLE.name}, a pymavlink process per external agent): "
+        f"ring of {n}, 1 worker, loopback mesh")
+    out("  real time, 100 Hz: attitude -> command latency (the vehicle's sample sent -> the "
+        "SET_ATTITUDE_TARGET of its time_boot_ms read by the vehicle, worker's clock)")
+    out(f"  {'external':>8} {'in-fleet p50/p99 ms':>20} {'external p50/p99 ms':>20} "
+        f"{'answered':>14}  {'misses':>6}")
+    rt_rows = []
+    for count in ([1] if quick else [1, 2]):
+        r = _external_run(n, _externals_of(n, count), "realtime", 1.0 if quick else 4.0)
+        rt = r["realtime"]
+        row = {"n": n, "external": r["external"], "ticks": r["ticks"],
+               "in_fleet_latency_p50_s": rt["latency_p50_s"],
+               "in_fleet_latency_p99_s": rt["latency_p99_s"],
+               "external_latency_p50_s": _or_nan(rt["external_latency_p50_s"]),
+               "external_latency_p99_s": _or_nan(rt["external_latency_p99_s"]),
+               "external_samples": rt["external_samples"],
+               "external_answered": rt["external_answered"],
+               "miss_fraction": rt["miss_fraction"]}
+        row["external_over_in_fleet_p50"] = (row["external_latency_p50_s"]
+                                             / row["in_fleet_latency_p50_s"])
+        rt_rows.append(row)
+        out(f"  {r['external']!s:>8} {row['in_fleet_latency_p50_s'] * 1e3:9.3f} / "
+            f"{row['in_fleet_latency_p99_s'] * 1e3:7.3f} "
+            f"{row['external_latency_p50_s'] * 1e3:9.3f} / "
+            f"{row['external_latency_p99_s'] * 1e3:7.3f} "
+            f"{row['external_answered']:6d} / {row['external_samples']:<6d} "
+            f"{100 * row['miss_fraction']:5.2f}%")
+    duration = 0.5 if quick else 2.0
+    counts = (0, 1, 2)
+    runs: dict[int, list[dict[str, Any]]] = {c: [] for c in counts}
+    for _ in range(reps):  # interleaved: the machine's drift hits every case
+        for c in counts:
+            runs[c].append(_external_run(n, _externals_of(n, c), "lockstep", duration))
+    out(f"  lockstep, {round(duration / 0.01)} ticks: agent-ticks/s of the run phase without "
+        f"the pre-flight, best / median of {reps}")
+    ls_rows = []
+    for c in counts:
+        rates = sorted(r["agent_ticks_per_s"] for r in runs[c])
+        ls_rows.append({"n": n, "external": runs[c][0]["external"], "ticks": runs[c][0]["ticks"],
+                        "agent_ticks_per_s": rates[-1],
+                        "median_agent_ticks_per_s": rates[len(rates) // 2],
+                        "all_agent_ticks_per_s": rates,
+                        "equal": all(r["equal"] is True for r in runs[c])})
+    for row in ls_rows:
+        row["ratio"] = row["agent_ticks_per_s"] / ls_rows[0]["agent_ticks_per_s"]
+        out(f"  {row['external']!s:>8} {row['agent_ticks_per_s']:9.0f} / "
+            f"{row['median_agent_ticks_per_s']:9.0f} agent-ticks/s  {row['ratio']:5.2f} of none  "
+            f"equal to reference: {row['equal']}")
+    return {"agents": n, "realtime": rt_rows, "lockstep": ls_rows}
+
+
+def _or_nan(v: float | None) -> float:
+    return math.nan if v is None else float(v)
+
+
 def run_bench_fleet(*, quick: bool = False, out: Out = print,
                     sizes: Sequence[int] | None = None, repeats: int = 3) -> dict[str, Any]:
     """Lockstep throughput (best and median of ``repeats`` launches per case: the machine is
     shared, a single run can be 2x off), real-time fleets of growing size, one worker's tick by
     phase against its bare cost (:func:`bare_agent_tick`), compiled against pure Python, the
     attitude -> command latency with plants and controllers in two processes
-    (:mod:`fta_hil.bench.split`), and the CPython reference loop (:mod:`fta_hil.bench.floor`)
+    (:mod:`fta_hil.bench.split`), external controllers against in-fleet ones
+    (:func:`external_controllers`), and the CPython reference loop (:mod:`fta_hil.bench.floor`)
     at the start and at the end, in whose iterations the agent-tick figures are also given."""
     from bridge.accel import status
 
@@ -412,6 +586,7 @@ def run_bench_fleet(*, quick: bool = False, out: Out = print,
     bare = _bare(figs["breakdown"], quick, ref, out)
     figs["compiled_vs_pure"] = _compiled(nb, quick, ref, out)
     figs["split"] = _split(quick, out)
+    figs["external"] = external_controllers(quick=quick, out=out, repeats=repeats)
     end = reference_loop()
     out(reference_text(end) + " (again, at the end)")
     figs["floors"] = {"reference_loop": ref, "reference_loop_end": end, "bare_agent_tick": bare}

@@ -4,7 +4,10 @@ The quick bench runs here with its launched fleets (lockstep, real time, compile
 across processes) replaced by fixed figures: those launches are the README command's to run
 (``tests/fta_hil/cli/test_cli.py``); what is checked here is that the floors (the CPython
 reference loop, the bare agent-tick) are really measured, sane, and that every ratio printed and
-put into the figures is the one its numbers give. The worker's tick by phase is measured for real.
+put into the figures is the one its numbers give. The worker's tick by phase is measured for
+real, and so are the external controllers (``examples/firmware_over_mavlink.py`` processes
+flying agents of real fleets): their figures are there, finite, consistent, and their lockstep
+runs equal the reference.
 """
 
 from __future__ import annotations
@@ -115,3 +118,46 @@ def test_every_agent_tick_figure_is_also_in_reference_iterations(quick: Quick) -
         assert _close(b["tick_reference_iterations"], b["tick"] * 1e3 / ns)
     bare = figs["floors"]["bare_agent_tick"]
     assert _close(bare["bare_reference_iterations"], bare["bare_us"] * 1e3 / ns)
+
+
+def _finite_positive(*v: float) -> bool:
+    return all(math.isfinite(x) and x > 0 for x in v)
+
+
+def test_the_external_controllers_latency_is_measured_beside_the_in_fleet_one(quick: Quick) -> None:
+    """Real time with one external agent (the example): the in-fleet and the external
+    controllers' latency p50/p99 of the same run, each sample an answer read by its vehicle;
+    the answered samples are some of those sent to the armed vehicle."""
+    figs, lines = quick
+    ext = figs["external"]
+    assert ext["agents"] == 8 and len(ext["realtime"]) == 1
+    r = ext["realtime"][0]
+    assert r["external"] == [1] and r["ticks"] == 100
+    assert _finite_positive(r["in_fleet_latency_p50_s"], r["in_fleet_latency_p99_s"],
+                            r["external_latency_p50_s"], r["external_latency_p99_s"])
+    assert r["in_fleet_latency_p50_s"] <= r["in_fleet_latency_p99_s"]
+    assert r["external_latency_p50_s"] <= r["external_latency_p99_s"]
+    assert 0 < r["external_answered"] <= r["external_samples"] <= r["ticks"]
+    assert 0.0 <= r["miss_fraction"] <= 1.0
+    assert _close(r["external_over_in_fleet_p50"],
+                  r["external_latency_p50_s"] / r["in_fleet_latency_p50_s"])
+    row = next(i for i, ln in enumerate(lines) if ln.startswith("external controllers ("))
+    assert "ring of 8" in lines[row]
+    assert any(ln.split()[:1] == ["[1]"] and f"{r['external_answered']} / "
+               f"{r['external_samples']}" in ln for ln in lines[row:]), lines[row:]
+
+
+def test_lockstep_with_external_controllers_equals_the_reference(quick: Quick) -> None:
+    """Lockstep, the same fleet with 0, 1 and 2 external agents: agent-ticks/s finite and
+    positive, each ratio the one its rates give, every run equal to the reference bit for bit."""
+    figs, lines = quick
+    rows = figs["external"]["lockstep"]
+    assert [r["external"] for r in rows] == [[], [1], [1, 5]]
+    for r in rows:
+        assert r["equal"] is True and r["ticks"] == 50
+        assert _finite_positive(r["agent_ticks_per_s"], r["median_agent_ticks_per_s"], r["ratio"])
+        assert r["agent_ticks_per_s"] == max(r["all_agent_ticks_per_s"])
+        assert _close(r["ratio"], r["agent_ticks_per_s"] / rows[0]["agent_ticks_per_s"])
+    assert rows[0]["ratio"] == 1.0
+    printed = [ln for ln in lines if "of none  equal to reference: True" in ln]
+    assert len(printed) == 3, lines
