@@ -501,7 +501,7 @@ def external_controllers(*, quick: bool = False, out: Out = print,
       fleet waits for each external answer), launches interleaved, best and median of
       ``repeats`` (1 with ``quick``); ``ratio``: best against the best with none; ``equal``:
       every launch equal to the in-process reference bit for bit."""
-    n = 8 if quick else 32
+    n = 8 if quick else 16  # one worker: pure Python at 32 agents overran half its ticks here
     reps = 1 if quick else repeats
     if not EXAMPLE.is_file():  # an install without the source tree's examples
         out(f"external controllers: skipped ({EXAMPLE} not found: run from a source checkout)")

@@ -137,7 +137,8 @@ BENCHES: dict[str, Bench] = {
                       "implicit SO(3) step) and the command quantisers", _discrete,
                       quick="two periods, two attitudes", json=None),
     "fleet": Bench("lockstep throughput and real-time deadline misses, jitter and latency of "
-                   "launched fleets", _fleet, quick="two small fleets (seconds)"),
+                   "launched fleets, with in-fleet and external controllers", _fleet,
+                   quick="small fleets (seconds)"),
     "faults": Bench("convergence of a real-time fleet with mesh loss, delay and a "
                     "killed-and-restarted agent, side by side with a clean run", _faults,
                     quick="shorter runs (seconds)",
