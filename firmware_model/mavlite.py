@@ -247,7 +247,8 @@ class Parser:
     * ``signed``: signed frames decoded or skipped (signatures are not verified);
     * ``skipped_bytes``: bytes dropped while resynchronising (garbage, and one byte per
       rejected candidate);
-    * ``fed``: bytes taken by :meth:`feed`.
+    * ``frame_bytes``: bytes of the frames decoded or skipped whole;
+    * ``fed``: bytes taken by :meth:`feed` (always ``frame_bytes + skipped_bytes + pending``).
     """
 
     def __init__(self, capacity: object = RX_CAPACITY) -> None:  # object: validated here
@@ -280,6 +281,7 @@ class Parser:
         self.mavlink1 = 0
         self.signed = 0
         self.skipped_bytes = 0
+        self.frame_bytes = 0
         self.fed = 0
 
     @property
@@ -387,6 +389,7 @@ class Parser:
                                 self.unknown += 1
                                 if flags:
                                     self.signed += 1
+                                self.frame_bytes += total
                                 r += total
                                 continue
                         r += 1
@@ -404,6 +407,7 @@ class Parser:
                         self.frames += 1
                         if flags:
                             self.signed += 1
+                        self.frame_bytes += total
                         self._r = r + total
                         self._synced = True
                         return msgid
@@ -430,6 +434,7 @@ class Parser:
                         b = buf[r + total]
                         if MAGIC_V2 <= b <= MAGIC_V1:
                             self.mavlink1 += 1
+                            self.frame_bytes += total
                             r += total
                             continue
                     r += 1
@@ -446,6 +451,7 @@ class Parser:
                     crc = (crc >> 8) ^ _X25[(crc ^ extra) & 0xFF]
                     if crc == buf[e] | buf[e + 1] << 8:
                         self.mavlink1 += 1
+                        self.frame_bytes += total
                         r += total
                         synced = True
                         continue

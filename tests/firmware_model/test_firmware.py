@@ -190,7 +190,7 @@ def test_firmware_file_is_portable(path: Path) -> None:
 
 def test_firmware_package_has_the_expected_files() -> None:
     # the parametrised checks above must not pass vacuously
-    assert {"__init__", "controller", "laws", "neighbours", "params", "so3lite"} <= FW_MODULES
+    assert {"__init__", "controller", "laws", "mavlite", "neighbours", "params", "so3lite"} <= FW_MODULES
 
 
 @pytest.mark.parametrize("snippet", [
