@@ -64,8 +64,11 @@ CRC_LEN = 2
 SIGNATURE_LEN = 13
 #: the longest frame on the wire: a signed MAVLink 2 frame with a 255-byte payload
 MAX_FRAME_LEN = HEADER_LEN + 255 + CRC_LEN + SIGNATURE_LEN  # 280
-#: the parser's default buffer: one longest frame (so any frame can complete in it) plus room,
-#: so a datagram of several frames is taken in one copy and the buffer is compacted rarely
+#: the smallest parser buffer: one longest frame and the byte after it (a frame that cannot be
+#: CRC-checked is skipped whole only when a magic byte follows it)
+MIN_CAPACITY = MAX_FRAME_LEN + 1
+#: the parser's default buffer: the smallest plus room, so a datagram of several frames is
+#: taken in one copy and the buffer is compacted rarely
 RX_CAPACITY = 512
 
 # message ids
@@ -232,7 +235,7 @@ class AttitudeQuaternion:
 
 class Parser:
     """Streaming MAVLink parser over a fixed buffer of ``capacity`` bytes (at least
-    :data:`MAX_FRAME_LEN`, so any frame can complete in it).
+    :data:`MIN_CAPACITY`: any frame and the byte after it fit, so any frame can be decided).
 
     Counters (all bytes and frames since construction):
 
@@ -252,9 +255,9 @@ class Parser:
     """
 
     def __init__(self, capacity: object = RX_CAPACITY) -> None:  # object: validated here
-        if isinstance(capacity, bool) or not isinstance(capacity, int) or capacity < MAX_FRAME_LEN:
+        if isinstance(capacity, bool) or not isinstance(capacity, int) or capacity < MIN_CAPACITY:
             raise ValueError("capacity = " + repr(capacity) + "; allowed: integer >= "
-                             + str(MAX_FRAME_LEN))
+                             + str(MIN_CAPACITY))
         self.capacity = capacity
         self.buf = bytearray(capacity)
         self._mv = memoryview(self.buf)

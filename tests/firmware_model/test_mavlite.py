@@ -439,7 +439,7 @@ ITEM = st.one_of(
     st.builds(_v1, st.booleans(), SYSID, st.floats(-2.0, 2.0)),
     GARBAGE)
 CHUNKS = st.one_of(st.just([1]), st.just([4096]), st.lists(st.integers(1, 90), min_size=1, max_size=8))
-CAPACITY = st.sampled_from([ml.MAX_FRAME_LEN, 300, ml.RX_CAPACITY])
+CAPACITY = st.sampled_from([ml.MIN_CAPACITY, 300, ml.RX_CAPACITY])
 
 
 @settings(derandomize=True, max_examples=200, deadline=None)
@@ -469,7 +469,7 @@ def test_chunking_does_not_change_the_result() -> None:
     assert ref_p.frames > 30 and ref_p.unknown > 5 and ref_p.mavlink1 > 5 and ref_p.signed > 5
     assert ref_p.crc_errors + ref_p.length_errors + ref_p.flag_errors > 0
     counters = _counters(ref_p)
-    for chunks, cap in (([1], 280), ([7, 1, 300, 2], 280), ([5000], 512), ([64], 1024)):
+    for chunks, cap in (([1], 281), ([7, 1, 300, 2], 281), ([5000], 512), ([64], 1024)):
         p, got = run_parser(stream, chunks, cap)
         assert len(got) == len(ref) and all(same_record(a, b) for a, b in zip(got, ref, strict=True))
         assert _counters(p) == counters, chunks
@@ -618,22 +618,36 @@ def test_own_and_neighbour_attitudes_by_source_sysid() -> None:
 
 def test_feed_takes_what_fits_and_reset_drops_the_rest() -> None:
     frames = b"".join(_aq(seq=s) for s in range(40))  # 40 x 44 bytes
-    p = ml.Parser(ml.MAX_FRAME_LEN)
-    assert p.feed(frames) == ml.MAX_FRAME_LEN and p.feed(frames, 10) == 0  # full: poll first
+    cap = ml.MIN_CAPACITY
+    per, left = divmod(cap, 44)
+    p = ml.Parser(cap)
+    assert p.feed(frames) == cap and p.feed(frames, 10) == 0  # full: poll first
     seqs = []
     while p.poll() != ml.NONE:
         seqs.append(p.seq)
-    assert seqs == list(range(ml.MAX_FRAME_LEN // 44)) and p.pending == ml.MAX_FRAME_LEN % 44
-    # the 16 bytes left are moved to the front (no overlap), then the buffer is filled again
-    assert p.feed(frames, ml.MAX_FRAME_LEN) == ml.MAX_FRAME_LEN - 16 and p.pending == ml.MAX_FRAME_LEN
+    assert seqs == list(range(per)) and p.pending == left
+    # the bytes left are moved to the front (no overlap), then the buffer is filled again
+    assert p.feed(frames, cap) == cap - left and p.pending == cap
     while p.poll() != ml.NONE:
         seqs.append(p.seq)
-    assert seqs == list(range(2 * ml.MAX_FRAME_LEN // 44))
+    assert seqs == list(range(2 * per))
     p.reset()
-    assert p.pending == 0 and p.fed == p.frame_bytes + p.skipped_bytes == 2 * ml.MAX_FRAME_LEN - 16
-    for bad in (279, 0, 512.0, True, "512"):
+    assert p.pending == 0 and p.fed == p.frame_bytes + p.skipped_bytes == 2 * cap - left
+    for bad in (ml.MAX_FRAME_LEN, 0, 512.0, True, "512"):
         with pytest.raises(ValueError, match="capacity"):
             ml.Parser(bad)
+
+
+def test_the_longest_frame_is_skipped_whole_in_the_smallest_buffer() -> None:
+    """A signed 255-byte payload of another message (280 bytes) needs the byte after it to be
+    skipped whole: the smallest buffer holds both, fed byte by byte."""
+    tx = _signer(3, 1)
+    enc = bytes(mav2.MAVLink_encapsulated_data_message(7, list(range(1, 254))).pack(tx))
+    assert len(enc) == ml.MAX_FRAME_LEN and enc[2] == ml.INCOMPAT_SIGNED
+    data = _aq(seq=1) + enc + _aq(seq=2)
+    p, got = run_parser(data, [1], ml.MIN_CAPACITY)
+    assert [r[3] for r in got] == [1, 2] and (p.unknown, p.signed) == (1, 1)
+    assert p.skipped_bytes == len(FLUSH) and p.frame_bytes == len(data)
 
 
 def test_compaction_of_a_long_partial_frame_overlapping_its_old_place() -> None:
