@@ -1042,3 +1042,17 @@ def test_cpython_cost_per_frame() -> None:
             best = min(best, (time.perf_counter() - t0) / 2000)
         print(f"cpython encode {name}: {best * 1e6:.1f} us/frame")
     assert w.frames == 3 * 5 * 2000
+
+
+def test_the_docs_example_prints_what_the_page_says(tmp_path: Path) -> None:
+    """docs/firmware.md's codec example (tests/test_docs.py runs it under MicroPython too)."""
+    import re
+
+    text = (REPO / "docs" / "firmware.md").read_text()
+    m = re.search(r"```python\n(\"\"\"An onboard computer's side.*?)```.*?```text\n(.*?)```", text, re.S)
+    assert m is not None
+    (tmp_path / "ex.py").write_text(m.group(1))
+    r = subprocess.run([sys.executable, str(tmp_path / "ex.py")], capture_output=True, text=True,
+                       timeout=60, check=False, cwd=tmp_path, env={"PYTHONPATH": str(REPO)})
+    assert r.returncode == 0, r.stderr
+    assert r.stdout == m.group(2)
