@@ -33,13 +33,17 @@ checked against pymavlink's ``common`` dialect by the tests, never read at run t
 and returns the message id, or :data:`NONE` when no complete frame is buffered. It never
 raises on malformed input. Resynchronisation: a frame of a message decoded here is accepted
 only when its CRC matches; a rejected candidate costs one byte and the scan resumes at the next
-magic byte, so a good frame right after a corrupt one is found. A frame that cannot be checked
-(another message id, or MAVLink 1, whose other messages' ``crc_extra`` are not known here) is
-skipped whole only when it starts where the previous frame ended (no byte skipped in between)
-and is followed by a magic byte; otherwise it is scanned through as garbage (a stray 0xFD
-cannot swallow good frames behind it). Signed frames are decoded like unsigned ones and their
-signature is skipped, **not verified** (:attr:`Parser.incompat_flags` says a frame was signed):
-a link that requires signing must not trust this parser. Every byte fed is accounted for: in a
+magic byte, so a good frame right after a corrupt one is found. MAVLink 1 frames of these
+three messages are CRC-checked too, then skipped (counted). A frame that cannot be checked
+(another message: its ``crc_extra`` is not known here) is skipped whole only when it starts
+where the previous frame ended (no byte skipped in between; true at the start) and a magic
+byte follows it; otherwise it is scanned through as garbage. So garbage can hide good frames
+only when it starts with a magic byte right after a frame and a magic byte sits where its
+claimed length ends. The buffer (:data:`RX_CAPACITY`, at least :data:`MIN_CAPACITY`) holds the
+longest frame and the byte after it, so every frame can be decided. Signed frames are decoded
+like unsigned ones and their signature is skipped, **not verified**
+(:attr:`Parser.incompat_flags` says a frame was signed): a link that requires signing must not
+trust this parser. Every byte fed is accounted for: in a
 decoded frame, a skipped frame (:attr:`Parser.unknown`, :attr:`Parser.mavlink1`),
 :attr:`Parser.skipped_bytes`, or still buffered (:attr:`Parser.pending`).
 
