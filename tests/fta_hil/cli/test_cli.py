@@ -114,7 +114,9 @@ def test_readme_test_command_is_what_ci_runs() -> None:
 #: (the same command and options, fewer trials, ``--quick``, a shorter run) must run to the end
 #: and print what the full one prints (``_PRINTS``).
 _MAX_TRIALS = 20  # check theorem: 20 random configurations instead of 1000
-_MAX_SIMULATED_S = 4.0  # simulate: the runs of the docs that converge do so within ~3.4 s
+#: simulate: 1 s of simulated time prints every row of the table (whether the run converges is
+#: what tests/fta_hil/core/test_scenarios.py checks, on the same scenarios at full length)
+_MAX_SIMULATED_S = 1.0
 _PRINTS = {
     ("bench", "discrete"): ("Command quantisers", "implicit"),
     ("bench", "sim"): ("numba engine", "agent-steps/s"),
@@ -177,6 +179,18 @@ def _parses(args: list[str]) -> None:
     assert a.command == args[0]
 
 
+def _runs_elsewhere(cmd: str, reduced: list[str]) -> bool:
+    """Whether a documented line that sorts before ``cmd`` reduces to the same ``reduced``
+    command (``bench fleet`` and ``bench fleet --quick``: one run of it is the check)."""
+    for other in _readme_commands():
+        if other >= cmd:
+            return False
+        args = shlex.split(other)[1:]
+        if "NAME" not in args and _smaller(args) == reduced:
+            return True
+    return False
+
+
 @pytest.mark.parametrize("cmd", _readme_commands())
 def test_every_readme_command_runs(cmd: str, tmp_path: Path) -> None:
     """Every command of README.md and docs/*.md: the documented line parses, and its reduced
@@ -192,6 +206,8 @@ def test_every_readme_command_runs(cmd: str, tmp_path: Path) -> None:
     for a in runs:
         _parses(a)
         a = _smaller(a)
+        if _runs_elsewhere(cmd, a):
+            continue  # another documented line reduces to this same command, and runs it
         if a[0] in ("simulate", "fleet") and "--help" not in a:
             a = [*a, "--out", str(tmp_path / "out"), "--no-plots"]
         if a[0] == "fleet" and "--port-offset" not in a:
@@ -211,9 +227,9 @@ def test_the_reduced_commands_are_the_documented_ones_smaller() -> None:
     assert _smaller(["bench", "fleet", "--quick"]) == ["bench", "fleet", "--quick"]
     assert _smaller(["check", "theorem", "--trials", "1000"]) == ["check", "theorem", "--trials", "20"]
     assert _smaller(["simulate", "--graph", "ring", "--duration", "10", "--seed", "3"]) == [
-        "simulate", "--graph", "ring", "--duration", "4.0", "--seed", "3"]
+        "simulate", "--graph", "ring", "--duration", "1.0", "--seed", "3"]
     assert _smaller(["simulate", "--scenario", "random"]) == [
-        "simulate", "--scenario", "random", "--duration", "4.0"]
+        "simulate", "--scenario", "random", "--duration", "1.0"]
     assert _smaller(["simulate", "--help"]) == ["simulate", "--help"]
     assert _smaller(["fleet", "--duration", "2"]) == ["fleet", "--duration", "2"]
     assert not _has_option(["params"], "--quick")
