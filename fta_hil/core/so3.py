@@ -19,6 +19,7 @@ switch point), so the maps are smooth and exact to rounding at the identity.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -94,35 +95,57 @@ def angle_of(v: ArrayLike) -> Array:
     return np.asarray(np.linalg.norm(np.asarray(v, dtype=np.float64), axis=-1))
 
 
-_LIBM = {
-    "sin": np.frompyfunc(math.sin, 1, 1),
-    "cos": np.frompyfunc(math.cos, 1, 1),
-    "atan2": np.frompyfunc(math.atan2, 2, 1),
-}
+_LIBM: dict[str, Callable[..., float]] = {"sin": math.sin, "cos": math.cos, "atan2": math.atan2}
+_NUMPY = {"sin": np.sin, "cos": np.cos, "atan2": np.arctan2}
 
 
 def _fn(name: str, libm: bool, *args: Array) -> Array:
     """``np.<name>`` or, with ``libm``, the C library's function element by element (what
     ``math``, MicroPython and numba call), so results match the firmware bit for bit."""
-    if libm:
-        return np.asarray(_LIBM[name](*args), dtype=np.float64)
-    f = {"sin": np.sin, "cos": np.cos, "atan2": np.arctan2}[name]
-    return np.asarray(f(*args))
+    if not libm:
+        return np.asarray(_NUMPY[name](*args))
+    # ``math.<name>`` on each element as a Python float (exact both ways); ``fromiter(map(...))``
+    # is the cheapest way there at every size (a ``frompyfunc`` goes through object arrays)
+    a = args[0]
+    if len(args) == 1:
+        return np.fromiter(map(_LIBM[name], a.ravel().tolist()), np.float64, a.size).reshape(a.shape)
+    shape = a.shape
+    if any(b.shape != shape for b in args):
+        shape = np.broadcast_shapes(*(b.shape for b in args))
+        args = tuple(np.broadcast_to(b, shape) for b in args)
+    flat = [b.ravel().tolist() for b in args]
+    return np.fromiter(map(_LIBM[name], *flat), np.float64, math.prod(shape)).reshape(shape)
+
+
+def _count(mask: NDArray[np.bool_]) -> int:
+    """How many entries of ``mask`` are true (``count_nonzero``: the cheapest test of
+    ``any`` / ``all`` on small arrays, a fraction of ``np.any``'s call overhead)."""
+    return int(np.count_nonzero(mask))
 
 
 def _norm3(a: Array) -> Array:
     """``sqrt(x*x + y*y + z*z)`` over the last axis, in that order (bitwise like the firmware)."""
-    x, y, z = a[..., 0], a[..., 1], a[..., 2]
-    return np.asarray(np.sqrt(x * x + y * y + z * z))
+    sq = a * a  # the three squares in one call; the sums stay explicit, left to right
+    return np.asarray(np.sqrt(sq[..., 0] + sq[..., 1] + sq[..., 2]))
 
 
 def _sinc(t: Array, libm: bool = False) -> Array:
-    """sin(t)/t with its series below ``_SMALL``."""
+    """sin(t)/t with its series below ``_SMALL``.
+
+    Each form is evaluated only when some entry needs it (the same values as computing both
+    and selecting): a step of a few mrad needs no ``sin`` at all."""
+    small = t < _SMALL
+    ns = _count(small)
+    if not ns:  # every t >= _SMALL (or NaN): no 0 / 0 to silence
+        return np.asarray(_fn("sin", libm, t) / t)
     t2 = t * t
-    series = 1.0 - t2 / 6.0 + t2 * t2 / 120.0 - t2 * t2 * t2 / 5040.0
+    t4 = t2 * t2  # t2 * t2 * t2 is (t2 * t2) * t2: the same t4
+    series = np.asarray(1.0 - t2 / 6.0 + t4 / 120.0 - t4 * t2 / 5040.0)
+    if ns == small.size:
+        return series
     with np.errstate(invalid="ignore", divide="ignore"):
         closed = _fn("sin", libm, t) / t
-    return np.where(t < _SMALL, series, closed)
+    return np.where(small, series, closed)
 
 
 def _one_minus_cos_over_t2(t: Array) -> Array:
@@ -210,36 +233,41 @@ def _indexed(field: str, idx: tuple[int, ...]) -> str:
 def quat_normalize(q: ArrayLike, *, field: str = "q") -> Array:
     """Unit quaternions; a zero or non-finite quaternion raises naming ``field[index]``."""
     a = _as4(q, field)
-    w, x, y, z = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
-    n = np.sqrt(w * w + x * x + y * y + z * z)[..., None]
-    bad = ~np.isfinite(n[..., 0]) | (n[..., 0] < 1e-12)
-    if np.any(bad):
+    sq = a * a  # w*w, x*x, y*y, z*z in one call; summed left to right as written
+    n = np.sqrt(sq[..., 0] + sq[..., 1] + sq[..., 2] + sq[..., 3])
+    if _count(np.isfinite(n)) != n.size or _count(n < 1e-12):
+        bad = ~np.isfinite(n) | (n < 1e-12)
         idx = tuple(int(i) for i in np.argwhere(bad)[0])
         raise ConfigError(_indexed(field, idx), a[idx].tolist(), "finite, non-zero quaternion")
-    return np.asarray(a / n)
+    return np.asarray(a / n[..., None])
 
 
 def quat_conj(q: ArrayLike) -> Array:
     """Conjugate (the inverse rotation for unit quaternions)."""
     a = _as4(q, "q")
-    return np.asarray(a * np.array([1.0, -1.0, -1.0, -1.0]))
+    return np.asarray(a * _CONJ)
+
+
+_CONJ = np.array([1.0, -1.0, -1.0, -1.0])
+# The Hamilton product as four terms per component: term t of component c is
+# a[t] * (_QM_SIGN[t, c] * b[_QM_INDEX[t, c]]), i.e. component 0 is
+# w1*w2 - x1*x2 - y1*y2 - z1*z2, component 1 is w1*x2 + x1*w2 + y1*z2 - z1*y2, ...
+# (a - p == a + (-p) and x * (-y) == -(x * y) exactly, so the sums are the written ones).
+_QM_INDEX = np.array([[0, 1, 2, 3], [1, 0, 3, 2], [2, 3, 0, 1], [3, 2, 1, 0]])
+_QM_SIGN = np.array([[1.0, 1.0, 1.0, 1.0], [-1.0, 1.0, -1.0, 1.0], [-1.0, 1.0, 1.0, -1.0],
+                     [-1.0, -1.0, 1.0, 1.0]])
 
 
 def quat_mul(q: ArrayLike, p: ArrayLike) -> Array:
     """Hamilton product ``q * p`` (rotation ``R_q @ R_p``), broadcast over leading axes."""
     a = _as4(q, "q")
     b = _as4(p, "p")
-    w1, x1, y1, z1 = (a[..., k] for k in range(4))
-    w2, x2, y2, z2 = (b[..., k] for k in range(4))
-    return np.stack(
-        [
-            w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
-            w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-            w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
-            w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
-        ],
-        -1,
-    )
+    # all 16 products in two calls, then the four terms summed in the order written above
+    prod = a[..., :, None] * (b.take(_QM_INDEX, axis=-1) * _QM_SIGN)  # take: cheaper than b[..., idx]
+    out = prod[..., 0, :] + prod[..., 1, :]
+    out += prod[..., 2, :]
+    out += prod[..., 3, :]
+    return np.asarray(out)
 
 
 def quat_exp(v: ArrayLike, *, libm: bool = False) -> Array:
@@ -260,23 +288,45 @@ def quat_log(q: ArrayLike, *, field: str = "q", max_angle: float = PI, libm: boo
     ``>= max_angle`` (default pi) raises :class:`AttitudeDomainError` naming ``field[index]``.
     ``libm=True`` evaluates atan2 with the C library (bitwise like ``firmware_model``).
     """
+    return quat_log_principal(quat_principal(q, field=field), field=field, max_angle=max_angle,
+                              libm=libm)
+
+
+def quat_principal(q: ArrayLike, *, field: str = "q") -> Array:
+    """The unit quaternions of ``q`` with ``w >= 0`` (``quat_normalize``, then ``-q`` where
+    ``w < 0``): what :func:`quat_log` takes the logarithm of."""
     a = quat_normalize(q, field=field)
-    a = np.where(a[..., :1] < 0.0, -a, a)
+    neg = a[..., 0] < 0.0
+    if _count(neg):
+        a = np.where(neg[..., None], -a, a)
+    return a
+
+
+def quat_log_principal(a: Array, *, field: str = "q", max_angle: float = PI,
+                       libm: bool = False) -> Array:
+    """:func:`quat_log` of quaternions already through :func:`quat_principal` (for a caller
+    that needs both, e.g. the simulator's implicit step, which works on that quaternion)."""
     w = a[..., 0]
     v = a[..., 1:]
     s = _norm3(v)
     theta = 2.0 * _fn("atan2", libm, s, w)
     check_angles(theta, field=field, max_angle=max_angle)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        k = np.where(s > 0.0, theta / s, 2.0 / w)
+    pos = s > 0.0
+    if _count(pos) == pos.size:  # no rotation is the identity: theta / s throughout
+        k = theta / s
+    else:
+        with np.errstate(invalid="ignore", divide="ignore"):
+            k = np.where(pos, theta / s, 2.0 / w)
     return np.asarray(k[..., None] * v)
 
 
 def check_angles(theta: ArrayLike, *, field: str, max_angle: float = PI) -> None:
     """Raise :class:`AttitudeDomainError` for the first angle non-finite or ``>= max_angle``."""
     t = np.asarray(theta, dtype=np.float64)
+    if _count(np.abs(t) < max_angle) == t.size:  # all finite and below (NaN compares false)
+        return
     bad = ~np.isfinite(t) | (t >= max_angle)
-    if np.any(bad):
+    if _count(bad):
         idx = tuple(int(i) for i in np.argwhere(bad)[0]) if t.ndim else ()
         val = float(t[idx]) if t.ndim else float(t)
         raise AttitudeDomainError(
