@@ -234,6 +234,30 @@ class Graph:
         n_above = np.searchsorted(-sdeg, -np.arange(int(sdeg[0]) if sdeg.size else 0), side="left")
         return order, A.indptr[:-1][order], n_above
 
+    @cached_property
+    def neighbour_slots(self) -> tuple[NDArray[np.intp], NDArray[np.float64]] | None:
+        """Every agent's CSR row as ``max degree`` slots: ``(J, W)`` of shape ``(K, n)`` with
+        ``J[k, i]``, ``W[k, i]`` the ``k``-th neighbour of ``i`` (increasing index) and its
+        weight; past ``i``'s degree the slot is ``i`` itself at weight 0. Summing
+        ``0.0 + W[0] (x[J[0]] - x) + W[1] (...) + ...`` is then ``K`` whole-array steps, and a
+        padding term ``0 * (x_i - x_i) = +0.0`` leaves such a sum unchanged bit for bit (a sum
+        started at ``+0.0`` is never ``-0.0``) when the states are finite.
+
+        ``None`` when the slots would more than double the stored entries (very uneven
+        degrees, e.g. a large star): :attr:`by_degree` is the plan then."""
+        A = self.adjacency
+        deg = np.diff(A.indptr)
+        K = int(deg.max())
+        if K * self.n > max(2 * A.nnz, 4096):
+            return None
+        rows = self.csr_rows
+        k = np.arange(A.nnz) - A.indptr[:-1][rows]
+        J = np.tile(np.arange(self.n, dtype=np.intp), (K, 1))
+        W = np.zeros((K, self.n))
+        J[k, rows] = A.indices
+        W[k, rows] = A.data
+        return J, W
+
     def neighbours(self, i: int) -> NDArray[np.int64]:
         """Neighbours ``N_i`` of node ``i`` in increasing order."""
         A = self.adjacency

@@ -30,6 +30,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from firmware_model import laws as fw
+from fta_hil.core import so3
 from fta_hil.core.graphs import Graph
 from fta_hil.errors import ConfigError
 
@@ -43,6 +44,7 @@ __all__ = [
     "AgentLaw",
     "Discretisation",
     "Protocol",
+    "RateLaw",
     "apply_actuator",
     "compute_rates",
     "neighbour_sums",
@@ -327,7 +329,34 @@ def neighbour_sums(graph: Graph, x: Array) -> Array:
 
     Summed per agent over its neighbours in increasing index order, term by term exactly as the
     firmware's neighbour table does, so both give the same bits."""
-    return _accumulate(graph, graph.adjacency.data[:, None] * _edge_diffs(graph, x), x)
+    return _sums(graph, x, False)
+
+
+def _sums(graph: Graph, x: Array, component_sign: bool) -> Array:
+    """``0.0 + t_1 + t_2 + ...`` per agent over its neighbours in CSR order, with
+    ``t = a_ij (x_j - x_i)`` or (``component_sign``) ``a_ij sign_c(x_j - x_i)``.
+
+    Through :attr:`Graph.neighbour_slots` when the graph has them and ``x`` is finite (the
+    padding terms are exact zeros then): ``max degree + 3`` numpy calls whatever ``n``;
+    otherwise CSR terms accumulated by decreasing degree (:func:`_accumulate`)."""
+    slots = graph.neighbour_slots
+    if slots is not None and _count(np.isfinite(x)) == x.size:
+        J, W = slots
+        d = x.take(J, axis=0) - x  # (K, n, 3): slot k of every agent at once (x[J], cheaper)
+        t = W[:, :, None] * (np.sign(d) if component_sign else d)
+        acc = 0.0 + t[0]
+        for k in range(1, len(t)):
+            acc += t[k]
+        return np.asarray(acc)
+    diffs = _edge_diffs(graph, x)
+    return _accumulate(graph, graph.adjacency.data[:, None] * (np.sign(diffs) if component_sign
+                                                                 else diffs), x)
+
+
+def _count(mask: NDArray[np.bool_]) -> int:
+    """How many entries of ``mask`` are true (``count_nonzero``: the cheapest test of ``any`` /
+    ``all`` on the small arrays of a small fleet, a fraction of ``np.any``'s overhead)."""
+    return int(np.count_nonzero(mask))
 
 
 def _edge_diffs(graph: Graph, x: Array) -> Array:
@@ -351,7 +380,7 @@ def _accumulate(graph: Graph, terms: Array, x: Array) -> Array:
 
 def _component_sums(graph: Graph, x: Array) -> Array:
     """``sum_j a_ij sign_c(x_j - x_i)`` accumulated in neighbour order like the firmware."""
-    return _accumulate(graph, graph.adjacency.data[:, None] * np.sign(_edge_diffs(graph, x)), x)
+    return _sums(graph, x, True)
 
 
 def _round_half_away(s: Array) -> Array:
@@ -363,13 +392,19 @@ def _round_half_away(s: Array) -> Array:
 def apply_actuator(actuator: Actuator, omega: Array) -> Array:
     """Saturate (per axis, by scaling the whole vector) and quantise rate commands, as the
     firmware's output stage does; non-finite rows become zero."""
-    out = np.where(np.isfinite(omega).all(axis=1, keepdims=True), omega, 0.0)
+    return _actuate(actuator, np.where(np.isfinite(omega).all(axis=1, keepdims=True), omega, 0.0))
+
+
+def _actuate(actuator: Actuator, out: Array) -> Array:
+    """:func:`apply_actuator` after its non-finite rows were zeroed; ``out`` (float64, owned by
+    the caller) is returned itself when the actuator leaves it unchanged."""
     rmax = actuator.rate_max
     if rmax != math.inf:
-        m = np.max(np.abs(out), axis=1)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            sc = np.where(m > rmax, rmax / m, 1.0)
-        out = np.where((m > rmax)[:, None], out * sc[:, None], out)
+        m = np.maximum.reduce(np.abs(out), axis=1)  # np.max(np.abs(out), axis=1)
+        if _count(m > rmax):  # otherwise the scaling below selects ``out`` everywhere
+            with np.errstate(invalid="ignore", divide="ignore"):
+                sc = np.where(m > rmax, rmax / m, 1.0)
+            out = np.where((m > rmax)[:, None], out * sc[:, None], out)
     if actuator.quantiser == "int16":
         f = 32767.0 / rmax
         out = _round_half_away(out * f) / f
@@ -419,85 +454,169 @@ def compute_rates(
     Pure function of the current states (and, for the implicit discretisation, the attitude
     quaternions ``q`` and the period ``dt``): the simulator holds it over each step, as a
     fixed-rate controller would. Mirrors ``firmware_model.controller`` operation by operation.
+    A run evaluating it step after step builds the :class:`RateLaw` once instead.
     """
-    code, gain, limit = protocol.arrays()
-    dk = protocol._arrays["disc"]
-    implicit = dk == fw.DISC_IMPLICIT
-    if np.any(implicit) and dt is None:
-        raise ConfigError("dt", dt, "the control period (s): the implicit step needs it")
-    if protocol.number == 2:
-        omega = gain[:, None] * _component_sums(graph, x)
-        if np.any(implicit):
-            speed = gain * graph.degree * math.sqrt(3.0)
-            _implicit(protocol, graph, x, q, dt, implicit, speed, neighbour_sums(graph, x), omega)
-        return apply_actuator(protocol.actuator, omega)
-    u = neighbour_sums(graph, x)
-    nu = np.sqrt(u[:, 0] * u[:, 0] + u[:, 1] * u[:, 1] + u[:, 2] * u[:, 2])
-    omega = np.empty_like(u)
-    sgn = code == fw.LAW_SIGN
-    if np.any(sgn):
-        width = protocol._arrays["width"]
+    return RateLaw(protocol, graph, dt).rates(x, q)
+
+
+class RateLaw:
+    """:func:`compute_rates` for one protocol, graph and period, with everything that does not
+    depend on the state worked out once: per-agent constants, masks, and which branches of the
+    law occur at all (no boundary agent: no boundary scale; no rate limit: no saturation).
+
+    ``rates(x, q)`` then makes the same operations on the same floats as the law always did
+    (each value is computed by the expression the firmware mirrors, elementwise); what changes
+    is the number of numpy calls per step, which is the whole cost for a small fleet. Every
+    shortcut below is an exact one: a branch skipped is one whose result would not be selected.
+    """
+
+    def __init__(self, protocol: Protocol, graph: Graph, dt: float | None = None) -> None:
+        code, gain, limit = protocol.arrays()
+        arr = protocol._arrays
+        dk = arr["disc"]
+        implicit = dk == fw.DISC_IMPLICIT
+        if np.any(implicit) and dt is None:
+            raise ConfigError("dt", dt, "the control period (s): the implicit step needs it")
+        self.protocol = protocol
+        self.graph = graph
+        self.h = 0.0 if dt is None else float(dt)
+        self.gain = gain
+        self.gain_col = gain[:, None]
+        n = protocol.n
+        if protocol.number == 2:
+            sign = np.zeros(n, dtype=bool)
+            self.which = implicit
+            self.speed = gain * graph.degree * math.sqrt(3.0)
+        else:
+            sign = code == fw.LAW_SIGN
+            self.which = implicit & sign
+            self.speed = gain
+        lin = ~sign
+        self.sign, self.sign_col, self.lin = sign, sign[:, None], lin
+        self.n_sign = _count(sign)
+        boundary = (dk == fw.DISC_BOUNDARY) & sign
+        # the boundary scale for every sign agent, for none, or a selection per agent
+        self.bl_mode = ("all" if _count(boundary) == self.n_sign else
+                        "none" if not _count(boundary) else "mixed")
+        self.boundary = dk == fw.DISC_BOUNDARY
+        self.width = arr["width"]
+        self.limit = limit
+        # a saturated map with a finite limit somewhere among the Lipschitz agents
+        self.saturating = bool(_count(lin & (limit < math.inf)))
+        self.radial = protocol.sign_zero == "radial"
+        self.zero_tol = protocol.zero_tol
+        self.at_zero_disc = dk == fw.DISC_PLAIN
+        self.any_implicit = bool(_count(self.which))
+        if self.any_implicit:
+            d = graph.degree
+            # the capture zone |v| <= capk g h d and the relaxation relax / d, as _implicit had them
+            self.capture = arr["capk"] * gain * self.h * d
+            self.rel_d = arr["relax"] / d
+        self.actuator = protocol.actuator
+
+    def rates(self, x: Array, q: Array | None = None, *, q_principal: Array | None = None
+              ) -> Array:
+        """The commands ``omega`` (rad/s, ``(n, 3)``, a new array) at states ``x``; ``q``: the
+        attitudes for the implicit step (``None``: ``exp(x)``). ``q_principal``: optionally
+        ``so3.quat_principal(q)`` when the caller has it already (the simulator: from the
+        ``quat_log`` that gave ``x``), which the implicit step would otherwise recompute."""
+        if self.protocol.number == 2:
+            omega = self.gain_col * _sums(self.graph, x, True)
+            if self.any_implicit:
+                v = _sums(self.graph, x, False)
+                self._implicit(x, q, q_principal, v, _norm3(v), omega)
+            return self._output(omega)
+        u = _sums(self.graph, x, False)
+        nu = _norm3(u)
+        if not self.n_sign:
+            omega = self.gain_col * u
+        elif self.radial:  # the sign agents' rows may be replaced: select row by row
+            unit_scaled = self._radial(x, nu, self._sign_scale(nu)[:, None] * u)
+            omega = unit_scaled if self.n_sign == len(u) else np.where(
+                self.sign_col, unit_scaled, self.gain_col * u)
+        else:
+            # a sign agent's row is s_i * u_i, a Lipschitz agent's gain_i * u_i: one product
+            # with the per-agent factor chosen (the same products, row by row)
+            s = self._sign_scale(nu)
+            omega = (s if self.n_sign == len(u) else np.where(self.sign, s, self.gain))[:, None] * u
+        if self.saturating:
+            omega = self._saturate(omega)
+        if self.any_implicit:
+            self._implicit(x, q, q_principal, u, nu, omega)
+        return self._output(omega)
+
+    def _sign_scale(self, nu: Array) -> Array:
+        """``g / |u|`` (0 where ``|u| <= zero_tol`` or ``0``) or, at boundary agents,
+        ``g / max(|u|, width)``."""
+        gain = self.gain
+        s_bl: Array | None = None
+        if self.bl_mode != "none":
+            s_bl = np.asarray(gain / np.where(nu > self.width, nu, self.width))
+            if self.bl_mode == "all":
+                return s_bl
+        # (nu > zero_tol) & (nu > 0) is nu > zero_tol, as zero_tol >= 0
+        live = nu > self.zero_tol
+        if _count(live) == len(nu):
+            s_plain = gain / nu
+        else:  # 0 where not live, g / |u| elsewhere (no 0 / 0 evaluated)
+            s_plain = np.divide(gain, nu, out=np.zeros(len(nu)), where=live)
+        if s_bl is None:
+            return np.asarray(s_plain)
+        return np.where(self.boundary, s_bl, s_plain)
+
+    def _radial(self, x: Array, nu: Array, unit_scaled: Array) -> Array:
+        """The sliding-consensus selection ``g x / |x|`` where a plain sign agent's sum is zero."""
+        at_zero = (nu <= self.zero_tol) & self.at_zero_disc
+        nx = np.linalg.norm(x, axis=1)
         with np.errstate(invalid="ignore", divide="ignore"):
-            s_plain = np.where((nu > protocol.zero_tol) & (nu > 0.0), gain / nu, 0.0)
-            s_bl = gain / np.where(nu > width, nu, width)
-        s = np.where(dk == fw.DISC_BOUNDARY, s_bl, s_plain)
-        unit_scaled = s[:, None] * u
-        if protocol.sign_zero == "radial":
-            at_zero = (nu <= protocol.zero_tol) & (dk == fw.DISC_PLAIN)
-            nx = np.linalg.norm(x, axis=1)
-            with np.errstate(invalid="ignore", divide="ignore"):
-                radial = np.where(nx[:, None] > 0, gain[:, None] * x / nx[:, None], 0.0)
-            unit_scaled = np.where(at_zero[:, None], radial, unit_scaled)
-        omega[sgn] = unit_scaled[sgn]
-        if np.any(implicit & sgn):
-            _implicit(protocol, graph, x, q, dt, implicit & sgn, gain, u, omega)
-    lin = ~sgn  # linear and saturated: _refuse_unimplemented let no other code through
-    if np.any(lin):
-        v = gain[lin, None] * u[lin]
-        nv = np.sqrt(v[:, 0] * v[:, 0] + v[:, 1] * v[:, 1] + v[:, 2] * v[:, 2])
-        with np.errstate(invalid="ignore", divide="ignore"):
-            scale = limit[lin] / nv
-        big = nv > limit[lin]
-        v[big] = v[big] * scale[big, None]
-        omega[lin] = v
-    return apply_actuator(protocol.actuator, omega)
+            radial = np.where(nx[:, None] > 0, self.gain_col * x / nx[:, None], 0.0)
+        return np.where(at_zero[:, None], radial, unit_scaled)
+
+    def _saturate(self, v: Array) -> Array:
+        """``v`` scaled by ``limit / |v|`` on the Lipschitz agents over their limit."""
+        nv = _norm3(v)
+        big = (nv > self.limit) & self.lin
+        if not _count(big):
+            return v
+        scale = np.divide(self.limit, nv, out=np.ones(len(nv)), where=big)
+        return np.where(big[:, None], v * scale[:, None], v)
+
+    def _output(self, omega: Array) -> Array:
+        """The actuator stage (non-finite rows to zero, saturation, quantisation)."""
+        if _count(np.isfinite(omega)) != omega.size:
+            omega = np.where(np.isfinite(omega).all(axis=1, keepdims=True), omega, 0.0)
+        return _actuate(self.actuator, omega)
+
+    def _implicit(self, x: Array, q: Array | None, qp: Array | None, v: Array, nv: Array,
+                  omega: Array) -> None:
+        """Overwrite ``omega`` of the agents of ``which`` that are inside their capture zone
+        with the implicit SO(3) step (see :class:`Discretisation`)."""
+        zone = self.which & ~(nv > self.capture)
+        nz = _count(zone)
+        if not nz:
+            return
+        h = self.h
+        if qp is None:  # the firmware renormalises the attitude it receives, and takes w >= 0
+            qp = so3.quat_principal(so3.quat_exp(x, libm=True) if q is None else q)
+        qq = qp
+        every = nz == len(zone)  # the whole fleet: no selection to make
+        y = (x if every else x[zone]) + (self.rel_d if every else self.rel_d[zone])[:, None] * (
+            v if every else v[zone])
+        qy = so3.quat_exp(y, libm=True)
+        qrel = so3.quat_mul(so3.quat_conj(qq if every else qq[zone]), qy)
+        e = so3.quat_log(qrel, field="implicit step", max_angle=4.0, libm=True)
+        ne = _norm3(e)
+        sp_ = self.speed if every else self.speed[zone]
+        land = ne <= sp_ * h
+        # 1/h where the target is within one step, speed / |e| elsewhere (no x / 0 evaluated)
+        s = np.divide(sp_, ne, out=np.full(nz, 1.0 / h), where=~land)
+        if every:
+            omega[...] = s[:, None] * e
+        else:
+            omega[zone] = s[:, None] * e
 
 
-def _implicit(
-    protocol: Protocol,
-    graph: Graph,
-    x: Array,
-    q: Array | None,
-    dt: float | None,
-    which: NDArray[np.bool_],
-    speed: Array,
-    v: Array,
-    omega: Array,
-) -> None:
-    """Overwrite ``omega`` of the agents in ``which`` that are inside their capture zone with the
-    implicit SO(3) step (see :class:`Discretisation`)."""
-    from fta_hil.core import so3
-
-    assert dt is not None
-    h = float(dt)
-    _, gain, _ = protocol.arrays()
-    d = graph.degree
-    capk = protocol._arrays["capk"]
-    relax = protocol._arrays["relax"]
-    nv = np.sqrt(v[:, 0] * v[:, 0] + v[:, 1] * v[:, 1] + v[:, 2] * v[:, 2])
-    zone = which & ~(nv > capk * gain * h * d)
-    if not np.any(zone):
-        return
-    qq = so3.quat_exp(x, libm=True) if q is None else q
-    qq = so3.quat_normalize(qq)  # the firmware renormalises the attitude it receives
-    qq = np.where(qq[:, :1] < 0.0, -qq, qq)
-    r = relax[zone] / d[zone]
-    y = x[zone] + r[:, None] * v[zone]
-    qy = so3.quat_exp(y, libm=True)
-    qrel = so3.quat_mul(so3.quat_conj(qq[zone]), qy)
-    e = so3.quat_log(qrel, field="implicit step", max_angle=4.0, libm=True)
-    ne = np.sqrt(e[:, 0] * e[:, 0] + e[:, 1] * e[:, 1] + e[:, 2] * e[:, 2])
-    sp_ = speed[zone]
-    with np.errstate(invalid="ignore", divide="ignore"):
-        s = np.where(ne <= sp_ * h, 1.0 / h, sp_ / ne)
-    omega[zone] = s[:, None] * e
+def _norm3(v: Array) -> Array:
+    """``sqrt(v0*v0 + v1*v1 + v2*v2)`` per row, summed in that order (as the firmware)."""
+    sq = v * v
+    return np.asarray(np.sqrt(sq[:, 0] + sq[:, 1] + sq[:, 2]))
