@@ -44,13 +44,16 @@ def max_pairwise_disagreement(x: Array) -> float:
     chunk = max(1, 4_000_000 // max(m, 1))
     for s in range(0, m, chunk):
         d = pts[s : s + chunk, None, :] - pts[None, :, :]
-        best = max(best, float(np.sqrt(np.max(np.einsum("ijk,ijk->ij", d, d)))))
+        # np.sqrt(np.max(...)) without np.max's Python wrapper (the same IEEE sqrt)
+        best = max(best, math.sqrt(float(np.maximum.reduce(np.einsum("ijk,ijk->ij", d, d),
+                                                            axis=None))))
     return best
 
 
 def lyapunov_v(graph: Graph, x: Array) -> float:
     """``V = sqrt(x^T (L kron I3) x) = sqrt(sum_edges w_ij |x_i - x_j|^2)`` (rad)."""
-    d = x[graph.edges[:, 0]] - x[graph.edges[:, 1]]
+    e = graph.edges
+    d = x.take(e[:, 0], axis=0) - x.take(e[:, 1], axis=0)  # x[e[:, 0]] - x[e[:, 1]], cheaper
     return float(math.sqrt(float(np.dot(graph.weights, np.einsum("ij,ij->i", d, d)))))
 
 

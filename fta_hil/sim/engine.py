@@ -30,7 +30,7 @@ from numpy.typing import ArrayLike, NDArray
 from fta_hil.core import so3
 from fta_hil.core.graphs import Graph
 from fta_hil.core.metrics import convergence_time, lyapunov_v, max_pairwise_disagreement
-from fta_hil.core.protocols import Protocol, compute_rates
+from fta_hil.core.protocols import Protocol, RateLaw
 from fta_hil.errors import AttitudeDomainError, ConfigError
 
 __all__ = ["SimConfig", "SimResult", "default_tolerance", "simulate"]
@@ -139,8 +139,13 @@ class NumpyEngine:
         self.q = q0.copy()
         self.integrator = integrator
         self.h = 0.0
-        self.x = so3.quat_log(self.q, field="x", libm=True)
+        # quat_log(q) through its two halves: the principal unit quaternion of q is kept for the
+        # implicit step, which would renormalise q the same way (None: not at hand)
+        self._qp: Array | None = so3.quat_principal(self.q, field="x")
+        self._qp_of = self.q  # the q that _qp belongs to (a q assigned from outside has none)
+        self.x = so3.quat_log_principal(self._qp, field="x", libm=True)
         self.omega = np.zeros_like(self.x)
+        self._law: RateLaw | None = None
 
     def start(self, h: float) -> None:
         """Compute the first command (at t = 0) for period ``h``."""
@@ -148,7 +153,14 @@ class NumpyEngine:
         self.omega = self._rates()
 
     def _rates(self) -> Array:
-        return compute_rates(self.protocol, self.graph, self.x, q=self.q, dt=self.h)
+        """``compute_rates`` at the current state, through a :class:`RateLaw` built once per
+        protocol, graph and period (the law's constants are not recomputed every step)."""
+        law = self._law
+        if law is None or law.protocol is not self.protocol or law.graph is not self.graph or (
+                law.h != self.h):
+            law = self._law = RateLaw(self.protocol, self.graph, self.h)
+        qp = self._qp if self._qp_of is self.q else None
+        return law.rates(self.x, self.q, q_principal=qp)
 
     def advance(self, h: float, nsteps: int) -> tuple[int, int] | None:
         """Advance ``nsteps`` steps; return ``(step, agent)`` of a ball exit, else ``None``."""
@@ -156,24 +168,27 @@ class NumpyEngine:
             if self.integrator == "so3":
                 qn = _plant_step(self.q, self.omega, h)
                 bad = qn[:, 0] <= 0.0
-                if np.any(bad):
+                if np.count_nonzero(bad):  # np.any(bad), at a fraction of its call overhead
                     return k, int(np.argmax(bad))
+                qp = so3.quat_principal(qn, field="x")
                 try:
-                    xn = so3.quat_log(qn, field="x", libm=True)
+                    xn = so3.quat_log_principal(qp, field="x", libm=True)
                 except AttitudeDomainError:  # w > 0 but the angle rounds to pi: an exit too
                     w, v = qn[:, 0], qn[:, 1:]
                     theta = 2.0 * np.arctan2(np.linalg.norm(v, axis=1), w)
                     return k, int(np.argmax(theta))
-                self.q = qn
+                self.q = self._qp_of = qn
                 self.x = xn
+                self._qp = qp
             else:
                 xn = _rk4_xdot(self.x, self.omega, h)
                 nrm = np.linalg.norm(xn, axis=1)
                 bad = nrm >= math.pi
-                if np.any(bad):
+                if np.count_nonzero(bad):
                     return k, int(np.argmax(bad))
                 self.x = xn
                 self.q = so3.quat_exp(xn)
+                self._qp = None
             self.omega = self._rates()
         return None
 
@@ -182,8 +197,8 @@ def _plant_step(q: Array, omega: Array, h: float) -> Array:
     """Exact zero-order hold on SO(3): ``q * exp_q(h omega)``, renormalised. Transcendentals come
     from the C library (``libm=True``) so every engine and the reference fleet agree bit for bit."""
     qn = so3.quat_mul(q, so3.quat_exp(h * omega, libm=True))
-    w, x, y, z = qn[:, 0], qn[:, 1], qn[:, 2], qn[:, 3]
-    return np.asarray(qn / np.sqrt(w * w + x * x + y * y + z * z)[:, None])
+    sq = qn * qn  # w*w, x*x, y*y, z*z in one call, summed left to right
+    return np.asarray(qn / np.sqrt(sq[:, 0] + sq[:, 1] + sq[:, 2] + sq[:, 3])[:, None])
 
 
 def _xdot(x: Array, omega: Array) -> Array:
@@ -284,9 +299,14 @@ class _Samples:
         x = engine.x
         self.ts[r] = step * self.dt
         self.dis[r] = max_pairwise_disagreement(x)
-        self.mx[r] = float(np.max(np.linalg.norm(x, axis=1)))
+        # max |x_i|: np.linalg.norm(x, axis=1) is sqrt(add.reduce(x * x, axis=1)), and the
+        # largest square root is the root of the largest square (sqrt is monotone)
+        self.mx[r] = math.sqrt(float(np.maximum.reduce(np.add.reduce(x * x, axis=1))))
         self.V[r] = lyapunov_v(self.graph, x)
-        self.mean[r] = x.mean(axis=0)
+        # x.mean(axis=0) is add.reduce(x, axis=0) divided by the count, in place
+        mean = self.mean[r]
+        np.add.reduce(x, axis=0, out=mean)
+        mean /= len(x)
         if self.xs is not None and self.ws is not None:
             self.xs[r] = x
             self.ws[r] = engine.omega
