@@ -39,6 +39,12 @@ engine already compiled:
    arrays; ``np.copyto`` of buffer 0 onto buffer 1 moves the same bytes: the memory floor), and
    their ratio. Then a ring of 1e6 agents: the bytes of the engine's state and a few steps run.
 
+4. **The numpy engine on a small fleet.** Time per step of :func:`fta_hil.sim.engine.simulate`
+   with the numpy engine (records every step, as a run of a few thousand steps makes them) on
+   Example 2's line of three agents (one linear, two sign) at h = 1 ms, for each
+   discretisation and with an int16-quantising actuator: what the tests, the theory checks and
+   ``bench discrete`` pay, where numpy's per-call overhead, not arithmetic, is the cost.
+
 ``quick=True`` runs tiny sizes (the figures are then meaningless but finite).
 """
 
@@ -54,9 +60,11 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.integrate import solve_ivp
 
+from fta_hil.bench.discrete import example2_states
 from fta_hil.core import so3
 from fta_hil.core.graphs import Graph
-from fta_hil.core.protocols import Protocol
+from fta_hil.core.protocols import Actuator, Discretisation, Protocol
+from fta_hil.sim.engine import SimConfig, simulate
 from fta_hil.sim.kernels import NumbaEngine
 
 __all__ = ["PythonLoopFleet", "closed_loop_rhs", "run_bench_sim"]
@@ -449,15 +457,44 @@ def _bench_throughput(quick: bool, out: Out) -> dict[str, float]:
     }
 
 
+# --------------------------------------------------------------------------- 4. small fleet
+def _bench_small(quick: bool, out: Out) -> dict[str, float]:
+    steps = 50 if quick else 1000
+    reps = 2 if quick else 5
+    g = Graph.line(3)
+    base = Protocol.protocol1(3, lipschitz_agents=[0])
+    cases = {
+        "plain": base,
+        "boundary": base.with_discretisation(Discretisation("boundary")),
+        "implicit": base.with_discretisation(Discretisation("implicit")),
+        "int16": base.with_actuator(Actuator(rate_max=2.0, quantiser="int16")),
+    }
+    cfg = SimConfig(dt=1e-3, duration=steps * 1e-3, tol=1e-9, record_states=False)
+    x0 = example2_states(None)
+    res: dict[str, float] = {}
+    out(f"4. numpy engine, small fleet: line n=3, protocol 1 (1 linear, 2 sign), h=1 ms, "
+        f"{steps} steps, a record every step")
+    for name, pr in cases.items():
+
+        def run(pr: Protocol = pr) -> None:
+            simulate(g, pr, x0, cfg)
+
+        t = _best(run, reps) / steps
+        out(f"   {name:9s} {t * 1e3:9.4f} ms/step")
+        res[f"numpy_small_{name}_s_per_step"] = t
+    return res
+
+
 # --------------------------------------------------------------------------- entry point
 def run_bench_sim(*, quick: bool = False, out: Out = print) -> dict[str, float]:
-    """Run the three comparisons (see the module docstring), print a short report through
+    """Run the four comparisons (see the module docstring), print a short report through
     ``out`` and return the figures (seconds, ratios, agent-steps/s, bytes)."""
     t0 = time.perf_counter()
     figures: dict[str, float] = {}
     figures.update(_bench_python(quick, out))
     figures.update(_bench_ivp(quick, out))
     figures.update(_bench_throughput(quick, out))
+    figures.update(_bench_small(quick, out))
     targets = (
         ("python_loop_ratio", 100.0, "Python-loop ratio >= 100x"),
         ("ivp_ratio", 50.0, "solve_ivp ratio (sign) >= 50x"),

@@ -129,6 +129,14 @@ def _norm3(a: Array) -> Array:
     return np.asarray(np.sqrt(sq[..., 0] + sq[..., 1] + sq[..., 2]))
 
 
+def _norm4(a: Array) -> Array:
+    """``sqrt(w*w + x*x + y*y + z*z)`` over the last axis, in that order. (The squares are a
+    temporary of this function alone: freed before the caller allocates its result, which
+    for a large fleet can then reuse the memory instead of faulting in new pages.)"""
+    sq = a * a
+    return np.asarray(np.sqrt(sq[..., 0] + sq[..., 1] + sq[..., 2] + sq[..., 3]))
+
+
 def _sinc(t: Array, libm: bool = False) -> Array:
     """sin(t)/t with its series below ``_SMALL``.
 
@@ -233,8 +241,7 @@ def _indexed(field: str, idx: tuple[int, ...]) -> str:
 def quat_normalize(q: ArrayLike, *, field: str = "q") -> Array:
     """Unit quaternions; a zero or non-finite quaternion raises naming ``field[index]``."""
     a = _as4(q, field)
-    sq = a * a  # w*w, x*x, y*y, z*z in one call; summed left to right as written
-    n = np.sqrt(sq[..., 0] + sq[..., 1] + sq[..., 2] + sq[..., 3])
+    n = _norm4(a)
     if _count(np.isfinite(n)) != n.size or _count(n < 1e-12):
         bad = ~np.isfinite(n) | (n < 1e-12)
         idx = tuple(int(i) for i in np.argwhere(bad)[0])
@@ -253,6 +260,7 @@ _CONJ = np.array([1.0, -1.0, -1.0, -1.0])
 # a[t] * (_QM_SIGN[t, c] * b[_QM_INDEX[t, c]]), i.e. component 0 is
 # w1*w2 - x1*x2 - y1*y2 - z1*z2, component 1 is w1*x2 + x1*w2 + y1*z2 - z1*y2, ...
 # (a - p == a + (-p) and x * (-y) == -(x * y) exactly, so the sums are the written ones).
+_QM_SMALL = 4 * 64  # up to 64 quaternions: the two-call product (measured: the break-even)
 _QM_INDEX = np.array([[0, 1, 2, 3], [1, 0, 3, 2], [2, 3, 0, 1], [3, 2, 1, 0]])
 _QM_SIGN = np.array([[1.0, 1.0, 1.0, 1.0], [-1.0, 1.0, -1.0, 1.0], [-1.0, 1.0, 1.0, -1.0],
                      [-1.0, -1.0, 1.0, 1.0]])
@@ -262,12 +270,27 @@ def quat_mul(q: ArrayLike, p: ArrayLike) -> Array:
     """Hamilton product ``q * p`` (rotation ``R_q @ R_p``), broadcast over leading axes."""
     a = _as4(q, "q")
     b = _as4(p, "p")
-    # all 16 products in two calls, then the four terms summed in the order written above
-    prod = a[..., :, None] * (b.take(_QM_INDEX, axis=-1) * _QM_SIGN)  # take: cheaper than b[..., idx]
-    out = prod[..., 0, :] + prod[..., 1, :]
-    out += prod[..., 2, :]
-    out += prod[..., 3, :]
-    return np.asarray(out)
+    if a.size <= _QM_SMALL and b.size <= _QM_SMALL:
+        # all 16 products in two calls, then the four terms summed in the order written out
+        # below (few calls: what a small fleet pays for; ``take`` is cheaper than b[..., idx])
+        prod = a[..., :, None] * (b.take(_QM_INDEX, axis=-1) * _QM_SIGN)
+        out = prod[..., 0, :] + prod[..., 1, :]
+        out += prod[..., 2, :]
+        out += prod[..., 3, :]
+        return np.asarray(out)
+    # many quaternions: column by column (the (..., 4, 4) temporaries would cost more memory
+    # traffic than the calls they save)
+    w1, x1, y1, z1 = (a[..., k] for k in range(4))
+    w2, x2, y2, z2 = (b[..., k] for k in range(4))
+    return np.stack(
+        [
+            w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
+            w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+            w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+            w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
+        ],
+        -1,
+    )
 
 
 def quat_exp(v: ArrayLike, *, libm: bool = False) -> Array:

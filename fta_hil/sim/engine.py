@@ -197,8 +197,14 @@ def _plant_step(q: Array, omega: Array, h: float) -> Array:
     """Exact zero-order hold on SO(3): ``q * exp_q(h omega)``, renormalised. Transcendentals come
     from the C library (``libm=True``) so every engine and the reference fleet agree bit for bit."""
     qn = so3.quat_mul(q, so3.quat_exp(h * omega, libm=True))
-    sq = qn * qn  # w*w, x*x, y*y, z*z in one call, summed left to right
-    return np.asarray(qn / np.sqrt(sq[:, 0] + sq[:, 1] + sq[:, 2] + sq[:, 3])[:, None])
+    return np.asarray(qn / _norm4(qn)[:, None])
+
+
+def _norm4(q: Array) -> Array:
+    """``sqrt(w*w + x*x + y*y + z*z)`` per row, summed in that order (the squares in one call,
+    freed before the caller's division allocates)."""
+    sq = q * q
+    return np.asarray(np.sqrt(sq[:, 0] + sq[:, 1] + sq[:, 2] + sq[:, 3]))
 
 
 def _xdot(x: Array, omega: Array) -> Array:
