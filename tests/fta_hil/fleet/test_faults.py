@@ -163,8 +163,9 @@ def test_kill_and_restart_over_zenoh(tmp_path: Path) -> None:
     it within 3 control periods, the rest stays connected (a line), the body holds its attitude
     while down, the restarted process rejoins, and the fleet still reaches consensus."""
     before = _children()
-    # 6.5 s: a restart that comes up late on a loaded machine (seen: 1.8 s) still has 1.9 s
-    spec = _spec(5, 6.5, Faults(kills=(Kill(2, 1.0, 2.2),)))
+    # 8 s: a restart that comes up late on a loaded machine (seen: 2.8 s, its pre-flight
+    # included) still has 1.9 s
+    spec = _spec(5, 8.0, Faults(kills=(Kill(2, 1.0, 2.2),)))
     res = run_fleet(spec, tmp_path, workers=1, zenoh_mode="peer")  # type: ignore[arg-type]
     assert _children() <= before  # the killed, the restarted and the others: all reaped
     fr = res.summary["faults"]
