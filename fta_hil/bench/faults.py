@@ -54,8 +54,8 @@ def run_bench_faults(*, quick: bool = False, out: Callable[[str], None] = print,
         ("drop 20 % + delay 20 ms", Faults(drop=0.2, delay=0.02, seed=seed)),
         ("agent 3 killed 1 s, back 2.5 s", Faults(kills=(Kill(3, 1.0, 2.5),))),
     ]
-    if quick:
-        cases = [cases[0], cases[3], cases[4]]
+    if quick:  # the clean run and the kill (the mesh's loss and delay: tests/fta_hil/fleet)
+        cases = [cases[0], cases[4]]
     ref = reference_loop()
     out(reference_text(ref))
     out(f"real-time fleet, ring of {n}, 100 Hz, zenoh, 2 workers (+1 process per killed agent)")

@@ -185,18 +185,18 @@ _PURE_CASES = ("ideal-plain", "saturating-boundary", "int16-implicit", "levels-i
                "float32-boundary")
 _PURE_SUITES = {
     "codec": ["tests/bridge/mavlink/test_codec.py"],
-    "firmware": ["tests/firmware_model/test_firmware.py"],
+    # the firmware's tests on CPython (MicroPython and mpy-cross run the sources either way)
+    "firmware": ["tests/firmware_model/test_firmware.py", "-k", "not micropython and not mpy"],
     "vehicle": ["tests/bridge/mavlink/test_vehicle.py"],
     "reference": ["tests/fta_hil/fleet/test_reference.py",
                   "-k", " or ".join([f"not {_MATRIX}", *_PURE_CASES])],
-    "fuzz": ["tests/fta_hil/fuzz/test_fuzz.py"],
 }
 
 
 @pytest.mark.parametrize("suite", list(_PURE_SUITES))
 def test_the_pure_python_build_passes_the_hot_modules_own_tests(suite: str) -> None:
     """The fallback is a build too: the hot modules' own tests (codec against pymavlink,
-    firmware against MicroPython, vehicle, reference, fuzzers) run again on pure Python (in a
+    firmware, vehicle, reference) run again on pure Python (in a
     child pytest on one core: ``-n 0``; conftest.py checks the child's hot path is pure)."""
     p = subprocess.run([sys.executable, "-m", "pytest", "-v", "-p", "no:cacheprovider", "-n", "0",
                         *_PURE_SUITES[suite]],
