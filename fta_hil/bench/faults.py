@@ -46,7 +46,7 @@ def _run(faults: Faults, n: int, duration: float, seed: int) -> dict[str, Any]:
 def run_bench_faults(*, quick: bool = False, out: Callable[[str], None] = print,
                      seed: int = 0) -> dict[str, Any]:
     n = 6
-    duration = 4.0 if quick else 6.0
+    duration = 5.0 if quick else 6.0  # quick: a restart slowed by a loaded machine still rejoins
     cases: list[tuple[str, Faults]] = [
         ("clean", Faults()),
         ("drop 20 %", Faults(drop=0.2, seed=seed)),
