@@ -45,7 +45,7 @@ from fta_hil.bench.floor import in_reference_iterations, reference_loop, referen
 from fta_hil.core.graphs import Graph
 from fta_hil.core.protocols import Discretisation, Protocol
 from fta_hil.core.scenarios import Scenario, random_rotvecs
-from fta_hil.fleet.launch import run_fleet
+from fta_hil.fleet.launch import run_fleet, stop_children
 from fta_hil.fleet.spec import FleetSpec, PortPlan, spec_from_scenario
 
 __all__ = ["bare_agent_tick", "compiled_vs_pure", "external_controllers", "run_bench_fleet",
@@ -410,19 +410,6 @@ def _listening(port: int) -> bool | None:
     return any(ln.split()[1] == want for ln in lines if len(ln.split()) > 1)
 
 
-def _stop_all(procs: list[subprocess.Popen[str]]) -> None:
-    """Stop the programs we started, by PID (SIGTERM, then SIGKILL after 5 s), and reap them."""
-    for p in procs:
-        if p.poll() is None:
-            p.terminate()
-    for p in procs:
-        try:
-            p.wait(timeout=5)
-        except subprocess.TimeoutExpired:
-            p.kill()
-            p.wait()
-
-
 def _wait_listening(spec: FleetSpec, external: list[int], procs: list[subprocess.Popen[str]]) -> None:
     """Until each program of ``procs`` (agent ``external[r]``'s controller) has bound its
     offboard port (60 s at most)."""
@@ -466,7 +453,7 @@ def _external_run(n: int, external: list[int], mode: str, duration: float) -> di
             res = run_fleet(spec, Path(d) / "run", workers=1, compare=(mode == "lockstep"))
             outs = [p.communicate(timeout=60)[0] for p in procs]
         finally:
-            _stop_all(procs)
+            stop_children(procs, grace=5.0)
     for i, p, text in zip(external, procs, outs, strict=True):
         if p.returncode != 0:
             raise RuntimeError(f"external controller of agent {i} exited {p.returncode}: "

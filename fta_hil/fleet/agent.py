@@ -47,8 +47,6 @@ class Agent:
         self.offboard = offboard
         self.neighbours = neighbours
         self.external = offboard is None
-        #: external: the MAVLink system id of each neighbour (what its relayed states come from)
-        self.neighbour_sysids = [mavlink_address(j)[0] for j in neighbours]
         #: external: the neighbours' states relayed with the current sample (re-sent with it)
         self.relayed: list[tuple[int, float, float, float]] = []
 

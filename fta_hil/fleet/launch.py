@@ -88,13 +88,13 @@ def _free_tcp_port() -> int:
         return int(s.getsockname()[1])
 
 
-def _stop(procs: list[subprocess.Popen[bytes]]) -> None:
-    """Stop every child we started, by PID: SIGTERM, then SIGKILL after 3 s."""
+def stop_children(procs: Sequence[subprocess.Popen[Any]], grace: float = 3.0) -> None:
+    """Stop every child we started, by PID: SIGTERM, then SIGKILL after ``grace`` s; reaped."""
     for p in procs:
         if p.poll() is None:
             with contextlib.suppress(ProcessLookupError):
                 os.kill(p.pid, signal.SIGTERM)
-    deadline = time.monotonic() + 3.0
+    deadline = time.monotonic() + grace
     for p in procs:
         remaining = max(0.0, deadline - time.monotonic())
         try:
@@ -272,7 +272,7 @@ class _Launch:
                     on_start([p.popen.pid for p in self.procs])
                 self._wait()
             finally:  # the workers first, then the router they may still be joined to
-                _stop([p.popen for p in self.procs])
+                stop_children([p.popen for p in self.procs])
                 for p in self.procs:
                     p.log.close()
 
