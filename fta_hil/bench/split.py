@@ -94,7 +94,7 @@ def _controllers(spec: FleetSpec, ready: Path, seconds: float) -> int:
     from firmware_model.params import ParamStore
 
     g = spec.graph()
-    A = g.adjacency
+    A = g.csr
     bus = LoopbackBus(LoopbackHub())
     links: dict[int, tuple[int, OffboardLink, Controller]] = {}
     poller = _Poller()

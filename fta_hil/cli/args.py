@@ -6,7 +6,7 @@ from __future__ import annotations
 import argparse
 import math
 
-from fta_hil import __version__
+import fta_hil
 
 __all__ = ["VersionAction", "agent_list", "int_in", "nonneg_float", "positive_float", "subparser"]
 
@@ -76,7 +76,7 @@ class VersionAction(argparse.Action):
 
         st = status()
         how = "yes" if st["compiled"] else f"no: {st['reason']}"
-        print(f"fta-hil {__version__} (compiled: {how})")
+        print(f"fta-hil {fta_hil.__version__} (compiled: {how})")
         parser.exit()
 
 

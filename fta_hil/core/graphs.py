@@ -10,16 +10,32 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from functools import cached_property
-from typing import Any
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
-import scipy.sparse as sp
 from numpy.typing import ArrayLike, NDArray
-from scipy.sparse.csgraph import connected_components
 
 from fta_hil.errors import GraphError
 
-__all__ = ["GRAPH_KINDS", "Graph", "parse_graph"]
+if TYPE_CHECKING:
+    import scipy.sparse as sp
+
+__all__ = ["GRAPH_KINDS", "Csr", "Graph", "parse_graph"]
+
+
+class Csr(NamedTuple):
+    """The symmetric weighted adjacency as plain CSR arrays, each row's columns increasing:
+    row ``i`` is ``indices[indptr[i]:indptr[i+1]]`` with weights ``data[...]``. What every
+    process of a fleet needs, without scipy (whose import costs a worker 0.2-0.5 s);
+    :attr:`Graph.adjacency` is the same matrix as a scipy ``csr_matrix``."""
+
+    indptr: NDArray[np.intp]
+    indices: NDArray[np.intp]
+    data: NDArray[np.float64]
+
+    @property
+    def nnz(self) -> int:
+        return int(self.indices.size)
 
 GRAPH_KINDS = ("complete", "line", "ring", "star", "random", "edges")
 _DENSE_EIG_MAX = 2000
@@ -94,7 +110,7 @@ class Graph:
         order = np.argsort(keys, kind="stable")
         e, w = e[order], w[order]
         g = cls(n=n, edges=e, weights=w, kind=kind)
-        ncomp, labels = connected_components(g.adjacency, directed=False)
+        ncomp, labels = _components(g.csr, n)
         if ncomp > 1:
             comps = [np.nonzero(labels == c)[0] for c in range(ncomp)]
             show = "; ".join(
@@ -176,32 +192,48 @@ class Graph:
         return len(self.edges)
 
     @cached_property
-    def adjacency(self) -> sp.csr_matrix:
-        """Symmetric weighted adjacency ``A`` (CSR, ``n x n``)."""
+    def csr(self) -> Csr:
+        """Symmetric weighted adjacency ``A`` as CSR arrays (:class:`Csr`), columns increasing
+        in every row; no scipy."""
         i, j = self.edges[:, 0], self.edges[:, 1]
-        A = sp.coo_matrix(
-            (
-                np.concatenate([self.weights, self.weights]),
-                (np.concatenate([i, j]), np.concatenate([j, i])),
-            ),
-            shape=(self.n, self.n),
-        ).tocsr()
-        A.sort_indices()
-        return A
+        rows = np.concatenate([i, j])
+        cols = np.concatenate([j, i])
+        order = np.lexsort((cols, rows))
+        indptr = np.zeros(self.n + 1, dtype=np.intp)
+        np.cumsum(np.bincount(rows, minlength=self.n), out=indptr[1:])
+        data = np.concatenate([self.weights, self.weights])[order]
+        return Csr(indptr, cols[order].astype(np.intp), np.ascontiguousarray(data, np.float64))
+
+    @cached_property
+    def adjacency(self) -> sp.csr_matrix:
+        """Symmetric weighted adjacency ``A`` (scipy CSR, ``n x n``, sorted indices): the
+        arrays of :attr:`csr`."""
+        import scipy.sparse as sp
+
+        c = self.csr
+        return sp.csr_matrix((c.data, c.indices, c.indptr), shape=(self.n, self.n))
 
     @cached_property
     def degree(self) -> NDArray[np.float64]:
         """Weighted degrees ``d_i = sum_j a_ij``."""
-        return np.asarray(self.adjacency.sum(axis=1)).reshape(-1)
+        c = self.csr
+        return np.bincount(np.repeat(np.arange(self.n), np.diff(c.indptr)), weights=c.data,
+                           minlength=self.n).astype(np.float64)
 
     @cached_property
     def laplacian(self) -> sp.csr_matrix:
         """Graph Laplacian ``L = diag(d) - A`` (CSR)."""
+        import scipy.sparse as sp
+
         return (sp.diags(self.degree) - self.adjacency).tocsr()
 
     def laplacian_dense(self) -> NDArray[np.float64]:
         """Dense Laplacian (for small graphs and tests)."""
-        return np.asarray(self.laplacian.toarray())
+        L = np.zeros((self.n, self.n))
+        c = self.csr
+        L[self.csr_rows, c.indices] = -c.data
+        L[np.arange(self.n), np.arange(self.n)] = self.degree
+        return L
 
     @cached_property
     def incidence(self) -> NDArray[np.float64]:
@@ -218,7 +250,7 @@ class Graph:
         """The agent (row) of each stored entry of :attr:`adjacency`, in CSR order: the edge
         differences ``x_j - x_i`` as the neighbour sums visit them are
         ``x[adjacency.indices] - x[csr_rows]``."""
-        A = self.adjacency
+        A = self.csr
         return np.repeat(np.arange(self.n), np.diff(A.indptr))
 
     @cached_property
@@ -227,7 +259,7 @@ class Graph:
         operations: the agents by decreasing degree (stable), where each one's row starts in
         the CSR arrays (in that order), and for each ``k`` how many agents have degree ``> k``
         (so the ``k``-th terms of all rows still going are a prefix of that order)."""
-        A = self.adjacency
+        A = self.csr
         deg = np.diff(A.indptr)
         order = np.argsort(-deg, kind="stable")
         sdeg = deg[order]
@@ -245,7 +277,7 @@ class Graph:
 
         ``None`` when the slots would more than double the stored entries (very uneven
         degrees, e.g. a large star): :attr:`by_degree` is the plan then."""
-        A = self.adjacency
+        A = self.csr
         deg = np.diff(A.indptr)
         K = int(deg.max())
         if K * self.n > max(2 * A.nnz, 4096):
@@ -260,7 +292,7 @@ class Graph:
 
     def neighbours(self, i: int) -> NDArray[np.int64]:
         """Neighbours ``N_i`` of node ``i`` in increasing order."""
-        A = self.adjacency
+        A = self.csr
         return np.asarray(A.indices[A.indptr[i] : A.indptr[i + 1]], dtype=np.int64)
 
     @cached_property
@@ -287,6 +319,42 @@ class Graph:
 
     def describe(self) -> str:
         return f"{self.kind} graph, n={self.n}, m={self.m}, lambda2={self.lambda2:.6g}"
+
+
+def _components(c: Csr, n: int) -> tuple[int, NDArray[np.intp]]:
+    """Connected components (count, label of each node) of the undirected CSR graph ``c``:
+    a breadth-first search by whole frontiers (one numpy step per level), so a graph of
+    diameter ``d`` takes ``d`` steps; beyond a few thousand levels (a long line or ring) scipy's
+    ``connected_components`` does it instead."""
+    labels = np.full(n, -1, dtype=np.intp)
+    ncomp = 0
+    deg = np.diff(c.indptr)
+    for s in range(n):
+        if labels[s] >= 0:
+            continue
+        labels[s] = ncomp
+        frontier = np.array([s], dtype=np.intp)
+        levels = 0
+        while frontier.size:
+            levels += 1
+            if levels > 2000:
+                from scipy.sparse import csr_matrix
+                from scipy.sparse.csgraph import connected_components
+
+                k, lab = connected_components(
+                    csr_matrix((c.data, c.indices, c.indptr), shape=(n, n)), directed=False)
+                return int(k), np.asarray(lab, dtype=np.intp)
+            starts = c.indptr[frontier]
+            counts = deg[frontier]
+            if counts.sum() == 0:
+                break
+            idx = np.repeat(starts - np.cumsum(counts) + counts, counts) + np.arange(counts.sum())
+            nb = c.indices[idx]
+            nb = np.unique(nb[labels[nb] < 0])
+            labels[nb] = ncomp
+            frontier = nb
+        ncomp += 1
+    return ncomp, labels
 
 
 def parse_graph(spec: str, n: int | None = None, *, seed: int = 0) -> Graph:

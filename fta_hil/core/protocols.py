@@ -349,7 +349,7 @@ def _sums(graph: Graph, x: Array, component_sign: bool) -> Array:
             acc += t[k]
         return np.asarray(acc)
     diffs = _edge_diffs(graph, x)
-    return _accumulate(graph, graph.adjacency.data[:, None] * (np.sign(diffs) if component_sign
+    return _accumulate(graph, graph.csr.data[:, None] * (np.sign(diffs) if component_sign
                                                                  else diffs), x)
 
 
@@ -360,7 +360,7 @@ def _count(mask: NDArray[np.bool_]) -> int:
 
 
 def _edge_diffs(graph: Graph, x: Array) -> Array:
-    return np.asarray(x[graph.adjacency.indices] - x[graph.csr_rows])
+    return np.asarray(x[graph.csr.indices] - x[graph.csr_rows])
 
 
 def _accumulate(graph: Graph, terms: Array, x: Array) -> Array:

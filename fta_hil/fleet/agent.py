@@ -159,7 +159,7 @@ def build_controller(i: int, spec: FleetSpec, graph: Graph | None = None
     external controller builds to be the fleet's own (``examples/firmware_over_mavlink.py``)."""
     g = graph if graph is not None else spec.graph()
     store = ParamStore(spec.params[i])
-    A = g.adjacency
+    A = g.csr
     nbrs = A.indices[A.indptr[i] : A.indptr[i + 1]]
     neighbours = [int(j) for j in nbrs]
     ctrl = Controller(i, store, capacity=max(1, len(neighbours)))

@@ -123,7 +123,7 @@ class Faults:
 
 def remaining_components(g: Graph, dead: set[int]) -> list[list[int]]:
     """Connected components of ``g`` without the agents ``dead`` (sorted lists)."""
-    A = g.adjacency
+    A = g.csr
     alive = [i for i in range(g.n) if i not in dead]
     seen: set[int] = set()
     comps: list[list[int]] = []

@@ -161,7 +161,7 @@ def _mesh_args(spec: FleetSpec, blocks: list[list[int]], zenoh_mode: str
         return [["--zenoh-router", f"tcp/127.0.0.1:{port}"] for _ in blocks], port
     wports = [_free_tcp_port() for _ in blocks]
     owner = {i: w for w, b in enumerate(blocks) for i in b}
-    A = spec.graph().adjacency
+    A = spec.graph().csr
     args: list[list[str]] = []
     for w, b in enumerate(blocks):
         peers = sorted({owner[int(j)] for i in b
@@ -530,7 +530,7 @@ def _fault_report(spec: FleetSpec, faults: Faults, kills: dict[int, dict[str, An
                   stats: list[dict[str, Any]], fleet_t0: float | None) -> dict[str, Any]:
     """Who noticed each death and return, when (in control periods), and the remaining graph."""
     g = spec.graph()
-    A = g.adjacency
+    A = g.csr
     h = spec.dt
     rep: dict[str, Any] = {"drop": faults.drop, "delay_s": faults.delay, "seed": faults.seed}
     mesh = [st.get("mesh", {}) for st in stats]

@@ -142,7 +142,7 @@ class ReferenceFleet:
             raise ConfigError("x0", f"array of shape {x.shape}", f"shape ({graph.n}, 3)")
         base_dt = dt / rate_div
         ctrls = []
-        A = graph.adjacency
+        A = graph.csr
         cap = int(np.max(np.diff(A.indptr)))
         for i in range(graph.n):
             if stores is not None:
@@ -165,7 +165,7 @@ class ReferenceFleet:
         for i, c in enumerate(ctrls):
             q = qin[i]
             c.set_attitude(float(q[0]), float(q[1]), float(q[2]), float(q[3]))
-        A = self.graph.adjacency
+        A = self.graph.csr
         rt = wire.state_roundtrip
         for i, c in enumerate(ctrls):
             x0, x1, x2 = c.x[0], c.x[1], c.x[2]

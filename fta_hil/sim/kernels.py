@@ -674,7 +674,7 @@ class NumbaEngine:
         self.Q[0] = q.T
         self.X[0] = x.T
         self.cur = 0
-        A = graph.adjacency
+        A = graph.csr
         self._indptr = np.ascontiguousarray(A.indptr, dtype=np.int32)
         self._indices = np.ascontiguousarray(A.indices, dtype=np.int32)
         self._data = np.ascontiguousarray(A.data, dtype=np.float64)
