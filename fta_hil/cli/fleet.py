@@ -109,6 +109,14 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     f.add_argument("--external-timeout", type=positive_float("--external-timeout"), default=30.0,
                    metavar="S", help="lockstep: how long a vehicle waits for its external "
                    "controller's answer to one sample before the run fails (default 30 s)")
+    f.add_argument("--controller", choices=("program", "micropython"), default="program",
+                   help="what flies the external agents: program (yours, started by you; the "
+                   "default) or micropython (the fleet runs the on-board program, "
+                   "firmware_model/main.py, as one micropython process per agent; without "
+                   "--external: every agent; docs/firmware.md)")
+    f.add_argument("--micropython-heap", default="64k", metavar="SIZE",
+                   help="the MicroPython controllers' heap, as micropython -X heapsize takes it "
+                   "(bytes, or 64k, 2m; default 64k: a small board's)")
     f.add_argument("--no-tlog", action="store_true", help="do not record a .tlog per vehicle")
     f.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     f.add_argument("--out", type=Path, default=Path("runs/fleet"),
@@ -120,7 +128,7 @@ _FLEET_KEYS = {
     "scenario", "graph", "agents", "lipschitz_agents", "gain", "seed", "init_angle", "transport",
     "mode", "rate", "duration", "speed_factor", "idle", "workers", "discretisation", "gcs_port",
     "port_offset", "no_tlog", "no_plots", "out", "zenoh_mode", "signing_key", "external",
-    "external_timeout",
+    "external_timeout", "controller", "micropython_heap",
 }
 
 
@@ -223,7 +231,7 @@ def fleet_spec_from_args(a: argparse.Namespace) -> tuple[FleetSpec, Scenario]:
     checked here, before anything starts."""
     from fta_hil.core.protocols import Discretisation
     from fta_hil.fleet.fault_plan import Faults, Kill
-    from fta_hil.fleet.spec import PortPlan, parse_agent_set, spec_from_scenario
+    from fta_hil.fleet.spec import PortPlan, heap_bytes, parse_agent_set, spec_from_scenario
 
     if a.rate > 1000.0:
         raise ConfigError("--rate", a.rate, "<= 1000 Hz in lockstep (ticks travel as time_boot_ms)")
@@ -242,12 +250,16 @@ def fleet_spec_from_args(a: argparse.Namespace) -> tuple[FleetSpec, Scenario]:
                     tuple(Kill.parse(k) for k in (a.fault_kill or [])))
     faults.check(n=sc.graph.n, duration=duration, mode=a.mode, transport=a.transport)
     external = [] if a.external is None else parse_agent_set(a.external, sc.graph.n, "--external")
+    if a.controller == "micropython" and a.external is None:
+        external = list(range(sc.graph.n))  # every agent's controller on MicroPython
+    heap_bytes(a.micropython_heap, "--micropython-heap")
     spec = spec_from_scenario(sc, duration=duration, dt=dt, transport=a.transport, ports=ports,
                               protocol=proto, tlog=not a.no_tlog, speed_factor=a.speed_factor,
                               idle=a.idle,
                               mode=a.mode, faults=faults.to_dict() if faults.active else None,
                               signing_key_file=key_file, external=external,
-                              external_timeout=a.external_timeout)
+                              external_timeout=a.external_timeout, controller=a.controller,
+                              micropython_heap=a.micropython_heap)
     return spec, sc
 
 

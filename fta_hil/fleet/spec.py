@@ -171,6 +171,12 @@ class FleetSpec:
     #: lockstep: how long (s) a vehicle waits for its external controller's answer to one
     #: sample (re-sending the sample meanwhile) before the run fails naming agent and tick
     external_timeout: float = 30.0
+    #: what flies the external agents: "program" (yours, started by you: docs/hil.md) or
+    #: "micropython" (the fleet starts the on-board program, ``firmware_model/main.py``, as a
+    #: ``micropython`` unix-port process per external agent and reaps it: docs/firmware.md)
+    controller: str = "program"
+    #: the MicroPython controllers' heap (``micropython -X heapsize=...``): bytes, or with k / m
+    micropython_heap: str = "64k"
 
     def __post_init__(self) -> None:
         if not isinstance(self.transport, str) or self.transport not in MESH_BACKENDS:
@@ -179,6 +185,12 @@ class FleetSpec:
         t = self.external_timeout
         if isinstance(t, bool) or not isinstance(t, (int, float)) or not (0 < t < math.inf):
             raise ConfigError("external_timeout", t, "a finite number of seconds > 0")
+        if self.controller not in CONTROLLERS:
+            raise ConfigError("controller", self.controller, " | ".join(CONTROLLERS))
+        if self.controller == "micropython" and not self.external:
+            raise ConfigError("controller", self.controller, "program, or micropython with at "
+                              "least one external agent", "no agent is external")
+        heap_bytes(self.micropython_heap)
 
     @property
     def mesh(self) -> MeshBackend:
@@ -199,6 +211,29 @@ class FleetSpec:
         d["ports"] = PortPlan(**d["ports"])
         d["edges"] = [tuple(e) for e in d["edges"]]
         return cls(**d)
+
+
+#: what flies a fleet's external agents (:attr:`FleetSpec.controller`)
+CONTROLLERS = ("program", "micropython")
+#: the MicroPython heap sizes accepted (bytes): from a small board's to a large one's
+HEAP_RANGE = (8 * 1024, 64 * 1024 * 1024)
+
+
+def heap_bytes(text: object, field: str = "micropython_heap") -> int:
+    """A MicroPython heap size as ``-X heapsize`` takes it (``65536``, ``64k``, ``2m``) in
+    bytes, within :data:`HEAP_RANGE`; else a :class:`ConfigError` naming ``field``."""
+    allowed = f"bytes, or with k or m (e.g. 64k), from {HEAP_RANGE[0] // 1024}k to " \
+              f"{HEAP_RANGE[1] // (1024 * 1024)}m"
+    t = str(text).strip().lower() if isinstance(text, (str, int)) and not isinstance(
+        text, bool) else ""
+    mult = {"k": 1024, "m": 1024 * 1024}.get(t[-1:], 1)
+    digits = t[:-1] if mult != 1 else t
+    if not digits.isdigit():
+        raise ConfigError(field, text, allowed)
+    n = int(digits) * mult
+    if not HEAP_RANGE[0] <= n <= HEAP_RANGE[1]:
+        raise ConfigError(field, text, allowed)
+    return n
 
 
 def check_external(agents: object, n: int, field: str = "external") -> list[int]:
@@ -264,7 +299,8 @@ def spec_from_scenario(sc: Any, *, duration: float | None = None, dt: float | No
                        faults: dict[str, Any] | None = None,
                        signing_key_file: str | None = None,
                        external: list[int] | None = None,
-                       external_timeout: float = 30.0) -> FleetSpec:
+                       external_timeout: float = 30.0, controller: str = "program",
+                       micropython_heap: str = "64k") -> FleetSpec:
     """A :class:`FleetSpec` for a :class:`fta_hil.core.scenarios.Scenario` (firmware parameters from
     :func:`fta_hil.fleet.reference.params_for_agent`)."""
     from fta_hil.fleet.reference import params_for_agent
@@ -288,4 +324,5 @@ def spec_from_scenario(sc: Any, *, duration: float | None = None, dt: float | No
                      steps=steps, mode=mode, transport=transport, ports=pp, tlog=tlog,
                      speed_factor=speed_factor, idle=idle, faults=dict(faults or {}),
                      signing_key_file=signing_key_file, external=list(external or []),
-                     external_timeout=external_timeout)
+                     external_timeout=external_timeout, controller=controller,
+                     micropython_heap=micropython_heap)
