@@ -257,7 +257,8 @@ class LineMeter:
     def stats(self) -> dict[str, Any]:
         """``capacity_bytes_per_tick``, ``ticks`` (1 .. last), ``tick0_bytes`` and, per way
         (``down``: to the controller, ``up``: to the vehicle), ``bytes``, ``utilisation_max``,
-        ``utilisation_mean`` (bytes per tick / capacity) and ``overruns`` (ticks above 1)."""
+        ``utilisation_mean`` (bytes per tick / capacity) and ``overruns`` (ticks above 1);
+        ``overruns_any``: ticks above 1 either way."""
         with self._lock:
             last = self.tick
             out: dict[str, Any] = {"capacity_bytes_per_tick": self.capacity, "ticks": last,
@@ -269,6 +270,10 @@ class LineMeter:
                             "utilisation_max": max(u) if u else None,
                             "utilisation_mean": sum(u) / len(u) if u else None,
                             "overruns": sum(1 for x in u if x > 1.0)}
+            cap = self.capacity
+            out["overruns_any"] = sum(
+                1 for k in range(1, last + 1)
+                if max(self.per_tick["down"].get(k, 0), self.per_tick["up"].get(k, 0)) > cap)
             return out
 
 

@@ -12,6 +12,10 @@ OFFBOARD, arm (:func:`px4_handshake`). Run the fleet with ``--external I`` and t
     fta-hil fleet --spec hil.toml --external 1 &
     python examples/firmware_over_mavlink.py --spec hil.toml --agent 1
 
+Over a serial line (the fleet's ``--link serial``, as PX4 HITL's USB serial): ``--device
+PATH[:BAUD]`` opens the controller's end of the agent's line (``OUT/tty/agentI``, or a real
+device) with pymavlink instead of UDP; the rest is the same.
+
 ``--spec`` takes what the fleet runs: a TOML fleet spec, the JSON of ``fta-hil fleet
 --write-spec``, or a run folder (its ``spec.json``). The controller is built exactly as the
 fleet builds its own (same parameter table, neighbours and edge weights), so a lockstep run
@@ -105,6 +109,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--spec", type=Path, required=True,
                     help="the fleet spec: TOML, the JSON of --write-spec, or a run folder")
     ap.add_argument("--agent", type=int, required=True, help="0-based agent index")
+    ap.add_argument("--device", metavar="PATH[:BAUD]",
+                    help="fly over a serial line instead of UDP (the fleet's --link serial): "
+                    "the controller's end, e.g. runs/ser/tty/agent1 or /dev/ttyUSB0:921600 "
+                    "(default baud 921600); waited for until it exists")
     ap.add_argument("--idle-exit", type=float, default=5.0, metavar="S",
                     help="exit when no sample came for S seconds (after the first; default 5)")
     ap.add_argument("--first-sample-timeout", type=float, default=60.0, metavar="S",
@@ -125,8 +133,24 @@ def main(argv: list[str] | None = None) -> int:
     lockstep = spec.mode == "lockstep"
     port = spec.ports.vehicle(i).offboard_remote  # PX4 SITL: 14540 + i
 
-    conn = mavutil.mavlink_connection(f"udpin:{port.host}:{port.port}", source_system=sysid,
-                                      source_component=MAV_COMP_ID_ONBOARD_COMPUTER)
+    if a.device is None:
+        where = f"udpin {port}"
+        conn = mavutil.mavlink_connection(f"udpin:{port.host}:{port.port}", source_system=sysid,
+                                          source_component=MAV_COMP_ID_ONBOARD_COMPUTER)
+    else:
+        from bridge.serial_line import DeviceSpec
+
+        dev = DeviceSpec.parse(a.device, field="--device")
+        where = f"serial {dev.path} at {dev.baud} baud"
+        deadline = time.monotonic() + a.first_sample_timeout
+        while not os.path.exists(dev.path):  # the fleet makes its lines as it starts
+            if time.monotonic() > deadline:
+                print(f"agent {i}: no serial device {dev.path} within {a.first_sample_timeout} s",
+                      file=sys.stderr)
+                return 3
+            time.sleep(0.02)
+        conn = mavutil.mavlink_connection(dev.path, baud=dev.baud, source_system=sysid,
+                                          source_component=MAV_COMP_ID_ONBOARD_COMPUTER)
     own: dict[int, tuple[float, float, float, float]] = {}  # stamp -> own quaternion
     heard: dict[int, dict[int, tuple[float, float, float]]] = {}  # stamp -> {j: x_j}
     answers: dict[int, tuple[float, float, float]] = {}  # stamp -> the rates sent for it
@@ -135,7 +159,7 @@ def main(argv: list[str] | None = None) -> int:
     done = False
 
     if not px4_handshake(conn, sysid, own, a.first_sample_timeout):
-        print(f"agent {i}: vehicle not armed in OFFBOARD via {port} within "
+        print(f"agent {i}: vehicle not armed in OFFBOARD via {where} within "
               f"{a.first_sample_timeout} s", file=sys.stderr)
         return 3
     if not lockstep:
@@ -196,7 +220,7 @@ def main(argv: list[str] | None = None) -> int:
         if ms in own and (not lockstep or len(heard.get(ms, {})) == len(neighbours)):
             step(ms)
     conn.close()
-    print(f"agent {i}: answered {answered} samples on {port} (sysid {sysid}, "
+    print(f"agent {i}: answered {answered} samples on {where} (sysid {sysid}, "
           f"neighbours {neighbours})")
     return 0
 

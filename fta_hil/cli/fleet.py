@@ -109,6 +109,16 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     f.add_argument("--external-timeout", type=positive_float("--external-timeout"), default=30.0,
                    metavar="S", help="lockstep: how long a vehicle waits for its external "
                    "controller's answer to one sample before the run fails (default 30 s)")
+    f.add_argument("--link", choices=("udp", "serial"), default="udp",
+                   help="the external controllers' offboard link: udp (PX4 SITL's 14540+i, the "
+                   "default) or serial (MAVLink on a serial line, as PX4 HITL: a pty pair per "
+                   "agent paced at --baud, its controller end linked as OUT/tty/agentI, or a "
+                   "--device); where each controller connects goes to OUT/links.json")
+    f.add_argument("--device", action="append", default=None, metavar="AGENT=PATH[:BAUD]",
+                   help="--link serial: a real serial device for external agent AGENT (e.g. "
+                   "1=/dev/ttyACM0:921600) instead of a pty line (repeatable)")
+    f.add_argument("--baud", type=int, default=921600,
+                   help="--link serial: the lines' baud rate, 8N1 (default 921600, as PX4 HITL)")
     f.add_argument("--no-tlog", action="store_true", help="do not record a .tlog per vehicle")
     f.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     f.add_argument("--out", type=Path, default=Path("runs/fleet"),
@@ -120,7 +130,7 @@ _FLEET_KEYS = {
     "scenario", "graph", "agents", "lipschitz_agents", "gain", "seed", "init_angle", "transport",
     "mode", "rate", "duration", "speed_factor", "idle", "workers", "discretisation", "gcs_port",
     "port_offset", "no_tlog", "no_plots", "out", "zenoh_mode", "signing_key", "external",
-    "external_timeout",
+    "external_timeout", "link", "device", "baud",
 }
 
 
@@ -154,6 +164,13 @@ def load_fleet_toml(path: Path, parser: argparse.ArgumentParser | None = None) -
             v = ",".join(str(t) for t in v)
         elif key == "external" and isinstance(v, int) and not isinstance(v, bool):
             v = str(v)
+        if key == "device":  # "1=/dev/ttyACM0" or a list of them, as --device takes
+            items = [v] if isinstance(v, str) else v
+            if not isinstance(items, list) or not all(isinstance(s, str) for s in items):
+                raise ConfigError(f"--spec key {k!r}", v, "AGENT=PATH[:BAUD] or a list of them, "
+                                  "e.g. [\"1=/dev/ttyACM0:921600\"]")
+            out[key] = list(items)
+            continue
         if key == "lipschitz_agents" and isinstance(v, list):
             if not all(isinstance(t, int) and not isinstance(t, bool) for t in v):
                 raise ConfigError(f"--spec key {k!r}", v, "a list of 0-based agent indices")
@@ -202,7 +219,14 @@ def run(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         a.write_spec.write_text(spec.to_json())
         print(f"wrote the spec of {spec.n} agents to {a.write_spec}")
         return 0
-    res = run_fleet(spec, a.out, workers=a.workers, zenoh_mode=a.zenoh_mode)
+    from fta_hil.fleet.links import ExternalLinks
+
+    def show_links(links: list[dict[str, Any]]) -> None:
+        for d in links:
+            print(ExternalLinks.text(d), flush=True)
+        print(f"(also in {a.out / 'links.json'})", flush=True)
+
+    res = run_fleet(spec, a.out, workers=a.workers, zenoh_mode=a.zenoh_mode, on_links=show_links)
     s = res.summary
     if not a.no_plots:
         from fta_hil.plots import write_fleet_plots
@@ -223,7 +247,13 @@ def fleet_spec_from_args(a: argparse.Namespace) -> tuple[FleetSpec, Scenario]:
     checked here, before anything starts."""
     from fta_hil.core.protocols import Discretisation
     from fta_hil.fleet.fault_plan import Faults, Kill
-    from fta_hil.fleet.spec import PortPlan, parse_agent_set, spec_from_scenario
+    from fta_hil.fleet.spec import (
+        PortPlan,
+        check_link,
+        parse_agent_set,
+        parse_device_option,
+        spec_from_scenario,
+    )
 
     if a.rate > 1000.0:
         raise ConfigError("--rate", a.rate, "<= 1000 Hz in lockstep (ticks travel as time_boot_ms)")
@@ -242,12 +272,21 @@ def fleet_spec_from_args(a: argparse.Namespace) -> tuple[FleetSpec, Scenario]:
                     tuple(Kill.parse(k) for k in (a.fault_kill or [])))
     faults.check(n=sc.graph.n, duration=duration, mode=a.mode, transport=a.transport)
     external = [] if a.external is None else parse_agent_set(a.external, sc.graph.n, "--external")
+    devices: dict[str, str] = {}
+    for text in a.device or []:
+        agent, path = parse_device_option(text)
+        if str(agent) in devices:
+            raise ConfigError("--device", text, "one device per agent", f"agent {agent} has "
+                              f"{devices[str(agent)]!r} already")
+        devices[str(agent)] = path
+    check_link(a.link, devices, a.baud, external, fields=("--link", "--device", "--baud"))
     spec = spec_from_scenario(sc, duration=duration, dt=dt, transport=a.transport, ports=ports,
                               protocol=proto, tlog=not a.no_tlog, speed_factor=a.speed_factor,
                               idle=a.idle,
                               mode=a.mode, faults=faults.to_dict() if faults.active else None,
                               signing_key_file=key_file, external=external,
-                              external_timeout=a.external_timeout)
+                              external_timeout=a.external_timeout, link=a.link,
+                              devices=devices, baud=a.baud)
     return spec, sc
 
 
@@ -306,6 +345,19 @@ def summary_rows(s: dict[str, Any], spec: FleetSpec, sc: Scenario,
         rows.append(("jitter p50/p99", jit))
         rows.append(("att->cmd latency p50/p99",
                      f"{rt['latency_p50_s'] * 1e3:.3f} / {rt['latency_p99_s'] * 1e3:.3f} ms"))
+    for ln in s.get("serial") or []:
+        dn, up = ln["to_controller"], ln["to_vehicle"]
+
+        def util(w: dict[str, Any]) -> str:
+            if w["utilisation_max"] is None:
+                return "no ticks"
+            return f"{w['utilisation_max']:.3g} max / {w['utilisation_mean']:.3g} mean"
+
+        rows.append((f"serial, agent {ln['agent']}",
+                     f"{ln['controller_device'] or ln['bridge_device']} at {ln['baud']} baud: "
+                     f"{dn['bytes']} B down (utilisation {util(dn)}), {up['bytes']} B up "
+                     f"({util(up)}), {ln['overruns']} overrun ticks"
+                     + (f", garbage {up['garbage_bytes']} B skipped" if up["garbage_bytes"] else "")))
     fr = s.get("faults")
     if fr:
         rows[5] = ("faults", f"drop {fr['drop']:g}, delay {fr['delay_s'] * 1e3:g} ms: "

@@ -37,6 +37,7 @@ from fta_hil.core import so3
 from fta_hil.core.metrics import convergence_time, lyapunov_v, max_pairwise_disagreement
 from fta_hil.errors import ConfigError, FleetError
 from fta_hil.fleet.fault_plan import Faults, Kill, remaining_components
+from fta_hil.fleet.links import ExternalLinks
 from fta_hil.fleet.plant import Plant
 from fta_hil.fleet.spec import FleetSpec
 
@@ -140,7 +141,8 @@ def _checked_faults(spec: FleetSpec, workers: int, zenoh_mode: str) -> Faults:
 def _prepare_out(spec: FleetSpec, out: Path) -> Path:
     """The output folder without a previous run's hand-over files; the spec written in it."""
     out.mkdir(parents=True, exist_ok=True)
-    for stale in [*out.glob("worker*.ready"), out / "go", *out.glob("worker*.traj.npy"),
+    for stale in [*out.glob("worker*.ready"), out / "go", out / "links.json",
+                  *out.glob("worker*.traj.npy"),
                   *out.glob("restart*.traj.npy")]:
         stale.unlink(missing_ok=True)
     spec_path = out / "spec.json"
@@ -251,8 +253,11 @@ class _Launch:
 
     def __init__(self, spec: FleetSpec, out: Path, spec_path: Path, blocks: list[list[int]],
                  faults: Faults, mesh_args: list[list[str]], router_port: int | None,
-                 limit: float) -> None:
+                 limit: float, links: ExternalLinks | None = None,
+                 on_links: Callable[[list[dict[str, Any]]], None] | None = None) -> None:
         self.spec, self.out, self.spec_path, self.blocks = spec, out, spec_path, blocks
+        self.links = links if links is not None else ExternalLinks(spec, out)
+        self.on_links = on_links
         self.faults, self.mesh_args, self.router_port, self.limit = (
             faults, mesh_args, router_port, limit)
         self.realtime = spec.mode == "realtime"
@@ -263,7 +268,9 @@ class _Launch:
         self.interrupts = _Interrupts()
 
     def run(self, on_start: Callable[[Sequence[int]], None] | None) -> None:
-        with self.interrupts, self._router():
+        with self.interrupts, self._router(), self.links:  # the lines before the workers
+            if self.on_links is not None and self.links.described:
+                self.on_links(self.links.described)
             try:
                 for w, block in enumerate(self.blocks):
                     self.interrupts.check()
@@ -381,7 +388,9 @@ class _Launch:
 
 def run_fleet(spec: FleetSpec, out: Path, *, workers: int = 1, timeout: float | None = None,
               compare: bool = True, zenoh_mode: str = "peer",
-              on_start: Callable[[Sequence[int]], None] | None = None) -> FleetResult:
+              on_start: Callable[[Sequence[int]], None] | None = None,
+              on_links: Callable[[list[dict[str, Any]]], None] | None = None,
+              line_garbage: tuple[float, float] = (0.0, 0.0), line_seed: int = 0) -> FleetResult:
     """Run the fleet; raise :class:`FleetError` (after stopping everything) if a worker fails.
 
     Zenoh: ``zenoh_mode="peer"`` (each worker listens on its own port and connects to the
@@ -395,13 +404,21 @@ def run_fleet(spec: FleetSpec, out: Path, *, workers: int = 1, timeout: float | 
     run in processes of their own, SIGKILLed on schedule and restarted from the attitude they
     had; the summary's ``faults`` section says who noticed, when, and whether the remaining graph
     stayed connected. Ctrl-C (:class:`KeyboardInterrupt`) at any moment stops every process
-    started, then propagates."""
+    started, then propagates.
+
+    External agents (docs/hil.md): before the workers start, ``OUT/links.json`` says where each
+    external controller connects (``on_links``, if given, gets the same list: the CLI prints
+    it); with ``spec.link == "serial"`` the launcher first makes their serial lines
+    (:class:`fta_hil.fleet.links.ExternalLinks`; ``line_garbage``/``line_seed``: garbage a pty
+    wire injects, for tests) and the summary gets a ``serial`` section per agent."""
     faults = _checked_faults(spec, workers, zenoh_mode)
     blocks = plan_workers(spec, workers)
     spec_path = _prepare_out(spec, out)
     mesh_args, router_port = _mesh_args(spec, blocks, zenoh_mode)
     limit = timeout if timeout is not None else 120.0 + spec.steps * spec.n * 2e-3
-    launch = _Launch(spec, out, spec_path, blocks, faults, mesh_args, router_port, limit)
+    links = ExternalLinks(spec, out, line_garbage=line_garbage, line_seed=line_seed)
+    launch = _Launch(spec, out, spec_path, blocks, faults, mesh_args, router_port, limit, links,
+                     on_links)
     t0 = time.perf_counter()
     try:
         launch.run(on_start)
@@ -453,7 +470,10 @@ def _failed_results(launch: _Launch, wall: float, workers: int, error: FleetErro
         "wall_time_s": wall,
         "workers_stats": stats,
         "param_changes": param_changes(stats),
+        "link": spec.link,
     }
+    if spec.link == "serial":
+        summary["serial"] = launch.links.serial
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     np.savez_compressed(out / "trajectory.npz", q=q, omega=omega,
                         x=so3.quat_log(q, libm=True), t=np.arange(done + 1) * spec.dt)
@@ -515,6 +535,8 @@ def _results(launch: _Launch, wall: float, workers: int, compare: bool) -> Fleet
         diff = float(np.max(np.abs(ref - sgn * q)))
         eq = bool(np.array_equal(ref, q))
     summary = _summary(spec, q, wall, stats, eq, diff, workers, changes)
+    if spec.link == "serial":
+        summary["serial"] = launch.links.serial
     if faults.active:
         summary["faults"] = _fault_report(spec, faults, launch.kills_done, stats, launch.fleet_t0)
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
@@ -745,6 +767,8 @@ def _summary(spec: FleetSpec, q: Array, wall: float, stats: list[dict[str, Any]]
         "agents": spec.n,
         # agents whose controller ran outside the fleet (docs/hil.md)
         "external": list(spec.external),
+        # the external controllers' offboard link: udp, or serial (the "serial" section)
+        "link": spec.link,
         "dt": spec.dt,
         "steps": spec.steps,
         # the verdict for the parameters in force at the end (the spec's, when no change

@@ -171,6 +171,15 @@ class FleetSpec:
     #: lockstep: how long (s) a vehicle waits for its external controller's answer to one
     #: sample (re-sending the sample meanwhile) before the run fails naming agent and tick
     external_timeout: float = 30.0
+    #: the external controllers' offboard link (docs/hil.md): "udp" (PX4 SITL's offboard port)
+    #: or "serial" (MAVLink on a serial line, as PX4 HITL: a relay in the launcher carries the
+    #: vehicle's UDP link onto a pty pair paced at ``baud``, or onto a real device)
+    link: Literal["udp", "serial"] = "udp"
+    #: link "serial": real devices by agent (``{"1": "/dev/ttyACM0:921600"}``, keys the agent
+    #: index as a string, as JSON has them); the other external agents get a pty line
+    devices: dict[str, str] = field(default_factory=dict)
+    #: link "serial": the baud of the pty lines and of the devices named without one (8N1)
+    baud: int = 921600
 
     def __post_init__(self) -> None:
         if not isinstance(self.transport, str) or self.transport not in MESH_BACKENDS:
@@ -179,6 +188,8 @@ class FleetSpec:
         t = self.external_timeout
         if isinstance(t, bool) or not isinstance(t, (int, float)) or not (0 < t < math.inf):
             raise ConfigError("external_timeout", t, "a finite number of seconds > 0")
+        object.__setattr__(self, "devices", check_link(self.link, self.devices, self.baud,
+                                                       self.external))
 
     @property
     def mesh(self) -> MeshBackend:
@@ -216,6 +227,66 @@ def check_external(agents: object, n: int, field: str = "external") -> list[int]
     if dup:
         raise ConfigError(field, agents, allowed, f"agent {dup[0]} is named twice")
     return [int(i) for i in agents]
+
+
+def check_link(link: object, devices: object, baud: object, external: list[int], *,
+               fields: tuple[str, str, str] = ("link", "devices", "baud")) -> dict[str, str]:
+    """The serial-line settings checked (:class:`ConfigError` naming the field, the value and
+    what is allowed): ``link`` "udp" or "serial" (serial needs an external agent); ``devices``
+    only for external agents on link "serial", each ``PATH[:BAUD]``; ``baud`` a standard rate.
+    Returns ``devices`` with string keys (``str(agent)``)."""
+    from bridge.serial_line import DeviceSpec, SerialConfigError, check_baud
+
+    f_link, f_dev, f_baud = fields
+    if link not in ("udp", "serial"):
+        raise ConfigError(f_link, link, "udp | serial")
+    if link == "serial" and not external:
+        raise ConfigError(f_link, link, "udp, or serial with at least one external agent",
+                          "no agent is external: a serial line carries an external "
+                          "controller's offboard link")
+    try:
+        check_baud(baud, f_baud)
+    except SerialConfigError as e:
+        raise ConfigError(e.field, e.value, e.allowed, e.why) from None
+    if not isinstance(devices, dict):
+        raise ConfigError(f_dev, devices, "a table of agent -> PATH[:BAUD]")
+    out: dict[str, str] = {}
+    for key, path in devices.items():
+        try:
+            i = int(key)
+        except (TypeError, ValueError):
+            raise ConfigError(f_dev, devices, "agent indices as keys", f"{key!r} is not an "
+                              "agent index") from None
+        if link != "serial":
+            raise ConfigError(f_dev, devices, "none with link = udp (a device carries an external "
+                              "agent's link = serial)")
+        if i not in external:
+            raise ConfigError(f_dev, devices, f"devices for the external agents {external} only",
+                              f"agent {i} is not external")
+        try:
+            DeviceSpec.parse(path, default_baud=int(baud), field=f"{f_dev}[{i}]")  # type: ignore[call-overload]
+        except SerialConfigError as e:
+            raise ConfigError(e.field, e.value, e.allowed, e.why) from None
+        out[str(i)] = str(path)
+    return out
+
+
+def device_specs(spec: FleetSpec) -> dict[int, Any]:
+    """``{agent: bridge.serial_line.DeviceSpec}`` of the spec's real serial devices."""
+    from bridge.serial_line import DeviceSpec
+
+    return {int(k): DeviceSpec.parse(v, default_baud=spec.baud, field=f"devices[{k}]")
+            for k, v in spec.devices.items()}
+
+
+def parse_device_option(text: str, field: str = "--device") -> tuple[int, str]:
+    """``AGENT=PATH[:BAUD]`` (e.g. ``1=/dev/ttyACM0:921600``) as ``(agent, "PATH[:BAUD]")``;
+    the path and baud are checked with the rest of the spec (:func:`check_link`)."""
+    syntax = "AGENT=PATH[:BAUD], e.g. 1=/dev/ttyACM0 or 1=/dev/ttyACM0:921600"
+    agent, eq, path = text.partition("=")
+    if not eq or not agent.strip().isdigit() or not path.strip():
+        raise ConfigError(field, text, syntax)
+    return int(agent), path.strip()
 
 
 def parse_agent_set(text: str, n: int, field: str = "--external") -> list[int]:
@@ -264,7 +335,8 @@ def spec_from_scenario(sc: Any, *, duration: float | None = None, dt: float | No
                        faults: dict[str, Any] | None = None,
                        signing_key_file: str | None = None,
                        external: list[int] | None = None,
-                       external_timeout: float = 30.0) -> FleetSpec:
+                       external_timeout: float = 30.0, link: Literal["udp", "serial"] = "udp",
+                       devices: dict[str, str] | None = None, baud: int = 921600) -> FleetSpec:
     """A :class:`FleetSpec` for a :class:`fta_hil.core.scenarios.Scenario` (firmware parameters from
     :func:`fta_hil.fleet.reference.params_for_agent`)."""
     from fta_hil.fleet.reference import params_for_agent
@@ -288,4 +360,5 @@ def spec_from_scenario(sc: Any, *, duration: float | None = None, dt: float | No
                      steps=steps, mode=mode, transport=transport, ports=pp, tlog=tlog,
                      speed_factor=speed_factor, idle=idle, faults=dict(faults or {}),
                      signing_key_file=signing_key_file, external=list(external or []),
-                     external_timeout=external_timeout)
+                     external_timeout=external_timeout, link=link, devices=dict(devices or {}),
+                     baud=baud)
