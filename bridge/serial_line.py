@@ -285,7 +285,7 @@ class _Way:
         self.bytes_in = 0  # read from the sending side
         self.bytes_out = 0  # written to the receiving side (injected garbage included)
         self.injected = 0  # garbage bytes injected
-        self.injections: list[tuple[int, int]] = []  # (offset in the bytes read, length)
+        self.injections: list[tuple[int, bytes]] = []  # (offset in the bytes read, the bytes)
         self.backlog = 0
         self.backlog_max = 0
         self.dropped = 0  # bytes the receiver never took (backlog above the cap)
@@ -362,7 +362,7 @@ class PtyWire:
                 return data
             pos = self._rng.randrange(len(data) + 1)
             junk = bytes(self._rng.randrange(256) for _ in range(self._rng.randint(1, 8)))
-        w.injections.append((w.bytes_in - len(data) + pos, len(junk)))
+        w.injections.append((w.bytes_in - len(data) + pos, junk))
         w.injected += len(junk)
         return data[:pos] + junk + data[pos:]
 

@@ -192,7 +192,13 @@ def main(argv: list[str] | None = None) -> int:
     while True:
         if time.monotonic() - last_rx > a.idle_exit:
             break
-        msg = conn.recv_match(type="ATTITUDE_QUATERNION", blocking=True, timeout=0.2)
+        try:
+            msg = conn.recv_match(type="ATTITUDE_QUATERNION", blocking=True, timeout=0.2)
+        except OSError as e:  # a serial line gone (the fleet stops its lines when it ends)
+            if done:
+                break
+            print(f"agent {i}: the link {where} failed: {e}", file=sys.stderr)
+            return 4
         if done and (msg is None or msg.get_srcSystem() != sysid):  # linger for a lost answer
             if msg is None:
                 break
