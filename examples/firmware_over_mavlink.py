@@ -25,8 +25,8 @@ Lockstep (the spec's mode): sample ``k`` is stamped ``k h`` (ms); for each new s
 program waits for its own sample and every neighbour's relayed state of the same stamp, steps
 once, and answers; a sample seen again (the fleet re-sends while it waits) gets the cached
 answer, never a second step. Real time: it steps on each new own sample with the newest
-neighbour states it has. It exits when the last tick is answered or when no sample came for
-``--idle-exit`` seconds.
+neighbour states it has. It exits when the last tick is answered, when no sample came for
+``--idle-exit`` seconds, or when its serial line closes (the fleet has ended).
 """
 
 from __future__ import annotations
@@ -194,11 +194,11 @@ def main(argv: list[str] | None = None) -> int:
             break
         try:
             msg = conn.recv_match(type="ATTITUDE_QUATERNION", blocking=True, timeout=0.2)
-        except OSError as e:  # a serial line gone (the fleet stops its lines when it ends)
-            if done:
-                break
-            print(f"agent {i}: the link {where} failed: {e}", file=sys.stderr)
-            return 4
+        except OSError as e:  # a serial line gone: the fleet removes its lines when it ends
+            if not done:
+                print(f"agent {i}: the link ({where}) closed before the last tick: {e}",
+                      file=sys.stderr)
+            break
         if done and (msg is None or msg.get_srcSystem() != sysid):  # linger for a lost answer
             if msg is None:
                 break

@@ -270,11 +270,11 @@ def _hil_blocks() -> tuple[str, list[list[str]]]:
     toml = re.findall(r"```toml\n(.*?)```", text, re.S)
     blocks = [b.strip().splitlines() for b in re.findall(r"```text\n(.*?)```", text, re.S)
               if "firmware_over_mavlink" in b]
-    assert len(toml) == 1 and len(blocks) == 2, (toml, blocks)
+    assert len(toml) == 1 and len(blocks) == 3, (toml, blocks)
     return toml[0], blocks
 
 
-@pytest.mark.parametrize("block", [0, 1])
+@pytest.mark.parametrize("block", [0, 1, 2])
 def test_the_commands_of_the_hil_page_run(block: int, tmp_path: Path) -> None:
     """Each command block of docs/hil.md as a user types it (on ports that were free a moment
     ago): background lines in the background, the last in the foreground; every process exits
@@ -317,3 +317,7 @@ def test_the_commands_of_the_hil_page_run(block: int, tmp_path: Path) -> None:
     assert any(ln.startswith("equals reference") and " True (max |diff| 0)" in ln
                for ln in table.splitlines()), table
     assert "external controllers: agents" in table
+    if any("--link serial" in line for line in blocks[block]):  # "Over a serial line"
+        assert "agent 1: serial line /dev/pts/" in table and "at 921600 baud" in table
+        assert any(ln.startswith("serial, agent 1") and "0 overrun ticks" in ln
+                   for ln in table.splitlines()), table
