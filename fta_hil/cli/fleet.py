@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import sys
 from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -221,10 +222,11 @@ def run(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         return 0
     from fta_hil.fleet.links import ExternalLinks
 
-    def show_links(links: list[dict[str, Any]]) -> None:
+    def show_links(links: list[dict[str, Any]]) -> None:  # (stderr under --json: stdout is JSON)
+        to = sys.stderr if a.json else sys.stdout
         for d in links:
-            print(ExternalLinks.text(d), flush=True)
-        print(f"(also in {a.out / 'links.json'})", flush=True)
+            print(ExternalLinks.text(d), file=to, flush=True)
+        print(f"(also in {a.out / 'links.json'})", file=to, flush=True)
 
     res = run_fleet(spec, a.out, workers=a.workers, zenoh_mode=a.zenoh_mode, on_links=show_links)
     s = res.summary
