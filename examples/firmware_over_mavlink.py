@@ -195,7 +195,7 @@ def main(argv: list[str] | None = None) -> int:
         try:
             msg = conn.recv_match(type="ATTITUDE_QUATERNION", blocking=True, timeout=0.2)
         except OSError as e:  # a serial line gone: the fleet removes its lines when it ends
-            if not done:
+            if lockstep and not done:  # (real time: the fleet's end is the program's)
                 print(f"agent {i}: the link ({where}) closed before the last tick: {e}",
                       file=sys.stderr)
             break

@@ -98,6 +98,36 @@ def test_a_stream_a_9600_baud_line_cannot_carry_shows_as_utilisation_and_overrun
     assert res.summary["link"] == "serial"
 
 
+def test_a_device_given_by_path_is_relayed_directly(tmp_path: Path) -> None:
+    """``devices``: the relay opens the named device itself (no pty wire of the fleet's, the
+    line measured by the relay). The "device" here is a pty wire made by the test, standing
+    in for a USB serial adapter; the example flies on its other end, bit for bit."""
+    from bridge.serial_line import PtyWire
+
+    with PtyWire(460800) as hw:
+        spec = _spec(external=[1], link="serial", devices={"1": f"{hw.bridge_path}:460800"})
+        spec_file = tmp_path / "hil.json"
+        spec_file.write_text(spec.to_json())
+        p = _example_over(spec_file, 1, Path(hw.controller_path))
+        with reaped(p):
+            res = run_fleet(spec, tmp_path / "run")
+            text = p.communicate(timeout=60)[0]
+    assert p.returncode == 0 and f"answered {spec.steps} samples" in text, text
+    assert res.equal_to_reference is True
+    links = json.loads((tmp_path / "run" / "links.json").read_text())
+    assert links["agents"] == [{"agent": 1, "sysid": 2, "link": "serial", "baud": 460800,
+                                "udp": str(spec.ports.vehicle(1).offboard_remote),
+                                "kind": "device", "device": hw.bridge_path}]
+    (ser,) = res.summary["serial"]
+    assert ser["kind"] == "device" and ser["bridge_device"] == hw.bridge_path
+    assert ser["controller_device"] is None and ser["baud"] == 460800
+    down, up = ser["to_controller"], ser["to_vehicle"]
+    assert down["utilisation_max"] == pytest.approx(108 / 460.8)  # measured by the relay
+    assert up["utilisation_max"] == pytest.approx(51 / 460.8)
+    assert "backlog_max_bytes" not in down and down["garbage_bytes"] is None
+    assert up["frames_relayed"] >= spec.steps and ser["overruns"] == 0
+
+
 def test_a_real_device_that_cannot_be_opened_names_the_agent_and_the_device(
         tmp_path: Path) -> None:
     spec = _spec(external=[1], link="serial", devices={"1": "/nonexistent/ttyACM9:57600"})
