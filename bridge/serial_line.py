@@ -303,9 +303,10 @@ class PtyWire:
     open here too, so the pair lives until :meth:`stop` whoever opens and closes its ends.
 
     Pacing: the line sends queued bytes one after the other at the byte rate, from the moment
-    they arrive (an idle line starts at once), in slices of at most 0.5 ms of bytes; bytes
-    waiting are the backlog (its largest is counted; above ``backlog_cap`` the oldest are
-    dropped and counted, as a UART's receiver overrun would lose them). ``garbage``: per way
+    they arrive (an idle line starts at once), delivered in slices of about 0.5 ms of bytes;
+    bytes waiting are the backlog (its largest is counted; above ``backlog_cap`` the oldest are
+    dropped). Bytes the receiving end has no room for (nobody reads it) are dropped and counted,
+    as a UART's receiver overrun loses them: the line never waits for its reader. ``garbage``: per way
     (``(to controller, to vehicle)``), the probability per chunk read that a burst of 1..8
     random bytes is inserted at a random place in it (``seed``: the draws). ``meter``: gets
     every byte read each way (what the loop asks of the line, garbage excluded)."""
@@ -370,15 +371,13 @@ class PtyWire:
         rate = self.bytes_per_s
         slice_n = max(1, int(rate * 0.0005))
         q = bytearray()
-        t_line = 0.0  # when the line has sent the bytes written so far
-        blocked = False  # the receiver's buffer is full: wait until it takes bytes
+        t_line = 0.0  # when the line has sent the bytes taken off the queue so far
         while not self._stop.is_set():
             timeout = 0.05
-            if q and not blocked:
+            if q:
                 timeout = max(0.0, t_line + min(len(q), slice_n) / rate - time.monotonic())
             try:
-                r, wr, _ = select.select([w.src, self._wake_r], [w.dst] if blocked else [], [],
-                                         timeout)
+                r, _, _ = select.select([w.src, self._wake_r], [], [], timeout)
             except (OSError, ValueError):
                 return
             now = time.monotonic()
@@ -404,28 +403,25 @@ class PtyWire:
                         del q[:extra]
                         w.dropped += extra
                     w.backlog_max = max(w.backlog_max, len(q))
-            if wr:
-                blocked = False
-            if q and not blocked:
+            if q:
                 n = min(len(q), int((now - t_line) * rate + 1e-6))
-                if n >= 1:
+                if n >= 1:  # the line has sent n more bytes: deliver them
+                    chunk = bytes(q[:n])
+                    del q[:n]
+                    t_line += n / rate
                     try:
-                        sent = os.write(w.dst, bytes(q[:n]))
+                        sent = os.write(w.dst, chunk)
                     except BlockingIOError:
                         sent = 0
                     except OSError:
                         return
-                    if sent:
-                        chunk = bytes(q[:sent])
-                        del q[:sent]
-                        t_line += sent / rate
-                        w.bytes_out += sent
-                        w.first_out = now if w.first_out is None else w.first_out
-                        w.last_out = now
-                        w.framer.feed(chunk)
-                    if sent < n:  # the receiver does not take more now: the line stalls
-                        blocked = True
-                        t_line = now
+                    # a receiver that does not read loses what its buffer cannot hold (a
+                    # UART's overrun): the line does not wait for it
+                    w.dropped += n - sent
+                    w.bytes_out += sent
+                    w.first_out = now if w.first_out is None else w.first_out
+                    w.last_out = now
+                    w.framer.feed(chunk[:sent])
             w.backlog = len(q)
 
     def stats(self) -> dict[str, Any]:

@@ -350,3 +350,24 @@ def test_device_specs_and_bauds() -> None:
         PtyWire(garbage=(0.0, 2.0))
     with pytest.raises(ValueError, match=r"^dt = 0 is not allowed"):
         LineMeter(9600, 0, 1)
+
+
+def test_a_receiver_that_does_not_read_loses_bytes_and_the_line_does_not_wait() -> None:
+    """Nobody reads the board's end: once its tty buffer is full the line keeps sending at its
+    rate and the bytes with no room are dropped (a UART's receiver overrun), counted."""
+    w = PtyWire(3000000).start()
+    a = _raw(w.bridge_path)
+    n = 200_000
+    try:
+        data = bytes(n)
+        sent = 0
+        while sent < n:
+            sent += os.write(a, data[sent:])
+        until(lambda: w.down.bytes_in == n and w.down.backlog == 0, timeout=10,
+              what="the line to have sent everything")
+    finally:
+        os.close(a)
+        w.stop()
+    st = w.stats()["down"]
+    assert st["dropped"] > 0 and st["bytes_out"] > 0
+    assert st["bytes_out"] + st["dropped"] == n
