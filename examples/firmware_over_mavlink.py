@@ -140,7 +140,11 @@ def main(argv: list[str] | None = None) -> int:
     else:
         from bridge.serial_line import DeviceSpec
 
-        dev = DeviceSpec.parse(a.device, field="--device")
+        try:
+            dev = DeviceSpec.parse(a.device, field="--device")
+        except ValueError as e:
+            print(e, file=sys.stderr)
+            return 2
         where = f"serial {dev.path} at {dev.baud} baud"
         deadline = time.monotonic() + a.first_sample_timeout
         while not os.path.exists(dev.path):  # the fleet makes its lines as it starts
