@@ -36,6 +36,7 @@ from numpy.typing import NDArray
 from fta_hil.core import so3
 from fta_hil.core.metrics import convergence_time, lyapunov_v, max_pairwise_disagreement
 from fta_hil.errors import ConfigError, FleetError
+from fta_hil.fleet.controllers import MicroPythonControllers, controllers_summary
 from fta_hil.fleet.fault_plan import Faults, Kill, remaining_components
 from fta_hil.fleet.links import ExternalLinks
 from fta_hil.fleet.plant import Plant
@@ -266,22 +267,27 @@ class _Launch:
         self.fleet_t0: float | None = None
         self.kills_done: dict[int, dict[str, Any]] = {}
         self.interrupts = _Interrupts()
+        #: the MicroPython controllers (spec.controller == "micropython"), once the links exist
+        self.mpy: MicroPythonControllers | None = None
 
     def run(self, on_start: Callable[[Sequence[int]], None] | None) -> None:
         with self.interrupts, self._router(), self.links:  # the lines before the workers
             if self.on_links is not None and self.links.described:
                 self.on_links(self.links.described)
-            try:
-                for w, block in enumerate(self.blocks):
-                    self.interrupts.check()
-                    self._launch(w, block)
-                if on_start is not None:
-                    on_start([p.popen.pid for p in self.procs])
-                self._wait()
-            finally:  # the workers first, then the router they may still be joined to
-                stop_children([p.popen for p in self.procs])
-                for p in self.procs:
-                    p.log.close()
+            self.mpy = MicroPythonControllers(self.spec, self.out, self.links.described)
+            with self.mpy:  # the controllers wait for their vehicles' first samples
+                try:
+                    for w, block in enumerate(self.blocks):
+                        self.interrupts.check()
+                        self._launch(w, block)
+                    if on_start is not None:
+                        on_start([p.popen.pid for p in self.procs])
+                    self._wait()
+                    self.mpy.wait()  # each exits once its last tick is answered
+                finally:  # the workers first, then the router they may still be joined to
+                    stop_children([p.popen for p in self.procs])
+                    for p in self.procs:
+                        p.log.close()
 
     def _router(self) -> AbstractContextManager[object]:
         if self.router_port is None:
@@ -335,12 +341,18 @@ class _Launch:
             time.sleep(pause)
 
     def _raise_on_failure(self) -> None:
+        if self.mpy is not None:  # a controller that died is the cause of what follows
+            self.mpy.check()
         failed = [p for p in self.procs if p.killed_at is None and p.popen.poll() not in (None, 0)]
         if failed:
             p = failed[0]
             tail = Path(p.log.name).read_text(errors="replace")[-1500:]
             who = (f"worker {self.procs.index(p)}" if p.role == "worker"
                    else f"the restart of agent {p.agents[0]}")
+            mpy = [i for i in p.agents if self.mpy is not None and i in self.mpy.running()]
+            if mpy and self.mpy is not None:  # e.g. a controller that hangs: its own output
+                self.mpy.check()
+                tail += "\n" + self.mpy.tails(mpy)
             raise FleetError(f"{who} (agents {_agents_arg(p.agents)}) exited with "
                              f"{p.popen.returncode}:\n{tail}")
 
@@ -471,12 +483,17 @@ def _failed_results(launch: _Launch, wall: float, workers: int, error: FleetErro
         "workers_stats": stats,
         "param_changes": param_changes(stats),
         "link": spec.link,
+        "controllers": controllers_summary(spec, launch.blocks, _worker_pids(launch), launch.mpy),
     }
     if spec.link == "serial":
         summary["serial"] = launch.links.serial
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     np.savez_compressed(out / "trajectory.npz", q=q, omega=omega,
                         x=so3.quat_log(q, libm=True), t=np.arange(done + 1) * spec.dt)
+
+
+def _worker_pids(launch: _Launch) -> list[int]:
+    return [p.popen.pid for p in launch.procs if p.role == "worker"]
 
 
 def _merge(spec: FleetSpec, procs: list[_Proc]
@@ -535,6 +552,8 @@ def _results(launch: _Launch, wall: float, workers: int, compare: bool) -> Fleet
         diff = float(np.max(np.abs(ref - sgn * q)))
         eq = bool(np.array_equal(ref, q))
     summary = _summary(spec, q, wall, stats, eq, diff, workers, changes)
+    summary["controllers"] = controllers_summary(spec, launch.blocks, _worker_pids(launch),
+                                                 launch.mpy)
     if spec.link == "serial":
         summary["serial"] = launch.links.serial
     if faults.active:
