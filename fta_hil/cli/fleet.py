@@ -360,6 +360,16 @@ def summary_rows(s: dict[str, Any], spec: FleetSpec, sc: Scenario,
         rows.append(("jitter p50/p99", jit))
         rows.append(("att->cmd latency p50/p99",
                      f"{rt['latency_p50_s'] * 1e3:.3f} / {rt['latency_p99_s'] * 1e3:.3f} ms"))
+    mpy = [c for c in s.get("controllers") or [] if c["kind"] == "micropython"]
+    if mpy:
+        heaps = [c["stats"]["heap"] for c in mpy if c.get("stats") and c["stats"].get("heap")]
+        text = (f"{len(mpy)} micropython process(es), heap {mpy[0]['heap']}, link "
+                f"{mpy[0]['link']['kind']}")
+        if heaps:
+            text += (f"; high water {max(h['high_water'] for h in heaps) / 1024:.1f} KiB, "
+                     f"{max(h['collections_per_s'] for h in heaps):.2g} collections/s, longest "
+                     f"pause {max(h['pause_max_us'] for h in heaps) / 1e3:.2f} ms")
+        rows.append(("controllers", text))
     for ln in s.get("serial") or []:
         dn, up = ln["to_controller"], ln["to_vehicle"]
 

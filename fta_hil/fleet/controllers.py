@@ -103,6 +103,7 @@ class MicroPythonControllers:
                 log.close()
                 raise
             self.procs.append(_Ctrl(i, popen, log, cmd, cfg, stats, link))
+            (folder / f"agent{i}.pid").write_text(f"{popen.pid}\n")
 
     def check(self) -> None:
         """Raise :class:`FleetError` when a controller has exited with an error."""
