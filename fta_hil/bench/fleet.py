@@ -69,7 +69,7 @@ def tick_breakdown(n: int, ticks: int, how: str) -> dict[str, float]:
     from bridge.mesh.loopback import LoopbackBus, LoopbackHub
     from fta_hil.fleet.workers import RealtimeWorker
 
-    sc = _scenario(n)
+    sc = ring_scenario(n)
     spec = spec_from_scenario(sc, duration=ticks * 0.01, dt=0.01, ports=PortPlan.free(n),
                               protocol=sc.protocol, tlog=False, mode="realtime",
                               idle="spin" if how == "spin" else "sleep")
@@ -138,7 +138,9 @@ def compiled_vs_pure(n: int, ticks: int, rounds: int = 2) -> dict[str, Any]:
             "ratio": med["installed"]["tick"] / med["pure"]["tick"] if compiled else None}
 
 
-def _scenario(n: int, seed: int = 0) -> Scenario:
+def ring_scenario(n: int, seed: int = 0) -> Scenario:
+    """The benches' fleet: a ring of ``n``, agent 0 on the linear law, the rest on the sign law
+    (implicit), attitudes seeded within 0.8 pi."""
     g = Graph.ring(n)
     p = Protocol.protocol1(n, lipschitz_agents=[0]).with_discretisation(Discretisation("implicit"))
     x0 = random_rotvecs(n, 0.8 * math.pi, np.random.default_rng(seed))
@@ -147,7 +149,7 @@ def _scenario(n: int, seed: int = 0) -> Scenario:
 
 def _run(n: int, transport: str, workers: int, mode: str, duration: float,
          zenoh_mode: str = "peer", idle: str = "sleep") -> dict[str, Any]:
-    sc = _scenario(n)
+    sc = ring_scenario(n)
     spec = spec_from_scenario(sc, duration=duration, dt=0.01, transport=transport,
                               mode=mode, ports=PortPlan.free(n), protocol=sc.protocol,  # type: ignore[arg-type]
                               tlog=False, idle=idle)  # type: ignore[arg-type]
@@ -219,7 +221,7 @@ def bare_agent_tick(messages: float, *, n: int = 20_000, repeats: int = 5) -> di
 
     if not messages >= 2.0:
         raise ValueError(f"messages = {messages!r}; allowed: >= 2 (the attitude and its answer)")
-    sc = _scenario(8)
+    sc = ring_scenario(8)
     spec = spec_from_scenario(sc, duration=0.01, dt=0.01, protocol=sc.protocol, tlog=False)
     plant = Plant(tuple(spec.x0[1]))  # type: ignore[arg-type]
     ctrl = Controller(1, ParamStore(spec.params[1]), capacity=2)
@@ -389,7 +391,7 @@ def _split(quick: bool, out: Out) -> list[dict[str, Any]]:
     out(f"  {'agents':>6} {'unanswered':>10} {'latency p50/p99 ms':>19}")
     rows = []
     for n in ([4] if quick else [16, 32, 64, 128]):
-        sc = _scenario(n)
+        sc = ring_scenario(n)
         spec = spec_from_scenario(sc, duration=1.0, dt=0.01, mode="realtime",
                                   ports=PortPlan.free(n), protocol=sc.protocol, tlog=False)
         sp = measure_split_latency(spec, seconds=1.0 if quick else 3.0)
@@ -433,7 +435,7 @@ def _external_run(n: int, external: list[int], mode: str, duration: float) -> di
     pre-flight waits for their handshake anyway). ``agent_ticks_per_s``:
     over the worker's run phase less its pre-flight (the wait for the external controllers'
     handshake, which includes their start-up)."""
-    sc = _scenario(n)
+    sc = ring_scenario(n)
     spec = spec_from_scenario(
         sc, duration=duration, dt=0.01, transport="loopback", mode=mode,  # type: ignore[arg-type]
         ports=PortPlan.free(n), protocol=sc.protocol, tlog=False, external=external)

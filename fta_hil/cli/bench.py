@@ -54,6 +54,14 @@ def _fleet(a: argparse.Namespace) -> tuple[Any, int]:
     return run_bench_fleet(quick=a.quick), 0
 
 
+def _hil(a: argparse.Namespace) -> tuple[Any, int]:
+    from fta_hil.bench.hil import run_bench_hil
+
+    figs = run_bench_hil(quick=a.quick)
+    ok = all(r["equal"] is True and not r["errors"] for r in figs["lockstep"])
+    return figs, 0 if ok else 1
+
+
 def _faults(a: argparse.Namespace) -> tuple[Any, int]:
     from fta_hil.bench.faults import run_bench_faults
 
@@ -139,6 +147,9 @@ BENCHES: dict[str, Bench] = {
     "fleet": Bench("lockstep throughput and real-time deadline misses, jitter and latency of "
                    "launched fleets, with in-fleet and external controllers", _fleet,
                    quick="small fleets (seconds)"),
+    "hil": Bench("the on-board program under MicroPython in the loop: its per-tick cost and "
+                 "heap, lockstep throughput, real-time misses, jitter and latency over UDP and "
+                 "serial", _hil, quick="3 controllers, short runs (seconds)"),
     "faults": Bench("convergence of a real-time fleet with mesh loss, delay and a "
                     "killed-and-restarted agent, side by side with a clean run", _faults,
                     quick="shorter runs (seconds)",
