@@ -138,7 +138,7 @@ def run_bench_soak(minutes: float, *, agents: int = 32, workers: int = 2,
                    zenoh_mode: str = "peer", rate: float = 100.0, interval: float | None = None,
                    seed: int = 0, out: Callable[[str], None] = print) -> dict[str, Any]:
     """Run the soak; print the table through ``out`` and return every figure."""
-    from fta_hil.bench.fleet import _scenario
+    from fta_hil.bench.fleet import ring_scenario
 
     if not (math.isfinite(minutes) and minutes > 0):
         raise ConfigError("--minutes", minutes, "a finite number > 0")
@@ -150,7 +150,7 @@ def run_bench_soak(minutes: float, *, agents: int = 32, workers: int = 2,
     every = interval if interval is not None else interval_for(minutes)
     per = max(1, round(every / dt))  # ticks per interval
     n_int = math.ceil(steps / per)
-    sc = _scenario(agents, seed)
+    sc = ring_scenario(agents, seed)
     spec = spec_from_scenario(sc, duration=steps * dt, dt=dt, transport=transport, mode="realtime",
                               ports=PortPlan.free(agents, seed=seed + os.getpid()),
                               protocol=sc.protocol, tlog=False)
