@@ -115,9 +115,9 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
                    "default) or micropython (the fleet runs the on-board program, "
                    "firmware_model/main.py, as one micropython process per agent; without "
                    "--external: every agent; docs/firmware.md)")
-    f.add_argument("--micropython-heap", default="64k", metavar="SIZE",
+    f.add_argument("--micropython-heap", default="96k", metavar="SIZE",
                    help="the MicroPython controllers' heap, as micropython -X heapsize takes it "
-                   "(bytes, or 64k, 2m; default 64k: a small board's)")
+                   "(bytes, or 64k, 2m; default 96k: the program loaded from .mpy and 32 KiB for its run)")
     f.add_argument("--link", choices=("udp", "serial"), default="udp",
                    help="the external controllers' offboard link: udp (PX4 SITL's 14540+i, the "
                    "default) or serial (MAVLink on a serial line, as PX4 HITL: a pty pair per "

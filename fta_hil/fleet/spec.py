@@ -176,7 +176,7 @@ class FleetSpec:
     #: ``micropython`` unix-port process per external agent and reaps it: docs/firmware.md)
     controller: str = "program"
     #: the MicroPython controllers' heap (``micropython -X heapsize=...``): bytes, or with k / m
-    micropython_heap: str = "64k"
+    micropython_heap: str = "96k"
     #: the external controllers' offboard link (docs/hil.md): "udp" (PX4 SITL's offboard port)
     #: or "serial" (MAVLink on a serial line, as PX4 HITL: a relay in the launcher carries the
     #: vehicle's UDP link onto a pty pair paced at ``baud``, or onto a real device)
@@ -371,7 +371,7 @@ def spec_from_scenario(sc: Any, *, duration: float | None = None, dt: float | No
                        signing_key_file: str | None = None,
                        external: list[int] | None = None,
                        external_timeout: float = 30.0, controller: str = "program",
-                       micropython_heap: str = "64k", link: Literal["udp", "serial"] = "udp",
+                       micropython_heap: str = "96k", link: Literal["udp", "serial"] = "udp",
                        devices: dict[str, str] | None = None, baud: int = 921600) -> FleetSpec:
     """A :class:`FleetSpec` for a :class:`fta_hil.core.scenarios.Scenario` (firmware parameters from
     :func:`fta_hil.fleet.reference.params_for_agent`)."""

@@ -101,9 +101,9 @@ def test_micropython_controller_over_a_serial_line_equals_the_reference(tmp_path
 
 
 def test_a_controller_that_crashes_is_named_with_its_output(tmp_path: Path) -> None:
-    """8 KiB is too small a heap to load the program: the run fails at once, naming the agent
+    """16 KiB is too small a heap to load the program: the run fails at once, naming the agent
     and quoting the MicroPython traceback, and keeps its files."""
-    spec = _spec(external=[2], micropython_heap="8k")
+    spec = _spec(external=[2], micropython_heap="16k")
     with pytest.raises(FleetError, match=r"MicroPython controller of agent 2 .* exited with 1") as e:
         run_fleet(spec, tmp_path / "run", timeout=60)
     assert "MemoryError" in str(e.value)
