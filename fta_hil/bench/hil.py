@@ -1,7 +1,8 @@
 """``fta-hil bench hil``: the on-board program under MicroPython in the loop (docs/firmware.md).
 
 Every figure comes from fleets launched with ``--controller micropython``: each controller is a
-``micropython`` unix-port process with a board's heap (64 KiB) running ``firmware_model/main.py``
+``micropython`` unix-port process with a small board's heap (96 KiB) running
+``firmware_model/main.py`` (compiled by mpy-cross)
 against its vehicle, over UDP or a serial line (a pty pair paced at 921600 baud, 8N1):
 
 * **per-tick cost** of the on-board program under MicroPython, measured by the program itself
@@ -100,8 +101,8 @@ def run_bench_hil(*, quick: bool = False, out: Out = print) -> dict[str, Any]:
     """The figures of the module docstring; ``quick``: 3 controllers only, short runs."""
     sizes = [3] if quick else [3, 8, 16]
     ls_dur, rt_dur = (0.2, 0.5) if quick else (1.0, 3.0)
-    out("MicroPython controllers (micropython -X heapsize=64k, firmware_model/main.py), one "
-        "process per agent; 1 worker, loopback mesh, implicit discretisation, 100 Hz")
+    out("MicroPython controllers (micropython -X heapsize=96k -m firmware_model.main, mpy-cross "
+        "bytecode), one process per agent; 1 worker, loopback mesh, implicit, 100 Hz")
     out(f"lockstep ({round(ls_dur / 0.01)} ticks): per-tick cost of the on-board program "
         "against the 10 ms period, heap, throughput")
     out(f"  {'n':>3} {'link':>6} {'step mean/max us':>17} {'of period':>9} {'heap high':>10} "
