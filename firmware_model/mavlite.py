@@ -296,10 +296,15 @@ class Parser:
         """Bytes fed and not yet consumed (a frame still incomplete, or not yet polled)."""
         return self._w - self._r
 
-    def feed(self, data: "bytes | bytearray | memoryview", start: int = 0) -> int:
-        """Copy ``data[start:]`` into the buffer, as much as fits; return how many bytes were
-        taken (0 when the buffer is full of frames not yet polled). Poll between feeds."""
-        n = len(data) - start
+    def feed(self, data: "bytes | bytearray | memoryview", start: int = 0, end: int = -1) -> int:
+        """Copy ``data[start:end]`` (``end`` < 0: to the end of ``data``) into the buffer, as
+        much as fits; return how many bytes were taken (0 when the buffer is full of frames not
+        yet polled). Poll between feeds. With ``end`` (a port's fixed buffer holding ``end``
+        bytes) a part is copied byte by byte: nothing is allocated."""
+        size = len(data)
+        if end < 0 or end > size:
+            end = size
+        n = end - start
         if n <= 0:
             return 0
         cap = self.capacity
@@ -312,8 +317,14 @@ class Parser:
             k = n
         if k <= 0:
             return 0
-        if start == 0 and k == n:
+        if start == 0 and k == size:
             self.buf[w:w + k] = data
+        elif end < size:  # a fixed buffer: a slice or a memoryview of it would be allocated
+            buf = self.buf
+            i = 0
+            while i < k:
+                buf[w + i] = data[start + i]
+                i += 1
         else:
             self.buf[w:w + k] = memoryview(data)[start:start + k]
         self._w = w + k

@@ -81,6 +81,11 @@ LINEAR = {"FTA_LAW": prm.LAW_LINEAR, "FTA_LIN_GAIN": 0.5}
 
 # ====================================================================== static portability
 _ALLOWED_IMPORTS = {"math", "array", "struct"}
+#: the files that do I/O (the on-board program's ports and its main) may also import the modules
+#: they adapt; every other firmware file keeps to the strict rule
+_IO_FILES = {"ports.py", "main.py"}
+_IO_IMPORTS = {"socket", "select", "time", "gc", "termios", "os", "sys", "json", "machine",
+               "serial", "micropython"}
 _DECORATORS = {"property", "staticmethod", "classmethod"}
 
 
@@ -118,10 +123,21 @@ def _target_names(t: ast.expr) -> list[str] | None:
     return None
 
 
+def _is_main_guard(st: ast.stmt) -> bool:
+    """``if __name__ == "__main__":`` with no else: how ``main.py`` starts its program."""
+    t = st.test if isinstance(st, ast.If) else None
+    return (isinstance(st, ast.If) and not st.orelse and isinstance(t, ast.Compare)
+            and isinstance(t.left, ast.Name) and t.left.id == "__name__"
+            and len(t.ops) == 1 and isinstance(t.ops[0], ast.Eq)
+            and isinstance(t.comparators[0], ast.Constant) and t.comparators[0].value == "__main__")
+
+
 def _body_problems(body: list[ast.stmt], where: str, known: set[str], in_class: bool) -> list[str]:
     out = []
-    for st in body:
+    for n, st in enumerate(body):
         line = f"{where}:{st.lineno}"
+        if (not in_class and where == "main.py" and n == len(body) - 1 and _is_main_guard(st)):
+            continue  # main.py's entry point, its last statement
         if isinstance(st, ast.Expr) and isinstance(st.value, ast.Constant) and isinstance(
                 st.value.value, str):
             continue  # docstring
@@ -157,17 +173,19 @@ def portability_problems(source: str, where: str) -> list[str]:
     """What keeps ``source`` from being portable firmware (empty when fine)."""
     tree = ast.parse(source, where)
     out = _body_problems(tree.body, where, set(), False)
+    allowed = _ALLOWED_IMPORTS | _IO_IMPORTS if where in _IO_FILES else _ALLOWED_IMPORTS
     for node in ast.walk(tree):
         line = f"{where}:{getattr(node, 'lineno', 0)}"
         if isinstance(node, ast.Import):
             for a in node.names:
-                if a.name not in _ALLOWED_IMPORTS:
+                if a.name not in allowed:
                     out.append(f"{line}: import {a.name}")
         elif isinstance(node, ast.ImportFrom):
             if node.module == "__future__":
                 out.append(f"{line}: from __future__ import (not MicroPython)")
             elif node.level == 0:
-                if node.module not in _ALLOWED_IMPORTS:
+                if node.module not in allowed and not (
+                        where in _IO_FILES and (node.module or "").split(".")[0] == "firmware_model"):
                     out.append(f"{line}: from {node.module} import")
             elif node.level != 1:
                 out.append(f"{line}: relative import above the package")
@@ -190,7 +208,29 @@ def test_firmware_file_is_portable(path: Path) -> None:
 
 def test_firmware_package_has_the_expected_files() -> None:
     # the parametrised checks above must not pass vacuously
-    assert {"__init__", "controller", "laws", "mavlite", "neighbours", "params", "so3lite"} <= FW_MODULES
+    assert {"__init__", "controller", "laws", "mavlite", "neighbours", "params", "so3lite",
+            "onboard", "ports", "main"} <= FW_MODULES
+
+
+@pytest.mark.parametrize(("where", "snippet", "ok"), [
+    ("ports.py", "import socket\nimport select\nimport time\nimport termios\n", True),
+    ("main.py", "import gc\nimport json\nimport sys\nfrom firmware_model import ports\n"
+                "def main():\n    return 0\nif __name__ == '__main__':\n    sys.exit(main())\n", True),
+    ("ports.py", "def f():\n    import machine\n    import serial\n    import micropython\n", True),
+    ("onboard.py", "import socket\n", False),  # only the two I/O files
+    ("controller.py", "import time\n", False),
+    ("mavlite.py", "from firmware_model import ports\n", False),
+    ("ports.py", "import numpy\n", False),  # only the modules they adapt
+    ("ports.py", "import threading\n", False),
+    ("ports.py", "if __name__ == '__main__':\n    pass\n", False),  # main.py's guard only
+    ("main.py", "if __name__ == '__main__':\n    pass\nX = 1\n", False),  # and only last
+    ("main.py", "import sys\nif __name__ == '__main__':\n    pass\nelse:\n    pass\n", False),
+    ("main.py", "PORT = open_port()\n", False),  # no module-level state there either
+    ("ports.py", "CACHE = {}\n", False),
+])
+def test_the_io_files_may_import_what_they_adapt_and_nothing_else(where: str, snippet: str,
+                                                                    ok: bool) -> None:
+    assert (portability_problems(snippet, where) == []) is ok
 
 
 @pytest.mark.parametrize("snippet", [
