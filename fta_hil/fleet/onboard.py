@@ -74,9 +74,10 @@ def write_config(spec: FleetSpec, i: int, link: dict[str, Any], path: Path, *,
     return cfg
 
 
-def command(config_path: Path, heap: str = "64k", binary: Path | None = None) -> list[str]:
+def command(config_path: Path, heap: str = "128k", binary: Path | None = None) -> list[str]:
     """argv that starts the program under MicroPython with a ``heap`` heap (run it with
-    :func:`command_env`)."""
+    :func:`command_env`). 128k: on the 64-bit unix port the imported code alone takes about
+    61 kB of the heap (a board keeps it frozen in flash), so 64k fails while importing."""
     b = binary if binary is not None else micropython_binary()
     if b is None:
         raise FileNotFoundError("micropython not found (next to this interpreter or on PATH)")
