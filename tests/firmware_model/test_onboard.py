@@ -21,11 +21,11 @@ from typing import Any
 import pytest
 
 os.environ.setdefault("MAVLINK20", "1")
-from pymavlink.dialects.v20 import common as mav2  # noqa: E402
+from pymavlink.dialects.v20 import common as mav2
 
-from firmware_model import mavlite as ml  # noqa: E402
-from firmware_model.controller import Controller  # noqa: E402
-from firmware_model.onboard import (  # noqa: E402
+from firmware_model import mavlite as ml
+from firmware_model.controller import Controller
+from firmware_model.onboard import (
     ARM,
     COMMAND_RETRY_US,
     FLYING,
@@ -34,10 +34,10 @@ from firmware_model.onboard import (  # noqa: E402
     Onboard,
     Ticks,
 )
-from firmware_model.params import ParamStore  # noqa: E402
-from firmware_model.so3lite import quat_to_rotvec  # noqa: E402
-from fta_hil.fleet import onboard as fo  # noqa: E402
-from tests.helpers import ROOT, reaped  # noqa: E402
+from firmware_model.params import ParamStore
+from firmware_model.so3lite import quat_to_rotvec
+from fta_hil.fleet import onboard as fo
+from tests.helpers import ROOT, reaped
 
 VEHICLE = 2  # agent 1's vehicle; its neighbours 0 and 2 fly as sysids 1 and 3
 NBRS = [(0, 1.0, 1), (2, 0.5, 3)]
@@ -127,7 +127,8 @@ def _flying(lockstep: bool = True, last_tick: int = 1000) -> tuple[Onboard, Wire
     ob, w = _onboard(lockstep, last_tick)
     feed(ob, heartbeat(OFFBOARD, BASE | ARMED) + own(0, _quat(0.1, 0)), 0)
     assert ob.state == FLYING
-    w.take()
+    ob.tick(0)
+    assert _types(w.take()) == ["HEARTBEAT"]  # (the next one at 1 s)
     return ob, w
 
 
@@ -206,7 +207,7 @@ def test_recovery_after_the_vehicle_shows_hold_or_disarms() -> None:
     feed(ob, heartbeat(HOLD, BASE | ARMED), 10_000)
     assert ob.state == REQUEST_OFFBOARD and ob.recoveries == 1
     ob.tick(11_000)
-    assert _types(w.take()) == ["HEARTBEAT", "COMMAND_LONG 176"]  # no zero stream: it has flown
+    assert _types(w.take()) == ["COMMAND_LONG 176"]  # no zero stream: it has flown
     feed(ob, relayed(1, 20, _quat(0.3, 0)) + relayed(3, 20, _quat(0.1, 2)) + own(20, _quat(0.2, 1)),
          12_000)
     ob.tick(13_000)
@@ -337,7 +338,8 @@ def _spec(**kw: Any) -> Any:
     return spec(**kw)
 
 
-def _fly(tmp_path: Path, external: list[int], how: dict[int, tuple[str, str]]) -> tuple[Any, Any, dict[int, dict[str, Any]], list[str]]:
+def _fly(tmp_path: Path, external: list[int], how: dict[int, tuple[str, str]]
+         ) -> tuple[Any, Any, dict[int, dict[str, Any]], list[str]]:
     """Run Example 2 in lockstep with ``external`` agents flown by main.py processes (``how``:
     agent -> (interpreter, UDP peer mode)); return the spec, the result, the stats, outputs."""
     from fta_hil.fleet.launch import run_fleet
