@@ -37,6 +37,8 @@ from firmware_model.params import ParamStore
 
 DEFAULT_CONFIG = "onboard.json"
 RX_BUF = 512
+#: a drop of gc.mem_alloc() up to this (B) is a block given back, not a collection
+SHRINK = 1024
 
 
 def hexf(s: str) -> float:
@@ -66,14 +68,20 @@ class Heap:
         self.pause_total_us = 0
         self.high = 0
         self.allocated = 0  # bytes allocated between samples (drops excluded)
+        self.drops: list[list[int]] = []  # the first automatic ones: [mem_alloc before, after]
+        self.shrinks = 0
         self._last = gc.mem_alloc() if self.have else 0  # type: ignore[attr-defined]
 
     def sample(self) -> None:
         if not self.have:
             return
         a = gc.mem_alloc()  # type: ignore[attr-defined]
-        if a < self._last:
-            self.auto += 1  # a drop no explicit collect made
+        if a + SHRINK < self._last:
+            self.auto += 1  # a drop no explicit collect made: the allocator collected
+            if len(self.drops) < 8:
+                self.drops.append([self._last, a])
+        elif a < self._last:
+            self.shrinks += 1  # a block given back (a realloc shrinking), not a collection
         else:
             self.allocated += a - self._last
         if a > self.high:
@@ -187,7 +195,8 @@ def heap_stats(heap: Heap, elapsed_s: float, ob: "Onboard | None") -> "dict[str,
         "collections": heap.collections, "auto_collections": heap.auto,
         "collections_per_s": total / elapsed_s if elapsed_s > 0 else 0.0,
         "pause_max_us": heap.pause_max_us, "pause_total_us": heap.pause_total_us,
-        "margin": heap.margin, "allocated": heap.allocated,
+        "margin": heap.margin, "allocated": heap.allocated, "auto_drops": heap.drops,
+        "shrinks": heap.shrinks,
         "allocated_per_step": heap.allocated / ob.stepped if ob is not None and ob.stepped else 0.0,
     }
 
@@ -202,6 +211,7 @@ def write_stats(path: object, stats: "dict[str, object]") -> None:
 def main(argv: "list[str]") -> int:
     path = argv[1] if len(argv) > 1 else DEFAULT_CONFIG
     cfg = load_config(path)
+    gc.collect()  # the imports' and the config's garbage, before the accounting starts
     clk = ports.clock()
     heap = Heap(clk, int(cfg.get("gc_margin", 8192)))  # type: ignore[call-overload]
     stats: dict[str, object] = {"agent": cfg.get("agent"), "interpreter": sys.implementation.name,

@@ -43,7 +43,7 @@ def udp_link(spec: FleetSpec, i: int, peer: str = "last") -> dict[str, Any]:
 
 def write_config(spec: FleetSpec, i: int, link: dict[str, Any], path: Path, *,
                  idle_exit_s: float = 5.0, start_timeout_s: float = 60.0,
-                 stats: Path | None = None, gc_margin: int = 8192,
+                 stats: Path | None = None, gc_margin: int = 32768,
                  compid: int = 191) -> dict[str, Any]:
     """Write agent ``i``'s config for ``firmware_model/main.py`` to ``path``; return it."""
     from fta_hil.fleet.agent import build_controller

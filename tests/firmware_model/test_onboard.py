@@ -394,6 +394,8 @@ def _check(spec: Any, res: Any, stats: dict[int, dict[str, Any]], outs: list[str
         if s["interpreter"] == "micropython":
             assert h["available"] and 0 < h["high_water"] < h["size"]
             assert h["collections"] >= 1 and h["pause_max_us"] > 0
+            # collected in idle time only (gc_margin 32 kB above the ~10 kB a step allocates)
+            assert h["auto_collections"] == 0, h
         else:
             assert h["available"] is False and s["interpreter"] == "cpython"
 
