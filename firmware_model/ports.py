@@ -172,6 +172,8 @@ def _set_raw(fd: int, baud: int) -> None:
     cc[getattr(termios, "VTIME", 5)] = 0
     cc[getattr(termios, "VMIN", 6)] = 0
     termios.tcsetattr(fd, termios.TCSANOW, a)
+    if hasattr(termios, "tcflush"):  # what the line discipline took in before (CPython)
+        termios.tcflush(fd, termios.TCIFLUSH)
 
 
 class TtyPort:

@@ -542,3 +542,100 @@ def test_micropython_allocation_and_cost_per_steady_state_tick(tmp_path: Path) -
     # retained; about 450 us per tick on this machine
     assert 0 < out["bytes_per_tick"] <= 8192, out
     assert ml.RX_CAPACITY == 512  # the main loop's read buffer and the parser's
+
+
+# ====================================================================== a serial link (a pty)
+class _PtyVehicle:
+    """A scripted PX4 on the master side of a pty: reads what the program writes (pymavlink)."""
+
+    def __init__(self) -> None:
+        self.master, self.slave = os.openpty()
+        os.set_blocking(self.master, False)
+        self.mav = mav2.MAVLink(None)
+        self.mav.robust_parsing = True
+
+    def send(self, data: bytes) -> None:
+        os.write(self.master, data)
+
+    def wait_for(self, pred: Any, timeout: float = 20.0, poke: bytes = b"") -> Any:
+        """Read frames until ``pred(msg)``; ``poke`` is sent every 0.1 s meanwhile (the fleet
+        re-sends what it waits on)."""
+        import select
+        import time
+
+        deadline = time.monotonic() + timeout
+        nxt = 0.0
+        while True:
+            now = time.monotonic()
+            assert now < deadline, "timed out waiting for the program"
+            if poke and now >= nxt:
+                self.send(poke)
+                nxt = now + 0.1
+            r, _, _ = select.select([self.master], [], [], 0.02)
+            if not r:
+                continue
+            try:
+                data = os.read(self.master, 4096)
+            except BlockingIOError:
+                continue
+            for m in self.mav.parse_buffer(data) or []:
+                if pred(m):
+                    return m
+
+    def close(self) -> None:
+        os.close(self.master)
+        os.close(self.slave)
+
+
+@pytest.mark.parametrize("interp", ["micropython", "cpython"])
+def test_main_flies_a_serial_link_on_a_pty(interp: str, tmp_path: Path) -> None:
+    """TtyPort (raw mode, select.poll) under both interpreters: PX4's handshake, then five
+    lockstep ticks, each answered with the fleet controller's command bit for bit (float32)."""
+    if interp == "micropython" and MICROPYTHON is None:
+        pytest.skip(_NEED_UPY)
+    import array
+
+    from fta_hil.fleet.agent import build_controller
+
+    spec = _spec(duration=0.05, external=[1])  # 5 ticks
+    veh = _PtyVehicle()
+    cfg = tmp_path / "serial.json"
+    fo.write_config(spec, 1, {"kind": "serial", "device": os.ttyname(veh.slave), "baud": 0}, cfg,
+                    stats=tmp_path / "stats.json", idle_exit_s=10.0, start_timeout_s=20.0)
+    argv = fo.command(cfg, heap=HEAP) if interp == "micropython" else fo.cpython_command(cfg)
+    p = subprocess.Popen(argv, env=fo.command_env(), cwd=tmp_path, stdout=subprocess.PIPE,
+                         stderr=subprocess.STDOUT, text=True, start_new_session=True)
+    twin, _store, nbrs = build_controller(1, spec)
+    assert nbrs == [0, 2]
+    try:
+        with reaped(p):
+            # its first HEARTBEAT: the pty is raw by then (bytes before are cooked, garbage)
+            veh.wait_for(lambda m: m.get_type() == "HEARTBEAT")
+            hold = heartbeat(HOLD, BASE) + own(0, _quat(0.4, 0))
+            m = veh.wait_for(lambda m: m.get_type() == "COMMAND_LONG", poke=hold)
+            assert m.command == 176
+            veh.send(ack(176, 0))
+            m = veh.wait_for(lambda m: m.get_type() == "COMMAND_LONG" and m.command == 400)
+            veh.send(ack(400, 0) + heartbeat(OFFBOARD, BASE | ARMED))
+            xa = array.array("d", [0.0, 0.0, 0.0])
+            for k in range(spec.steps):
+                ms = 10 * k
+                q, a, b = _quat(0.4 - 0.01 * k, 0), _quat(-0.3, 1), _quat(0.2 + 0.01 * k, 2)
+                tick = own(ms, q) + relayed(1, ms, a) + relayed(3, ms, b)
+                m = veh.wait_for(lambda m, ms=ms: m.get_type() == "SET_ATTITUDE_TARGET"
+                                 and m.time_boot_ms == ms, poke=tick)
+                twin.set_attitude(*_f32(q))
+                for j, qj in ((0, a), (2, b)):
+                    quat_to_rotvec(*_f32(qj), xa, 0)
+                    twin.table.update(j, xa[0], xa[1], xa[2], k)
+                cmd = twin.step(k)
+                assert _rates(m) == _f32((cmd[0], cmd[1], cmd[2])), k
+            out = p.communicate(timeout=30)[0]
+    finally:
+        veh.close()
+    assert p.returncode == 0, out
+    s = fo.read_stats(tmp_path / "stats.json")
+    ob = s["onboard"]
+    assert s["error"] is None and ob["done"] and ob["stepped"] == spec.steps
+    assert ob["parser"]["skipped_bytes"] == 0 and ob["rx"]["acks_accepted"] == 2
+    assert s["interpreter"] == interp
