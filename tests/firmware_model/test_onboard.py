@@ -639,3 +639,36 @@ def test_main_flies_a_serial_link_on_a_pty(interp: str, tmp_path: Path) -> None:
     assert s["error"] is None and ob["done"] and ob["stepped"] == spec.steps
     assert ob["parser"]["skipped_bytes"] == 0 and ob["rx"]["acks_accepted"] == 2
     assert s["interpreter"] == interp
+
+
+@pytest.mark.skipif(MICROPYTHON is None, reason=_NEED_UPY)
+def test_micropython_on_board_program_flies_real_time(tmp_path: Path) -> None:
+    """Real time: nothing waits for the program; once it has armed its vehicle in OFFBOARD it
+    answers the newest sample each period, and agent 1 flies on its rates."""
+    import numpy as np
+
+    from fta_hil.fleet.launch import run_fleet
+
+    spec = _spec(mode="realtime", external=[1], duration=1.0)
+    cfg = tmp_path / "rt.json"
+    fo.write_config(spec, 1, fo.udp_link(spec, 1, "first"), cfg, stats=tmp_path / "stats.json",
+                    idle_exit_s=0.5, start_timeout_s=30.0)
+    p = subprocess.Popen(fo.command(cfg, heap=HEAP), env=fo.command_env(), cwd=tmp_path,
+                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                         start_new_session=True)
+    with reaped(p):
+        res = run_fleet(spec, tmp_path / "run")
+        out = p.communicate(timeout=60)[0]
+    assert p.returncode == 0, out
+    s = fo.read_stats(tmp_path / "stats.json")
+    ob = s["onboard"]
+    assert s["error"] is None and ob["flown"] and ob["state"] == "FLYING"
+    assert ob["stepped"] == ob["answered"] > 0.3 * spec.steps, ob
+    assert ob["rx"]["neighbour_attitude"] >= ob["stepped"]  # relayed before each sample
+    assert s["heap"]["high_water"] < s["heap"]["size"]
+    v = next(v for st in res.summary["workers_stats"] for v in st["vehicles"] if v["agent"] == 1)
+    assert v["external"] is True and v["setpoints"] > 0.3 * spec.steps
+    moving = np.linalg.norm(res.omega[:, 1], axis=-1) > 0.5  # the sign law: |omega| = 1 rad/s
+    assert moving.sum() > 0.3 * spec.steps
+    print(f"real time: {ob['stepped']} of {spec.steps} samples answered, "
+          f"{ob['superseded']} superseded, {s['loop']['overruns']} overruns")
