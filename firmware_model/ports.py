@@ -219,7 +219,7 @@ class PyserialPort:
     timeout=0)``; waits with ``select.poll`` on its descriptor (POSIX)."""
 
     def __init__(self, device: str, baud: int = 115200) -> None:
-        import serial  # type: ignore[import-untyped]
+        import serial  # type: ignore[import-untyped,unused-ignore]
 
         self.s = serial.Serial(device, baud, timeout=0)
         self._poller = select.poll()

@@ -31,6 +31,8 @@ __all__ = ["MicroPythonControllers", "controllers_summary"]
 #: 64 KiB once loaded), which leaves 32 KiB for the run; a board that freezes the modules into
 #: flash keeps the bytecode out of the heap (docs/firmware.md "Flashing it")
 DEFAULT_HEAP = "96k"
+#: collect in idle time once free heap is below this (bytes): a few ticks' churn
+GC_MARGIN = 16384
 #: real time: a controller exits after this much silence once the fleet has stopped
 _REALTIME_IDLE_EXIT_S = 1.0
 #: how long after the workers a controller may take to write its stats and exit
@@ -103,7 +105,8 @@ class MicroPythonControllers:
             link = self._link(i)
             write_config(spec, i, link, cfg, stats=stats,
                          idle_exit_s=spec.external_timeout if lockstep else _REALTIME_IDLE_EXIT_S,
-                         start_timeout_s=max(60.0, spec.external_timeout))
+                         start_timeout_s=max(60.0, spec.external_timeout),
+                         gc_margin=GC_MARGIN)
             cmd = [str(binary), "-X", f"heapsize={heap}", "-m", "firmware_model.main", str(cfg)]
             log = open(folder / f"agent{i}.log", "wb")  # noqa: SIM115 (closed by _stop)
             try:

@@ -52,7 +52,7 @@ def write_config(spec: FleetSpec, i: int, link: dict[str, Any], path: Path, *,
         raise ValueError(f"agent = {i}; allowed: 0 .. {spec.n - 1}")
     _ctrl, store, neighbours = build_controller(i, spec)  # store: ParamStore(spec.params[i])
     g = spec.graph()
-    A = g.adjacency
+    A = g.csr
     weights = [float(w) for w in A.data[A.indptr[i]:A.indptr[i + 1]]]
     cfg: dict[str, Any] = {
         "agent": i,
