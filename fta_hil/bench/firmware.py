@@ -19,9 +19,7 @@ from __future__ import annotations
 
 import json
 import math
-import shutil
 import subprocess
-import sys
 import tempfile
 import time
 import tracemalloc
@@ -37,6 +35,7 @@ from fta_hil.bench.floor import (
     reference_loop,
     reference_text,
 )
+from fta_hil.fleet.onboard import micropython_binary  # (here for the benches and tests)
 
 __all__ = ["micropython_binary", "run_bench_firmware"]
 
@@ -103,15 +102,6 @@ for r in range(REF_REPEATS):  # the reference loop (fta_hil.bench.floor), in sec
 out["reference_loop"] = (best, 0.0, 0.0)
 print(repr(out))
 '''
-
-
-def micropython_binary() -> Path | None:
-    """The ``micropython`` executable installed next to this interpreter, or on PATH."""
-    here = Path(sys.executable).with_name("micropython")
-    if here.exists():
-        return here
-    found = shutil.which("micropython")
-    return Path(found) if found else None
 
 
 def _make(disc: int, proto: int) -> Controller:

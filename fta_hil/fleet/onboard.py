@@ -12,13 +12,13 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import struct
 import sys
 from pathlib import Path
 from typing import Any
 
 from firmware_model.params import PARAMS
-from fta_hil.bench.firmware import micropython_binary
 from fta_hil.fleet.spec import FleetSpec, mavlink_address
 
 __all__ = ["MAIN", "ROOT", "command", "command_env", "cpython_command", "micropython_binary",
@@ -27,6 +27,15 @@ __all__ = ["MAIN", "ROOT", "command", "command_env", "cpython_command", "micropy
 #: the repository root (what MICROPYPATH must name) and the program a board boots
 ROOT = Path(__file__).resolve().parents[2]
 MAIN = ROOT / "firmware_model" / "main.py"
+
+
+def micropython_binary() -> Path | None:
+    """The ``micropython`` executable installed next to this interpreter, or on PATH."""
+    here = Path(sys.executable).with_name("micropython")
+    if here.exists():
+        return here
+    found = shutil.which("micropython")
+    return Path(found) if found else None
 
 
 def _hx(v: float) -> str:

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-from fta_hil.bench.firmware import micropython_binary
+from fta_hil.fleet.onboard import micropython_binary
 from fta_hil.core.protocols import Discretisation
 from fta_hil.core.scenarios import build_scenario
 from fta_hil.errors import FleetError
@@ -84,20 +84,28 @@ def test_ring_of_8_sign_and_linear_agents_from_the_cli(tmp_path: Path) -> None:
     _check_controllers(s, spec)
 
 
-def test_micropython_controller_over_a_serial_line_equals_the_reference(tmp_path: Path) -> None:
+def test_micropython_controller_over_a_noisy_serial_line_equals_the_reference(
+        tmp_path: Path) -> None:
     """Agent 1's controller under MicroPython on a pty line at 921600 baud (the others in the
-    fleet): lockstep still equals the reference, and the line's bytes are accounted."""
+    fleet) that injects seeded garbage both ways: each side counts what it skipped and
+    resynchronises, lockstep still equals the reference, and the line's bytes are accounted."""
     spec = _spec(external=[1], link="serial")
-    res = run_fleet(spec, tmp_path / "run")
+    res = run_fleet(spec, tmp_path / "run", line_garbage=(0.2, 0.2), line_seed=3)
     s = res.summary
     assert s["equal_to_reference"] is True
-    _check_controllers(s, spec)
+    (line,) = s["serial"]
+    down, up = line["to_controller"], line["to_vehicle"]
+    assert down["garbage_injected"] > 0 and up["garbage_injected"] > 0
+    assert up["garbage_bytes"] >= up["garbage_injected"]  # the bridge's framer skipped them
     row = s["controllers"][1]
     assert row["link"]["kind"] == "serial" and row["link"]["baud"] == 921600
-    (line,) = s["serial"]
+    # the on-board parser skipped garbage (how much of it: chunking, so timing, decides)
+    assert row["stats"]["onboard"]["parser"]["skipped_bytes"] > 0
     assert line["agent"] == 1 and line["overruns"] == 0
     assert line["to_vehicle"]["frames_relayed"] >= spec.steps
     assert 0 < line["utilisation_max"] < 1
+    row["stats"]["onboard"]["parser"]["crc_errors"] = 0  # garbage may look like a bad frame
+    _check_controllers(s, spec)
 
 
 def test_a_controller_that_crashes_is_named_with_its_output(tmp_path: Path) -> None:
