@@ -15,11 +15,11 @@ from pathlib import Path
 
 import pytest
 
-from fta_hil.fleet.onboard import micropython_binary
 from fta_hil.core.protocols import Discretisation
 from fta_hil.core.scenarios import build_scenario
 from fta_hil.errors import FleetError
 from fta_hil.fleet.launch import run_fleet
+from fta_hil.fleet.onboard import micropython_binary
 from fta_hil.fleet.spec import FleetSpec, PortPlan, heap_bytes, spec_from_scenario
 from tests.helpers import ROOT, free_fleet_ports
 
