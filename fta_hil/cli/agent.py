@@ -28,6 +28,11 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
                     help="output folder: agentsA-B.npz and tlog/ (default runs/agent)")
     ag.add_argument("--signing-key", type=Path, metavar="FILE",
                     help="MAVLink 2 signing key file (as for fleet; overrides the spec's)")
+    ag.add_argument("--gcs", choices=("udp", "zenoh"),
+                    help="the vehicles' ground-station links: udp (to the spec's gcs_port on this "
+                    "host) or zenoh (over the router, for fta-hil gcs-bridge on the ground "
+                    "station's host: docs/hosts.md); default: the spec's gcs (udp unless written "
+                    "with fleet --gcs zenoh)")
 
 
 def run(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
@@ -56,4 +61,5 @@ def run(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     return worker_main(["--spec", str(a.spec), "--agents", f"{ids[0]}-{ids[1]}",
                         "--result", str(a.out / f"agents{ids[0]}-{ids[1]}.npz"),
                         "--tlog-dir", str(a.out / "tlog"), "--zenoh-router", a.router,
-                        *(["--signing-key", key_file] if key_file else [])])
+                        *(["--signing-key", key_file] if key_file else []),
+                        *(["--gcs", a.gcs] if a.gcs else [])])

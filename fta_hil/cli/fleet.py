@@ -85,6 +85,10 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
                    default="implicit", help="of the sign law in the firmware (default implicit)")
     f.add_argument("--gcs-port", type=int_in("--gcs-port", 1024, 65535), default=14550,
                    help="ground-station UDP port on 127.0.0.1 (default 14550)")
+    f.add_argument("--gcs", choices=("udp", "zenoh"), default="udp",
+                   help="the vehicles' ground-station links: udp (to 127.0.0.1:--gcs-port, the "
+                   "default) or zenoh (--transport zenoh: over the mesh's router, for fta-hil "
+                   "gcs-bridge on the ground station's host; docs/hosts.md)")
     f.add_argument("--port-offset", type=int, default=0,
                    help="added to every vehicle port base (run two fleets side by side)")
     f.add_argument("--fault-drop", type=float, default=0.0, metavar="P",
@@ -139,7 +143,7 @@ _FLEET_KEYS = {
     "scenario", "graph", "agents", "lipschitz_agents", "gain", "seed", "init_angle", "transport",
     "mode", "rate", "duration", "speed_factor", "idle", "workers", "discretisation", "gcs_port",
     "port_offset", "no_tlog", "no_plots", "out", "zenoh_mode", "signing_key", "external",
-    "external_timeout", "controller", "micropython_heap", "link", "device", "baud",
+    "external_timeout", "controller", "micropython_heap", "link", "device", "baud", "gcs",
 }
 
 
@@ -302,6 +306,16 @@ def fleet_spec_from_args(a: argparse.Namespace) -> tuple[FleetSpec, Scenario]:
                               external_timeout=a.external_timeout, controller=a.controller,
                               micropython_heap=a.micropython_heap, link=a.link,
                               devices=devices, baud=a.baud)
+    if a.gcs != "udp":
+        if a.transport != "zenoh":
+            raise ConfigError("--gcs", a.gcs, "udp, or zenoh with --transport zenoh",
+                              f"--transport {a.transport}: the relays join the mesh's router")
+        if a.write_spec is None and a.zenoh_mode != "router":
+            raise ConfigError("--gcs", a.gcs, "udp, or zenoh with --zenoh-mode router",
+                              "fta-hil gcs-bridge joins the launcher's router")
+        from dataclasses import replace
+
+        spec = replace(spec, gcs=a.gcs)
     return spec, sc
 
 

@@ -272,6 +272,9 @@ class _Launch:
 
     def run(self, on_start: Callable[[Sequence[int]], None] | None) -> None:
         with self.interrupts, self._router(), self.links:  # the lines before the workers
+            if self.spec.gcs == "zenoh" and self.router_port is not None:
+                print(f"ground station: fta-hil gcs-bridge --router tcp/127.0.0.1:"
+                      f"{self.router_port} --fleet {self.spec.fleet}", file=sys.stderr, flush=True)
             if self.on_links is not None and self.links.described:
                 self.on_links(self.links.described)
             self.mpy = MicroPythonControllers(self.spec, self.out, self.links.described)

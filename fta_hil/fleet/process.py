@@ -25,6 +25,7 @@ from bridge.accel import status as accel_status
 from bridge.mesh.base import NeighbourBus
 from bridge.mesh.registry import MeshSite
 from fta_hil.errors import FleetError, FtaHilError
+from fta_hil.fleet.gcs_zenoh import start_relay, stop_relay
 from fta_hil.fleet.spec import FleetSpec
 from fta_hil.fleet.workers import LockstepWorker, RealtimeWorker, vehicle_counts
 
@@ -131,6 +132,8 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--traj", type=Path, help="real time: write the trajectory here row by row")
     ap.add_argument("--signing-key", type=Path, metavar="FILE",
                     help="MAVLink 2 signing key file (overrides the spec's signing_key_file)")
+    ap.add_argument("--gcs", choices=("udp", "zenoh"),
+                    help="the vehicles' ground-station links (overrides the spec's gcs)")
     return ap
 
 
@@ -140,6 +143,10 @@ def _load_spec(a: argparse.Namespace) -> FleetSpec:
         from dataclasses import replace
 
         spec = replace(spec, signing_key_file=str(a.signing_key.resolve()))
+    if a.gcs is not None:
+        from dataclasses import replace
+
+        spec = replace(spec, gcs=a.gcs)
     return spec
 
 
@@ -240,6 +247,7 @@ def _serve(a: argparse.Namespace) -> None:
     if a.not_before is not None:  # a restart: load everything, join the mesh just in time
         spec.mesh.load()
         time.sleep(max(0.0, a.not_before - time.monotonic()))
+    relay, spec = start_relay(spec, ids, a.zenoh_router)  # gcs = "zenoh" only (docs/hosts.md)
     bus = _open_bus(spec, ids, a)
     t0 = time.perf_counter()
     try:
@@ -248,6 +256,7 @@ def _serve(a: argparse.Namespace) -> None:
             _run_and_save(w, spec, ids, a.result, t0)
     finally:
         bus.close()
+        stop_relay(relay)
 
 
 def main(argv: list[str] | None = None) -> int:

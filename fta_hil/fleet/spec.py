@@ -186,8 +186,18 @@ class FleetSpec:
     devices: dict[str, str] = field(default_factory=dict)
     #: link "serial": the baud of the pty lines and of the devices named without one (8N1)
     baud: int = 921600
+    #: the vehicles' ground-station links: "udp" (each vehicle to ``ports.gcs_port`` on its host,
+    #: PX4 SITL's 14550) or "zenoh" (a relay in each worker process carries them on the Zenoh
+    #: keys ``fta/<fleet>/mavlink/...``, for ``fta-hil gcs-bridge`` on the ground station's host:
+    #: docs/hosts.md; needs a router)
+    gcs: str = "udp"
 
     def __post_init__(self) -> None:
+        if self.gcs not in GCS_LINKS:
+            raise ConfigError("gcs", self.gcs, " | ".join(GCS_LINKS))
+        if self.gcs == "zenoh" and self.transport != "zenoh":
+            raise ConfigError("gcs", self.gcs, "udp, or zenoh with transport = zenoh",
+                              f"transport = {self.transport!r}: the relay joins the mesh's router")
         if not isinstance(self.transport, str) or self.transport not in MESH_BACKENDS:
             raise ConfigError("transport", self.transport, one_of(MESH_BACKENDS))
         check_external(self.external, self.n)
@@ -224,6 +234,8 @@ class FleetSpec:
         return cls(**d)
 
 
+#: how the vehicles reach their ground station (:attr:`FleetSpec.gcs`)
+GCS_LINKS = ("udp", "zenoh")
 #: what flies a fleet's external agents (:attr:`FleetSpec.controller`)
 CONTROLLERS = ("program", "micropython")
 #: the MicroPython heap sizes accepted (bytes): from a small board's to a large one's
