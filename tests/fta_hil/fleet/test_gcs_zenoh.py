@@ -217,3 +217,132 @@ def test_one_bridge_for_three_agent_processes(hosts: Hosts, tmp_path: Path) -> N
           f"MAVProxy {t_mavproxy:.2f} s (3 vehicles, 16 parameters of vehicle 2), pymavlink "
           f"{t_pymavlink:.2f} s; bridge: {to_gcs} datagrams to the GCS, {to_veh} frames back, "
           f"{other} for another vehicle dropped", file=sys.stderr)
+
+
+# ----------------------------------------------------------------------------- the pieces
+def test_keys_and_headers() -> None:
+    from bridge.mavlink_zenoh import frame_sysid, in_key, out_key, out_wildcard, parse_out_key
+
+    assert out_key("fta", 0, 3) == "fta/fta/mavlink/0/3/out"
+    assert in_key("fta", 1, 0) == "fta/fta/mavlink/1/0/in"  # network 1's broadcast key
+    assert out_wildcard("f-1") == "fta/f-1/mavlink/*/*/out"
+    assert parse_out_key("fta/fta/mavlink/1/254/out") == (1, 254)
+    for bad in ("fta/fta/mavlink/0/0/out", "fta/fta/mavlink/0/255/out", "fta/fta/mavlink/0/3/in",
+                "fta/fta/agent/0/state", "fta/fta/mavlink/x/3/out"):
+        assert parse_out_key(bad) is None, bad
+    m = mav2.MAVLink(None, srcSystem=7, srcComponent=1)
+    assert frame_sysid(m.heartbeat_encode(2, 12, 0, 0, 0).pack(m)) == 7
+    assert frame_sysid(bytes([0xFE, 9, 0, 9, 1, 0]) + bytes(11)) == 9  # v1: byte 3
+    assert frame_sysid(b"garbage-garbage") is None and frame_sysid(b"\xfd\x01") is None
+
+
+def test_relay_and_bridge_in_process_count_what_they_refuse() -> None:
+    """A relay for vehicles 1 and 2 (two sockets standing in for them), a bridge, a ground
+    station socket: frames each way, the broadcast key, and every refusal counted."""
+    import socket
+
+    from bridge.mavlink_zenoh import GcsBridge, GcsRelay, in_key
+    from bridge.mesh.zenoh_bus import run_router
+    from bridge.net import Endpoint
+
+    def udp() -> socket.socket:
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        s.bind(("127.0.0.1", 0))
+        s.settimeout(5)
+        return s
+
+    veh, gcs = [udp(), udp()], udp()
+    router = f"tcp/127.0.0.1:{free_tcp_port()}"
+    m = [mav2.MAVLink(None, srcSystem=k, srcComponent=1) for k in (1, 2, 5)]
+    g = mav2.MAVLink(None, srcSystem=255, srcComponent=190)
+    try:
+        with run_router(router), GcsRelay(
+                "fta", router, {(0, k + 1): Endpoint("127.0.0.1", v.getsockname()[1])
+                                for k, v in enumerate(veh)}) as relay, GcsBridge(
+                router, gcs_port=gcs.getsockname()[1]) as br:
+            to_relay = ("127.0.0.1", relay.base_port)
+            peers: dict[int, tuple[str, int]] = {}
+
+            def heard() -> bool:  # the subscriptions may take a moment to reach the router
+                for k in (0, 1):
+                    veh[k].sendto(m[k].heartbeat_encode(2, 12, 0, 0, 0).pack(m[k]), to_relay)
+                with contextlib.suppress(TimeoutError):
+                    gcs.settimeout(0.05)
+                    while True:
+                        data, addr = gcs.recvfrom(1000)
+                        peers[data[5]] = addr
+                return len(peers) == 2
+
+            until(heard, 10, "both vehicles at the ground station")
+            gcs.settimeout(5)
+            assert peers[1] != peers[2]  # one address per vehicle
+            veh[0].sendto(b"junk", to_relay)  # malformed
+            veh[0].sendto(m[2].heartbeat_encode(2, 12, 0, 0, 0).pack(m[2]), to_relay)  # foreign
+            ps = g.param_set_encode(2, 1, b"FTA_GAIN", 0.5, 9).pack(g)
+            for a in peers.values():  # as QGroundControl: to every vehicle address
+                gcs.sendto(ps, a)
+            assert veh[1].recv(1000) == ps
+            gcs.sendto(b"\xfd\x09garbage", peers[1])  # malformed
+            gcs.sendto(g.param_set_encode(7, 1, b"FTA_GAIN", 0.5, 9).pack(g), peers[1])  # unknown
+            hb = g.heartbeat_encode(6, 8, 0, 0, 0).pack(g)
+            gcs.sendto(hb, peers[1])  # no target: to vehicle 1 only
+            assert veh[0].recv(1000) == hb
+            # the broadcast key, as a Zenoh-native ground station would use it
+            import zenoh
+
+            from bridge.mavlink_zenoh import _client_config
+            with zenoh.open(_client_config(router)) as z:
+                pub = z.declare_publisher(in_key("fta", 0, 0))
+                until(lambda: bool(pub.put(hb)) or relay.counts.to_vehicles >= 4, 5,
+                      "the broadcast at the relay")
+            assert veh[0].recv(1000) == hb and veh[1].recv(1000) == hb
+            until(lambda: br.counts.unknown_target == 1, 5, "the bridge's counts")
+    finally:
+        for s in (*veh, gcs):
+            s.close()
+    assert br.stats() | {"to_gcs": 0} == {
+        "vehicles": ["0/1", "0/2"], "to_gcs": 0, "to_vehicles": 2, "malformed": 1,
+        "unknown_target": 1, "other_vehicle": 1, "bad_keys": 0}
+    rs = relay.stats()
+    assert (rs["malformed"], rs["foreign"]) == (1, 1) and rs["to_vehicles"] >= 4
+    assert br.counts.to_gcs == relay.counts.to_zenoh >= 2
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["gcs-bridge", "--router", "tcp/127.0.0.1:99999"], "port 99999; allowed range [1, 65535]"),
+    (["gcs-bridge", "--router", "udp/127.0.0.1:7447"], "expected 'tcp/127.0.0.1:PORT'"),
+    (["gcs-bridge", "--router", "tcp/127.0.0.1:7447", "--gcs-port", "70000"],
+     "--gcs-port = '70000'; allowed: an integer in [1, 65535]"),
+    (["gcs-bridge", "--router", "tcp/127.0.0.1:7447", "--fleet", "a/b"], "--fleet = 'a/b'"),
+    (["fleet", "--gcs", "zenoh"], "--gcs = 'zenoh' is not allowed; allowed: udp, or zenoh with "
+     "--transport zenoh"),
+    (["fleet", "--gcs", "zenoh", "--transport", "zenoh"], "zenoh with --zenoh-mode router"),
+])
+def test_bad_input_is_refused_before_anything_starts(args: list[str], needle: str,
+                                                     capsys: pytest.CaptureFixture[str]) -> None:
+    from fta_hil.cli import main as cli
+
+    with contextlib.suppress(SystemExit):
+        assert cli(args) == 2
+    err = capsys.readouterr().err
+    assert needle in err and "Traceback" not in err
+
+
+def test_spec_gcs_field() -> None:
+    from dataclasses import replace
+
+    from fta_hil.core.scenarios import build_scenario
+    from fta_hil.errors import ConfigError
+    from fta_hil.fleet.gcs_zenoh import start_relay
+    from fta_hil.fleet.spec import PortPlan, spec_from_scenario
+
+    spec = spec_from_scenario(build_scenario("paper-global"), duration=0.1, ports=PortPlan())
+    assert spec.gcs == "udp" and start_relay(spec, [0], None) == (None, spec)  # nothing opened
+    with pytest.raises(ConfigError, match=r"gcs = 'tcp' is not allowed; allowed: udp \| zenoh"):
+        replace(spec, gcs="tcp")
+    with pytest.raises(ConfigError, match=r"transport = 'loopback'"):
+        replace(spec, gcs="zenoh")
+    z = replace(spec, transport="zenoh", gcs="zenoh")
+    assert FleetSpec.from_json(z.to_json()).gcs == "zenoh"
+    with pytest.raises(Exception, match="needs a Zenoh router"):
+        start_relay(z, [0], None)
