@@ -231,8 +231,8 @@ class GcsRelay:
                         data = sock.recv(MAX_DATAGRAM)
                     except (BlockingIOError, InterruptedError):
                         break
-                    except OSError:
-                        continue
+                    except OSError:  # ICMP port unreachable from an earlier send (reported
+                        break  # once); the rest waits for the next select
                     sysid = frame_sysid(data)
                     if sysid is None:
                         c.malformed += 1
@@ -428,7 +428,7 @@ class GcsBridge:
                 except (BlockingIOError, InterruptedError):
                     break
                 except OSError:  # ICMP port unreachable from an earlier send: no GCS yet
-                    continue
+                    break  # (reported once); the rest waits for the next select
                 self._route(key, data)
 
     def _run(self) -> None:
