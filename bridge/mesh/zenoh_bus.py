@@ -302,6 +302,12 @@ class ZenohBus(NeighbourBus):
         cc = config.congestion
         self._cc = zenoh.CongestionControl.BLOCK if cc == "block" else zenoh.CongestionControl.DROP
 
+    @property
+    def session(self) -> zenoh.Session:
+        """The bus's Zenoh session (for other keys of the fleet on the same links, e.g. the
+        start agreement of :mod:`bridge.mesh.zenoh_sync`; closed with the bus)."""
+        return self._session
+
     def _attach_hook(self, agent: int, neighbours: tuple[int, ...]) -> None:
         s = self._session
         try:

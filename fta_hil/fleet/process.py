@@ -131,6 +131,15 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--traj", type=Path, help="real time: write the trajectory here row by row")
     ap.add_argument("--signing-key", type=Path, metavar="FILE",
                     help="MAVLink 2 signing key file (overrides the spec's signing_key_file)")
+    # real time without the launcher: the start agreed over the mesh (fta_hil.fleet.sync)
+    ap.add_argument("--sync-start", action="store_true",
+                    help="real time: agree on the start with the other processes over Zenoh")
+    ap.add_argument("--quorum", type=int, help="--sync-start: agents joined before the start "
+                    "is agreed (default: all of the spec's)")
+    ap.add_argument("--sync-lead", type=float, default=0.5,
+                    help="--sync-start: the start lies this far after its proposal (s)")
+    ap.add_argument("--join-timeout", type=float, default=60.0,
+                    help="--sync-start: how long to wait for the quorum (s)")
     return ap
 
 
@@ -167,7 +176,7 @@ def _get_ready(w: LockstepWorker | RealtimeWorker, bus: NeighbourBus, spec: Flee
 
 
 def _run_and_save(w: LockstepWorker | RealtimeWorker, spec: FleetSpec, ids: list[int], result: Path,
-                  t0: float) -> None:
+                  t0: float, sync: Any = None) -> None:
     """Run the worker; write its trajectory, statistics and (real time) timing to ``result``
     (``t0``: ``perf_counter`` when the bus was open, for the set-up time)."""
     t_run = time.perf_counter()
@@ -208,6 +217,10 @@ def _run_and_save(w: LockstepWorker | RealtimeWorker, spec: FleetSpec, ids: list
         stats["timing"] = w.timing()
         stats["liveliness"] = w.liveliness
         stats["start_at"] = w.start_at
+        if sync is not None:  # the start agreed over the mesh, the clock offset, late joiners
+            from fta_hil.fleet.sync import sync_report
+
+            stats["sync"] = sync_report(sync, w)
         arrays = _per_tick(w)
         # the raw samples behind the timing statistics (for the plots)
         arrays["latency"] = np.asarray(w.latency, dtype=np.float64)
@@ -223,6 +236,25 @@ def _run_and_save(w: LockstepWorker | RealtimeWorker, spec: FleetSpec, ids: list
     stats["ticks_done"] = spec.steps
     arrays.update(q=w.q, omega=w.omega, stats=json.dumps(stats, default=str))
     np.savez(result, **arrays)
+
+
+def _run_synced(w: LockstepWorker | RealtimeWorker, bus: NeighbourBus, spec: FleetSpec,
+                ids: list[int], a: argparse.Namespace, t0: float) -> None:
+    """Real time, started by hand: the start agreed with the other processes over the mesh
+    (:mod:`fta_hil.fleet.sync`), then the run; the agreement stays up to answer late joiners."""
+    from fta_hil.fleet.sync import StartSync
+
+    if not isinstance(w, RealtimeWorker):
+        raise FtaHilError(f"--sync-start: mode = {spec.mode!r}; allowed: realtime (lockstep "
+                          "needs no agreed start)")
+    sync = StartSync(spec, ids, bus, quorum=spec.n if a.quorum is None else a.quorum,
+                     lead=a.sync_lead, timeout=a.join_timeout)
+    try:
+        _prefault(w)
+        sync.agree(w, bus)
+        _run_and_save(w, spec, ids, a.result, t0, sync)
+    finally:
+        sync.close()
 
 
 class _StoppedError(FleetError):
@@ -244,8 +276,11 @@ def _serve(a: argparse.Namespace) -> None:
     t0 = time.perf_counter()
     try:
         with _new_worker(spec, ids, bus, a) as w:
-            _get_ready(w, bus, spec, a)
-            _run_and_save(w, spec, ids, a.result, t0)
+            if a.sync_start:
+                _run_synced(w, bus, spec, ids, a, t0)
+            else:
+                _get_ready(w, bus, spec, a)
+                _run_and_save(w, spec, ids, a.result, t0)
     finally:
         bus.close()
 
