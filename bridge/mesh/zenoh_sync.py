@@ -200,7 +200,8 @@ class StartAgreement:
         self._start: Start | None = None
         self.members = _Members()
         self.offset: Offset | None = None
-        self.late = False
+        #: the start was agreed before this member asked (it joined an agreed fleet)
+        self.joined_agreed = False
         self.joined_at_start: tuple[int, ...] = ()
         self._declared: list[Any] = []
         try:
@@ -300,7 +301,7 @@ class StartAgreement:
                               "0 <= settle < lead (s)")
         st = self._ask_start(timeout=0.5)
         if st is not None:  # the fleet has agreed already: join it
-            self.late = True
+            self.joined_agreed = True
             self._pump_members()
             self.joined_at_start = st.agents
             self._adopt(st, rounds)

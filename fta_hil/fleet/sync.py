@@ -102,7 +102,7 @@ class StartSync:
         tick = max(0, math.ceil((time.monotonic() - self.start_at) / h))
         print(f"sync: start agreed: proposer agent {st.proposer}, {len(st.agents)} of "
               f"{self.spec.n} agents joined (quorum {st.quorum}); "
-              + (f"joining late, at about tick {tick}; " if ag.late else "")
+              + (f"joining late, at about tick {tick}; " if tick > 0 else "")
               + f"clock offset {off.offset:+.6f} s to agent {off.reference}'s, round trip "
               f"{off.round_trip:.6f} s ({off.samples} samples)", flush=True)
         return self.start_at
@@ -133,7 +133,9 @@ def sync_report(s: StartSync, w: RealtimeWorker) -> dict[str, Any]:
             }
         neighbours[str(a.i)] = per
     out: dict[str, Any] = {
-        "member": ag.member, "quorum": s.quorum, "late": ag.late,
+        "member": ag.member, "quorum": s.quorum,
+        # asked for the start and got one agreed before; came up after tick 0 (first_tick > 0)
+        "joined_agreed": ag.joined_agreed, "late": w.first_tick > 0,
         "proposer": None if st is None else st.proposer,
         "agents_at_start": sorted(joined),
         "t0_fleet_clock_s": None if st is None else st.t0,

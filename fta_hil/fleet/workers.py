@@ -741,12 +741,12 @@ class RealtimeWorker(_Worker):
             "jitter_max_s": float(np.max(jit)),
             "busy_p50_s": float(np.percentile(busy, 50)),
             "busy_p99_s": float(np.percentile(busy, 99)),
-            "latency_p50_s": float(np.nanpercentile(lat, 50)),
-            "latency_p99_s": float(np.nanpercentile(lat, 99)),
+            "latency_p50_s": _nan_percentile(lat, 50),
+            "latency_p99_s": _nan_percentile(lat, 99),
             "latency_samples": float(self.n_latency),
             # external controllers (NaN without one): samples sent to a ready vehicle, answered
-            "external_latency_p50_s": float(np.nanpercentile(ext, 50)),
-            "external_latency_p99_s": float(np.nanpercentile(ext, 99)),
+            "external_latency_p50_s": _nan_percentile(ext, 50),
+            "external_latency_p99_s": _nan_percentile(ext, 99),
             "external_latency_samples": float(self.n_ext_latency),
             "external_samples": float(self.external_samples),
             "mesh_rx_mean_s": self.t_mesh_rx / max(1, ran),
@@ -755,6 +755,12 @@ class RealtimeWorker(_Worker):
             "controllers_mean_s": self.t_phases[1] / max(1, ran),
             "setpoints_mean_s": self.t_phases[2] / max(1, ran),
         }
+
+
+def _nan_percentile(a: Array, p: float) -> float:
+    """``np.nanpercentile`` (NaN for no sample, without numpy's "All-NaN slice" warning, which
+    a process started by hand would print)."""
+    return math.nan if bool(np.all(np.isnan(a))) else float(np.nanpercentile(a, p))
 
 
 def vehicle_counts(agents: Sequence[Agent]) -> list[dict[str, Any]]:
