@@ -104,7 +104,8 @@ class StartSync:
               f"{self.spec.n} agents joined (quorum {st.quorum}); "
               + (f"joining late, at about tick {tick}; " if tick > 0 else "")
               + f"clock offset {off.offset:+.6f} s to agent {off.reference}'s, round trip "
-              f"{off.round_trip:.6f} s ({off.samples} samples)", flush=True)
+              f"{off.round_trip:.6f} s ({off.samples} samples); tick 0 at monotonic "
+              f"{self.start_at:.6f} s of this host", flush=True)
         return self.start_at
 
     def close(self) -> None:
