@@ -4,9 +4,10 @@ offsets between them, measured over Zenoh (NTP-style ping-pong).
 Keys (``<fleet>`` as in :mod:`bridge.mesh.zenoh_bus`; a *member* is one process, named by the
 lowest agent id it serves, ``<m>`` in decimal):
 
-* ``fta/<fleet>/sync/member/<m>/<a>_<b>_...`` -- the member's liveliness token; the last chunk
-  lists the agents it serves (so a member counts for its agents in a quorum). Withdrawn when
-  its session closes or its process dies.
+* ``fta/<fleet>/sync/member/<m>/<agents>`` -- the member's liveliness token; the last chunk
+  lists the agents it serves as ``_``-separated ``A`` or ``A-B`` ranges (``0-3_7``), so a
+  member counts for its agents in a quorum. Withdrawn when its session closes or its process
+  dies.
 * ``fta/<fleet>/sync/start`` -- proposals (puts) and a queryable on every member that has
   adopted a start: a member that joins late asks it for the start already agreed.
 * ``fta/<fleet>/sync/clock/<m>`` -- a queryable answering a ping with the member's *fleet
@@ -20,13 +21,17 @@ agreement, on each member (:meth:`StartAgreement.agree`):
    has started already (or is about to): adopt it (a late joiner);
 2. otherwise wait until the members alive serve at least ``quorum`` agents; the member with the
    lowest id among them proposes ``t0 = now + lead`` on its own clock (which becomes the fleet
-   clock) and puts it on ``sync/start``; the others wait for that put;
+   clock) and puts it on ``sync/start``; the others wait for that put (so the proposer's
+   quorum is the one that counts);
 3. each member except the proposer measures its offset to the proposer's clock
    (:func:`measure_offset`: ``rounds`` ping-pongs, the sample of lowest round trip kept) and
    converts ``t0`` to its own clock: ``t0_local = t0 - offset``;
 4. until ``settle`` s before ``t0`` a member keeps listening: a proposal from a lower member
    id (two members that both thought they were the lowest, their tokens crossing in flight)
    replaces the one adopted, on every member alike.
+
+Every proposal carries the fleet's ``digest`` (the caller's fingerprint of what must be the
+same everywhere: the spec): a member with another one refuses the start, naming both.
 
 A late joiner gets ``t0`` in the past: its caller starts at the next tick boundary of the grid
 ``t0 + k h``, as a restarted agent does.
@@ -58,14 +63,40 @@ import zenoh
 from bridge.mesh.base import ConfigError, MeshError, check_int
 from bridge.mesh.zenoh_bus import check_fleet
 
-__all__ = ["ClockSample", "Offset", "Start", "StartAgreement", "best_offset", "measure_offset",
-           "ntp_sample"]
+__all__ = ["ClockSample", "Offset", "Start", "StartAgreement", "agents_chunk", "best_offset",
+           "measure_offset", "ntp_sample", "parse_agents_chunk"]
 
 Clock = Callable[[], float]
 
 
 def _key(fleet: str, *chunks: object) -> str:
     return "/".join(("fta", fleet, "sync", *(str(c) for c in chunks)))
+
+
+def agents_chunk(agents: Sequence[int]) -> str:
+    """``[0, 1, 2, 3, 7]`` -> ``"0-3_7"`` (sorted, runs as ranges): one key chunk."""
+    out: list[str] = []
+    ids = sorted(set(agents))
+    k = 0
+    while k < len(ids):
+        j = k
+        while j + 1 < len(ids) and ids[j + 1] == ids[j] + 1:
+            j += 1
+        out.append(str(ids[k]) if j == k else f"{ids[k]}-{ids[j]}")
+        k = j + 1
+    return "_".join(out)
+
+
+def parse_agents_chunk(chunk: str) -> tuple[int, ...]:
+    """The inverse of :func:`agents_chunk`; :class:`ValueError` if malformed."""
+    ids: list[int] = []
+    for part in chunk.split("_"):
+        lo, _, hi = part.partition("-")
+        a, b = int(lo), int(hi or lo)
+        if not 0 <= a <= b or b - a > 1 << 16:
+            raise ValueError(chunk)
+        ids.extend(range(a, b + 1))
+    return tuple(ids)
 
 
 @dataclass(frozen=True)
@@ -119,7 +150,9 @@ def measure_offset(session: zenoh.Session, fleet: str, reference: int, clock: Cl
     for _ in range(rounds):
         t1 = clock()
         try:
+            # no consolidation: the answer is handed over as it arrives (t4 at once)
             replies = session.get(key, payload=json.dumps({"t1": t1}), timeout=timeout,
+                                  consolidation=zenoh.ConsolidationMode.NONE,
                                   allowed_destination=zenoh.Locality.REMOTE)
             for reply in replies:
                 t4 = clock()
@@ -143,10 +176,11 @@ class Start:
     proposer: int
     agents: tuple[int, ...]
     quorum: int
+    digest: str = ""
 
     def to_json(self) -> str:
         return json.dumps({"t0": self.t0, "proposer": self.proposer, "agents": list(self.agents),
-                           "quorum": self.quorum})
+                           "quorum": self.quorum, "digest": self.digest})
 
     @classmethod
     def from_json(cls, data: bytes | str) -> Start:
@@ -154,7 +188,8 @@ class Start:
         t0 = float(d["t0"])
         if not math.isfinite(t0):
             raise ValueError(f"t0 = {t0!r}")
-        return cls(t0, int(d["proposer"]), tuple(int(a) for a in d["agents"]), int(d["quorum"]))
+        return cls(t0, int(d["proposer"]), tuple(int(a) for a in d["agents"]), int(d["quorum"]),
+                   str(d.get("digest", "")))
 
 
 @dataclass
@@ -167,7 +202,7 @@ class _Members:
         parts = key.split("/")
         try:
             m = int(parts[-2])
-            agents = tuple(int(a) for a in parts[-1].split("_"))
+            agents = parse_agents_chunk(parts[-1])
         except (IndexError, ValueError):
             return  # not one of ours
         if present:
@@ -183,16 +218,18 @@ class StartAgreement:
     """This process's part in the start agreement (see the module docstring), on ``session``
     (an open Zenoh session: the mesh bus's). ``agents``: the agents it serves (its member id is
     the lowest); ``clock``: this process's clock (s; ``time.monotonic`` unless a test shifts
-    it). :meth:`close` withdraws everything it declared (the session stays open)."""
+    it); ``digest``: what every member's must equal (see the module docstring). :meth:`close`
+    withdraws everything it declared (the session stays open)."""
 
     def __init__(self, session: zenoh.Session, fleet: str, agents: Sequence[int], *,
-                 clock: Clock = time.monotonic) -> None:
+                 clock: Clock = time.monotonic, digest: str = "") -> None:
         self.fleet = check_fleet(fleet)
         if not agents:
             raise ConfigError("agents = (): a member serves at least one agent")
         self.agents = tuple(sorted(int(a) for a in agents))
         self.member = self.agents[0]
         self.clock = clock
+        self.digest = digest
         self._session = session
         self._lock = threading.Lock()
         #: once a start is adopted: this member's fleet-clock offset (fleet minus own clock)
@@ -215,7 +252,7 @@ class StartAgreement:
                                                       self._on_ping))
             self._declared.append(s.declare_queryable(_key(fleet, "start"), self._on_start_query))
             self._declared.append(s.liveliness().declare_token(
-                _key(fleet, "member", self.member, "_".join(str(a) for a in self.agents))))
+                _key(fleet, "member", self.member, agents_chunk(self.agents))))
         except zenoh.ZError as exc:
             self.close()
             raise MeshError(f"cannot declare the start agreement's keys on Zenoh: {exc}") from exc
@@ -254,7 +291,10 @@ class StartAgreement:
 
     def _ask_start(self, timeout: float) -> Start | None:
         try:
+            # every member that has a start may answer; the first answer will do
             for reply in self._session.get(_key(self.fleet, "start"), timeout=timeout,
+                                           target=zenoh.QueryTarget.ALL,
+                                           consolidation=zenoh.ConsolidationMode.NONE,
                                            allowed_destination=zenoh.Locality.REMOTE):
                 ok = reply.ok
                 if ok is not None:
@@ -266,6 +306,10 @@ class StartAgreement:
     def _adopt(self, st: Start, rounds: int) -> None:
         """Take ``st``: this member's offset to the fleet clock measured (the proposer's, or,
         if it is gone, any synchronised member's), then served."""
+        if st.digest != self.digest:
+            raise MeshError(f"the start proposed by member {st.proposer} is for another fleet: "
+                            f"digest {st.digest!r}, this member's {self.digest!r} (the same "
+                            "spec on every process?)")
         off: Offset | None = None
         refs: list[int] = []
         if st.proposer == self.member:
@@ -307,6 +351,7 @@ class StartAgreement:
             self._adopt(st, rounds)
             return st
         deadline = time.monotonic() + timeout
+        ask_again = time.monotonic() + 0.5
         chosen: Start | None = None
         while chosen is None:
             self._pump_members()
@@ -315,9 +360,20 @@ class StartAgreement:
                 chosen = min(props, key=lambda p: p.proposer)
                 break
             joined = self.members.agents() | set(self.agents)
+            if len(joined) >= quorum and time.monotonic() > ask_again:
+                # the quorum is there but no proposal came: one may have gone out before this
+                # member's subscriber was declared (and its question missed it): ask again
+                ask_again = time.monotonic() + 0.5
+                st = self._ask_start(timeout=0.5)
+                if st is not None:
+                    self.joined_agreed = True
+                    self.joined_at_start = st.agents
+                    self._adopt(st, rounds)
+                    return st
             if len(joined) >= quorum and self.member == min(self.members.alive.keys()
                                                             | {self.member}):
-                chosen = Start(self.clock() + lead, self.member, tuple(sorted(joined)), quorum)
+                chosen = Start(self.clock() + lead, self.member, tuple(sorted(joined)), quorum,
+                               self.digest)
                 with self._lock:  # served at once: a member joining now gets this start
                     self._start = chosen
                     self._offset = 0.0

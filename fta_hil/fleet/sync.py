@@ -56,6 +56,16 @@ def check_quorum(quorum: object, spec: FleetSpec, field: str = "--quorum") -> in
     return quorum
 
 
+def spec_digest(spec: FleetSpec) -> str:
+    """A fingerprint of the spec every process of one fleet must share (the signing key's
+    path apart: each host names its own copy)."""
+    import hashlib
+    from dataclasses import replace
+
+    text = replace(spec, signing_key_file=None).to_json()
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
 class StartSync:
     """The start agreement of one worker process, open for the whole run (its queryables
     answer late joiners' questions and clock pings); :meth:`close` before the bus closes."""
@@ -77,7 +87,8 @@ class StartSync:
         self.fake_offset = clock_offset_from_env()
         fake = self.fake_offset
         self.agreement = StartAgreement(session, spec.fleet, ids,
-                                        clock=lambda: time.monotonic() + fake)
+                                        clock=lambda: time.monotonic() + fake,
+                                        digest=spec_digest(spec))
         self.start_at: float | None = None
 
     def agree(self, w: RealtimeWorker, bus: Any) -> float:

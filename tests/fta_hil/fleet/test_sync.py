@@ -172,3 +172,47 @@ def test_a_late_joiner_starts_on_the_agreed_grid(tmp_path: Path) -> None:
     seen = sync[1]["neighbours"]["1"]["2"]
     assert not seen["joined_at_start"] and 0 < seen["first_seen_tick"] <= first, seen
     assert sync[1]["neighbours"]["1"]["0"]["joined_at_start"]
+
+
+def test_agreement_in_process_late_joiner_digest_and_timeout() -> None:
+    """The agreement on three sessions of one router: a member alone proposes (quorum 1), one
+    of another spec is refused by name, one joining later with a clock 1 s behind measures
+    +1 s and gets the same t0; a quorum that never comes times out naming who joined."""
+    import time
+
+    import zenoh
+
+    from bridge.mesh.base import MeshError
+    from bridge.mesh.zenoh_bus import ZenohConfig, run_router
+    from bridge.mesh.zenoh_sync import StartAgreement, agents_chunk, parse_agents_chunk
+
+    assert agents_chunk([7, 0, 1, 2, 3]) == "0-3_7"
+    assert parse_agents_chunk("0-3_7") == (0, 1, 2, 3, 7)
+    port = free_tcp_port()
+    with run_router(f"tcp/127.0.0.1:{port}"), contextlib.ExitStack() as stack:
+        sessions = []
+        for _ in range(3):
+            s = zenoh.open(ZenohConfig.client(port).to_zenoh())
+            stack.callback(s.close)
+            sessions.append(s)
+        a = StartAgreement(sessions[0], "t", [0], digest="x")
+        stack.callback(a.close)
+        st = a.agree(1, lead=0.3, settle=0.1, timeout=5.0)
+        assert st.proposer == 0 and st.agents == (0,) and a.offset is not None
+        assert a.offset.samples == 0 and a.start_local == st.t0
+        b = StartAgreement(sessions[1], "t", [1, 2], digest="y")
+        stack.callback(b.close)
+        with pytest.raises(MeshError, match=r"digest 'x', this member's 'y'"):
+            b.agree(3, timeout=5.0)
+        c = StartAgreement(sessions[2], "t", [3], digest="x",
+                           clock=lambda: time.monotonic() - 1.0)
+        stack.callback(c.close)
+        st_c = c.agree(3, timeout=5.0)
+        assert st_c == st and c.joined_agreed and c.offset is not None
+        assert abs(c.offset.offset - 1.0) < 2e-3 and c.offset.round_trip > 0
+        assert abs((c.start_local + 1.0) - a.start_local) < 2e-3
+        d = StartAgreement(sessions[1], "u", [5])
+        stack.callback(d.close)
+        with pytest.raises(MeshError, match=r"1 agents joined within 0.2 s \(agents \[5\]\); "
+                                            r"quorum = 2"):
+            d.agree(2, timeout=0.2)
