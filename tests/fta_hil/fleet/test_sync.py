@@ -6,10 +6,8 @@ from __future__ import annotations
 import contextlib
 import json
 import os
-import re
 import subprocess
 import sys
-import time
 from pathlib import Path
 from typing import Any
 
@@ -19,9 +17,26 @@ import pytest
 from bridge.mesh.zenoh_sync import ClockSample, best_offset, ntp_sample
 from fta_hil.errors import ConfigError
 from fta_hil.fleet.sync import CLOCK_OFFSET_ENV, clock_offset_from_env
-from tests.helpers import ROOT, free_fleet_ports, free_tcp_port, reaped, until
+from tests.helpers import ROOT, free_fleet_ports, free_tcp_port, reaped
 
 CLI = [sys.executable, "-m", "fta_hil.cli"]
+
+#: ``python -c _LATE LOG ARGS...``: load what an agent needs, wait until the log file LOG says
+#: when tick 0 is, then 50 ms more, then run ``fta-hil ARGS...``
+_LATE = """
+import re, sys, time
+from pathlib import Path
+import numpy, zenoh
+import fta_hil.cli, fta_hil.cli.agent, fta_hil.fleet.process, fta_hil.fleet.sync
+import bridge.mesh.zenoh_bus, bridge.mesh.zenoh_sync
+deadline = time.monotonic() + 60
+while (m := re.search(r"tick 0 at monotonic ([0-9.]+) s", Path(sys.argv[1]).read_text())) is None:
+    if time.monotonic() > deadline:
+        sys.exit("no start announced")
+    time.sleep(0.005)
+time.sleep(max(0.0, float(m.group(1)) + 0.05 - time.monotonic()))
+sys.exit(fta_hil.cli.main(sys.argv[2:]))
+"""
 
 
 def test_ntp_sample_and_the_lowest_round_trip() -> None:
@@ -98,8 +113,13 @@ class _Hosts:
         self.stack.enter_context(reaped(p))
         return p
 
-    def agent(self, i: int, spec: Path, *extra: str, env: dict[str, str] | None = None) -> None:
-        self.agents[i] = self._start([*CLI, "agent", "--spec", str(spec), "--agents", str(i),
+    def agent(self, i: int, spec: Path, *extra: str, env: dict[str, str] | None = None,
+              after: Path | None = None) -> None:
+        """`fta-hil agent` for agent ``i``; with ``after``, its modules are loaded at once but
+        it runs only 50 ms after the tick 0 that log file announces (a late joiner whose late
+        start does not hang on how long its imports take)."""
+        cmd = [*CLI] if after is None else [sys.executable, "-c", _LATE, str(after)]
+        self.agents[i] = self._start([*cmd, "agent", "--spec", str(spec), "--agents", str(i),
                                       "--router", self.router_ep, "--out", str(self.tmp / "out"),
                                       *extra], f"agent{i}", env=env)
 
@@ -147,15 +167,9 @@ def test_a_late_joiner_starts_on_the_agreed_grid(tmp_path: Path) -> None:
     spec = _spec(tmp_path, 2.0)
     with contextlib.ExitStack() as stack:
         h = _Hosts(tmp_path, stack)
+        h.agent(2, spec, "--quorum", "2", after=tmp_path / "agent0.log")
         h.agent(0, spec, "--quorum", "2")
         h.agent(1, spec, "--quorum", "2")
-        until(lambda: "start agreed" in h.log(0) and "start agreed" in h.log(1), timeout=60,
-              what="agents 0 and 1 to agree on the start")
-        m = re.search(r"tick 0 at monotonic ([0-9.]+) s", h.log(0))
-        assert m is not None, h.log(0)
-        until(lambda: time.monotonic() > float(m.group(1)) + 0.05, timeout=10,
-              what="the fleet's tick 5")  # the fleet runs: agent 2 comes late for sure
-        h.agent(2, spec, "--quorum", "2")
         res = h.results()
     sync = {i: st["sync"] for i, (_, st) in res.items()}
     assert all(s["agents_at_start"] == [0, 1] and s["proposer"] == 0 for s in sync.values())
