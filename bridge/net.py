@@ -1,7 +1,18 @@
-"""Loopback-only UDP endpoints.
+"""UDP endpoints: loopback by default, any explicit unicast address on request.
 
-Every socket this project opens binds and sends to the loopback interface (127.0.0.0/8 or ::1);
-anything else is refused here, before a socket exists, with the field and value named.
+Every default of this project binds and sends on the loopback interface (127.0.0.0/8 or
+``::1``). A user may name another unicast address explicitly (a ground station on another
+host): :func:`check_host` accepts it and refuses, before a socket exists and with the field and
+value named, what is never a place to send a vehicle's frames: multicast (224.0.0.0/4,
+ff00::/8), the limited broadcast 255.255.255.255, the unspecified address as a destination
+(0.0.0.0 / ``::``, allowed as a local bind only), and text that is not an IP literal.
+A subnet-directed broadcast (e.g. 192.0.2.255 on a /24) cannot be told apart from a unicast
+address without the interface's netmask; the kernel refuses to send to one anyway, since no
+socket here sets ``SO_BROADCAST`` (``EACCES``).
+
+Host names are refused (``localhost`` excepted: 127.0.0.1): checking one would need a name
+lookup, possibly off this machine, and what the lookup returns can change between the check
+and the connect; an IP literal is what is checked, printed, recorded and used.
 """
 
 from __future__ import annotations
@@ -11,11 +22,46 @@ import ipaddress
 import socket
 from dataclasses import dataclass
 
-__all__ = ["Endpoint", "UdpLink", "free_udp_port", "require_loopback"]
+__all__ = ["Endpoint", "UdpLink", "check_host", "free_udp_port", "is_loopback",
+           "require_loopback"]
+
+_ALLOWED = ("an IPv4 or IPv6 literal (e.g. 127.0.0.1, ::1, 192.0.2.10, 2001:db8::1), unicast: "
+            "not multicast (224.0.0.0/4, ff00::/8), not broadcast (255.255.255.255)")
+
+
+def check_host(field: str, host: object, *, unspecified: bool = False) -> str:
+    """``host`` as an IP literal (``localhost`` -> ``127.0.0.1``) if it is a unicast address,
+    else ``ValueError`` naming ``field`` and the value. ``unspecified``: also accept 0.0.0.0 /
+    ``::`` (a local bind on every interface; never a destination)."""
+    if not isinstance(host, str):
+        raise ValueError(f"{field} = {host!r} is not allowed; allowed: {_ALLOWED}")
+    h = "127.0.0.1" if host == "localhost" else host
+    try:
+        ip = ipaddress.ip_address(h)
+    except ValueError:
+        raise ValueError(f"{field} = {host!r} is not an IP address; allowed: {_ALLOWED} "
+                         "(host names are not looked up)") from None
+    if ip.is_multicast:
+        raise ValueError(f"{field} = {host!r} is a multicast address; allowed: {_ALLOWED}")
+    if isinstance(ip, ipaddress.IPv4Address) and ip == ipaddress.IPv4Address("255.255.255.255"):
+        raise ValueError(f"{field} = {host!r} is the broadcast address; allowed: {_ALLOWED}")
+    if ip.is_unspecified and not unspecified:
+        raise ValueError(f"{field} = {host!r} is the unspecified address (nothing to send to); "
+                         f"allowed: {_ALLOWED}")
+    return h
+
+
+def is_loopback(host: str) -> bool:
+    """Whether ``host`` (an IP literal, or ``localhost``) is a loopback address."""
+    try:
+        return ipaddress.ip_address("127.0.0.1" if host == "localhost" else host).is_loopback
+    except ValueError:
+        return False
 
 
 def require_loopback(field: str, host: str) -> str:
-    """Return ``host`` if it is a loopback address, else raise ``ValueError`` naming ``field``."""
+    """Return ``host`` if it is a loopback address, else raise ``ValueError`` naming ``field``
+    (for what this project itself picks: free ports, tests)."""
     h = "127.0.0.1" if host == "localhost" else host
     try:
         ip = ipaddress.ip_address(h)
@@ -24,25 +70,28 @@ def require_loopback(field: str, host: str) -> str:
                          "(loopback only)") from None
     if not ip.is_loopback:
         raise ValueError(f"{field} = {host!r} is not a loopback address; allowed: 127.0.0.0/8 or "
-                         "::1 (this project never binds or sends anywhere else)")
+                         "::1")
     return h
 
 
 @dataclass(frozen=True)
 class Endpoint:
-    """A validated loopback ``host:port``."""
+    """A validated ``host:port``: ``host`` an IP literal, unicast or (a local bind only) the
+    unspecified address; see :func:`check_host`. Constructing one opens nothing."""
 
     host: str
     port: int
 
     def __post_init__(self) -> None:
-        require_loopback("host", self.host)
+        object.__setattr__(self, "host", check_host("host", self.host, unspecified=True))
         if isinstance(self.port, bool) or not isinstance(self.port, int) or not 0 <= self.port <= 65535:
             raise ValueError(f"port = {self.port!r}; allowed: integer in [0, 65535]")
 
     @classmethod
-    def parse(cls, text: str, *, field: str = "endpoint") -> Endpoint:
-        """``"127.0.0.1:14550"`` or ``"[::1]:14550"``."""
+    def parse(cls, text: str, *, field: str = "endpoint", remote: bool = True) -> Endpoint:
+        """``"127.0.0.1:14550"``, ``"[::1]:14550"``, ``"192.0.2.10:14550"`` or
+        ``"[2001:db8::1]:14550"``; ``remote``: a destination (the unspecified address is
+        refused)."""
         t = text.strip()
         if t.startswith("["):
             host, _, rest = t[1:].partition("]")
@@ -52,9 +101,15 @@ class Endpoint:
         try:
             port = int(port_s)
         except ValueError:
-            raise ValueError(f"{field} = {text!r}; allowed: HOST:PORT with a loopback HOST") from None
-        require_loopback(field, host)
-        return cls(host, port)
+            raise ValueError(f"{field} = {text!r}; allowed: HOST:PORT (IPv6 as [HOST]:PORT), "
+                             "PORT an integer in [1, 65535]") from None
+        if not 1 <= port <= 65535:
+            raise ValueError(f"{field} = {text!r}: port {port}; allowed: [1, 65535]")
+        return cls(check_host(field, host, unspecified=not remote), port)
+
+    @property
+    def is_loopback(self) -> bool:
+        return is_loopback(self.host)
 
     @property
     def family(self) -> int:
@@ -78,6 +133,8 @@ class UdpLink:
     None, to whoever last sent to it (the way a ground station answers a vehicle)."""
 
     def __init__(self, local: Endpoint, remote: Endpoint | None = None) -> None:
+        if remote is not None and ipaddress.ip_address(remote.host).is_unspecified:
+            raise ValueError(f"remote = {remote}: the unspecified address is nothing to send to")
         if remote is not None and remote.family != local.family:
             raise ValueError(f"remote = {remote} and local = {local} are of different IP families")
         self.local = local
@@ -141,7 +198,7 @@ class UdpLink:
             except OSError:  # ICMP port unreachable surfaced on a later recv
                 continue
             if self.remote is None:
-                self._peer = (addr[0], addr[1])  # bound to loopback: peers are loopback too
+                self._peer = (addr[0], addr[1])
             out.append(data)
             self.received += 1
         return out

@@ -449,7 +449,8 @@ def test_zenoh_configs_of_the_fleet_have_multicast_scouting_off(
         eps = (listen if isinstance(listen, list) else [listen]) + connect
         assert eps, what
         for ep in eps:
-            zenoh_bus.check_endpoint(ep, what)  # tcp/127.0.0.1:PORT or tcp/[::1]:PORT only
+            zenoh_bus.check_endpoint(ep, what)  # explicit tcp/HOST:PORT
+            assert zenoh_bus.is_loopback_endpoint(ep), (what, ep)  # and on loopback
         if _zenoh_json(cfg, "mode") == "client":
             assert listen == [], what  # Zenoh's default listen endpoint binds every interface
         else:

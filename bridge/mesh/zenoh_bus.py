@@ -22,7 +22,9 @@ A received sample that is not exactly this is dropped and counted, never raised:
 ``duplicate``, ``out_of_order`` (see :mod:`bridge.mesh.base`).
 
 Transport rules, all set by :class:`ZenohConfig` and not overridable: multicast scouting off,
-gossip off, explicit ``tcp/127.0.0.1:PORT`` or ``tcp/[::1]:PORT`` endpoints only (Zenoh's default
+gossip off, explicit ``tcp/HOST:PORT`` endpoints only, with IP literals (loopback,
+``tcp/127.0.0.1:PORT`` or ``tcp/[::1]:PORT``, by default and in every test; another unicast
+address when a user names it, never 0.0.0.0 / ``::``: :func:`check_endpoint`; Zenoh's default
 listen endpoint binds every interface, so listen endpoints are always written, possibly empty),
 a short link lease (default 500 ms, keep-alive every lease/4): a peer whose process dies is seen
 gone within milliseconds (its TCP connection closes), a frozen one only when its lease expires.
@@ -90,27 +92,61 @@ def alive_key(fleet: str, agent: int) -> str:
     return f"fta/{fleet}/agent/{agent}/alive"
 
 
+_EP_ALLOWED = ("'tcp/HOST:PORT', HOST an IPv4 literal or an IPv6 literal in brackets (e.g. "
+               "tcp/127.0.0.1:7447, tcp/[::1]:7447, tcp/192.0.2.10:7447, tcp/[2001:db8::1]:7447), "
+               "unicast (not multicast 224.0.0.0/4 or ff00::/8, not broadcast), PORT in "
+               "[1, 65535], no options")
+
+
 def check_endpoint(endpoint: object, field: str) -> str:
-    """Return ``endpoint`` if it is ``tcp/127.0.0.1:PORT`` or ``tcp/[::1]:PORT`` with
-    ``1 <= PORT <= 65535``; else raise :class:`ConfigError` naming ``field``."""
+    """Return ``endpoint`` if it is ``tcp/HOST:PORT`` with an IP literal ``HOST`` (IPv6 in
+    brackets) that is unicast, and ``1 <= PORT <= 65535``; else raise :class:`ConfigError`
+    naming ``field`` and the value. Loopback is the default everywhere; another address is
+    accepted because a user named it (:func:`is_loopback_endpoint` tells them apart). The
+    unspecified address (``tcp/0.0.0.0:PORT``, ``tcp/[::]:PORT``) is refused to listen on too:
+    it binds every interface, and endpoints stay explicit (name the interface's address). Host
+    names are refused: no name is looked up (see :mod:`bridge.net`)."""
     if not isinstance(endpoint, str):
-        raise ConfigError(f"{field} = {endpoint!r}: expected a string 'tcp/127.0.0.1:PORT'")
+        raise ConfigError(f"{field} = {endpoint!r}: expected a string {_EP_ALLOWED}")
     m = _ENDPOINT_RE.match(endpoint)
     if m is None:
-        raise ConfigError(f"{field} = {endpoint!r}: expected 'tcp/127.0.0.1:PORT' or "
-                          "'tcp/[::1]:PORT' (literal loopback address, no options)")
+        raise ConfigError(f"{field} = {endpoint!r}: expected {_EP_ALLOWED}")
     host = m.group("v4") if m.group("v4") is not None else m.group("v6")
     try:
         addr = ipaddress.ip_address(host)
     except ValueError as exc:
-        raise ConfigError(f"{field} = {endpoint!r}: {host!r} is not an IP address") from exc
-    if addr not in (ipaddress.ip_address("127.0.0.1"), ipaddress.ip_address("::1")):
-        raise ConfigError(f"{field} = {endpoint!r}: address {host} is not loopback; "
-                          "allowed: 127.0.0.1 or [::1] only")
+        raise ConfigError(f"{field} = {endpoint!r}: {host!r} is not an IP address; "
+                          f"expected {_EP_ALLOWED}") from exc
+    if (m.group("v6") is not None) != (addr.version == 6):
+        raise ConfigError(f"{field} = {endpoint!r}: an IPv6 address goes in brackets, an IPv4 "
+                          f"one without; expected {_EP_ALLOWED}")
+    if addr.is_multicast:
+        raise ConfigError(f"{field} = {endpoint!r}: {host} is a multicast address; "
+                          f"expected {_EP_ALLOWED}")
+    if addr == ipaddress.ip_address("255.255.255.255"):
+        raise ConfigError(f"{field} = {endpoint!r}: {host} is the broadcast address; "
+                          f"expected {_EP_ALLOWED}")
+    if addr.is_unspecified:
+        raise ConfigError(f"{field} = {endpoint!r}: {host} is the unspecified address (every "
+                          "interface: name the interface's own address); "
+                          f"expected {_EP_ALLOWED}")
     port = int(m.group("port"))
     if not 1 <= port <= 65535:
         raise ConfigError(f"{field} = {endpoint!r}: port {port}; allowed range [1, 65535]")
     return endpoint
+
+
+def endpoint_host(endpoint: str) -> str:
+    """The address of a checked endpoint ``tcp/HOST:PORT`` (without brackets)."""
+    m = _ENDPOINT_RE.match(endpoint)
+    if m is None:
+        raise ConfigError(f"endpoint = {endpoint!r}: expected {_EP_ALLOWED}")
+    return str(m.group("v4") if m.group("v4") is not None else m.group("v6"))
+
+
+def is_loopback_endpoint(endpoint: str) -> bool:
+    """Whether a checked endpoint ``tcp/HOST:PORT`` is on loopback (127.0.0.0/8 or ``::1``)."""
+    return ipaddress.ip_address(endpoint_host(endpoint)).is_loopback
 
 
 def endpoint(port: int, host: str = "127.0.0.1") -> str:
@@ -156,7 +192,8 @@ class ZenohConfig:
         ``"peer"``: listen on ``listen`` and connect to the neighbours' sessions in ``connect``;
         ``"client"``: connect to a router (``connect``), listen on nothing.
     listen, connect
-        Endpoints ``tcp/127.0.0.1:PORT`` / ``tcp/[::1]:PORT``; nothing else is accepted.
+        Endpoints ``tcp/HOST:PORT`` (:func:`check_endpoint`): loopback by default, another
+        unicast address when named explicitly.
     lease_ms
         Link lease, ms: a silent (frozen) peer is dropped after this; in [50, 60000].
     keep_alive
@@ -412,7 +449,8 @@ class Router:
 def run_router(listen: str | Sequence[str], *, lease_ms: int = 500) -> Iterator[Router]:
     """Run a Zenoh router in this process for the duration of the ``with`` block.
 
-    ``listen``: one endpoint or several, each ``tcp/127.0.0.1:PORT`` / ``tcp/[::1]:PORT``.
+    ``listen``: one endpoint or several, each ``tcp/HOST:PORT`` (:func:`check_endpoint`;
+    loopback unless the caller names another address).
     Multicast scouting and gossip are off; clients connect to it explicitly
     (:meth:`ZenohConfig.client`).
     """
@@ -435,7 +473,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     import threading
 
     ap = argparse.ArgumentParser(prog="python -m bridge.mesh.zenoh_bus",
-                                 description="Zenoh router for the fleet mesh (loopback only).")
+                                 description="Zenoh router for the fleet mesh (explicit "
+                                 "endpoints; multicast scouting off).")
     sub = ap.add_subparsers(dest="command", required=True)
     rp = sub.add_parser("router", help="run a router until SIGINT/SIGTERM")
     rp.add_argument("--listen", action="append", required=True,
@@ -470,6 +509,8 @@ __all__ = [
     "alive_key",
     "check_endpoint",
     "check_fleet",
+    "endpoint_host",
+    "is_loopback_endpoint",
     "decode_state",
     "encode_state",
     "endpoint",

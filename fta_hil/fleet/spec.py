@@ -47,13 +47,30 @@ class PortPlan:
     """UDP ports after PX4 SITL (vehicle ``i``): offboard ``base_offboard + i`` (vehicle side) and
     ``base_offboard_remote + i`` (controller side); ground station: from ``base_gcs_local + i``
     to ``gcs_port`` (to ``gcs_port + 1`` for agents 254..507, the second MAVLink network: see
-    :func:`mavlink_address`). All on ``host`` (loopback)."""
+    :func:`mavlink_address`). All on ``host`` (loopback), except the ground station itself:
+    ``gcs_host`` (127.0.0.1 by default; another unicast address when the user names one, e.g.
+    ``fta-hil fleet --gcs-host 192.0.2.20``: then each vehicle's ground-station socket binds
+    every interface, port ``base_gcs_local + i``, as PX4 SITL's does, and sends there)."""
 
     host: str = "127.0.0.1"
     base_offboard: int = 14580
     base_offboard_remote: int = 14540
     base_gcs_local: int = 18570
     gcs_port: int = 14550
+    gcs_host: str = "127.0.0.1"
+
+    def __post_init__(self) -> None:
+        from bridge.net import check_host, is_loopback
+
+        if not isinstance(self.host, str) or not is_loopback(self.host):
+            raise ConfigError("ports.host", self.host, "a loopback address (127.0.0.1 or ::1): "
+                              "the vehicles' offboard links stay on their host")
+        try:
+            object.__setattr__(self, "gcs_host", check_host("ports.gcs_host", self.gcs_host))
+        except ValueError as e:
+            raise ConfigError("ports.gcs_host", self.gcs_host, "a unicast IPv4 or IPv6 literal "
+                              "(default 127.0.0.1; not multicast, broadcast or 0.0.0.0)",
+                              str(e).split("; allowed")[0].split(" is ", 1)[-1]) from None
 
     #: Largest fleet on PX4 SITL's own ports: beyond it 14540+i reaches the ground station's
     #: 14550 (PX4's multi-vehicle SITL scripts stop at the same point)
@@ -63,7 +80,8 @@ class PortPlan:
     WIDE_BASE: ClassVar[int] = 30000
 
     @classmethod
-    def for_fleet(cls, n: int, *, offset: int = 0, gcs_port: int = 14550) -> PortPlan:
+    def for_fleet(cls, n: int, *, offset: int = 0, gcs_port: int = 14550,
+                  gcs_host: str = "127.0.0.1") -> PortPlan:
         """The default plan for ``n`` agents: PX4 SITL's ports (offboard 14580+i <-> 14540+i,
         ground station from 18570+i) up to :attr:`PX4_MAX_AGENTS` agents; a larger fleet gets
         three adjacent ranges from :attr:`WIDE_BASE` (controller side ``30000+i``, vehicle side
@@ -71,10 +89,10 @@ class PortPlan:
         fleets side by side); the ground-station port stays ``gcs_port``."""
         if n <= cls.PX4_MAX_AGENTS:
             return cls(base_offboard=14580 + offset, base_offboard_remote=14540 + offset,
-                       base_gcs_local=18570 + offset, gcs_port=gcs_port)
+                       base_gcs_local=18570 + offset, gcs_port=gcs_port, gcs_host=gcs_host)
         b = cls.WIDE_BASE + offset
         return cls(base_offboard=b + n, base_offboard_remote=b, base_gcs_local=b + 2 * n,
-                   gcs_port=gcs_port)
+                   gcs_port=gcs_port, gcs_host=gcs_host)
 
     @classmethod
     def free(cls, n: int, *, seed: int | None = None) -> PortPlan:
@@ -104,11 +122,26 @@ class PortPlan:
                        base_gcs_local=base + 2 * n, gcs_port=base + 3 * n)
         raise FleetError(f"no free range of {3 * n + nets} UDP ports found on 127.0.0.1")
 
+    def gcs_bind_host(self) -> str:
+        """Where each vehicle's ground-station socket binds: ``host`` (loopback) when the
+        ground station is on loopback (its own family's loopback if that differs), else every
+        interface of ``gcs_host``'s family (0.0.0.0 or ``::``): a socket bound to loopback
+        cannot reach another host."""
+        from bridge.net import is_loopback
+
+        v6 = ":" in self.gcs_host
+        if is_loopback(self.gcs_host):
+            return self.host if (":" in self.host) == v6 else self.gcs_host
+        return "::" if v6 else "0.0.0.0"
+
     def vehicle(self, i: int) -> VehiclePorts:
-        return VehiclePorts.px4(i, host=self.host, offboard_base=self.base_offboard,
-                                offboard_remote_base=self.base_offboard_remote,
-                                gcs_local_base=self.base_gcs_local,
-                                gcs_port=self.gcs_port + mavlink_address(i)[1])
+        from bridge.net import Endpoint
+
+        h = self.host
+        return VehiclePorts(Endpoint(h, self.base_offboard + i),
+                            Endpoint(h, self.base_offboard_remote + i),
+                            Endpoint(self.gcs_bind_host(), self.base_gcs_local + i),
+                            Endpoint(self.gcs_host, self.gcs_port + mavlink_address(i)[1]))
 
     def gcs_ports(self, n: int) -> list[int]:
         """The ground-station port of each MAVLink network of a fleet of ``n`` agents."""
