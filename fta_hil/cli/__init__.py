@@ -12,7 +12,7 @@ import sys
 from collections.abc import Sequence
 from types import ModuleType
 
-from fta_hil.cli import agent, bench, check, fleet, params, router, simulate
+from fta_hil.cli import agent, bench, check, fleet, join, params, router, simulate
 from fta_hil.cli.args import VersionAction, subparser
 from fta_hil.errors import FtaHilError
 
@@ -24,6 +24,7 @@ COMMANDS: dict[str, ModuleType] = {
     "fleet": fleet,
     "agent": agent,
     "router": router,
+    "join": join,
     "params": params,
     "check": check,
     "bench": bench,

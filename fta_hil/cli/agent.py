@@ -1,5 +1,6 @@
-"""`fta-hil agent`: run some agents of a written spec in this process, joined through a Zenoh
-router."""
+"""`fta-hil agent`: run some agents of a written spec in this process, joined to the others over
+Zenoh (through a router, or as a peer connecting to its neighbours' processes directly); at the
+end, its own result table and a part file for `fta-hil join`."""
 
 from __future__ import annotations
 
@@ -16,21 +17,55 @@ __all__ = ["add_parser", "run"]
 def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     """The command's options."""
     ag = sub.add_parser("agent", help="run agents of a fleet spec in this process (joins the "
-                        "others through a Zenoh router)",
+                        "others over Zenoh: a router, or peers)",
                         description="Run agents A..B of a spec written by `fta-hil fleet "
-                        "--write-spec`, connecting to a Zenoh router, so one fleet can span "
-                        "processes and hosts. Lockstep: it waits for its neighbours at every tick.")
+                        "--write-spec`, joined to the other agents' processes over Zenoh (as a "
+                        "client of a router, --router, or as a peer, --listen and --connect), "
+                        "so one fleet can span processes and hosts. Lockstep: it waits for its "
+                        "neighbours at every tick. At the end it prints its agents' table and "
+                        "writes OUT/agentsA-B.npz, a part for `fta-hil join`.")
     ag.add_argument("--spec", type=Path, required=True,
                     help="the worker spec (JSON) written by `fta-hil fleet --write-spec`")
     ag.add_argument("--agents", required=True, help="A or A-B (0-based, inclusive)")
-    ag.add_argument("--router", required=True, help="tcp/127.0.0.1:PORT of the Zenoh router")
+    ag.add_argument("--router", metavar="tcp/HOST:PORT",
+                    help="the Zenoh router's endpoint (e.g. tcp/127.0.0.1:7447; another host's "
+                    "address for a fleet across hosts)")
+    ag.add_argument("--listen", metavar="tcp/HOST:PORT",
+                    help="peer mode, instead of --router: listen here for the processes of "
+                    "this process's neighbours (an address of this host)")
+    ag.add_argument("--connect", action="append", default=None, metavar="tcp/HOST:PORT",
+                    help="peer mode: connect to the process of neighbours listening there "
+                    "(repeatable; Zenoh peers do not relay: one per process hosting a "
+                    "neighbour, from one side of each pair)")
     ag.add_argument("--out", type=Path, default=Path("runs/agent"),
                     help="output folder: agentsA-B.npz and tlog/ (default runs/agent)")
     ag.add_argument("--signing-key", type=Path, metavar="FILE",
                     help="MAVLink 2 signing key file (as for fleet; overrides the spec's)")
 
 
+def _mesh_args(a: argparse.Namespace) -> tuple[list[str], list[tuple[str, str]]]:
+    """The worker's mesh options and the ``(field, endpoint)`` pairs used, every endpoint
+    checked (named by its option) before anything starts."""
+    if (a.router is None) == (a.listen is None):
+        raise ConfigError("--router/--listen", a.router or a.listen,
+                          "exactly one: --router tcp/HOST:PORT (a client of a router) or "
+                          "--listen tcp/HOST:PORT (a peer)")
+    if a.router is not None:
+        if a.connect:
+            raise ConfigError("--connect", a.connect, "none with --router (a client connects "
+                              "to its router only); use --listen for a peer")
+        return ["--zenoh-router", check_router_endpoint(a.router, "--router")], [
+            ("--router", a.router)]
+    listen = check_router_endpoint(a.listen, "--listen")
+    conn = [check_router_endpoint(c, f"--connect[{k}]") for k, c in enumerate(a.connect or [])]
+    args = ["--zenoh-listen", listen.removeprefix("tcp/")]
+    if conn:
+        args += ["--zenoh-connect", ",".join(c.removeprefix("tcp/") for c in conn)]
+    return args, [("--listen", listen), *(("--connect", c) for c in conn)]
+
+
 def run(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    from fta_hil.fleet.network import fleet_endpoints, network_section, notes
     from fta_hil.fleet.process import main as worker_main
     from fta_hil.fleet.spec import FleetSpec
 
@@ -51,9 +86,25 @@ def run(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     if not 0 <= ids[0] <= ids[1] < spec.n:
         raise ConfigError("--agents", a.agents, f"A or A-B with 0 <= A <= B <= {spec.n - 1} "
                           f"(the spec has {spec.n} agents)")
-    check_router_endpoint(a.router, "--router")
+    mesh, used = _mesh_args(a)
+    for line in notes(network_section([*used, *fleet_endpoints(spec)])):
+        print(line, flush=True)
     a.out.mkdir(parents=True, exist_ok=True)
-    return worker_main(["--spec", str(a.spec), "--agents", f"{ids[0]}-{ids[1]}",
-                        "--result", str(a.out / f"agents{ids[0]}-{ids[1]}.npz"),
-                        "--tlog-dir", str(a.out / "tlog"), "--zenoh-router", a.router,
-                        *(["--signing-key", key_file] if key_file else [])])
+    result = a.out / f"agents{ids[0]}-{ids[1]}.npz"
+    result.unlink(missing_ok=True)  # a previous run's part is not this run's
+    rc = worker_main(["--spec", str(a.spec), "--agents", f"{ids[0]}-{ids[1]}",
+                      "--result", str(result), "--tlog-dir", str(a.out / "tlog"), *mesh,
+                      *(["--signing-key", key_file] if key_file else [])])
+    if result.exists():
+        _report(result)
+    return rc
+
+
+def _report(result: Path) -> None:
+    """This process's table (its agents), and how to merge the parts."""
+    from fta_hil.fleet.parts import load_part, part_rows
+
+    rows = part_rows(load_part(result))
+    w = max(len(k) for k, _ in rows)
+    print("\n".join(f"{k:<{w}}  {v}" for k, v in rows))
+    print(f"merge every process's part: fta-hil join {result.parent}", flush=True)

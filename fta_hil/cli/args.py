@@ -8,7 +8,8 @@ import math
 
 import fta_hil
 
-__all__ = ["VersionAction", "agent_list", "int_in", "nonneg_float", "positive_float", "subparser"]
+__all__ = ["VersionAction", "agent_list", "host_arg", "int_in", "nonneg_float", "positive_float",
+           "subparser"]
 
 
 def _finite_float(name: str, *, strict: bool) -> type:
@@ -50,6 +51,20 @@ def int_in(name: str, lo: int, hi: int | None = None) -> type:
         if v < lo or (hi is not None and v > hi):
             raise argparse.ArgumentTypeError(f"{name} = {text!r}; allowed: {allowed}")
         return v
+
+    conv.__name__ = name
+    return conv  # type: ignore[return-value]
+
+
+def host_arg(name: str) -> type:
+    """Option ``name``: an IP literal, unicast (:func:`bridge.net.check_host`)."""
+    from bridge.net import check_host
+
+    def conv(text: str) -> str:
+        try:
+            return check_host(name, text)
+        except ValueError as e:
+            raise argparse.ArgumentTypeError(str(e)) from None
 
     conv.__name__ = name
     return conv  # type: ignore[return-value]

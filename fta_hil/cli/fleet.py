@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from bridge.mesh.registry import MESH_BACKENDS, mesh_names
-from fta_hil.cli.args import agent_list, int_in, nonneg_float, positive_float, subparser
+from fta_hil.cli.args import agent_list, host_arg, int_in, nonneg_float, positive_float, subparser
 from fta_hil.cli.simulate import scenario_from_args
 from fta_hil.core.protocols import DISC_KINDS
 from fta_hil.core.scenarios import SCENARIOS
@@ -21,8 +21,8 @@ if TYPE_CHECKING:
     from fta_hil.core.scenarios import Scenario
     from fta_hil.fleet.spec import FleetSpec
 
-__all__ = ["add_parser", "fleet_spec_from_file", "load_fleet_toml", "reparse", "run",
-           "signing_key_file"]
+__all__ = ["add_parser", "fleet_spec_from_file", "load_fleet_toml", "reparse", "result_rows",
+           "run", "signing_key_file", "spec_discretisation", "summary_rows"]
 
 
 def _media() -> str:
@@ -84,7 +84,12 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     f.add_argument("--discretisation", choices=DISC_KINDS,
                    default="implicit", help="of the sign law in the firmware (default implicit)")
     f.add_argument("--gcs-port", type=int_in("--gcs-port", 1024, 65535), default=14550,
-                   help="ground-station UDP port on 127.0.0.1 (default 14550)")
+                   help="ground-station UDP port on --gcs-host (default 14550)")
+    f.add_argument("--gcs-host", type=host_arg("--gcs-host"), default="127.0.0.1",
+                   help="the ground station's address (an IP literal; default 127.0.0.1). "
+                   "Another host's address makes each vehicle's ground-station socket bind every "
+                   "interface and send there: the run leaves the machine (printed, and in "
+                   "summary.json: network)")
     f.add_argument("--port-offset", type=int, default=0,
                    help="added to every vehicle port base (run two fleets side by side)")
     f.add_argument("--fault-drop", type=float, default=0.0, metavar="P",
@@ -138,7 +143,7 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
 _FLEET_KEYS = {
     "scenario", "graph", "agents", "lipschitz_agents", "gain", "seed", "init_angle", "transport",
     "mode", "rate", "duration", "speed_factor", "idle", "workers", "discretisation", "gcs_port",
-    "port_offset", "no_tlog", "no_plots", "out", "zenoh_mode", "signing_key", "external",
+    "gcs_host", "port_offset", "no_tlog", "no_plots", "out", "zenoh_mode", "signing_key", "external",
     "external_timeout", "controller", "micropython_heap", "link", "device", "baud",
 }
 
@@ -236,6 +241,10 @@ def run(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
             print(ExternalLinks.text(d), file=to, flush=True)
         print(f"(also in {a.out / 'links.json'})", file=to, flush=True)
 
+    from fta_hil.fleet.network import fleet_endpoints, network_section, notes
+
+    for line in notes(network_section(fleet_endpoints(spec))):
+        print(line, file=sys.stderr if a.json else sys.stdout, flush=True)
     res = run_fleet(spec, a.out, workers=a.workers, zenoh_mode=a.zenoh_mode, on_links=show_links)
     s = res.summary
     if not a.no_plots:
@@ -276,7 +285,8 @@ def fleet_spec_from_args(a: argparse.Namespace) -> tuple[FleetSpec, Scenario]:
     ns.lipschitz_kind, ns.lipschitz_gain, ns.limit = "linear", 1.0, math.inf
     sc, _ = scenario_from_args(ns)
     proto = sc.protocol.with_discretisation(Discretisation(a.discretisation))
-    ports = PortPlan.for_fleet(sc.graph.n, offset=a.port_offset, gcs_port=a.gcs_port)
+    ports = PortPlan.for_fleet(sc.graph.n, offset=a.port_offset, gcs_port=a.gcs_port,
+                               gcs_host=a.gcs_host)
     duration = a.duration if a.duration is not None else 4.0
     key_file = signing_key_file(a.signing_key)
     faults = Faults(a.fault_drop, a.fault_delay, a.fault_seed,
@@ -330,12 +340,27 @@ def fleet_spec_from_file(path: Path) -> FleetSpec:
 def summary_rows(s: dict[str, Any], spec: FleetSpec, sc: Scenario,
                  a: argparse.Namespace) -> list[tuple[str, str]]:
     """The result table of a fleet run: (label, value) rows from its summary."""
+    return result_rows(s, spec, graph=sc.graph.describe(), workers=a.workers, rate=a.rate,
+                       discretisation=a.discretisation)
+
+
+def spec_discretisation(spec: FleetSpec) -> str:
+    """The name of the sign law's discretisation in the spec's firmware (``FTA_DISC``)."""
+    from firmware_model.laws import DISCS
+
+    code = int(spec.params[0]["FTA_DISC"]) if spec.params else -1
+    return next((str(name) for c, name, _ in DISCS if int(c) == code), str(code))
+
+
+def result_rows(s: dict[str, Any], spec: FleetSpec, *, graph: str, workers: int, rate: float,
+                discretisation: str) -> list[tuple[str, str]]:
+    """The result table from a summary (``fleet``'s, ``join``'s): (label, value) rows."""
     T = s["convergence_time"]
     rows = [
-        ("fleet", f"{spec.n} agents, {sc.graph.describe()}"
+        ("fleet", f"{spec.n} agents, {graph}"
                   + (f"; external controllers: agents {spec.external}" if spec.external else "")),
-        ("transport", f"{spec.transport}, {a.workers} worker(s), {spec.mode}, "
-                      f"{a.rate:g} Hz, {a.discretisation}"),
+        ("transport", f"{spec.transport}, {workers} worker(s), {spec.mode}, "
+                      f"{rate:g} Hz, {discretisation}"),
         ("theorem", theorem_text(s)),
         ("measured T", "not within tol" if T is None else f"{T:.4g} s (tol {s['tol']:.3g} rad)"),
         ("final disagreement", f"{s['final_disagreement']:.3e} rad"),
@@ -343,6 +368,10 @@ def summary_rows(s: dict[str, Any], spec: FleetSpec, sc: Scenario,
          f"{s['equal_to_reference']} (max |diff| {s['max_abs_diff_to_reference']:.3g})"),
         ("throughput", f"{s['agent_ticks_per_s']:.0f} agent-ticks/s (wall {s['wall_time_s']:.2f} s)"),
     ]
+    net = s.get("network") or {}
+    if net.get("non_loopback"):
+        rows.append(("network", ", ".join(f"{e['field']} {e['address']}"
+                                          for e in net["non_loopback"]) + " (not loopback)"))
     sg = s["signing"]
     if sg["enabled"]:
         rej = sg["rejected_total"]

@@ -16,24 +16,29 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
                         description="A Zenoh router (a Python session in router mode; "
                         "multicast scouting off) until Ctrl-C.")
     ro.add_argument("--listen", default="tcp/127.0.0.1:7447",
-                    help="endpoint tcp/127.0.0.1:PORT or tcp/[::1]:PORT (loopback only; "
-                    "default tcp/127.0.0.1:7447)")
+                    help="endpoint tcp/HOST:PORT, HOST an IP literal (IPv6 in brackets): "
+                    "default tcp/127.0.0.1:7447 (loopback); an address of this host that the "
+                    "agents can reach for a fleet across hosts (printed as leaving the machine)")
     ro.add_argument("--lease-ms", type=int_in("--lease-ms", 1), default=500,
                     help="Zenoh session lease, ms: a peer silent this long is dropped (default 500)")
 
 
-def check_router_endpoint(endpoint: str, field: str) -> None:
-    """Refuse anything but a loopback ``tcp/127.0.0.1:PORT`` (or ``tcp/[::1]:PORT``) at once."""
+def check_router_endpoint(endpoint: str, field: str) -> str:
+    """``endpoint`` if it is an explicit ``tcp/HOST:PORT`` with a unicast IP literal
+    (:func:`bridge.mesh.zenoh_bus.check_endpoint`), else an error naming ``field`` at once."""
     from bridge.mesh.zenoh_bus import check_endpoint
 
     try:
-        check_endpoint(endpoint, field)
+        return check_endpoint(endpoint, field)
     except ValueError as e:
         raise FtaHilError(str(e)) from None
 
 
 def run(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     from bridge.mesh.zenoh_bus import main as router_main
+    from fta_hil.fleet.network import network_section, notes
 
     check_router_endpoint(a.listen, "--listen")
+    for line in notes(network_section([("--listen", a.listen)])):
+        print(line, flush=True)
     return router_main(["router", "--listen", a.listen, "--lease-ms", str(a.lease_ms)])

@@ -39,14 +39,16 @@ from fta_hil.errors import ConfigError, FleetError
 from fta_hil.fleet.controllers import MicroPythonControllers, controllers_summary
 from fta_hil.fleet.fault_plan import Faults, Kill, remaining_components
 from fta_hil.fleet.links import ExternalLinks
+from fta_hil.fleet.network import fleet_endpoints, network_section
 from fta_hil.fleet.plant import Plant
 from fta_hil.fleet.spec import FleetSpec
 
 if TYPE_CHECKING:
     from fta_hil.core.theory import Verdict
 
-__all__ = ["FleetResult", "param_changes", "reference_for", "run_fleet", "split_agents",
-           "theorem_over_run"]
+__all__ = ["FleetResult", "WorkerPart", "compare_to_reference", "fleet_summary", "merge_parts",
+           "param_changes", "reference_for", "run_fleet", "split_agents", "theorem_over_run",
+           "write_run_files"]
 
 Array = NDArray[np.float64]
 
@@ -496,20 +498,33 @@ def _worker_pids(launch: _Launch) -> list[int]:
     return [p.popen.pid for p in launch.procs if p.role == "worker"]
 
 
-def _merge(spec: FleetSpec, procs: list[_Proc]
-           ) -> tuple[Array, Array, list[dict[str, Any]], Array, Array, Array]:
+@dataclass(frozen=True)
+class WorkerPart:
+    """One worker's share of a run: its agents and its result file (``--result`` of
+    :mod:`fta_hil.fleet.process`: ``q``, ``omega``, ``stats``), or, for a process killed by the
+    fault plan, the trajectory it wrote row by row up to the kill (``killed_traj``)."""
+
+    agents: list[int]
+    result: Path
+    role: str = "worker"  # or "restart"
+    killed_traj: Path | None = None
+
+
+def merge_parts(spec: FleetSpec, parts: Sequence[WorkerPart]
+                ) -> tuple[Array, Array, list[dict[str, Any]], Array, Array, Array]:
     """The workers' results as one fleet: quaternions, rates, each worker's statistics, and
-    (real time) every latency and jitter sample, and the external controllers' latencies."""
+    (real time) every latency and jitter sample, and the external controllers' latencies.
+    (``fta-hil fleet`` merges its workers with it, ``fta-hil join`` the parts of ``agent``
+    processes.)"""
     q = np.full((spec.steps + 1, spec.n, 4), np.nan)
     omega = np.zeros((spec.steps, spec.n, 3))
     stats: list[dict[str, Any]] = []
     lat_parts: list[Array] = []
     jit_parts: list[Array] = []
     ext_parts: list[Array] = []
-    for p in procs:
-        if p.killed_at is not None:
-            assert p.traj is not None
-            qk = np.load(p.traj)  # written row by row up to the kill
+    for p in parts:
+        if p.killed_traj is not None:
+            qk = np.load(p.killed_traj)  # written row by row up to the kill
             q[:, p.agents] = np.where(np.isnan(q[:, p.agents]), qk, q[:, p.agents])
             continue
         z = np.load(p.result)
@@ -539,31 +554,59 @@ def _merge(spec: FleetSpec, procs: list[_Proc]
     return q, omega, stats, latency, jitter, ext
 
 
+def _merge(spec: FleetSpec, procs: list[_Proc]
+           ) -> tuple[Array, Array, list[dict[str, Any]], Array, Array, Array]:
+    """:func:`merge_parts` of a launch's processes."""
+    return merge_parts(spec, [WorkerPart(p.agents, p.result, p.role,
+                                         p.traj if p.killed_at is not None else None)
+                              for p in procs])
+
+
+def compare_to_reference(spec: FleetSpec, q: Array, changes: Sequence[dict[str, Any]] = (),
+                         agents: Sequence[int] | None = None) -> tuple[bool, float]:
+    """Whether ``q`` (the fleet's, or the columns of ``agents`` only) equals the in-process
+    reference (:func:`reference_for`) bit for bit, and the largest difference (the same
+    quaternion up to sign: a real-time run may differ by more than rounding)."""
+    ref = reference_for(spec, changes)
+    if agents is not None:
+        ref = ref[:, list(agents)]
+    sgn = np.where(np.sum(ref * q, axis=-1, keepdims=True) < 0, -1.0, 1.0)
+    return bool(np.array_equal(ref, q)), float(np.max(np.abs(ref - sgn * q)))
+
+
+def write_run_files(out: Path, spec: FleetSpec, q: Array, omega: Array, summary: dict[str, Any],
+                    latency: Array | None = None, jitter: Array | None = None,
+                    external_latency: Array | None = None) -> None:
+    """A run's ``summary.json``, ``trajectory.npz`` and (real time) ``timing.npz`` in ``out``."""
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    np.savez_compressed(out / "trajectory.npz", q=q, omega=omega,
+                        x=so3.quat_log(q, libm=True), t=np.arange(spec.steps + 1) * spec.dt)
+    if spec.mode == "realtime":
+        z = np.zeros(0)
+        np.savez_compressed(out / "timing.npz", latency=z if latency is None else latency,
+                            jitter=z if jitter is None else jitter,
+                            external_latency=z if external_latency is None else external_latency)
+
+
 def _results(launch: _Launch, wall: float, workers: int, compare: bool) -> FleetResult:
     """Merge, compare with the reference, summarise, and write the run's files."""
     spec, out, faults = launch.spec, launch.out, launch.faults
     q, omega, stats, latency, jitter, ext_latency = _merge(spec, launch.procs)
     changes = param_changes(stats)
-    eq = diff = None
+    eq: bool | None = None
+    diff: float | None = None
     if compare and not faults.active:
-        ref = reference_for(spec, changes)
-        # the same quaternion up to sign (a real-time run may differ by more than rounding)
-        sgn = np.where(np.sum(ref * q, axis=-1, keepdims=True) < 0, -1.0, 1.0)
-        diff = float(np.max(np.abs(ref - sgn * q)))
-        eq = bool(np.array_equal(ref, q))
-    summary = _summary(spec, q, wall, stats, eq, diff, workers, changes)
+        eq, diff = compare_to_reference(spec, q, changes)
+    summary = fleet_summary(spec, q, wall, stats, eq, diff, workers, changes)
     summary["controllers"] = controllers_summary(spec, launch.blocks, _worker_pids(launch),
                                                  launch.mpy)
+    summary["network"] = network_section(fleet_endpoints(spec))
     if spec.link == "serial":
         summary["serial"] = launch.links.serial
     if faults.active:
         summary["faults"] = _fault_report(spec, faults, launch.kills_done, stats, launch.fleet_t0)
-    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-    np.savez_compressed(out / "trajectory.npz", q=q, omega=omega,
-                        x=so3.quat_log(q, libm=True), t=np.arange(spec.steps + 1) * spec.dt)
-    if launch.realtime:
-        np.savez_compressed(out / "timing.npz", latency=latency, jitter=jitter,
-                            external_latency=ext_latency)
+    write_run_files(out, spec, q, omega, summary, latency, jitter, ext_latency)
     return FleetResult(spec, q, omega, wall, eq, diff, summary, latency, jitter, ext_latency)
 
 
@@ -740,9 +783,11 @@ def signing_summary(spec: FleetSpec, stats: list[dict[str, Any]]) -> dict[str, A
             "rejected_total": total, "vehicles": per}
 
 
-def _summary(spec: FleetSpec, q: Array, wall: float, stats: list[dict[str, Any]],
-             eq: bool | None, diff: float | None, workers: int,
-             changes: list[dict[str, Any]]) -> dict[str, Any]:
+def fleet_summary(spec: FleetSpec, q: Array, wall: float, stats: list[dict[str, Any]],
+                  eq: bool | None, diff: float | None, workers: int,
+                  changes: list[dict[str, Any]]) -> dict[str, Any]:
+    """The summary of a whole fleet's trajectory ``q`` (``summary.json``, less the sections
+    of the launch: controllers, serial, faults, network), from the workers' ``stats``."""
     x = so3.quat_log(q, libm=True)
     g = spec.graph()
     t = np.arange(spec.steps + 1, dtype=np.float64) * spec.dt

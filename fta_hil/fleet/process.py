@@ -166,10 +166,26 @@ def _get_ready(w: LockstepWorker | RealtimeWorker, bus: NeighbourBus, spec: Flee
             w.start_at = a.start_at
 
 
+def _part_info(spec: FleetSpec, a: argparse.Namespace) -> dict[str, Any]:
+    """What makes a result file a part of a run that ``fta-hil join`` can merge: the spec's
+    digest, the host, and the addresses this process used (the ``network`` section)."""
+    import platform
+
+    from fta_hil.fleet.network import fleet_endpoints, network_section
+
+    eps = [("--router", a.zenoh_router)] if a.zenoh_router else []
+    if a.zenoh_listen:
+        eps.append(("--listen", f"tcp/{a.zenoh_listen}"))
+    eps += [("--connect", f"tcp/{c}") for c in (a.zenoh_connect or "").split(",") if c]
+    return {"spec_sha256": spec.digest(), "host": platform.node(),
+            "network": network_section([*eps, *fleet_endpoints(spec)])}
+
+
 def _run_and_save(w: LockstepWorker | RealtimeWorker, spec: FleetSpec, ids: list[int], result: Path,
-                  t0: float) -> None:
+                  t0: float, info: dict[str, Any] | None = None) -> None:
     """Run the worker; write its trajectory, statistics and (real time) timing to ``result``
-    (``t0``: ``perf_counter`` when the bus was open, for the set-up time)."""
+    (``t0``: ``perf_counter`` when the bus was open, for the set-up time; ``info``: added to
+    the statistics, and the spec's JSON goes into ``result`` as ``spec``)."""
     t_run = time.perf_counter()
     run_start_monotonic = time.monotonic()  # comparable across processes (Linux)
     cpu0 = time.thread_time()
@@ -202,8 +218,8 @@ def _run_and_save(w: LockstepWorker | RealtimeWorker, spec: FleetSpec, ids: list
              "vehicles": vehicle_counts(w.agents),
              "param_changes": w.param_changes,
              "run_start_monotonic": run_start_monotonic,
-             "compiled": bool(accel_status()["compiled"])}
-    arrays: dict[str, Any] = {}
+             "compiled": bool(accel_status()["compiled"]), **(info or {})}
+    arrays: dict[str, Any] = {"spec": spec.to_json()}
     if isinstance(w, RealtimeWorker):
         stats["timing"] = w.timing()
         stats["liveliness"] = w.liveliness
@@ -245,7 +261,7 @@ def _serve(a: argparse.Namespace) -> None:
     try:
         with _new_worker(spec, ids, bus, a) as w:
             _get_ready(w, bus, spec, a)
-            _run_and_save(w, spec, ids, a.result, t0)
+            _run_and_save(w, spec, ids, a.result, t0, _part_info(spec, a))
     finally:
         bus.close()
 

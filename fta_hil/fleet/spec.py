@@ -219,6 +219,9 @@ class FleetSpec:
     devices: dict[str, str] = field(default_factory=dict)
     #: link "serial": the baud of the pty lines and of the devices named without one (8N1)
     baud: int = 921600
+    #: the constructor of the graph (``line``, ``ring``, ...; ``edges``: a list), for its
+    #: description in result tables (``fta-hil join`` prints what ``fleet`` does)
+    graph_kind: str = "edges"
 
     def __post_init__(self) -> None:
         if not isinstance(self.transport, str) or self.transport not in MESH_BACKENDS:
@@ -243,6 +246,20 @@ class FleetSpec:
 
     def graph(self) -> Graph:
         return Graph.from_edges(self.n, self.edges, self.weights)
+
+    def describe_graph(self) -> str:
+        """The graph as ``fta-hil fleet`` describes it (``line graph, n=3, ...``)."""
+        return Graph.from_edges(self.n, self.edges, self.weights, kind=self.graph_kind).describe()
+
+    def digest(self) -> str:
+        """SHA-256 (hex) of the spec's canonical JSON, without ``signing_key_file`` (each host
+        has the key at a path of its own): two processes with equal digests run the same
+        fleet (``fta-hil join`` refuses parts whose digests differ)."""
+        import hashlib
+
+        d = json.loads(self.to_json())
+        d.pop("signing_key_file", None)
+        return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()
 
     def to_json(self) -> str:
         d = self.__dict__.copy()
@@ -431,4 +448,4 @@ def spec_from_scenario(sc: Any, *, duration: float | None = None, dt: float | No
                      signing_key_file=signing_key_file, external=list(external or []),
                      external_timeout=external_timeout, controller=controller,
                      micropython_heap=micropython_heap, link=link, devices=dict(devices or {}),
-                     baud=baud)
+                     baud=baud, graph_kind=str(getattr(g, "kind", "edges")))
