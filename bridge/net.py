@@ -29,26 +29,32 @@ _ALLOWED = ("an IPv4 or IPv6 literal (e.g. 127.0.0.1, ::1, 192.0.2.10, 2001:db8:
             "not multicast (224.0.0.0/4, ff00::/8), not broadcast (255.255.255.255)")
 
 
+def _host_problem(host: object, unspecified: bool) -> str | None:
+    """What is wrong with ``host`` as an address (None: nothing)."""
+    if not isinstance(host, str):
+        return "is not a string"
+    try:
+        ip = ipaddress.ip_address("127.0.0.1" if host == "localhost" else host)
+    except ValueError:
+        return "is not an IP address (host names are not looked up)"
+    if ip.is_multicast:
+        return "is a multicast address"
+    if isinstance(ip, ipaddress.IPv4Address) and ip == ipaddress.IPv4Address("255.255.255.255"):
+        return "is the broadcast address"
+    if ip.is_unspecified and not unspecified:
+        return "is the unspecified address (nothing to send to)"
+    return None
+
+
 def check_host(field: str, host: object, *, unspecified: bool = False) -> str:
     """``host`` as an IP literal (``localhost`` -> ``127.0.0.1``) if it is a unicast address,
     else ``ValueError`` naming ``field`` and the value. ``unspecified``: also accept 0.0.0.0 /
     ``::`` (a local bind on every interface; never a destination)."""
-    if not isinstance(host, str):
-        raise ValueError(f"{field} = {host!r} is not allowed; allowed: {_ALLOWED}")
-    h = "127.0.0.1" if host == "localhost" else host
-    try:
-        ip = ipaddress.ip_address(h)
-    except ValueError:
-        raise ValueError(f"{field} = {host!r} is not an IP address; allowed: {_ALLOWED} "
-                         "(host names are not looked up)") from None
-    if ip.is_multicast:
-        raise ValueError(f"{field} = {host!r} is a multicast address; allowed: {_ALLOWED}")
-    if isinstance(ip, ipaddress.IPv4Address) and ip == ipaddress.IPv4Address("255.255.255.255"):
-        raise ValueError(f"{field} = {host!r} is the broadcast address; allowed: {_ALLOWED}")
-    if ip.is_unspecified and not unspecified:
-        raise ValueError(f"{field} = {host!r} is the unspecified address (nothing to send to); "
-                         f"allowed: {_ALLOWED}")
-    return h
+    problem = _host_problem(host, unspecified)
+    if problem is not None:
+        raise ValueError(f"{field} = {host!r} {problem}; allowed: {_ALLOWED}")
+    assert isinstance(host, str)
+    return "127.0.0.1" if host == "localhost" else host
 
 
 def is_loopback(host: str) -> bool:
@@ -92,19 +98,25 @@ class Endpoint:
         """``"127.0.0.1:14550"``, ``"[::1]:14550"``, ``"192.0.2.10:14550"`` or
         ``"[2001:db8::1]:14550"``; ``remote``: a destination (the unspecified address is
         refused)."""
+        syntax = "HOST:PORT (IPv6 as [HOST]:PORT), PORT an integer in [1, 65535]"
         t = text.strip()
-        if t.startswith("["):
+        bracketed = t.startswith("[")
+        if bracketed:
             host, _, rest = t[1:].partition("]")
-            port_s = rest.lstrip(":")
+            port_s = rest.removeprefix(":")
         else:
             host, _, port_s = t.rpartition(":")
         try:
             port = int(port_s)
         except ValueError:
-            raise ValueError(f"{field} = {text!r}; allowed: HOST:PORT (IPv6 as [HOST]:PORT), "
-                             "PORT an integer in [1, 65535]") from None
+            raise ValueError(f"{field} = {text!r}; allowed: {syntax}") from None
         if not 1 <= port <= 65535:
-            raise ValueError(f"{field} = {text!r}: port {port}; allowed: [1, 65535]")
+            raise ValueError(f"{field} = {text!r}: port {port}; allowed: {syntax}")
+        problem = _host_problem(host, not remote)
+        if problem is None and bracketed != (":" in host):
+            problem = "is not bracketed as it should be (IPv6 only, and always, in brackets)"
+        if problem is not None:
+            raise ValueError(f"{field} = {text!r}: {host!r} {problem}; allowed: {_ALLOWED}")
         return cls(check_host(field, host, unspecified=not remote), port)
 
     @property

@@ -77,6 +77,8 @@ def files(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     f["unknown_key"].write_text("[fleet]\nagentz = 3\n")
     f["bad_value"].write_text('[fleet]\ntransport = "udp"\n')
     f["negative"].write_text("[fleet]\nduration = -1.0\n")
+    f["bad_gcs_host"] = d / "gcs_host.toml"
+    f["bad_gcs_host"].write_text('[fleet]\ngcs_host = "0.0.0.0"\n')
     p = fta("fleet", "--write-spec", str(f["spec"]))
     assert p.returncode == 0, p.stderr
     return f
@@ -116,8 +118,14 @@ BAD = [
      "allowed: a JSON spec written by fta-hil fleet --write-spec"),
     (["agent", "--spec", "{spec}", "--agents", "5", "--router", "tcp/127.0.0.1:7447"],
      "--agents = '5' is not allowed; allowed: A or A-B with 0 <= A <= B <= 2"),
-    (["agent", "--spec", "{spec}", "--agents", "0", "--router", "tcp/192.0.2.3:7447"],  # TEST-NET-1
-     "address 192.0.2.3 is not loopback; allowed: 127.0.0.1 or [::1] only"),
+    (["agent", "--spec", "{spec}", "--agents", "0", "--router", "tcp/224.0.0.1:7447"],
+     "--router = 'tcp/224.0.0.1:7447': 224.0.0.1 is a multicast address; expected 'tcp/HOST:PORT'"),
+    (["agent", "--spec", "{spec}", "--agents", "0", "--listen", "tcp/127.0.0.1:7447",
+      "--connect", "tcp/127.0.0.1:7448", "--connect", "tcp/255.255.255.255:7447"],
+     "--connect[1] = 'tcp/255.255.255.255:7447': 255.255.255.255 is the broadcast address"),
+    (["fleet", "--gcs-host", "ff02::1"], "--gcs-host = 'ff02::1' is a multicast address"),
+    (["fleet", "--spec", "{bad_gcs_host}"], "--spec key 'gcs_host' = '0.0.0.0' is not allowed"),
+    (["join", "{spec}"], "part = '"),
     (["router", "--listen", "tcp/127.0.0.1:99999"], "port 99999; allowed range [1, 65535]"),
     (["check", "theorem", "--trials", "0"], "--trials = 0 is not allowed; allowed: an integer >= 1"),
 ]

@@ -506,12 +506,16 @@ def test_euler_matches_scipy() -> None:
     assert (yaw, pitch, roll) == pytest.approx((0.7, -0.3, 1.1), abs=1e-12)
 
 
-def test_ports_follow_px4_and_refuse_non_loopback() -> None:
+def test_ports_follow_px4_and_refuse_multicast() -> None:
     p = VehiclePorts.px4(2)
     assert (p.offboard_local.port, p.offboard_remote.port, p.gcs_local.port, p.gcs_remote.port) == (
         14582, 14542, 18572, 14550)
-    with pytest.raises(ValueError, match="not a loopback address"):
-        VehiclePorts.px4(0, host="192.0.2.5")  # TEST-NET-1, never contacted
+    assert all(e.is_loopback for e in (p.offboard_local, p.offboard_remote, p.gcs_local,
+                                        p.gcs_remote))
+    # an address named explicitly is accepted (constructed, never bound here: TEST-NET-1)
+    assert VehiclePorts.px4(0, host="192.0.2.5").gcs_remote == Endpoint("192.0.2.5", 14550)
+    with pytest.raises(ValueError, match="multicast"):
+        VehiclePorts.px4(0, host="239.1.2.3")
     with pytest.raises(ValueError, match="port = 70000"):
         Endpoint("127.0.0.1", 70000)
     assert str(Endpoint.parse("[::1]:14550")) == "[::1]:14550"

@@ -730,15 +730,18 @@ def test_zenoh_payload_layout() -> None:
 
 
 @pytest.mark.parametrize("field,value,match", [
-    ("listen", ("tcp/0.0.0.0:7447",), r"listen\[0\].*0\.0\.0\.0 is not loopback"),
-    ("listen", ("tcp/[::]:7447",), r"listen\[0\].*not loopback"),
-    ("connect", ("tcp/127.0.0.1:7447", "tcp/192.0.2.1:7447"), r"connect\[1\].*192\.0\.2\.1"),
-    ("connect", ("tcp/198.51.100.2:7447",), r"connect\[0\].*not loopback"),
-    ("connect", ("tcp/[ff02::1]:7446",), r"not loopback"),  # multicast
-    ("connect", ("udp/127.0.0.1:7447",), r"connect\[0\].*expected 'tcp/127\.0\.0\.1:PORT'"),
-    ("connect", ("tcp/localhost:7447",), r"literal loopback address"),
+    ("listen", ("tcp/0.0.0.0:7447",), r"listen\[0\].*0\.0\.0\.0 is the unspecified address"),
+    ("listen", ("tcp/[::]:7447",), r"listen\[0\].*unspecified"),
+    ("listen", ("tcp/224.0.0.224:7447",), r"listen\[0\].*multicast"),
+    ("connect", ("tcp/127.0.0.1:7447", "tcp/239.255.0.1:7447"),
+     r"connect\[1\].*239\.255\.0\.1 is a multicast"),
+    ("connect", ("tcp/255.255.255.255:7447",), r"connect\[0\].*broadcast"),
+    ("connect", ("tcp/[ff02::1]:7446",), r"ff02::1 is a multicast"),
+    ("connect", ("udp/127.0.0.1:7447",), r"connect\[0\].*expected 'tcp/HOST:PORT'"),
+    ("connect", ("tcp/localhost:7447",), r"IPv4 literal"),  # no name is looked up
     ("connect", ("tcp/127.0.0.1:7447#iface=eth0",), r"no options"),
-    ("connect", ("tcp/127.0.0.2:7447",), r"not loopback"),
+    ("connect", ("tcp/[192.0.2.1]:7447",), r"IPv6 address goes in brackets"),
+    ("connect", ("tcp/2001:db8::1:7447",), r"expected 'tcp/HOST:PORT'"),  # v6 without brackets
     ("connect", ("tcp/127.0.0.1:0",), r"port 0"),
     ("connect", ("tcp/127.0.0.1:70000",), r"port 70000"),
     ("connect", "tcp/127.0.0.1:7447", r"expected a list"),
@@ -746,8 +749,8 @@ def test_zenoh_payload_layout() -> None:
     ("mode", "router", r"mode = 'router'"),
     ("congestion", "maybe", r"congestion"),
 ])
-def test_zenoh_config_refuses_non_loopback_and_bad_values(field: str, value: Any, match: str
-                                                          ) -> None:
+def test_zenoh_config_refuses_multicast_broadcast_and_bad_values(field: str, value: Any,
+                                                                 match: str) -> None:
     with pytest.raises(ConfigError, match=match):
         ZenohConfig(**{field: value})
 
@@ -757,7 +760,7 @@ def test_zenoh_config_writes_every_loopback_rule() -> None:
         ZenohConfig(mode="client", listen=("tcp/127.0.0.1:7447",), connect=("tcp/127.0.0.1:7448",))
     with pytest.raises(ConfigError, match="router's endpoint"):
         ZenohConfig(mode="client")
-    with pytest.raises(ConfigError, match="listen"), run_router("tcp/0.0.0.0:7447"):
+    with pytest.raises(ConfigError, match=r"listen.*unspecified"), run_router("tcp/0.0.0.0:7447"):
         pass
     with pytest.raises(ConfigError, match="fleet"):
         ZenohBus("a/b", ZenohConfig())
@@ -922,7 +925,7 @@ def test_zenoh_router_process() -> None:
             router.stdout.close()
     bad = subprocess.run([sys.executable, "-m", "bridge.mesh.zenoh_bus", "router", "--listen",
                           "tcp/0.0.0.0:7447"], capture_output=True, text=True, cwd=REPO, timeout=30)
-    assert bad.returncode == 2 and "not loopback" in bad.stderr
+    assert bad.returncode == 2 and "unspecified address" in bad.stderr
 
 
 # ---------------------------------------------------------------------------------------------
