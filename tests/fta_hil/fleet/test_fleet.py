@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import subprocess
 import sys
@@ -225,9 +226,11 @@ def test_realtime_fleet_converges_and_reports_timing(tmp_path: Path, idle: str) 
 
 
 def test_agents_started_by_hand_join_through_a_router(tmp_path: Path) -> None:
-    """`fta-hil router` + one `fta-hil agent` process per agent: the lockstep fleet of the
-    written spec, equal to the reference bit for bit."""
-    from fta_hil.fleet.launch import _free_tcp_port, reference_for
+    """docs/hosts.md, step by step: `fta-hil router` + one `fta-hil agent` process per agent
+    (each printing its own table), then `fta-hil join`: the lockstep fleet of the written spec,
+    equal to the reference bit for bit, with the table `fta-hil fleet` prints."""
+    from fta_hil.cli.fleet import result_rows
+    from fta_hil.fleet.launch import _free_tcp_port, fleet_summary, reference_for
 
     ports = PortPlan.free(3)
     spec_file = tmp_path / "spec.json"
@@ -242,6 +245,7 @@ def test_agents_started_by_hand_join_through_a_router(tmp_path: Path) -> None:
     spec = FleetSpec.from_json(spec_file.read_text())
     router_ep = f"tcp/127.0.0.1:{_free_tcp_port()}"
     procs: list[subprocess.Popen[str]] = []
+    outputs: list[str] = []
     try:
         router = subprocess.Popen([*cli, "router", "--listen", router_ep], stdout=subprocess.PIPE,
                                   stderr=subprocess.STDOUT, text=True, cwd=ROOT)
@@ -251,17 +255,45 @@ def test_agents_started_by_hand_join_through_a_router(tmp_path: Path) -> None:
         for i in range(3):
             procs.append(subprocess.Popen([*cli, "agent", "--spec", str(spec_file), "--agents",
                                            str(i), "--router", router_ep, "--out",
-                                           str(tmp_path / "out")], cwd=ROOT))
+                                           str(tmp_path / "out")], cwd=ROOT,
+                                          stdout=subprocess.PIPE, text=True))
         for p in procs[1:]:
-            assert p.wait(timeout=120) == 0
+            outputs.append(p.communicate(timeout=120)[0])
+            assert p.returncode == 0, outputs[-1]
     finally:
         for p in procs:
             if p.poll() is None:
                 p.terminate()
                 p.wait(timeout=10)
+        if router.stdout is not None:
+            router.stdout.close()
+    ref = reference_for(spec)
     q = np.concatenate([np.load(tmp_path / "out" / f"agents{i}-{i}.npz")["q"] for i in range(3)],
                        axis=1)
-    assert np.array_equal(q, reference_for(spec))
+    assert np.array_equal(q, ref)
+    for i, text in enumerate(outputs):  # each process's own table, for its agent
+        assert f"agents              {i} of 3 (line graph" in text, text
+        assert "equals reference    True (max |diff| 0; these agents)" in text, text
+        assert "note:" not in text  # loopback: nothing leaves the machine
+    j = subprocess.run([*cli, "join", str(tmp_path / "out"), "--no-plots"], capture_output=True,
+                       text=True, timeout=120, check=False, cwd=ROOT)
+    assert j.returncode == 0, j.stderr
+    s = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert s["equal_to_reference"] is True and s["max_abs_diff_to_reference"] == 0.0
+    assert s["network"]["loopback_only"] is True
+    assert np.array_equal(np.load(tmp_path / "out" / "trajectory.npz")["q"], ref)
+    # the table fleet prints for this spec in 3 workers (but the wall time): from the reference
+    expected = fleet_summary(spec, ref, 1.0, [], True, 0.0, 3, [])
+    assert s["final_disagreement"] == expected["final_disagreement"]
+    assert s["convergence_time"] == expected["convergence_time"]
+    rows = result_rows(expected, spec, graph=build_scenario("paper-global").graph.describe(),
+                       workers=3, rate=100.0, discretisation="implicit")
+    printed = j.stdout.splitlines()
+    for label, value in rows:
+        if label != "throughput":
+            assert any(ln.startswith(label) and ln.endswith(f"  {value}") for ln in printed), (
+                label, value, j.stdout)
+    assert any(ln.startswith("throughput") for ln in printed)
 
 
 def test_toml_fleet_spec(tmp_path: Path) -> None:
