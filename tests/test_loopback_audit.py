@@ -463,6 +463,8 @@ def test_loopback_mesh_fleet_uses_loopback_udp_only(tmp_path: Path) -> None:
     _check_common(run, 3, off)
     assert not _tcp(run)  # MAVLink over UDP, the mesh in-process: no TCP at all
     assert run.summary is not None and run.summary["equal_to_reference"] is True
+    assert run.summary["network"] == {"loopback_only": True, "non_loopback": [],
+                                      "multicast_scouting": False}
 
 
 def test_zenoh_peer_fleet_stays_on_loopback(tmp_path: Path) -> None:

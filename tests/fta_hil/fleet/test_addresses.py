@@ -270,3 +270,31 @@ def test_join_merges_parts_and_refuses_what_does_not_fit(tmp_path: Path) -> None
     with pytest.raises(ConfigError, match=r"part = '.*junk.npz' is not allowed; allowed: an "
                                           r"agentsA-B.npz"):
         join_parts([tmp_path / "junk.npz"], tmp_path / "j")
+
+
+def test_fleet_gcs_host_from_the_command_line_and_toml(tmp_path: Path) -> None:
+    """``--gcs-host`` and TOML ``gcs_host`` reach the spec's port plan and the vehicles' UDP
+    endpoints (constructed, not bound), and the run says it leaves the machine."""
+    from fta_hil.cli import build_parser
+    from fta_hil.cli.fleet import fleet_spec_from_args, reparse
+    from fta_hil.fleet.network import fleet_endpoints, network_section, notes
+
+    parser = build_parser()
+    argv = ["fleet", "--gcs-host", "2001:db8::20", "--gcs-port", "14560"]
+    spec, _ = fleet_spec_from_args(parser.parse_args(argv))
+    assert spec.ports.gcs_host == "2001:db8::20"
+    assert spec.ports.vehicle(1).gcs_remote == Endpoint("2001:db8::20", 14560)
+    assert notes(network_section(fleet_endpoints(spec))) == [
+        "note: --gcs-host 2001:db8::20 is not loopback: this run leaves the machine"]
+    toml = tmp_path / "fleet.toml"
+    toml.write_text('[fleet]\ngcs_host = "192.0.2.20"\n')
+    argv = ["fleet", "--spec", str(toml)]
+    spec, _ = fleet_spec_from_args(reparse(parser, argv, parser.parse_args(argv)))
+    assert spec.ports.gcs_host == "192.0.2.20"
+    assert FleetSpec.from_json(spec.to_json()).ports.vehicle(0).gcs_remote.host == "192.0.2.20"
+    spec, _ = fleet_spec_from_args(build_parser().parse_args(["fleet"]))  # (reparse set defaults)
+    assert network_section(fleet_endpoints(spec))["loopback_only"] is True
+    toml.write_text('[fleet]\ngcs_host = "239.1.1.1"\n')
+    with pytest.raises(ConfigError, match=r"--spec key 'gcs_host' = '239\.1\.1\.1' is not allowed"
+                                          r".*multicast"):
+        reparse(parser, argv, parser.parse_args(argv))
