@@ -449,7 +449,8 @@ def test_zenoh_configs_of_the_fleet_have_multicast_scouting_off(
         eps = (listen if isinstance(listen, list) else [listen]) + connect
         assert eps, what
         for ep in eps:
-            zenoh_bus.check_endpoint(ep, what)  # tcp/127.0.0.1:PORT or tcp/[::1]:PORT only
+            zenoh_bus.check_endpoint(ep, what)  # explicit tcp/HOST:PORT
+            assert zenoh_bus.is_loopback_endpoint(ep), (what, ep)  # and on loopback
         if _zenoh_json(cfg, "mode") == "client":
             assert listen == [], what  # Zenoh's default listen endpoint binds every interface
         else:
@@ -462,6 +463,8 @@ def test_loopback_mesh_fleet_uses_loopback_udp_only(tmp_path: Path) -> None:
     _check_common(run, 3, off)
     assert not _tcp(run)  # MAVLink over UDP, the mesh in-process: no TCP at all
     assert run.summary is not None and run.summary["equal_to_reference"] is True
+    assert run.summary["network"] == {"loopback_only": True, "non_loopback": [],
+                                      "multicast_scouting": False}
 
 
 def test_zenoh_peer_fleet_stays_on_loopback(tmp_path: Path) -> None:
