@@ -171,7 +171,7 @@ def part_rows(part: Part) -> list[tuple[str, str]]:
 
     spec, st = part.spec, part.stats
     done = int(st.get("ticks_done", spec.steps))
-    x = so3.quat_log(part.q[: done + 1], libm=True)
+    x = so3.quat_log(_filled(part)[: done + 1], libm=True)
     rows = [("agents", f"{_ranges(part.agents)} of {spec.n} ({spec.describe_graph()})"),
             ("transport", f"{spec.transport}, {spec.mode}, {1.0 / spec.dt:g} Hz"),
             ("ticks", f"{done} of {spec.steps}" + (f" (stopped: {st['error']})"
@@ -191,6 +191,22 @@ def part_rows(part: Part) -> list[tuple[str, str]]:
                                           for e in net["non_loopback"]) + " (not loopback)"))
     rows.append(("part", f"{part.path} (spec sha256 {part.digest[:12]}...)"))
     return rows
+
+
+def _filled(part: Part) -> Any:
+    """The part's quaternions with the rows it did not run filled as the fleet merge fills
+    them: before a late joiner's first tick its bodies sat at their initial attitudes, and a
+    gap keeps the attitude the body had."""
+    from fta_hil.fleet.plant import Plant
+
+    q = np.array(part.q, dtype=np.float64)
+    for c, i in enumerate(part.agents):
+        if np.isnan(q[0, c, 0]):
+            q[0, c] = Plant(tuple(part.spec.x0[i])).q  # type: ignore[arg-type]
+        for row in range(1, q.shape[0]):
+            if np.isnan(q[row, c, 0]):
+                q[row, c] = q[row - 1, c]
+    return q
 
 
 def _faults_active(spec: FleetSpec) -> bool:

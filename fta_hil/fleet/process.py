@@ -244,7 +244,7 @@ def _run_and_save(w: LockstepWorker | RealtimeWorker, spec: FleetSpec, ids: list
             from fta_hil.fleet.sync import sync_report
 
             stats["sync"] = sync_report(sync, w)
-        arrays = _per_tick(w)
+        arrays.update(_per_tick(w))
         # the raw samples behind the timing statistics (for the plots)
         arrays["latency"] = np.asarray(w.latency, dtype=np.float64)
         arrays["external_latency"] = np.asarray(w.external_latency, dtype=np.float64)

@@ -310,7 +310,7 @@ def test_relay_and_bridge_in_process_count_what_they_refuse() -> None:
 
 @pytest.mark.parametrize("args, needle", [
     (["gcs-bridge", "--router", "tcp/127.0.0.1:99999"], "port 99999; allowed range [1, 65535]"),
-    (["gcs-bridge", "--router", "udp/127.0.0.1:7447"], "expected 'tcp/127.0.0.1:PORT'"),
+    (["gcs-bridge", "--router", "udp/127.0.0.1:7447"], "expected 'tcp/HOST:PORT'"),
     (["gcs-bridge", "--router", "tcp/127.0.0.1:7447", "--gcs-port", "70000"],
      "--gcs-port = '70000'; allowed: an integer in [1, 65535]"),
     (["gcs-bridge", "--router", "tcp/127.0.0.1:7447", "--fleet", "a/b"], "--fleet = 'a/b'"),
