@@ -142,3 +142,16 @@ def reaped(proc: subprocess.Popen[bytes] | subprocess.Popen[str], seen: Iterable
         yield
     finally:
         reap(proc, seen)
+
+
+# ----------------------------------------------------------------------------- property tests
+#: set by tests/bridge/test_accel.py for its child pytest on the pure-Python build
+PURE_RERUN = os.environ.get("FTA_HIL_PURE_RERUN") == "1"
+
+
+def examples(n: int) -> int:
+    """Hypothesis examples of a property test: ``n`` on the installed build; a fifth (at least
+    30) when tests/bridge/test_accel.py reruns the suite on the pure-Python build, where the
+    same derandomized search has already run ``n`` times against the modules compiled from
+    these very sources: the rerun checks the pure build on the first fifth of those cases."""
+    return max(30, n // 5) if PURE_RERUN else n

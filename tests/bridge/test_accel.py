@@ -178,18 +178,20 @@ def test_compiled_and_pure_python_fleets_agree_bit_for_bit(tmp_path: Path) -> No
 
 #: The hot modules' own tests, run again on the pure-Python build. One child pytest per suite,
 #: so that the two cores share them. The reference suite runs its whole matrix (5 actuators x 3
-#: discretisations) on the installed build; here each actuator once, with each discretisation at
-#: least once (the firmware's code paths, in pure Python, at a third of the matrix's cost).
+#: discretisations) on the installed build; here each discretisation once (the firmware's code
+#: paths, in pure Python; the quantising actuators' own code is in the firmware suite's
+#: quantiser tests, rerun here too), and protocol 2 on its implicit case.
 _MATRIX = "test_reference_equals_simulator_example2"
-_PURE_CASES = ("ideal-plain", "saturating-boundary", "int16-implicit", "levels-implicit",
-               "float32-boundary")
+_PURE_CASES = ("ideal-plain", "saturating-boundary", "int16-implicit")
+_P2 = "test_reference_equals_simulator_protocol2_and_random_weighted"
 _PURE_SUITES = {
     "codec": ["tests/bridge/mavlink/test_codec.py"],
     # the firmware's tests on CPython (MicroPython and mpy-cross run the sources either way)
     "firmware": ["tests/firmware_model/test_firmware.py", "-k", "not micropython and not mpy"],
     "vehicle": ["tests/bridge/mavlink/test_vehicle.py"],
     "reference": ["tests/fta_hil/fleet/test_reference.py",
-                  "-k", " or ".join([f"not {_MATRIX}", *_PURE_CASES])],
+                  "-k", f"(not {_MATRIX} and not {_P2}) or {_P2}[implicit] or "
+                  + " or ".join(_PURE_CASES)],
 }
 
 
@@ -197,10 +199,12 @@ _PURE_SUITES = {
 def test_the_pure_python_build_passes_the_hot_modules_own_tests(suite: str) -> None:
     """The fallback is a build too: the hot modules' own tests (codec against pymavlink,
     firmware, vehicle, reference) run again on pure Python (in a
-    child pytest on one core: ``-n 0``; conftest.py checks the child's hot path is pure)."""
+    child pytest on one core: ``-n 0``; conftest.py checks the child's hot path is pure), the
+    property tests on the first fifth of their cases (``tests.helpers.examples``)."""
     p = subprocess.run([sys.executable, "-m", "pytest", "-v", "-p", "no:cacheprovider", "-n", "0",
                         *_PURE_SUITES[suite]],
-                       cwd=ROOT, env=accel.environ(True), capture_output=True, text=True, timeout=600,
+                       cwd=ROOT, env={**accel.environ(True), "FTA_HIL_PURE_RERUN": "1"},
+                       capture_output=True, text=True, timeout=600,
                        check=False)
     assert p.returncode == 0, p.stdout[-3000:]
     assert " PASSED" in p.stdout and " FAILED" not in p.stdout

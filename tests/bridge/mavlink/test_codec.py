@@ -20,6 +20,7 @@ from hypothesis import strategies as st
 from pymavlink.dialects.v20 import common as mavlink2
 
 from bridge.mavlink import codec as mc
+from tests.helpers import examples
 
 # ---------------------------------------------------------------------------------------------
 # helpers
@@ -219,7 +220,7 @@ def test_decoded_types_and_tables_follow_the_specs() -> None:
         mc.MessageSpec("X", 1, 256, (("a", "B"),))
 
 
-@settings(derandomize=True, max_examples=300, deadline=None)
+@settings(derandomize=True, max_examples=examples(300), deadline=None)
 @given(data=st.binary(max_size=300), extra=st.integers(0, 255))
 def test_crc_matches_reference_and_pymavlink(data: bytes, extra: int) -> None:
     want = crc_reference(data, extra)
@@ -241,7 +242,7 @@ def test_crc_rejects_bad_extra() -> None:
 
 
 @pytest.mark.parametrize("name", list(SPECS))
-@settings(derandomize=True, max_examples=250, deadline=None)
+@settings(derandomize=True, max_examples=examples(250), deadline=None)
 @given(data=st.data())
 def test_encode_equals_pymavlink_and_both_decoders_agree(name: str, data: st.DataObject) -> None:
     spec = SPECS[name]
@@ -285,7 +286,7 @@ _SINGLE = {
 
 
 @pytest.mark.parametrize("name", list(_SINGLE))
-@settings(derandomize=True, max_examples=250, deadline=None)
+@settings(derandomize=True, max_examples=examples(250), deadline=None)
 @given(data=st.data())
 def test_single_frame_fast_path_equals_pymavlink(name: str, data: st.DataObject) -> None:
     """FastParser.single (the offboard links' receive path) gives pymavlink's field values, in
@@ -352,7 +353,7 @@ def test_single_frame_fast_path_declines_everything_else(name: str) -> None:
     assert parser.single(good, spec.msgid, payload) is not None
 
 
-@settings(derandomize=True, max_examples=300, deadline=None)
+@settings(derandomize=True, max_examples=examples(300), deadline=None)
 @given(header=HEADER, severity=U8, text=st.binary(max_size=50), ident=st.integers(0, 65535),
        chunk=U8)
 def test_statustext_equals_pymavlink(header: tuple[int, int, int], severity: int, text: bytes,
@@ -599,7 +600,7 @@ def test_bad_incompat_flags() -> None:
     assert frames == [] and rejects.bad_incompat == 1
 
 
-@settings(derandomize=True, max_examples=300, deadline=None)
+@settings(derandomize=True, max_examples=examples(300), deadline=None)
 @given(garbage=st.binary(min_size=1, max_size=120).filter(lambda g: g[0] not in (0xFD, 0xFE)))
 def test_garbage_prefix(garbage: bytes) -> None:
     good = _aq()

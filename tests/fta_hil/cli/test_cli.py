@@ -128,6 +128,15 @@ _PRINTS = {
 }
 
 
+#: Benchmarks whose whole ``--quick`` run is what their own test module runs, in process, with
+#: every figure asserted (at twice the cost when the command also ran here): their documented
+#: line is parsed, and the command's runner is checked to be that function.
+_RUN_WHOLE_BY_THEIR_TESTS = {
+    ("bench", "fleet"): ("tests/fta_hil/bench/test_bench_fleet.py", "run_bench_fleet"),
+    ("bench", "sim"): ("tests/fta_hil/bench/test_bench_sim.py", "run_bench_sim"),
+}
+
+
 def _has_option(args: list[str], option: str) -> bool:
     """Whether the (sub)command of ``args`` accepts ``option``."""
     from fta_hil.cli import build_parser
@@ -209,6 +218,14 @@ def test_every_readme_command_runs(cmd: str, tmp_path: Path) -> None:
         a = _smaller(a)
         if _runs_elsewhere(cmd, a):
             continue  # another documented line reduces to this same command, and runs it
+        whole = _RUN_WHOLE_BY_THEIR_TESTS.get(tuple(a[:2]))
+        if whole is not None and "--help" not in a:
+            from fta_hil.cli.bench import BENCHES
+
+            test_file, runner = whole
+            assert runner in BENCHES[a[1]].run.__code__.co_names, (a, runner)
+            assert f"{runner}(quick=True" in (ROOT / test_file).read_text(), (test_file, runner)
+            continue
         if a[0] in ("simulate", "fleet") and "--help" not in a:
             a = [*a, "--out", str(tmp_path / "out"), "--no-plots"]
         if a[0] == "fleet" and "--port-offset" not in a:
