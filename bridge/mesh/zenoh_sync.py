@@ -333,13 +333,17 @@ class StartAgreement:
         self.offset = off
 
     def agree(self, quorum: int, *, lead: float = 0.5, settle: float = 0.15,
-              timeout: float = 60.0, rounds: int = 16) -> Start:
+              timeout: float = 60.0, rounds: int = 16,
+              check: Callable[[], None] | None = None) -> Start:
         """The start (see the module docstring); :attr:`start_local` is then its ``t0`` on this
         member's clock. ``quorum``: agents that must have joined before a start is proposed;
         ``lead``: how far ahead of the proposal its ``t0`` lies (s); ``settle``: until how long
         before ``t0`` a lower member's proposal still replaces it (s); ``timeout``: how long
-        to wait for the quorum (s). :class:`MeshError` on a timeout, naming who is missing."""
+        to wait for the quorum (s); ``check``: called after each look at the members (it may
+        raise to end the agreement: e.g. :meth:`bridge.mesh.zenoh_spec.SpecGuard.check`).
+        :class:`MeshError` on a timeout, naming who is missing."""
         check_int(quorum, "quorum", 1, 1 << 16)
+        checked = check if check is not None else (lambda: None)
         if not (settle >= 0 and lead > settle and math.isfinite(lead)):
             raise ConfigError(f"lead = {lead!r}, settle = {settle!r}: allowed: "
                               "0 <= settle < lead (s)")
@@ -347,6 +351,7 @@ class StartAgreement:
         if st is not None:  # the fleet has agreed already: join it
             self.joined_agreed = True
             self._pump_members()
+            checked()
             self.joined_at_start = st.agents
             self._adopt(st, rounds)
             return st
@@ -355,6 +360,7 @@ class StartAgreement:
         chosen: Start | None = None
         while chosen is None:
             self._pump_members()
+            checked()  # before the members seen count for a quorum
             props = self._proposals()
             if props:
                 chosen = min(props, key=lambda p: p.proposer)
@@ -394,6 +400,7 @@ class StartAgreement:
             local_t0 = chosen.t0 - self.offset.offset
             if self.clock() >= local_t0 - settle:
                 break
+            checked()
             lower = [p for p in self._proposals() if p.proposer < chosen.proposer]
             if lower:
                 chosen = min(lower, key=lambda p: p.proposer)

@@ -116,7 +116,9 @@ def run(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     rc = worker_main(["--spec", str(a.spec), "--agents", f"{ids[0]}-{ids[1]}",
                       "--result", str(result), "--tlog-dir", str(a.out / "tlog"), *mesh,
                       *(["--signing-key", key_file] if key_file else []),
-                      *(["--gcs", a.gcs] if a.gcs else []), *sync])
+                      *(["--gcs", a.gcs] if a.gcs else []), *sync,
+                      # a process of another spec is refused before tick 0 (docs/hosts.md)
+                      *(["--check-spec"] if spec.transport == "zenoh" else [])])
     if result.exists():
         _report(result)
     return rc

@@ -24,7 +24,7 @@ import numpy as np
 from bridge.accel import status as accel_status
 from bridge.mesh.base import NeighbourBus
 from bridge.mesh.registry import MeshSite
-from fta_hil.errors import FleetError, FtaHilError
+from fta_hil.errors import ConfigError, FleetError, FtaHilError
 from fta_hil.fleet.gcs_zenoh import start_relay, stop_relay
 from fta_hil.fleet.spec import FleetSpec
 from fta_hil.fleet.workers import LockstepWorker, RealtimeWorker, vehicle_counts
@@ -143,11 +143,18 @@ def _parser() -> argparse.ArgumentParser:
                     help="--sync-start: the start lies this far after its proposal (s)")
     ap.add_argument("--join-timeout", type=float, default=60.0,
                     help="--sync-start: how long to wait for the quorum (s)")
+    ap.add_argument("--check-spec", action="store_true",
+                    help="refuse (exit 2) before tick 0 when another process of the fleet runs "
+                    "another spec (bridge.mesh.zenoh_spec; set by fta-hil agent)")
     return ap
 
 
-def _load_spec(a: argparse.Namespace) -> FleetSpec:
+def _load_spec(a: argparse.Namespace) -> tuple[FleetSpec, str]:
+    """This process's spec (the file's, with its own signing key path and ground-station
+    link) and the file spec's digest: what every process of the fleet must share (the options
+    a process adds for itself, and its relay's port, are not part of it)."""
     spec = FleetSpec.from_json(a.spec.read_text())
+    digest = spec.digest()
     if a.signing_key is not None:
         from dataclasses import replace
 
@@ -156,7 +163,7 @@ def _load_spec(a: argparse.Namespace) -> FleetSpec:
         from dataclasses import replace
 
         spec = replace(spec, gcs=a.gcs)
-    return spec
+    return spec, digest
 
 
 def _new_worker(spec: FleetSpec, ids: list[int], bus: NeighbourBus, a: argparse.Namespace
@@ -167,12 +174,77 @@ def _new_worker(spec: FleetSpec, ids: list[int], bus: NeighbourBus, a: argparse.
     return LockstepWorker(spec, ids, bus, tlog_dir=a.tlog_dir)
 
 
-def _get_ready(w: LockstepWorker | RealtimeWorker, bus: NeighbourBus, spec: FleetSpec, a: argparse.Namespace
-               ) -> None:
-    """Every neighbour outside this worker reachable, then (real time) the start time: from
-    the launcher's go file once this worker said it is ready, or given (a restart)."""
+class _Guard:
+    """``--check-spec``: this process's spec token and its look at the others'
+    (:class:`bridge.mesh.zenoh_spec.SpecGuard`); a mismatch is a :class:`ConfigError` naming
+    both digests and the other process's agents (exit status 2)."""
+
+    def __init__(self, bus: NeighbourBus, spec: FleetSpec, ids: list[int], digest: str,
+                 path: Path) -> None:
+        from bridge.mesh.zenoh_spec import SpecGuard
+
+        session = getattr(bus, "session", None)
+        if session is None:
+            raise FtaHilError(f"--check-spec: transport {spec.transport!r} has no Zenoh session; "
+                              "allowed: zenoh")
+        self.path = path
+        self.guard = SpecGuard(session, spec.fleet, digest, ids)
+
+    def _refuse(self, e: Exception) -> ConfigError:
+        from bridge.mesh.zenoh_spec import SpecMismatchError
+
+        assert isinstance(e, SpecMismatchError)
+        return ConfigError("--spec", str(self.path), f"the spec of the fleet's other processes "
+                           f"(the process of agents {_chunk(e.other_agents)} runs spec sha256 "
+                           f"{e.other[:16]}...)", f"this process, agents {_chunk(e.agents)}, "
+                           f"read spec sha256 {e.digest[:16]}...: refused before tick 0; copy "
+                           "one spec file to every host")
+
+    def check(self) -> None:
+        from bridge.mesh.zenoh_spec import SpecMismatchError
+
+        try:
+            self.guard.check()
+        except SpecMismatchError as e:
+            raise self._refuse(e) from None
+
+    def confirm(self) -> None:
+        from bridge.mesh.zenoh_spec import SpecMismatchError
+
+        try:
+            self.guard.confirm()
+        except SpecMismatchError as e:
+            raise self._refuse(e) from None
+
+    def close(self) -> None:
+        self.guard.close()
+
+
+def _chunk(ids: tuple[int, ...]) -> str:
+    from bridge.mesh.zenoh_sync import agents_chunk
+
+    return agents_chunk(ids).replace("_", ", ")
+
+
+def _get_ready(w: LockstepWorker | RealtimeWorker, bus: NeighbourBus, spec: FleetSpec,
+               a: argparse.Namespace, guard: _Guard | None = None) -> None:
+    """Every neighbour outside this worker reachable (with ``guard``: every process seen
+    meanwhile, and at the end every process alive, of the same spec), then (real time) the
+    start time: from the launcher's go file once this worker said it is ready, or given (a
+    restart)."""
     for ag in w.agents:
-        bus.wait_alive(ag.i, spec.peer_timeout)
+        if guard is None:
+            bus.wait_alive(ag.i, spec.peer_timeout)
+            continue
+        want = set(ag.neighbours)
+        deadline = time.monotonic() + spec.peer_timeout
+        while True:  # short waits, the other processes' spec tokens looked at in between
+            guard.check()
+            left = deadline - time.monotonic()
+            if want <= bus.wait_alive(ag.i, max(0.0, min(0.05, left))) or left <= 0:
+                break
+    if guard is not None:
+        guard.confirm()
     if isinstance(w, RealtimeWorker):
         _prefault(w)
         if a.ready_file is not None and a.go_file is not None:
@@ -182,9 +254,11 @@ def _get_ready(w: LockstepWorker | RealtimeWorker, bus: NeighbourBus, spec: Flee
             w.start_at = a.start_at
 
 
-def _part_info(spec: FleetSpec, a: argparse.Namespace) -> dict[str, Any]:
+def _part_info(spec: FleetSpec, a: argparse.Namespace, digest: str | None = None
+               ) -> dict[str, Any]:
     """What makes a result file a part of a run that ``fta-hil join`` can merge: the spec's
-    digest, the host, and the addresses this process used (the ``network`` section)."""
+    digest (``digest``: the spec file's, default ``spec``'s), the host, and the addresses this
+    process used (the ``network`` section)."""
     import platform
 
     from fta_hil.fleet.network import fleet_endpoints, network_section
@@ -193,7 +267,7 @@ def _part_info(spec: FleetSpec, a: argparse.Namespace) -> dict[str, Any]:
     if a.zenoh_listen:
         eps.append(("--listen", f"tcp/{a.zenoh_listen}"))
     eps += [("--connect", f"tcp/{c}") for c in (a.zenoh_connect or "").split(",") if c]
-    return {"spec_sha256": spec.digest(), "host": platform.node(),
+    return {"spec_sha256": spec.digest() if digest is None else digest, "host": platform.node(),
             "network": network_section([*eps, *fleet_endpoints(spec)])}
 
 
@@ -262,7 +336,8 @@ def _run_and_save(w: LockstepWorker | RealtimeWorker, spec: FleetSpec, ids: list
 
 
 def _run_synced(w: LockstepWorker | RealtimeWorker, bus: NeighbourBus, spec: FleetSpec,
-                ids: list[int], a: argparse.Namespace, t0: float) -> None:
+                ids: list[int], a: argparse.Namespace, t0: float, digest: str,
+                guard: _Guard | None = None) -> None:
     """Real time, started by hand: the start agreed with the other processes over the mesh
     (:mod:`fta_hil.fleet.sync`), then the run; the agreement stays up to answer late joiners."""
     from fta_hil.fleet.sync import StartSync
@@ -271,11 +346,14 @@ def _run_synced(w: LockstepWorker | RealtimeWorker, bus: NeighbourBus, spec: Fle
         raise FtaHilError(f"--sync-start: mode = {spec.mode!r}; allowed: realtime (lockstep "
                           "needs no agreed start)")
     sync = StartSync(spec, ids, bus, quorum=spec.n if a.quorum is None else a.quorum,
-                     lead=a.sync_lead, timeout=a.join_timeout)
+                     lead=a.sync_lead, timeout=a.join_timeout, digest=digest,
+                     check=None if guard is None else guard.check)
     try:
         _prefault(w)
         sync.agree(w, bus)
-        _run_and_save(w, spec, ids, a.result, t0, sync, info=_part_info(spec, a))
+        if guard is not None:
+            guard.confirm()
+        _run_and_save(w, spec, ids, a.result, t0, sync, info=_part_info(spec, a, digest))
     finally:
         sync.close()
 
@@ -290,7 +368,7 @@ def _stopped(signum: int, frame: object) -> None:
 
 def _serve(a: argparse.Namespace) -> None:
     """Load the spec, join the mesh, run the agents, write the result; close the bus."""
-    spec = _load_spec(a)
+    spec, digest = _load_spec(a)
     ids = parse_agents(a.agents)
     if a.not_before is not None:  # a restart: load everything, join the mesh just in time
         spec.mesh.load()
@@ -298,14 +376,20 @@ def _serve(a: argparse.Namespace) -> None:
     relay, spec = start_relay(spec, ids, a.zenoh_router)  # gcs = "zenoh" only (docs/hosts.md)
     bus = _open_bus(spec, ids, a)
     t0 = time.perf_counter()
+    guard: _Guard | None = None
     try:
+        # the spec token goes out before the agents' alive tokens (and the start agreement's
+        # member token): a process that sees those of this one sees its spec first
+        guard = _Guard(bus, spec, ids, digest, a.spec) if a.check_spec else None
         with _new_worker(spec, ids, bus, a) as w:
             if a.sync_start:
-                _run_synced(w, bus, spec, ids, a, t0)
+                _run_synced(w, bus, spec, ids, a, t0, digest, guard)
             else:
-                _get_ready(w, bus, spec, a)
-                _run_and_save(w, spec, ids, a.result, t0, info=_part_info(spec, a))
+                _get_ready(w, bus, spec, a, guard)
+                _run_and_save(w, spec, ids, a.result, t0, info=_part_info(spec, a, digest))
     finally:
+        if guard is not None:
+            guard.close()
         bus.close()
         stop_relay(relay)
 

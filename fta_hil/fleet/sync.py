@@ -19,7 +19,7 @@ from __future__ import annotations
 import math
 import os
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 from bridge.mesh.base import MeshError
@@ -57,13 +57,11 @@ def check_quorum(quorum: object, spec: FleetSpec, field: str = "--quorum") -> in
 
 
 def spec_digest(spec: FleetSpec) -> str:
-    """A fingerprint of the spec every process of one fleet must share (the signing key's
-    path apart: each host names its own copy)."""
-    import hashlib
-    from dataclasses import replace
-
-    text = replace(spec, signing_key_file=None).to_json()
-    return hashlib.sha256(text.encode()).hexdigest()[:16]
+    """The fingerprint every process of one fleet must share: :meth:`FleetSpec.digest` (the
+    SHA-256 of the spec but the signing key's path: each host names its own copy), the same
+    digest a part records (``spec_sha256``) and the spec guard's token names
+    (:mod:`bridge.mesh.zenoh_spec`)."""
+    return spec.digest()
 
 
 class StartSync:
@@ -71,7 +69,8 @@ class StartSync:
     answer late joiners' questions and clock pings); :meth:`close` before the bus closes."""
 
     def __init__(self, spec: FleetSpec, ids: Sequence[int], bus: object, *, quorum: int,
-                 lead: float = 0.5, timeout: float = 60.0) -> None:
+                 lead: float = 0.5, timeout: float = 60.0, digest: str | None = None,
+                 check: Callable[[], None] | None = None) -> None:
         from bridge.mesh.zenoh_sync import StartAgreement
 
         if spec.mode != "realtime":
@@ -88,7 +87,10 @@ class StartSync:
         fake = self.fake_offset
         self.agreement = StartAgreement(session, spec.fleet, ids,
                                         clock=lambda: time.monotonic() + fake,
-                                        digest=spec_digest(spec))
+                                        digest=spec_digest(spec) if digest is None else digest)
+        #: called while the agreement waits (the spec guard's check: a process of another spec
+        #: is refused before the start)
+        self.check = check
         self.start_at: float | None = None
 
     def agree(self, w: RealtimeWorker, bus: Any) -> float:
@@ -96,7 +98,7 @@ class StartSync:
         set ``w.start_at`` (monotonic s of the fleet's tick 0) and return it."""
         ag = self.agreement
         try:
-            st = ag.agree(self.quorum, lead=self.lead, timeout=self.timeout)
+            st = ag.agree(self.quorum, lead=self.lead, timeout=self.timeout, check=self.check)
         except MeshError as e:
             raise FleetError(str(e)) from None
         # tick 0 of the grid on this process's monotonic clock
