@@ -100,6 +100,7 @@ def _check(parts: list[Part]) -> FleetSpec:
                               f"ran a different spec (sha256 {p.digest[:12]}...)")
     spec = first.spec
     owner: dict[int, Path] = {}
+    stopped: list[str] = []
     for p in parts:
         for i in p.agents:
             if i in owner:
@@ -108,14 +109,19 @@ def _check(parts: list[Part]) -> FleetSpec:
             owner[i] = p.path
         done = int(p.stats.get("ticks_done", spec.steps))
         if p.stats.get("error") or done < spec.steps:
-            raise ConfigError("part", str(p.path), "parts of a run that ended",
-                              f"agents {_ranges(p.agents)} stopped at tick {done} of "
-                              f"{spec.steps}: {p.stats.get('error', 'no error recorded')}")
+            stopped.append(f"{p.path}: agents {_ranges(p.agents)} stopped at tick {done} of "
+                           f"{spec.steps}: {p.stats.get('error', 'no error recorded')}")
     missing = [i for i in range(spec.n) if i not in owner]
-    if missing:
+    if missing:  # a process lost mid-run leaves no part: named first, then who stopped
         raise ConfigError("parts", ", ".join(str(p.path) for p in parts),
                           f"parts covering all {spec.n} agents of the spec",
-                          f"agents {_ranges(missing)} are in none")
+                          "; ".join([f"agents {_ranges(missing)} are in none (their process "
+                                     "wrote no part: lost, or its part not copied here)",
+                                     *stopped]))
+    if stopped:
+        raise ConfigError("part", stopped[0].partition(": ")[0], "parts of a run that ended",
+                          "; ".join(s.partition(": ")[2] if k == 0 else s
+                                    for k, s in enumerate(stopped)))
     return spec
 
 

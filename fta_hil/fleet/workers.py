@@ -309,12 +309,26 @@ class LockstepWorker(_Worker):
             if not missing:
                 return got
             if remaining <= 0:
-                who = "; ".join(f"agent {i} from {js}" for i, js in sorted(missing.items())[:8])
-                raise FleetError(f"tick {k}: no tick-{k} state within {timeout} s: {who}")
+                raise FleetError(self._lost(k, timeout, missing))
             self.republished += 1
             self.bus.publish_many(k, list(self._published.items()))
             time.sleep(0.002)
             pause = min(2 * pause, 0.5)
+
+    def _lost(self, k: int, timeout: float, missing: dict[int, list[int]]) -> str:
+        """Tick ``k``'s error when neighbours' states did not come (``missing``: local agent ->
+        neighbours): those gone from the mesh (no liveliness: their process ended, or its host
+        is unreachable) named first, as lost."""
+        alive = getattr(self.bus, "alive", None)
+        gone: set[int] = set()
+        if alive is not None:
+            for i, js in missing.items():
+                live = alive(i)
+                gone.update(j for j in js if j not in live)
+        who = "; ".join(f"agent {i} from {js}" for i, js in sorted(missing.items())[:8])
+        lost = (f"lost agent(s) {sorted(gone)} (gone from the mesh: their process ended or "
+                "their host is unreachable); " if gone else "")
+        return f"tick {k}: {lost}no tick-{k} state within {timeout} s: {who}"
 
     def _no_answer(self, k: int, ms: int, late: Sequence[Agent]) -> str:
         ext = [ag for ag in late if ag.external]

@@ -6,11 +6,19 @@ from __future__ import annotations
 
 import contextlib
 import json
+import os
+import re
+import signal
+import time
+from collections.abc import Callable, Iterator
 from pathlib import Path
+
+import numpy as np
+import pytest
 
 from fta_hil.fleet.spec import FleetSpec
 from tests.fta_hil.fleet.test_sync import _Hosts
-from tests.helpers import free_fleet_ports
+from tests.helpers import free_fleet_ports, until
 
 
 def _write_spec(path: Path, *extra: str, peer_timeout: float | None = None,
@@ -55,3 +63,78 @@ def test_a_process_of_another_spec_is_refused_before_tick_0(tmp_path: Path) -> N
                 and f"this process, agents {i}, read spec sha256 {mine[:16]}...: refused before "
                 "tick 0" in logs[i]), logs[i]
         assert not (tmp_path / "out" / f"agents{i}-{i}.npz").exists()
+
+
+@contextlib.contextmanager
+def _watch_states(router_ep: str, fleet: str, agent: int) -> Iterator[Callable[[], int]]:
+    """A Zenoh client of the router that reads agent ``agent``'s state samples: yields a call
+    returning the newest tick it has published (-1: none yet)."""
+    import zenoh
+
+    from bridge.mesh.zenoh_bus import ZenohConfig, decode_state, state_key
+
+    port = int(router_ep.rsplit(":", 1)[1])
+    s = zenoh.open(ZenohConfig.client(port).to_zenoh())
+    newest = [-1]
+    try:
+        sub = s.declare_subscriber(state_key(fleet, agent))
+
+        def tick() -> int:
+            while (m := sub.try_recv()) is not None:
+                newest[0] = max(newest[0], decode_state(m.payload.to_bytes())[2])
+            return newest[0]
+
+        yield tick
+    finally:
+        s.close()  # type: ignore[no-untyped-call]
+
+
+def test_a_process_lost_mid_run_is_named_with_the_tick_and_the_others_keep_their_parts(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """Lockstep, three `agent` processes through one router, the spec's peer_timeout 1 s:
+    agent 1's process is SIGKILLed once it has published tick 30. Its neighbours 0 and 2 fail
+    within the timeout (exit 3) naming agent 1 as lost and the tick, and write their parts with
+    the ticks done (equal to the reference's); `join` names agent 1 as missing."""
+    from dataclasses import replace
+
+    from fta_hil.cli import main
+    from fta_hil.fleet.launch import reference_for
+
+    spec_file = tmp_path / "spec.json"
+    spec = _write_spec(spec_file, "--duration", "10", peer_timeout=1.0)
+    with contextlib.ExitStack() as stack:
+        h = _Hosts(tmp_path, stack)
+        watch = stack.enter_context(_watch_states(h.router_ep, spec.fleet, 1))
+        for i in range(3):
+            h.agent(i, spec_file)
+        until(lambda: watch() >= 30, timeout=30, what="agent 1 at tick 30")
+        os.kill(h.agents[1].pid, signal.SIGKILL)
+        killed_at, seen = time.monotonic(), watch()
+        codes = {i: h.agents[i].wait(timeout=30) for i in (0, 2)}
+        took = time.monotonic() - killed_at
+    logs = {i: h.log(i) for i in (0, 2)}
+    assert codes == {0: 3, 2: 3}, logs
+    assert took < spec.peer_timeout + 3.0, took  # the timeout, and writing the part
+    assert not (tmp_path / "out" / "agents1-1.npz").exists()
+    for i in (0, 2):
+        m = re.search(r"tick (\d+): lost agent\(s\) \[1\] \(gone from the mesh: their process "
+                      r"ended or their host is unreachable\); no tick-\d+ state within 1.0 s: "
+                      rf"agent {i} from \[1\]", logs[i])
+        assert m is not None, logs[i]
+        k = int(m.group(1))
+        assert seen <= k <= seen + 2, (seen, k)
+        z = np.load(tmp_path / "out" / f"agents{i}-{i}.npz")
+        st = json.loads(str(z["stats"]))
+        assert st["ticks_done"] == k and m.group(0) in st["error"]
+        ref = reference_for(replace(spec, steps=k))  # the same run's first k ticks
+        assert np.array_equal(z["q"][:, 0], ref[:, i])  # the ticks done, kept
+        assert f"ticks               {k} of {spec.steps} (stopped: tick {k}: lost" in logs[i]
+    capsys.readouterr()
+    assert main(["join", str(tmp_path / "out"), "--no-plots"]) == 2
+    err = capsys.readouterr().err
+    assert ("allowed: parts covering all 3 agents of the spec (agents 1 are in none (their "
+            "process wrote no part: lost, or its part not copied here); ") in err, err
+    assert re.search(r"agents0-0.npz: agents 0 stopped at tick \d+ of 1000: tick \d+: lost "
+                     r"agent\(s\) \[1\]", err), err
+    assert not (tmp_path / "out" / "summary.json").exists()
+    assert (tmp_path / "out" / "agents0-0.npz").exists()  # the others' files are kept
