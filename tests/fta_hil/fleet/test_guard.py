@@ -138,3 +138,31 @@ def test_a_process_lost_mid_run_is_named_with_the_tick_and_the_others_keep_their
                      r"agent\(s\) \[1\]", err), err
     assert not (tmp_path / "out" / "summary.json").exists()
     assert (tmp_path / "out" / "agents0-0.npz").exists()  # the others' files are kept
+
+
+def test_a_real_time_process_lost_mid_run_leaves_its_neighbours_sums(tmp_path: Path) -> None:
+    """Real time, three `agent` processes agreeing on their start: agent 2's process is
+    SIGKILLed once it has published tick 40. Its neighbour (agent 1) takes it out of its sums
+    when its token goes, reports the tick it left at, runs to the end and exits 0 with its
+    part; agent 0 (not a neighbour of 2) too."""
+    spec_file = tmp_path / "rt.json"
+    spec = _write_spec(spec_file, "--mode", "realtime", "--duration", "1")
+    with contextlib.ExitStack() as stack:
+        h = _Hosts(tmp_path, stack)
+        watch = stack.enter_context(_watch_states(h.router_ep, spec.fleet, 2))
+        for i in range(3):
+            h.agent(i, spec_file)
+        until(lambda: watch() >= 40, timeout=30, what="agent 2 at tick 40")
+        os.kill(h.agents[2].pid, signal.SIGKILL)
+        seen = watch()
+        assert h.agents[2].wait(timeout=10) == -signal.SIGKILL
+        del h.agents[2]
+        res = h.results()  # agents 0 and 1: exit 0, their parts
+    assert not (tmp_path / "out" / "agents2-2.npz").exists()
+    left = res[1][1]["sync"]["neighbours"]["1"]["2"]
+    assert left["joined_at_start"] and left["back_ticks"] == [], left
+    assert len(left["left_ticks"]) == 1 and seen <= left["left_ticks"][0] <= seen + 20, (seen, left)
+    assert res[1][1]["sync"]["neighbours"]["1"]["0"]["left_ticks"] == []
+    for z, st in res.values():
+        assert np.isfinite(z["q"]).all() and st["timing"]["ticks"] == spec.steps
+        assert st["ticks_done"] == spec.steps and "error" not in st
