@@ -317,8 +317,8 @@ class LockstepWorker(_Worker):
 
     def _lost(self, k: int, timeout: float, missing: dict[int, list[int]]) -> str:
         """Tick ``k``'s error when neighbours' states did not come (``missing``: local agent ->
-        neighbours): those gone from the mesh (no liveliness: their process ended, or its host
-        is unreachable) named first, as lost."""
+        neighbours): those not on the mesh (no liveliness token: their process ended or never
+        joined, or its host is unreachable) named first, as lost."""
         alive = getattr(self.bus, "alive", None)
         gone: set[int] = set()
         if alive is not None:
@@ -326,8 +326,8 @@ class LockstepWorker(_Worker):
                 live = alive(i)
                 gone.update(j for j in js if j not in live)
         who = "; ".join(f"agent {i} from {js}" for i, js in sorted(missing.items())[:8])
-        lost = (f"lost agent(s) {sorted(gone)} (gone from the mesh: their process ended or "
-                "their host is unreachable); " if gone else "")
+        lost = (f"lost agent(s) {sorted(gone)} (not on the mesh: their process ended or never "
+                "joined, or their host is unreachable); " if gone else "")
         return f"tick {k}: {lost}no tick-{k} state within {timeout} s: {who}"
 
     def _no_answer(self, k: int, ms: int, late: Sequence[Agent]) -> str:

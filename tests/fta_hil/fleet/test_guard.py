@@ -117,9 +117,9 @@ def test_a_process_lost_mid_run_is_named_with_the_tick_and_the_others_keep_their
     assert took < spec.peer_timeout + 3.0, took  # the timeout, and writing the part
     assert not (tmp_path / "out" / "agents1-1.npz").exists()
     for i in (0, 2):
-        m = re.search(r"tick (\d+): lost agent\(s\) \[1\] \(gone from the mesh: their process "
-                      r"ended or their host is unreachable\); no tick-\d+ state within 1.0 s: "
-                      rf"agent {i} from \[1\]", logs[i])
+        m = re.search(r"tick (\d+): lost agent\(s\) \[1\] \(not on the mesh: their process "
+                      r"ended or never joined, or their host is unreachable\); no tick-\d+ "
+                      rf"state within 1.0 s: agent {i} from \[1\]", logs[i])
         assert m is not None, logs[i]
         k = int(m.group(1))
         assert seen <= k <= seen + 2, (seen, k)
