@@ -45,6 +45,15 @@ def run(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     else:
         rows = result_rows(s, spec, graph=spec.describe_graph(), workers=s["workers"],
                            rate=1.0 / spec.dt, discretisation=spec_discretisation(spec))
+        clocks = s.get("clocks") or []
+        if clocks:
+            worst = max(clocks, key=lambda c: abs(c["clock_offset_s"]))
+            rts = [c["round_trip_s"] for c in clocks if c["round_trip_s"] is not None]
+            late = [c["agent"] for c in clocks if c["late"]]
+            rows.append(("clocks", f"largest offset {worst['clock_offset_s'] * 1e3:+.3f} ms "
+                         f"(agent {worst['agent']}) against the proposer's"
+                         + (f", round trip up to {max(rts) * 1e3:.3f} ms" if rts else "")
+                         + (f"; late: agents {late}" if late else "")))
         w = max(len(k) for k, _ in rows)
         print("\n".join(f"{k:<{w}}  {v}" for k, v in rows))
         print(f"joined {len(s['parts'])} part(s); wrote summary.json, trajectory.npz to {out}")

@@ -164,8 +164,30 @@ def join_parts(items: Sequence[Path], out: Path, *, compare: bool = True) -> Any
                                         + [network_section(fleet_endpoints(spec))])
     summary["parts"] = [{"file": str(p.path), "agents": p.agents, "host": p.stats.get("host"),
                          "spec_sha256": p.digest} for p in parts]
+    clocks = clock_rows(parts)
+    if clocks:
+        summary["clocks"] = clocks
     write_run_files(out, spec, q, omega, summary, lat, jit, ext)
     return FleetResult(spec, q, omega, wall, eq, diff, summary, lat, jit, ext)
+
+
+def clock_rows(parts: Sequence[Part]) -> list[dict[str, Any]]:
+    """Real time started by hand: per agent, its process's clock against the fleet clock (the
+    proposer's), as the start agreement measured it (``fta_hil.fleet.sync``): offset (the
+    reference clock minus this one), round trip, samples, whether it joined late."""
+    rows: list[dict[str, Any]] = []
+    for p in parts:
+        sy = p.stats.get("sync")
+        if not sy:
+            continue
+        for i in p.agents:
+            rows.append({"agent": i, "host": p.stats.get("host"), "member": sy.get("member"),
+                         "proposer": sy.get("proposer"),
+                         "clock_offset_s": sy.get("clock_offset_s", 0.0),
+                         "round_trip_s": sy.get("round_trip_s"),
+                         "samples": sy.get("samples", 0), "late": bool(sy.get("late")),
+                         "first_tick": sy.get("first_tick", 0)})
+    return rows
 
 
 def part_rows(part: Part) -> list[tuple[str, str]]:

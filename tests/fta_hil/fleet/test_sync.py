@@ -159,6 +159,14 @@ def test_three_agents_by_hand_start_on_one_grid_with_a_shifted_clock(tmp_path: P
     assert abs(sync[2]["clock_offset_s"] + 0.25) < 2e-3 and sync[2]["round_trip_s"] > 0
     for z, st in res.values():
         assert np.isfinite(z["q"]).all() and st["timing"]["ticks"] == 100
+    # the joined run reports every agent's clock against the proposer's
+    from fta_hil.fleet.parts import join_parts
+
+    clocks = join_parts([tmp_path / "out"], tmp_path / "joined", compare=False).summary["clocks"]
+    by = {c["agent"]: c for c in clocks}
+    assert sorted(by) == [0, 1, 2] and by[0]["clock_offset_s"] == 0.0
+    assert abs(by[2]["clock_offset_s"] + 0.25) < 2e-3 and by[2]["samples"] == 16
+    assert all(c["proposer"] == 0 and not c["late"] for c in clocks)
 
 
 def test_a_late_joiner_starts_on_the_agreed_grid(tmp_path: Path) -> None:
