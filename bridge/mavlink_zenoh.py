@@ -161,7 +161,33 @@ class RelayCounts:
     per_vehicle_in: dict[str, int] = field(default_factory=dict)  # "net/sysid" -> datagrams
 
 
-class GcsRelay:
+class _Pump:
+    """What the relay and the bridge share: a thread pumping between UDP sockets and a Zenoh
+    session; :meth:`stop` (or leaving ``with``) ends the thread, then closes the session and
+    the sockets."""
+
+    _stop: threading.Event
+    _thread: threading.Thread | None
+    _session: zenoh.Session | None
+    _socks: Mapping[Any, socket.socket]
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5)
+            self._thread = None
+        _OPEN.discard(self)  # type: ignore[arg-type]
+        if self._session is not None:
+            sess, self._session = self._session, None
+            sess.close()  # type: ignore[no-untyped-call]
+        for s in self._socks.values():
+            s.close()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+
+class GcsRelay(_Pump):
     """The ground-station links of this process's vehicles onto Zenoh.
 
     ``vehicles``: ``{(net, sysid): the vehicle's ground-station endpoint}`` (where it listens,
@@ -263,23 +289,8 @@ class GcsRelay:
                 "to_zenoh": c.to_zenoh, "to_vehicles": c.to_vehicles, "malformed": c.malformed,
                 "foreign": c.foreign, "per_vehicle_in": dict(c.per_vehicle_in)}
 
-    def stop(self) -> None:
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=5)
-            self._thread = None
-        _OPEN.discard(self)
-        if self._session is not None:
-            sess, self._session = self._session, None
-            sess.close()  # type: ignore[no-untyped-call]
-        for s in self._socks.values():
-            s.close()
-
     def __enter__(self) -> GcsRelay:
         return self.start()
-
-    def __exit__(self, *exc: object) -> None:
-        self.stop()
 
 
 @dataclass
@@ -294,7 +305,7 @@ class BridgeCounts:
     bad_keys: int = 0  # samples on keys that are no vehicle's out key
 
 
-class GcsBridge:
+class GcsBridge(_Pump):
     """Every vehicle of ``fleet`` (found by its ``out`` key, through ``router``) to a ground
     station on ``gcs_host:gcs_port + net``, and back.
 
@@ -446,20 +457,5 @@ class GcsBridge:
                 "unknown_target": c.unknown_target, "other_vehicle": c.other_vehicle,
                 "bad_keys": c.bad_keys}
 
-    def stop(self) -> None:
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=5)
-            self._thread = None
-        _OPEN.discard(self)
-        if self._session is not None:
-            sess, self._session = self._session, None
-            sess.close()  # type: ignore[no-untyped-call]
-        for s in self._socks.values():
-            s.close()
-
     def __enter__(self) -> GcsBridge:
         return self.start()
-
-    def __exit__(self, *exc: object) -> None:
-        self.stop()

@@ -73,8 +73,9 @@ def _key(fleet: str, *chunks: object) -> str:
     return "/".join(("fta", fleet, "sync", *(str(c) for c in chunks)))
 
 
-def agents_chunk(agents: Sequence[int]) -> str:
-    """``[0, 1, 2, 3, 7]`` -> ``"0-3_7"`` (sorted, runs as ranges): one key chunk."""
+def agents_chunk(agents: Sequence[int], sep: str = "_") -> str:
+    """``[0, 1, 2, 3, 7]`` -> ``"0-3_7"`` (sorted, runs as ranges, joined by ``sep``): one key
+    chunk (with ``sep=", "``: the text tables print)."""
     out: list[str] = []
     ids = sorted(set(agents))
     k = 0
@@ -84,7 +85,7 @@ def agents_chunk(agents: Sequence[int]) -> str:
             j += 1
         out.append(str(ids[k]) if j == k else f"{ids[k]}-{ids[j]}")
         k = j + 1
-    return "_".join(out)
+    return sep.join(out)
 
 
 def parse_agents_chunk(chunk: str) -> tuple[int, ...]:

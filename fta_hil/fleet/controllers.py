@@ -14,9 +14,7 @@ from __future__ import annotations
 
 import contextlib
 import os
-import shutil
 import subprocess
-import sys
 import time
 from pathlib import Path
 from types import TracebackType
@@ -184,12 +182,10 @@ class MicroPythonControllers:
 
 
 def mpy_cross_binary() -> Path | None:
-    """The ``mpy-cross`` executable installed next to this interpreter, or on PATH."""
-    here = Path(sys.executable).with_name("mpy-cross")
-    if here.exists():
-        return here
-    found = shutil.which("mpy-cross")
-    return Path(found) if found else None
+    """The ``mpy-cross`` executable of this venv, or on PATH."""
+    from fta_hil.fleet.onboard import venv_tool
+
+    return venv_tool("mpy-cross")
 
 
 def flash_image(folder: Path) -> Path:

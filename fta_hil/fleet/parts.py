@@ -44,16 +44,9 @@ class Part:
 
 def _ranges(ids: Sequence[int]) -> str:
     """``[0, 1, 2, 5]`` -> ``"0-2, 5"``."""
-    out: list[str] = []
-    s = sorted(ids)
-    k = 0
-    while k < len(s):
-        j = k
-        while j + 1 < len(s) and s[j + 1] == s[j] + 1:
-            j += 1
-        out.append(str(s[k]) if j == k else f"{s[k]}-{s[j]}")
-        k = j + 1
-    return ", ".join(out)
+    from bridge.mesh.zenoh_sync import agents_chunk
+
+    return agents_chunk(ids, ", ")
 
 
 def load_part(path: Path) -> Part:
