@@ -40,17 +40,24 @@ tail), ``status`` (unknown heartbeat status), plus the base checks (``range`` co
 -32768, which the encoder never emits). Frames of fleet agents nobody here listens to are
 ``ignored``.
 
-Interfaces: ``virtual`` (python-can's in-process bus; tests) and ``socketcan`` (Linux, channel
-e.g. ``can0`` or ``vcan0``, bitrate set with ``ip link``: not exercised here). The bus class is
+Interfaces: ``virtual`` (python-can's in-process bus; tests), ``socketcan`` (Linux, channel
+e.g. ``can0`` or ``vcan0``, bitrate set with ``ip link``: not exercised here) and ``socketcand``
+(python-can's client of a socketcand server over TCP, ``host``/``port``: e.g. the loopback hub of
+:mod:`bridge.mesh.can_hub`, through which other processes see the fleet's frames). A fleet's
+worker opens ``virtual`` unless the environment names another interface
+(:func:`site_settings`: ``FTA_HIL_CAN_INTERFACE``, ``FTA_HIL_CAN_CHANNEL``,
+``FTA_HIL_CAN_SOCKETCAND``). The bus class is
 built directly, so python-can's implicit configuration files and environment are never read.
 On the virtual bus, a receiver that is never polled accumulates frames without bound.
 """
 
 from __future__ import annotations
 
+import os
 import struct
 import threading
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -91,7 +98,9 @@ TAIL = "tail"
 STATUS = "status"
 TX_ERROR = "tx_error"
 
-_INTERFACES = ("virtual", "socketcan")
+_INTERFACES = ("virtual", "socketcan", "socketcand")
+#: socketcand's own default TCP port
+SOCKETCAND_PORT = 29536
 _ID_MASK = (0x1FF << 20) | (0xFF << 8)  # prefix and fleet
 
 
@@ -131,6 +140,9 @@ class CanConfig:
         A neighbour silent for this long is dead, s; must exceed ``heartbeat_s``.
     heartbeat_thread
         Send heartbeats from a daemon thread (True) or only from the bus calls (False).
+    host, port
+        ``socketcand`` only: the server's address (default 127.0.0.1, port 29536). Another
+        host is used only when named.
     """
 
     interface: str = "virtual"
@@ -139,6 +151,8 @@ class CanConfig:
     heartbeat_s: float = 0.1
     timeout_s: float = 0.5
     heartbeat_thread: bool = True
+    host: str = "127.0.0.1"
+    port: int = SOCKETCAND_PORT
 
     def __post_init__(self) -> None:
         if self.interface not in _INTERFACES:
@@ -147,6 +161,9 @@ class CanConfig:
         if not isinstance(self.channel, str) or not self.channel:
             raise ConfigError(f"channel = {self.channel!r}: expected a non-empty name")
         check_int(self.fleet_id, "fleet_id", 0, 255)
+        check_int(self.port, "port", 1, 65535)
+        if not isinstance(self.host, str) or not self.host:
+            raise ConfigError(f"host = {self.host!r}: expected a host name or IP literal")
         for name in ("heartbeat_s", "timeout_s"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 < v <= 10:
@@ -158,8 +175,10 @@ class CanConfig:
                               f"{self.heartbeat_s!r}")
 
 
-def open_can(interface: str, channel: str, **kw: Any) -> can.BusABC:
-    """Open a python-can bus by class (no implicit configuration files or environment)."""
+def open_can(interface: str, channel: str, *, host: str = "127.0.0.1", port: int = SOCKETCAND_PORT,
+             **kw: Any) -> can.BusABC:
+    """Open a python-can bus by class (no implicit configuration files or environment);
+    ``host``/``port``: a socketcand server's (``interface="socketcand"`` only)."""
     if interface == "virtual":
         from can.interfaces.virtual import VirtualBus
 
@@ -168,6 +187,10 @@ def open_can(interface: str, channel: str, **kw: Any) -> can.BusABC:
         from can.interfaces.socketcan import SocketcanBus
 
         return SocketcanBus(channel=channel, **kw)
+    if interface == "socketcand":
+        from can.interfaces.socketcand import SocketCanDaemonBus
+
+        return SocketCanDaemonBus(channel=channel, host=host, port=port, tcp_tune=True, **kw)
     raise ConfigError(f"interface = {interface!r}: allowed: {', '.join(_INTERFACES)}")
 
 
@@ -194,8 +217,8 @@ class CanBus(NeighbourBus):
                    if cfg.interface == "socketcan" else None)
         try:
             self._bus = open_can(cfg.interface, cfg.channel, can_filters=filters,
-                                 receive_own_messages=False)
-        except can.CanError as exc:
+                                 receive_own_messages=False, host=cfg.host, port=cfg.port)
+        except (can.CanError, OSError) as exc:
             raise MeshError(f"cannot open CAN {cfg.interface} channel {cfg.channel!r}: {exc}") from exc
         self._rx_lock = threading.Lock()
         self._last_heard: dict[int, float] = {}
@@ -336,16 +359,43 @@ class CanBus(NeighbourBus):
         self._set_alive(sender, True)
 
 
+#: the environment a fleet worker reads for its CAN interface (:func:`site_settings`)
+ENV_INTERFACE, ENV_CHANNEL, ENV_SOCKETCAND = ("FTA_HIL_CAN_INTERFACE", "FTA_HIL_CAN_CHANNEL",
+                                              "FTA_HIL_CAN_SOCKETCAND")
+
+
+def site_settings(fleet: str, env: Mapping[str, str] | None = None) -> dict[str, Any]:
+    """The interface settings of a fleet worker's bus (``CanConfig`` keywords): python-can's
+    ``virtual`` channel ``fta-<fleet>`` unless ``env`` (default ``os.environ``) names another:
+    ``FTA_HIL_CAN_INTERFACE`` (virtual | socketcan | socketcand), ``FTA_HIL_CAN_CHANNEL`` (the
+    channel; default ``fta-<fleet>``) and, for socketcand, ``FTA_HIL_CAN_SOCKETCAND`` =
+    ``HOST:PORT`` (default 127.0.0.1:29536). Checked here: a bad value names the variable."""
+    e = os.environ if env is None else env
+    iface = e.get(ENV_INTERFACE) or "virtual"
+    if iface not in _INTERFACES:
+        raise ConfigError(f"{ENV_INTERFACE} = {iface!r}: allowed: {', '.join(_INTERFACES)}")
+    out: dict[str, Any] = {"interface": iface, "channel": e.get(ENV_CHANNEL) or f"fta-{fleet}"}
+    addr = e.get(ENV_SOCKETCAND)
+    if addr:
+        if iface != "socketcand":
+            raise ConfigError(f"{ENV_SOCKETCAND} = {addr!r}: only with {ENV_INTERFACE}=socketcand "
+                              f"(it is {iface!r})")
+        host, sep, port = addr.rpartition(":")
+        if not sep or not host or not port.isdigit() or not 1 <= int(port) <= 65535:
+            raise ConfigError(f"{ENV_SOCKETCAND} = {addr!r}: expected HOST:PORT, port in [1, 65535]")
+        out["host"], out["port"] = host.strip("[]"), int(port)
+    return out
+
+
 def open_bus(site: MeshSite) -> CanBus:
-    """The registry's factory: a worker's bus on python-can's ``virtual`` channel
-    ``fta-<fleet>``. Real time: a silent neighbour is dead after 2.5 control periods
-    (heartbeat every period); lockstep, whose ticks do not follow the wall clock: the defaults
-    (0.5 s)."""
-    channel = f"fta-{site.fleet}"
+    """The registry's factory: a worker's bus on :func:`site_settings`' interface (python-can's
+    ``virtual`` channel ``fta-<fleet>`` by default). Real time: a silent neighbour is dead after
+    2.5 control periods (heartbeat every period); lockstep, whose ticks do not follow the wall
+    clock: the defaults (0.5 s)."""
+    where = site_settings(site.fleet)
     if site.realtime:
-        return CanBus(CanConfig(interface="virtual", channel=channel, heartbeat_s=site.dt,
-                                timeout_s=2.5 * site.dt))
-    return CanBus(CanConfig(interface="virtual", channel=channel))
+        return CanBus(CanConfig(**where, heartbeat_s=site.dt, timeout_s=2.5 * site.dt))
+    return CanBus(CanConfig(**where))
 
 
 __all__ = [
@@ -353,6 +403,7 @@ __all__ = [
     "KIND_HEARTBEAT",
     "KIND_STATE",
     "PREFIX",
+    "SOCKETCAND_PORT",
     "STATE",
     "CanBus",
     "CanConfig",
@@ -360,5 +411,6 @@ __all__ = [
     "heartbeat_frame",
     "open_bus",
     "open_can",
+    "site_settings",
     "state_frame",
 ]
