@@ -190,7 +190,8 @@ def open_can(interface: str, channel: str, *, host: str = "127.0.0.1", port: int
     if interface == "socketcand":
         from can.interfaces.socketcand import SocketCanDaemonBus
 
-        return SocketCanDaemonBus(channel=channel, host=host, port=port, tcp_tune=True, **kw)
+        return SocketCanDaemonBus(channel=channel, host=host, port=port, tcp_tune=True,  # type: ignore[no-untyped-call,unused-ignore]
+                                  **kw)
     raise ConfigError(f"interface = {interface!r}: allowed: {', '.join(_INTERFACES)}")
 
 
