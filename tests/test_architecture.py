@@ -18,7 +18,8 @@ PACKAGES = ("firmware_model", "bridge", "fta_hil")
 
 #: The layers of ``fta_hil``, lowest first; a module may import its own layer and those below.
 #: ``fta_hil`` itself (its ``__init__``) and ``errors`` are the floor; ``plots`` draws what the
-#: simulator and the fleet produce and sits with the simulator.
+#: simulator and the fleet produce and sits with the simulator; ``pytest_plugin`` (users' test
+#: fixtures) drives the ``fleet`` command and sits on top.
 FTA_HIL_LAYERS: dict[str, int] = {
     "fta_hil": 0, "fta_hil.errors": 0,
     "fta_hil.core": 1,
@@ -26,6 +27,7 @@ FTA_HIL_LAYERS: dict[str, int] = {
     "fta_hil.fleet": 3,
     "fta_hil.bench": 4, "fta_hil.fuzz": 4,
     "fta_hil.cli": 5,
+    "fta_hil.pytest_plugin": 6,
 }
 
 #: What each top-level package may import of the three.
