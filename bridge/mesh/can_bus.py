@@ -336,12 +336,17 @@ class CanBus(NeighbourBus):
         self._set_alive(sender, True)
 
 
+def fleet_channel(fleet: str) -> str:
+    """The python-can ``virtual`` channel of fleet ``fleet``'s worker: ``fta-<fleet>``."""
+    return f"fta-{fleet}"
+
+
 def open_bus(site: MeshSite) -> CanBus:
     """The registry's factory: a worker's bus on python-can's ``virtual`` channel
     ``fta-<fleet>``. Real time: a silent neighbour is dead after 2.5 control periods
     (heartbeat every period); lockstep, whose ticks do not follow the wall clock: the defaults
     (0.5 s)."""
-    channel = f"fta-{site.fleet}"
+    channel = fleet_channel(site.fleet)
     if site.realtime:
         return CanBus(CanConfig(interface="virtual", channel=channel, heartbeat_s=site.dt,
                                 timeout_s=2.5 * site.dt))
@@ -357,6 +362,7 @@ __all__ = [
     "CanBus",
     "CanConfig",
     "can_id",
+    "fleet_channel",
     "heartbeat_frame",
     "open_bus",
     "open_can",

@@ -137,6 +137,10 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
                    "1=/dev/ttyACM0:921600) instead of a pty line (repeatable)")
     f.add_argument("--baud", type=int, default=921600,
                    help="--link serial: the lines' baud rate, 8N1 (default 921600, as PX4 HITL)")
+    f.add_argument("--can-log", type=Path, metavar="FILE",
+                   help="--transport can: record the mesh's CAN frames to FILE with python-can's "
+                   "logger for its ending: .asc (Vector ASC), .blf (Vector BLF), .log (candump); "
+                   "read it with can.LogReader, decode it with bridge/mesh/fta_state.dbc")
     f.add_argument("--no-tlog", action="store_true", help="do not record a .tlog per vehicle")
     f.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     f.add_argument("--out", type=Path, default=Path("runs/fleet"),
@@ -149,6 +153,7 @@ _FLEET_KEYS = {
     "mode", "rate", "duration", "speed_factor", "idle", "workers", "discretisation", "gcs_port",
     "gcs_host", "port_offset", "no_tlog", "no_plots", "out", "zenoh_mode", "signing_key", "external",
     "external_timeout", "controller", "micropython_heap", "link", "device", "baud", "gcs",
+    "can_log",
 }
 
 
@@ -173,7 +178,7 @@ def load_fleet_toml(path: Path, parser: argparse.ArgumentParser | None = None) -
         key = k.replace("-", "_")
         if key not in _FLEET_KEYS:
             raise ConfigError(f"--spec key {k!r}", v, ", ".join(sorted(_FLEET_KEYS)))
-        if key in ("out", "signing_key"):  # relative paths: to the working directory
+        if key in ("out", "signing_key", "can_log"):  # relative paths: to the working directory
             v = Path(str(v))
         if key == "external" and isinstance(v, list):  # a list of indices: the option's A,B
             if not all(isinstance(t, int) and not isinstance(t, bool) for t in v):
@@ -229,9 +234,10 @@ def _check_toml_value(parser: argparse.ArgumentParser, k: str, key: str, v: obje
 
 
 def run(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
-    from fta_hil.fleet.launch import run_fleet
+    from fta_hil.fleet.launch import check_can_log, run_fleet
 
     spec, sc = fleet_spec_from_args(a)
+    check_can_log(a.can_log, a.transport)
     if a.write_spec is not None:
         a.write_spec.parent.mkdir(parents=True, exist_ok=True)
         a.write_spec.write_text(spec.to_json())
@@ -249,7 +255,8 @@ def run(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
 
     for line in notes(network_section(fleet_endpoints(spec))):
         print(line, file=sys.stderr if a.json else sys.stdout, flush=True)
-    res = run_fleet(spec, a.out, workers=a.workers, zenoh_mode=a.zenoh_mode, on_links=show_links)
+    res = run_fleet(spec, a.out, workers=a.workers, zenoh_mode=a.zenoh_mode, on_links=show_links,
+                    can_log=a.can_log)
     s = res.summary
     if not a.no_plots:
         from fta_hil.plots import write_fleet_plots
@@ -391,6 +398,10 @@ def result_rows(s: dict[str, Any], spec: FleetSpec, *, graph: str, workers: int,
         rej = sg["rejected_total"]
         rows.append(("signing", f"on; refused: {rej['unsigned_rejected']} unsigned, "
                                 f"{rej['bad_signature']} bad signature, {rej['replayed']} replayed"))
+    cl = s.get("can_log")
+    if cl:
+        rows.append(("CAN log", f"{cl['frames']} frames ({cl['states']} states), {cl['format']}: "
+                                f"{cl['path']}"))
     rt = s.get("realtime")
     if rt:
         d = s["max_abs_diff_to_reference"]

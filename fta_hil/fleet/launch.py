@@ -141,11 +141,40 @@ def _checked_faults(spec: FleetSpec, workers: int, zenoh_mode: str) -> Faults:
     return faults
 
 
+def check_can_log(path: Path | str | None, transport: str, field: str = "--can-log"
+                  ) -> Path | None:
+    """``path`` for recording a CAN fleet's traffic, refused (:class:`ConfigError` naming
+    ``field``) unless the transport is ``can``, its ending is one python-can writes
+    (:data:`bridge.mesh.can_tools.LOG_SUFFIXES`) and the file can be written (its folder made);
+    checked before anything starts (a file it creates to try is removed again)."""
+    if path is None:
+        return None
+    from bridge.mesh.can_tools import LOG_SUFFIXES
+
+    p = Path(path)
+    allowed = f"a writable file ending in {', '.join(LOG_SUFFIXES)} (python-can's loggers)"
+    if transport != "can":
+        raise ConfigError(field, str(p), "only with --transport can",
+                          f"--transport {transport}: no CAN traffic to record")
+    if p.suffix.lower() not in LOG_SUFFIXES:
+        raise ConfigError(field, str(p), allowed, f"unknown ending {p.suffix or '(none)'!r}")
+    existed = p.exists()
+    try:
+        p.parent.mkdir(parents=True, exist_ok=True)
+        with open(p, "ab"):
+            pass
+    except OSError as e:
+        raise ConfigError(field, str(p), allowed, e.strerror or str(e)) from None
+    if not existed:
+        p.unlink()
+    return p.resolve()
+
+
 def _prepare_out(spec: FleetSpec, out: Path) -> Path:
     """The output folder without a previous run's hand-over files; the spec written in it."""
     out.mkdir(parents=True, exist_ok=True)
     for stale in [*out.glob("worker*.ready"), out / "go", out / "links.json",
-                  *out.glob("worker*.traj.npy"),
+                  *out.glob("worker*.traj.npy"), *out.glob("worker*.canlog.json"),
                   *out.glob("restart*.traj.npy")]:
         stale.unlink(missing_ok=True)
     spec_path = out / "spec.json"
@@ -257,8 +286,10 @@ class _Launch:
     def __init__(self, spec: FleetSpec, out: Path, spec_path: Path, blocks: list[list[int]],
                  faults: Faults, mesh_args: list[list[str]], router_port: int | None,
                  limit: float, links: ExternalLinks | None = None,
-                 on_links: Callable[[list[dict[str, Any]]], None] | None = None) -> None:
+                 on_links: Callable[[list[dict[str, Any]]], None] | None = None,
+                 can_log: Path | None = None) -> None:
         self.spec, self.out, self.spec_path, self.blocks = spec, out, spec_path, blocks
+        self.can_log = can_log
         self.links = links if links is not None else ExternalLinks(spec, out)
         self.on_links = on_links
         self.faults, self.mesh_args, self.router_port, self.limit = (
@@ -311,6 +342,8 @@ class _Launch:
                *self.mesh_args[w], *extra]
         if traj is not None:
             cmd += ["--traj", str(traj)]
+        if self.can_log is not None and role == "worker":  # CAN: one worker, the whole bus
+            cmd += ["--can-log", str(self.can_log)]
         if self.realtime and role == "worker":
             cmd += ["--ready-file", str(out / f"{name}.ready"), "--go-file", str(self.go)]
         log = open(out / f"{name}.log", "wb")  # noqa: SIM115 (closed by run)
@@ -407,7 +440,8 @@ def run_fleet(spec: FleetSpec, out: Path, *, workers: int = 1, timeout: float | 
               compare: bool = True, zenoh_mode: str = "peer",
               on_start: Callable[[Sequence[int]], None] | None = None,
               on_links: Callable[[list[dict[str, Any]]], None] | None = None,
-              line_garbage: tuple[float, float] = (0.0, 0.0), line_seed: int = 0) -> FleetResult:
+              line_garbage: tuple[float, float] = (0.0, 0.0), line_seed: int = 0,
+              can_log: Path | str | None = None) -> FleetResult:
     """Run the fleet; raise :class:`FleetError` (after stopping everything) if a worker fails.
 
     Zenoh: ``zenoh_mode="peer"`` (each worker listens on its own port and connects to the
@@ -427,15 +461,20 @@ def run_fleet(spec: FleetSpec, out: Path, *, workers: int = 1, timeout: float | 
     external controller connects (``on_links``, if given, gets the same list: the CLI prints
     it); with ``spec.link == "serial"`` the launcher first makes their serial lines
     (:class:`fta_hil.fleet.links.ExternalLinks`; ``line_garbage``/``line_seed``: garbage a pty
-    wire injects, for tests) and the summary gets a ``serial`` section per agent."""
+    wire injects, for tests) and the summary gets a ``serial`` section per agent.
+
+    ``can_log`` (transport ``can``): the worker records every frame of its CAN channel to this
+    file with python-can's logger for its ending (``.asc``, ``.blf``, candump ``.log``;
+    :func:`check_can_log`); the summary's ``can_log`` says where and how many frames."""
     faults = _checked_faults(spec, workers, zenoh_mode)
+    log_path = check_can_log(can_log, spec.transport)
     blocks = plan_workers(spec, workers)
     spec_path = _prepare_out(spec, out)
     mesh_args, router_port = _mesh_args(spec, blocks, zenoh_mode)
     limit = timeout if timeout is not None else 120.0 + spec.steps * spec.n * 2e-3
     links = ExternalLinks(spec, out, line_garbage=line_garbage, line_seed=line_seed)
     launch = _Launch(spec, out, spec_path, blocks, faults, mesh_args, router_port, limit, links,
-                     on_links)
+                     on_links, log_path)
     t0 = time.perf_counter()
     try:
         launch.run(on_start)
@@ -609,8 +648,19 @@ def _results(launch: _Launch, wall: float, workers: int, compare: bool) -> Fleet
         summary["serial"] = launch.links.serial
     if faults.active:
         summary["faults"] = _fault_report(spec, faults, launch.kills_done, stats, launch.fleet_t0)
+    if launch.can_log is not None:
+        summary["can_log"] = _can_log_summary(launch)
     write_run_files(out, spec, q, omega, summary, latency, jitter, ext_latency)
     return FleetResult(spec, q, omega, wall, eq, diff, summary, latency, jitter, ext_latency)
+
+
+def _can_log_summary(launch: _Launch) -> dict[str, Any]:
+    """The recording's path, format and frame counts, as its worker wrote them (every frame, and
+    the state frames among them)."""
+    counts = [json.loads(p.result.with_suffix(".canlog.json").read_text())
+              for p in launch.procs if p.role == "worker"]
+    return {"path": str(launch.can_log), "format": counts[0]["format"],
+            "frames": sum(c["frames"] for c in counts), "states": sum(c["states"] for c in counts)}
 
 
 def _fault_report(spec: FleetSpec, faults: Faults, kills: dict[int, dict[str, Any]],

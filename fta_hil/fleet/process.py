@@ -17,7 +17,7 @@ import signal
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -28,6 +28,10 @@ from fta_hil.errors import ConfigError, FleetError, FtaHilError
 from fta_hil.fleet.gcs_zenoh import start_relay, stop_relay
 from fta_hil.fleet.spec import FleetSpec
 from fta_hil.fleet.workers import LockstepWorker, RealtimeWorker, vehicle_counts
+
+if TYPE_CHECKING:
+    from bridge.mavlink_zenoh import GcsRelay
+    from bridge.mesh.can_tools import CanRecorder
 
 
 def _open_bus(spec: FleetSpec, ids: list[int], a: argparse.Namespace) -> NeighbourBus:
@@ -143,6 +147,9 @@ def _parser() -> argparse.ArgumentParser:
                     help="--sync-start: the start lies this far after its proposal (s)")
     ap.add_argument("--join-timeout", type=float, default=60.0,
                     help="--sync-start: how long to wait for the quorum (s)")
+    ap.add_argument("--can-log", type=Path, metavar="FILE",
+                    help="transport can: record the fleet's CAN channel to FILE (.asc, .blf, "
+                    ".log) and its frame count to RESULT with suffix .canlog.json")
     ap.add_argument("--check-spec", action="store_true",
                     help="refuse (exit 2) before tick 0 when another process of the fleet runs "
                     "another spec (bridge.mesh.zenoh_spec; set by fta-hil agent)")
@@ -373,7 +380,40 @@ def _serve(a: argparse.Namespace) -> None:
     if a.not_before is not None:  # a restart: load everything, join the mesh just in time
         spec.mesh.load()
         time.sleep(max(0.0, a.not_before - time.monotonic()))
-    relay, spec = start_relay(spec, ids, a.zenoh_router)  # gcs = "zenoh" only (docs/hosts.md)
+    recorder = _can_recorder(spec, a)  # before the bus: its first heartbeats are recorded
+    try:
+        relay, spec = start_relay(spec, ids, a.zenoh_router)  # gcs = "zenoh" only (docs/hosts.md)
+        _serve_bus(a, spec, ids, digest, relay)
+    finally:
+        if recorder is not None:
+            _close_recorder(recorder, a.result)
+
+
+def _can_recorder(spec: FleetSpec, a: argparse.Namespace) -> CanRecorder | None:
+    """``--can-log``: a passive node on this worker's CAN channel writing every frame (None
+    without the option)."""
+    if a.can_log is None:
+        return None
+    if spec.transport != "can":
+        raise ConfigError("--can-log", str(a.can_log), "only with transport can",
+                          f"transport {spec.transport!r}")
+    from bridge.mesh.can_bus import fleet_channel
+    from bridge.mesh.can_tools import CanRecorder
+
+    return CanRecorder(fleet_channel(spec.fleet), a.can_log)
+
+
+def _close_recorder(recorder: CanRecorder, result: Path) -> None:
+    """Close the log once the bus has closed (its leaving heartbeats are in it); its count goes
+    to ``RESULT.canlog.json`` for the launcher's summary."""
+    frames = recorder.close()
+    result.with_suffix(".canlog.json").write_text(json.dumps(
+        {"path": str(recorder.path), "format": recorder.format, "frames": frames,
+         "states": recorder.states}))
+
+
+def _serve_bus(a: argparse.Namespace, spec: FleetSpec, ids: list[int], digest: str,
+               relay: GcsRelay | None) -> None:
     bus = _open_bus(spec, ids, a)
     t0 = time.perf_counter()
     guard: _Guard | None = None
