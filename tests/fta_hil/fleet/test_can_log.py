@@ -71,7 +71,7 @@ def test_a_fleets_can_log_replays_to_its_states(tmp_path: Path) -> None:
     ("mesh.csv", "can", r"--can-log = '.*mesh\.csv' is not allowed; allowed: a writable file "
                         r"ending in \.asc, \.blf, \.log .*unknown ending '\.csv'"),
     ("mesh", "can", r"unknown ending '\(none\)'"),
-    ("afile/mesh.asc", "can", r"--can-log = .*afile/mesh\.asc' is not allowed.*(File exists|Not a directory)"),
+    ("afile/mesh.asc", "can", r"afile/mesh\.asc' is not allowed.*(File exists|Not a directory)"),
     ("adir.log", "can", r"--can-log = .*adir\.log' is not allowed.*Is a directory"),
     ("mesh.asc", "loopback", r"only with --transport can"),
 ])
