@@ -360,6 +360,11 @@ class CanBus(NeighbourBus):
         self._set_alive(sender, True)
 
 
+def fleet_channel(fleet: str) -> str:
+    """The python-can ``virtual`` channel of fleet ``fleet``'s worker: ``fta-<fleet>``."""
+    return f"fta-{fleet}"
+
+
 #: the environment a fleet worker reads for its CAN interface (:func:`site_settings`)
 ENV_INTERFACE, ENV_CHANNEL, ENV_SOCKETCAND = ("FTA_HIL_CAN_INTERFACE", "FTA_HIL_CAN_CHANNEL",
                                               "FTA_HIL_CAN_SOCKETCAND")
@@ -375,7 +380,8 @@ def site_settings(fleet: str, env: Mapping[str, str] | None = None) -> dict[str,
     iface = e.get(ENV_INTERFACE) or "virtual"
     if iface not in _INTERFACES:
         raise ConfigError(f"{ENV_INTERFACE} = {iface!r}: allowed: {', '.join(_INTERFACES)}")
-    out: dict[str, Any] = {"interface": iface, "channel": e.get(ENV_CHANNEL) or f"fta-{fleet}"}
+    out: dict[str, Any] = {"interface": iface,
+                           "channel": e.get(ENV_CHANNEL) or fleet_channel(fleet)}
     addr = e.get(ENV_SOCKETCAND)
     if addr:
         if iface != "socketcand":
@@ -409,6 +415,7 @@ __all__ = [
     "CanBus",
     "CanConfig",
     "can_id",
+    "fleet_channel",
     "heartbeat_frame",
     "open_bus",
     "open_can",
