@@ -3,11 +3,21 @@
 :class:`FaultyBus` wraps a bus and, on the receiving side, loses each state message on each
 directed edge ``j -> i`` with probability ``drop`` (independently, from a seeded generator) and
 hands the others out only ``delay`` seconds after the inner bus delivered them. Sending,
-liveliness and the counters are the inner bus's. It is meant for real-time fleets, which take
+liveliness and the counters are the inner bus's. Loss is meant for real-time fleets, which take
 the newest neighbour states each tick (:meth:`poll_many`); lockstep waits for every neighbour's
 state of each tick and has no use for a lossy link.
 
-The clock is injectable (``clock``), so tests drive it without sleeping.
+The delay applies in lockstep too (:meth:`wait_many`, ``drop`` must be 0 there): each state
+from another process (a neighbour that is not one of this bus's own agents) is handed out
+``delay`` s after the inner bus first handed it to this wrapper, the wait for a tick's states
+returning only once every one of them is due. The states are the same, only later: a lockstep
+run with a delay stays deterministic and equal to the in-process reference, and its tick rate
+shows what an added per-hop latency costs (``fta-hil bench hosts``). A Zenoh bus takes in what
+arrived when its owner waits, so the delay counts from the start of the wait at the latest: an
+upper bound of a link's added latency, which the worker's interior work would partly hide.
+
+The clock and the sleep are injectable (``clock``, ``sleep``), so tests drive them without
+sleeping.
 """
 
 from __future__ import annotations
@@ -28,7 +38,8 @@ class FaultyBus:
     """``inner`` with message loss ``drop`` (probability in [0, 1)) and added ``delay`` (s)."""
 
     def __init__(self, inner: NeighbourBus, *, drop: float = 0.0, delay: float = 0.0,
-                 seed: int = 0, clock: Callable[[], float] = time.monotonic) -> None:
+                 seed: int = 0, clock: Callable[[], float] = time.monotonic,
+                 sleep: Callable[[float], None] = time.sleep) -> None:
         if not (isinstance(drop, (int, float)) and 0.0 <= drop < 1.0):
             raise ConfigError(f"faults.drop = {drop!r}; allowed: probability in [0, 1)")
         if not (isinstance(delay, (int, float)) and math.isfinite(delay) and 0.0 <= delay <= 10.0):
@@ -38,6 +49,11 @@ class FaultyBus:
         self.delay = float(delay)
         self._rng = random.Random(seed)
         self._clock = clock
+        self._sleep = sleep
+        #: lockstep: (receiver, sender, seq) -> when the state is due (clock s)
+        self._due: dict[tuple[int, int, int], float] = {}
+        self._tick_of: dict[tuple[int, int, int], int] = {}  # ... and its tick
+        self._pruned = 0
         self._held: deque[tuple[float, int, StateMsg]] = deque()  # (due, receiver, msg)
         self.seen = 0  # states the inner bus delivered (per receiving agent)
         self.dropped = 0
@@ -112,3 +128,47 @@ class FaultyBus:
 
     def poll(self, agent: int) -> list[StateMsg]:
         return self.poll_many([agent])[agent]
+
+    def wait(self, agent: int, tick: int, timeout: float) -> dict[int, StateMsg]:
+        return self.wait_many(tick, [agent], timeout)[agent]
+
+    def wait_many(self, tick: int, agents: Sequence[int], timeout: float
+                  ) -> dict[int, dict[int, StateMsg]]:
+        """The inner bus's :meth:`~bridge.mesh.base.NeighbourBus.wait_many`, each state from
+        another process held ``delay`` s after this wrapper first got it (the module
+        docstring): returns once every state it got is due, or at ``timeout`` without the
+        states not due yet."""
+        if self.delay <= 0.0:
+            return self.inner.wait_many(tick, agents, timeout)
+        if self.drop > 0.0:
+            raise ConfigError(f"faults.drop = {self.drop!r} with a lockstep wait; allowed: 0 "
+                              "(a lost state stalls lockstep)")
+        clock = self._clock
+        deadline = clock() + timeout
+        local = set(self.inner.agents)
+        due_of = self._due
+        while True:
+            got = self.inner.wait_many(tick, agents, max(0.0, deadline - clock()))
+            now = clock()
+            first = math.inf  # the earliest state not due yet
+            for i in agents:
+                states = got[i]
+                for j in [j for j in states if j not in local]:
+                    key = (i, j, states[j].seq)
+                    due = due_of.get(key)
+                    if due is None:
+                        due = due_of[key] = now + self.delay
+                        self._tick_of[key] = states[j].tick
+                        self.seen += 1
+                        self.delayed += 1
+                    if due > now:
+                        del states[j]
+                        first = min(first, due)
+            if first == math.inf or first > deadline:
+                break
+            self._sleep(first - now)
+        if tick > self._pruned + 1:  # states of ticks before the last are read: forget them
+            for key in [key for key, t in self._tick_of.items() if t < tick - 1]:
+                del due_of[key], self._tick_of[key]
+            self._pruned = tick
+        return got

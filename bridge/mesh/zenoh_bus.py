@@ -433,11 +433,13 @@ def open_bus(site: MeshSite) -> ZenohBus:
 class Router:
     """A Zenoh session in router mode (see :func:`run_router`)."""
 
-    def __init__(self, listen: tuple[str, ...], lease_ms: int) -> None:
+    def __init__(self, listen: tuple[str, ...], lease_ms: int, connect: tuple[str, ...] = ()) -> None:
         self.listen = listen
+        self.connect = connect  #: other routers this one connects to (routers relay between them)
         self.lease_ms = lease_ms
         self._session: zenoh.Session | None = _open_session(
-            _base_config("router", listen, (), lease_ms, 4, True, 50), f"router on {list(listen)}")
+            _base_config("router", listen, connect, lease_ms, 4, True, 50),
+            f"router on {list(listen)}" + (f", connected to {list(connect)}" if connect else ""))
         _ROUTERS.add(self)
 
     def close(self) -> None:
@@ -452,19 +454,28 @@ class Router:
 
 
 @contextmanager
-def run_router(listen: str | Sequence[str], *, lease_ms: int = 500) -> Iterator[Router]:
+def run_router(listen: str | Sequence[str], *, lease_ms: int = 500,
+               connect: str | Sequence[str] = ()) -> Iterator[Router]:
     """Run a Zenoh router in this process for the duration of the ``with`` block.
 
     ``listen``: one endpoint or several, each ``tcp/HOST:PORT`` (:func:`check_endpoint`;
     loopback unless the caller names another address).
+    ``connect``: other routers' endpoints (same form) this one connects to: Zenoh routers
+    route between each other, so clients of either reach the clients of both (one router per
+    rack or site, connected to the others: docs/hosts.md).
     Multicast scouting and gossip are off; clients connect to it explicitly
     (:meth:`ZenohConfig.client`).
     """
     eps = _endpoints((listen,) if isinstance(listen, str) else tuple(listen), "listen")
     if not eps:
         raise ConfigError("listen = (): a router needs at least one endpoint")
+    others = _endpoints((connect,) if isinstance(connect, str) else tuple(connect), "connect")
+    same = sorted(set(eps) & set(others))
+    if same:
+        raise ConfigError(f"connect = {same[0]!r}: allowed: another router's endpoint (this "
+                          "router listens there)")
     check_int(lease_ms, "lease_ms", 50, 60000)
-    router = Router(eps, lease_ms)
+    router = Router(eps, lease_ms, others)
     try:
         yield router
     finally:
@@ -486,6 +497,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     rp.add_argument("--listen", action="append", required=True,
                     help="endpoint tcp/127.0.0.1:PORT (repeatable)")
     rp.add_argument("--lease-ms", type=int, default=500)
+    rp.add_argument("--connect", action="append", default=[],
+                    help="another router's endpoint tcp/127.0.0.1:PORT to connect to (repeatable)")
     args = ap.parse_args(argv)
     stop = threading.Event()
 
@@ -495,8 +508,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, on_signal)
     try:
-        with run_router(args.listen, lease_ms=args.lease_ms) as router:
-            print(f"ready: router listening on {' '.join(router.listen)}", flush=True)
+        with run_router(args.listen, lease_ms=args.lease_ms, connect=args.connect) as router:
+            print(f"ready: router listening on {' '.join(router.listen)}"
+                  + (f", connecting to {' '.join(router.connect)}" if router.connect else ""),
+                  flush=True)
             while not stop.wait(0.2):
                 pass
     except ConfigError as exc:

@@ -62,6 +62,13 @@ def _hil(a: argparse.Namespace) -> tuple[Any, int]:
     return figs, 0 if ok else 1
 
 
+def _hosts(a: argparse.Namespace) -> tuple[Any, int]:
+    from fta_hil.bench.hosts import run_bench_hosts
+
+    figs = run_bench_hosts(quick=a.quick)
+    return figs, 0 if figs["all_equal"] else 1
+
+
 def _faults(a: argparse.Namespace) -> tuple[Any, int]:
     from fta_hil.bench.faults import run_bench_faults
 
@@ -150,6 +157,10 @@ BENCHES: dict[str, Bench] = {
     "hil": Bench("the on-board program under MicroPython in the loop: its per-tick cost and "
                  "heap, lockstep throughput, real-time misses, jitter and latency over UDP and "
                  "serial", _hil, quick="3 controllers, short runs (seconds)"),
+    "hosts": Bench("a fleet over 3-6 processes standing in for hosts, through one Zenoh "
+                   "router and two connected routers: lockstep tick rate against an added "
+                   "per-hop delay, real-time misses, what a router hop costs", _hosts,
+                   quick="12 agents in 3 processes, short runs (seconds)"),
     "faults": Bench("convergence of a real-time fleet with mesh loss, delay and a "
                     "killed-and-restarted agent, side by side with a clean run", _faults,
                     quick="shorter runs (seconds)",

@@ -428,8 +428,12 @@ def result_rows(s: dict[str, Any], spec: FleetSpec, *, graph: str, workers: int,
                      + (f", garbage {up['garbage_bytes']} B skipped" if up["garbage_bytes"] else "")))
     fr = s.get("faults")
     if fr:
-        rows[5] = ("faults", f"drop {fr['drop']:g}, delay {fr['delay_s'] * 1e3:g} ms: "
-                             f"{fr['mesh_dropped']} states lost, {fr['mesh_delayed']} delayed")
+        row = ("faults", f"drop {fr['drop']:g}, delay {fr['delay_s'] * 1e3:g} ms: "
+                         f"{fr['mesh_dropped']} states lost, {fr['mesh_delayed']} delayed")
+        if rt:
+            rows[5] = row
+        else:  # lockstep with a delay still compares with the reference
+            rows.append(row)
         for kr in fr["kills"]:
             noticed = kr["max_noticed_after_periods"]
             txt = (f"killed at {kr['killed_s']:.3f} s; neighbours {kr['neighbours']} noticed "

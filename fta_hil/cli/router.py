@@ -19,6 +19,10 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
                     help="endpoint tcp/HOST:PORT, HOST an IP literal (IPv6 in brackets): "
                     "default tcp/127.0.0.1:7447 (loopback); an address of this host that the "
                     "agents can reach for a fleet across hosts (printed as leaving the machine)")
+    ro.add_argument("--connect", action="append", default=[], metavar="tcp/HOST:PORT",
+                    help="another router to connect to (repeatable): routers relay between "
+                    "each other, so the clients of both form one mesh (a router per rack or "
+                    "site: docs/hosts.md)")
     ro.add_argument("--lease-ms", type=int_in("--lease-ms", 1), default=500,
                     help="Zenoh session lease, ms: a peer silent this long is dropped (default 500)")
 
@@ -39,6 +43,12 @@ def run(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     from fta_hil.fleet.network import network_section, notes
 
     check_router_endpoint(a.listen, "--listen")
-    for line in notes(network_section([("--listen", a.listen)])):
+    conn = [check_router_endpoint(c, f"--connect[{k}]") for k, c in enumerate(a.connect)]
+    if a.listen in conn:
+        raise FtaHilError(f"--connect = {a.listen!r}; allowed: another router's endpoint (this "
+                          "one listens there)")
+    for line in notes(network_section([("--listen", a.listen),
+                                       *(("--connect", c) for c in conn)])):
         print(line, flush=True)
-    return router_main(["router", "--listen", a.listen, "--lease-ms", str(a.lease_ms)])
+    return router_main(["router", "--listen", a.listen, "--lease-ms", str(a.lease_ms),
+                        *(x for c in conn for x in ("--connect", c))])

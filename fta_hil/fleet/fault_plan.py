@@ -1,14 +1,18 @@
 """Fault injection for real-time fleets: a lossy, slow mesh and agents that die and come back.
 
 ``drop`` and ``delay`` act on every directed mesh edge on the receiving side
-(:class:`bridge.mesh.faults.FaultyBus`). A kill is a real crash: the agent runs alone in a
-worker process, and the launcher SIGKILLs that process at ``at`` seconds of fleet time (its
-Zenoh session and sockets die with it, so neighbours see its liveliness token vanish). While it
-is down its body keeps the attitude it had (rates zero). At ``restart`` a new process takes the
-agent over from that attitude, on the same ports and mesh keys, and its neighbours accept it as
-a new incarnation (a new sequence). Kills need a mesh that spans processes and carries
-liveliness (:attr:`bridge.mesh.registry.MeshBackend.kills`: Zenoh): python-can's ``virtual`` bus
-and the loopback mesh live inside one process.
+(:class:`bridge.mesh.faults.FaultyBus`). A delay alone runs in lockstep too: each tick then
+waits ``delay`` longer for the states from other processes, and the run still equals the
+reference (what ``fta-hil bench hosts`` measures the tick rate against).
+
+A kill is a real crash: the agent runs alone in a worker process, and the launcher SIGKILLs
+that process at ``at`` seconds of fleet time (its Zenoh session and sockets die with it, so
+neighbours see its liveliness token vanish). While it is down its body keeps the attitude it
+had (rates zero). At ``restart`` a new process takes the agent over from that attitude, on the
+same ports and mesh keys, and its neighbours accept it as a new incarnation (a new sequence).
+Kills need a mesh that spans processes and carries liveliness
+(:attr:`bridge.mesh.registry.MeshBackend.kills`: Zenoh): python-can's ``virtual`` bus and the
+loopback mesh live inside one process.
 
 Spelled on the command line as ``--fault-drop P``, ``--fault-delay S``,
 ``--fault-kill K@T[:T2]`` (agent ``K``, 0-based, killed at ``T`` s and restarted at ``T2`` s),
@@ -72,6 +76,12 @@ class Faults:
     def lossy(self) -> bool:
         return self.drop > 0.0 or self.delay > 0.0
 
+    def keeps_reference(self, mode: str) -> bool:
+        """Whether a run with these faults still equals the in-process reference: none, or a
+        lockstep run with only a delay (each tick waits for its states, however late: the
+        same states, later; :meth:`bridge.mesh.faults.FaultyBus.wait_many`)."""
+        return not self.active or (mode == "lockstep" and self.drop == 0.0 and not self.kills)
+
     def to_dict(self) -> dict[str, Any]:
         return {"drop": self.drop, "delay": self.delay, "seed": self.seed,
                 "kills": [[k.agent, k.at, k.restart] for k in self.kills]}
@@ -94,9 +104,10 @@ class Faults:
             raise ConfigError("--fault-drop", self.drop, "a probability in [0, 1)")
         if not (math.isfinite(self.delay) and 0.0 <= self.delay <= 10.0):
             raise ConfigError("--fault-delay", self.delay, "seconds in [0, 10]")
-        if self.active and mode != "realtime":
-            raise ConfigError("--mode", mode, "realtime when faults are injected (lockstep waits "
-                              "for every neighbour's state of every tick: a lost one stalls it)")
+        if (self.drop > 0.0 or self.kills) and mode != "realtime":
+            raise ConfigError("--mode", mode, "realtime when states are lost or agents killed "
+                              "(lockstep waits for every neighbour's state of every tick: a lost "
+                              "one stalls it; --fault-delay alone runs in lockstep too)")
         seen: set[int] = set()
         for k in self.kills:
             if not 0 <= k.agent < n:

@@ -599,7 +599,7 @@ def _results(launch: _Launch, wall: float, workers: int, compare: bool) -> Fleet
     changes = param_changes(stats)
     eq: bool | None = None
     diff: float | None = None
-    if compare and not faults.active:
+    if compare and faults.keeps_reference(spec.mode):
         eq, diff = compare_to_reference(spec, q, changes)
     summary = fleet_summary(spec, q, wall, stats, eq, diff, workers, changes)
     summary["controllers"] = controllers_summary(spec, launch.blocks, _worker_pids(launch),

@@ -147,7 +147,7 @@ def join_parts(items: Sequence[Path], out: Path, *, compare: bool = True) -> Any
     changes = param_changes(stats)
     eq: bool | None = None
     diff: float | None = None
-    if compare and not Faults.from_dict(spec.faults).active:
+    if compare and Faults.from_dict(spec.faults).keeps_reference(spec.mode):
         eq, diff = compare_to_reference(spec, q, changes)
     # the slowest process's set-up and run: the run's wall time as its last part saw it
     wall = max(float(st.get("setup_s", 0.0)) + float(st.get("run_s", 0.0)) for st in stats)
@@ -179,7 +179,7 @@ def part_rows(part: Part) -> list[tuple[str, str]]:
             ("final disagreement", f"{max_pairwise_disagreement(x[-1]):.3e} rad (among these "
                                    f"{len(part.agents)} agent(s))"),
             ("final |x| max", f"{float(np.max(np.linalg.norm(x[-1], axis=-1))):.3e} rad")]
-    if done == spec.steps and not _faults_active(spec):
+    if done == spec.steps and _keeps_reference(spec):
         eq, diff = compare_to_reference(spec, part.q, param_changes([st]), part.agents)
         label = "equals reference" if spec.mode == "lockstep" else "vs lockstep reference"
         rows.append((label, f"{eq} (max |diff| {diff:.3g}; these agents)" if spec.mode ==
@@ -209,7 +209,7 @@ def _filled(part: Part) -> Any:
     return q
 
 
-def _faults_active(spec: FleetSpec) -> bool:
+def _keeps_reference(spec: FleetSpec) -> bool:
     from fta_hil.fleet.fault_plan import Faults
 
-    return Faults.from_dict(spec.faults).active
+    return Faults.from_dict(spec.faults).keeps_reference(spec.mode)

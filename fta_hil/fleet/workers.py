@@ -273,6 +273,13 @@ class LockstepWorker(_Worker):
                  tlog_dir: Path | None = None) -> None:
         if spec.mode != "lockstep":
             raise ConfigError("mode", spec.mode, "lockstep for LockstepWorker")
+        from fta_hil.fleet.fault_plan import Faults
+
+        delay = Faults.from_dict(spec.faults).delay
+        if delay > 0.0:  # each state from another worker handed out that much later
+            from bridge.mesh.faults import FaultyBus
+
+            bus = FaultyBus(bus, delay=delay)  # type: ignore[arg-type]
         super().__init__(spec, agent_ids, bus, tlog_dir)
         self.tick = 0
         # boundary agents (a neighbour in another worker) go first in every phase of a lockstep

@@ -215,3 +215,52 @@ def test_lossy_slow_mesh_still_converges(tmp_path: Path) -> None:
     assert 0.16 < fr["mesh_dropped"] / fr["mesh_seen"] < 0.24
     assert fr["mesh_delayed"] == pytest.approx(fr["mesh_seen"] - fr["mesh_dropped"], abs=40)
     assert "faults" not in s0
+
+
+def test_lockstep_wait_holds_remote_states_by_the_delay_and_local_ones_not() -> None:
+    """``FaultyBus.wait_many`` (lockstep): a state from another bus is handed out 5 ms after
+    the wait first got it (the fake clock advanced by the wait's own sleeps), one from an agent
+    of the same bus at once; a timeout before the state is due returns without it; the tick's
+    states stay the ones published (lockstep stays equal to the reference)."""
+    hub = LoopbackHub()
+    tx = LoopbackBus(hub)
+    clock = Clock()
+    slept: list[float] = []
+
+    def sleep(s: float) -> None:
+        slept.append(s)
+        clock.t += s
+
+    rx = FaultyBus(LoopbackBus(hub), delay=0.005, clock=clock, sleep=sleep)
+    tx.attach(0, [1])
+    rx.attach(1, [0, 2])
+    rx.attach(2, [1])
+    assert rx.wait_alive(1, 1.0) == {0, 2}
+    tx.publish(0, 0, (0.1, 0.0, 0.0))
+    rx.publish_many(0, [(1, (0.2, 0.0, 0.0)), (2, (0.3, 0.0, 0.0))])
+    t0 = clock.t
+    got = rx.wait_many(0, [1, 2], 1.0)
+    assert got[1][0].x == (0.1, 0.0, 0.0) and got[1][2].x == (0.3, 0.0, 0.0)
+    assert got[2][1].x == (0.2, 0.0, 0.0)
+    assert clock.t - t0 == pytest.approx(0.005) and slept == [pytest.approx(0.005)]
+    assert rx.delayed == 1  # agent 0's state only: 1 and 2 share the bus
+    # the next tick: a wait shorter than the delay returns without agent 0's state
+    tx.publish(0, 1, (0.4, 0.0, 0.0))
+    rx.publish_many(1, [(1, (0.5, 0.0, 0.0)), (2, (0.6, 0.0, 0.0))])
+    got = rx.wait_many(1, [1], 0.002)
+    assert 0 not in got[1] and got[1][2].tick == 1
+    clock.t += 0.002
+    got = rx.wait_many(1, [1], 1.0)  # due 5 ms after the first wait got it, not after this one
+    assert got[1][0].tick == 1 and got[1][0].x == (0.4, 0.0, 0.0)
+    assert slept[-1] == pytest.approx(0.003)
+    tx.close()
+    rx.close()
+
+
+def test_a_delay_alone_runs_in_lockstep_and_keeps_the_reference() -> None:
+    Faults(delay=0.005).check(n=4, duration=4.0, mode="lockstep", transport="zenoh")
+    assert Faults(delay=0.005).keeps_reference("lockstep")
+    assert not Faults(delay=0.005).keeps_reference("realtime")
+    assert not Faults(drop=0.1).keeps_reference("lockstep") and Faults().keeps_reference("realtime")
+    with pytest.raises(ConfigError, match=r"--mode = 'lockstep'.*--fault-delay alone"):
+        Faults(drop=0.1, delay=0.005).check(n=4, duration=4.0, mode="lockstep", transport="zenoh")
