@@ -194,8 +194,10 @@ def _ms(v: float | None) -> str:
 
 
 def _check(row: dict[str, Any]) -> None:
+    from fta_hil.errors import FleetError
+
     if any(row["exit_codes"]):
-        raise RuntimeError(f"bench hosts: {row['processes']} processes over {row['routers']} "
+        raise FleetError(f"bench hosts: {row['processes']} processes over {row['routers']} "
                            f"router(s), {row['mode']}: exit statuses {row['exit_codes']}: "
                            + " | ".join(row["errors"]))
 
