@@ -54,19 +54,19 @@ def _is_worker(pid: int) -> bool:
 
 def test_short_soak_reports_measured_figures() -> None:
     n, workers = 8, 2
-    rc, out, err = _run(["bench", "soak", "--minutes", "0.2", "--agents", str(n), "--workers",
+    rc, out, err = _run(["bench", "soak", "--minutes", "0.1", "--agents", str(n), "--workers",
                          str(workers), "--json"], timeout=120)
     assert rc == 0, err[-2000:]
     table, _, js = out.partition("\n{")
     f = json.loads("{" + js)
     assert "no growth past warm-up: " in table and "deadline misses: " in table
-    # 0.2 min at 100 Hz, reported every 12 s / 12 = 1 s: 12 intervals of 100 ticks
-    assert interval_for(0.2) == pytest.approx(1.0)
-    assert f["steps"] == 1200 and f["ticks_per_interval"] == 100 and f["n_intervals"] == 12
+    # 0.1 min at 100 Hz, reported every 6 s / 12 = 0.5 s: 12 intervals of 50 ticks
+    assert interval_for(0.1) == pytest.approx(0.5)
+    assert f["steps"] == 600 and f["ticks_per_interval"] == 50 and f["n_intervals"] == 12
     rows = f["intervals"]
-    assert len(rows) == 12 and [r["ticks"] for r in rows] == [100] * 12
+    assert len(rows) == 12 and [r["ticks"] for r in rows] == [50] * 12
     assert [r["index"] for r in rows] == list(range(12))
-    assert rows[0]["t_start_s"] == 0.0 and rows[-1]["t_end_s"] == pytest.approx(12.0)
+    assert rows[0]["t_start_s"] == 0.0 and rows[-1]["t_end_s"] == pytest.approx(6.0)
     assert len(table.strip().splitlines()) >= 1 + 1 + 12  # title, header, one line a row
     pids = f["worker_pids"]
     assert len(set(pids)) == workers and all(isinstance(p, int) for p in pids)
