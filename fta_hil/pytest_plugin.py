@@ -271,17 +271,11 @@ class FleetRun:
     def stop(self, grace: float = 5.0) -> None:
         """Stop the fleet's session (SIGTERM, SIGKILL after ``grace`` s) and close the ground
         station. Idempotent."""
+        from fta_hil.fleet.launch import stop_session
+
         p = self.proc
-        if p is not None and p.poll() is None:
-            with contextlib.suppress(ProcessLookupError):
-                os.killpg(p.pid, signal.SIGTERM)
-            try:
-                p.wait(timeout=grace)
-            except subprocess.TimeoutExpired:
-                with contextlib.suppress(ProcessLookupError):
-                    os.killpg(p.pid, signal.SIGKILL)
-                p.wait()
         if p is not None:
+            stop_session(p, grace)
             # the launcher's workers die with it (PR_SET_PDEATHSIG); any left in the session go now
             with contextlib.suppress(ProcessLookupError, PermissionError):
                 os.killpg(p.pid, signal.SIGKILL)

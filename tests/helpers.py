@@ -114,15 +114,9 @@ def reap(proc: subprocess.Popen[bytes] | subprocess.Popen[str], seen: Iterable[i
     group), and every descendant PID in ``seen``: SIGTERM to its group, SIGKILL after ``grace``
     s, then SIGKILL to each PID of ``seen`` still in that session (a PID is only signalled while
     it belongs to the session: a reused PID is never hit). Waits until they are gone."""
-    if proc.poll() is None:
-        with contextlib.suppress(ProcessLookupError):
-            os.killpg(proc.pid, signal.SIGTERM)
-        try:
-            proc.wait(timeout=grace)
-        except subprocess.TimeoutExpired:
-            with contextlib.suppress(ProcessLookupError):
-                os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait()
+    from fta_hil.fleet.launch import stop_session
+
+    stop_session(proc, grace)
     rest = [p for p in seen if p != proc.pid]
     for pid in rest:
         if session_of(pid) == proc.pid:

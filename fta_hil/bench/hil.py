@@ -93,12 +93,66 @@ def fleet_run(n: int, mode: str, link: str, duration: float) -> dict[str, Any]:
     return row
 
 
+#: Under micropython, in the flash image: the heap each module of the program takes once imported
+#: (bytecode and objects: the unix port loads the .mpy onto the heap), cumulative by import order
+_FOOTPRINT = """
+import gc, json
+gc.collect()
+base = gc.mem_alloc()
+out = {}
+last = base
+for m in ("firmware_model.mavlite", "firmware_model.controller", "firmware_model.onboard",
+          "firmware_model.ports", "firmware_model.main"):
+    __import__(m)
+    gc.collect()
+    a = gc.mem_alloc()
+    out[m.split(".")[1]] = a - last
+    last = a
+out["total"] = last - base
+print(json.dumps(out))
+"""
+
+
+def import_footprint() -> dict[str, Any]:
+    """What the program's modules take of the heap once imported under micropython (from the
+    mpy-cross flash image the fleet runs), and whether it loads in a 64 KiB heap at all."""
+    import json
+    import os
+    import subprocess
+
+    from fta_hil.fleet.controllers import flash_image
+    from fta_hil.fleet.onboard import micropython_binary
+
+    mp = micropython_binary()
+    if mp is None:
+        raise RuntimeError("micropython not found")
+    with tempfile.TemporaryDirectory() as d:
+        flash = flash_image(Path(d))
+        size = sum(f.stat().st_size for f in (flash / "firmware_model").glob("*.mpy"))
+        env = {**os.environ, "MICROPYPATH": str(flash)}
+        p = subprocess.run([str(mp), "-X", "heapsize=512k", "-c", _FOOTPRINT], cwd=flash, env=env,
+                           capture_output=True, text=True, timeout=60, check=True)
+        small = subprocess.run([str(mp), "-X", "heapsize=64k", "-c", "import firmware_model.main"],
+                               cwd=flash, env=env, capture_output=True, text=True, timeout=60,
+                               check=False)
+    mods: dict[str, int] = json.loads(p.stdout)
+    return {"mpy_bytes": size, "modules": mods,
+            "fits_64k": small.returncode == 0,
+            "error_64k": None if small.returncode == 0 else
+            ((small.stderr + small.stdout).strip().splitlines() or ["exit " + str(small.returncode)])[-1]}
+
+
 def _ms(v: float | None) -> str:
     return "   n/a" if v is None or not math.isfinite(v) else f"{v * 1e3:6.2f}"
 
 
 def run_bench_hil(*, quick: bool = False, out: Out = print) -> dict[str, Any]:
     """The figures of the module docstring; ``quick``: 3 controllers only, short runs."""
+    fp = import_footprint()
+    mods = ", ".join(f"{k} {v / 1024:.1f}" for k, v in fp["modules"].items() if k != "total")
+    out(f"the program loaded: {fp['mpy_bytes'] / 1000:.1f} kB of .mpy take "
+        f"{fp['modules']['total'] / 1024:.1f} KiB of heap once imported ({mods} KiB); "
+        f"64 KiB heap: {'loads' if fp['fits_64k'] else 'does not load: ' + str(fp['error_64k'])}")
     sizes = [3] if quick else [3, 8, 16]
     ls_dur, rt_dur = (0.2, 0.5) if quick else (1.0, 3.0)
     out("MicroPython controllers (micropython -X heapsize=96k -m firmware_model.main, mpy-cross "
@@ -129,4 +183,4 @@ def run_bench_hil(*, quick: bool = False, out: Out = print) -> dict[str, Any]:
                 f"{_ms(r['jitter_p50_s'])} / {_ms(r['jitter_p99_s'])}  "
                 f"{_ms(r['latency_p50_s'])} / {_ms(r['latency_p99_s'])}  "
                 f"{r['answered']:6d} / {r['samples']:<6d} {r['controller_overruns']:13d} {util}")
-    return {"lockstep": lockstep, "realtime": realtime}
+    return {"footprint": fp, "lockstep": lockstep, "realtime": realtime}

@@ -25,8 +25,8 @@ from fta_hil.fleet.spec import FleetSpec, heap_bytes, mavlink_address
 
 __all__ = ["MicroPythonControllers", "controllers_summary"]
 
-#: the default heap: the program's bytecode is loaded into the heap here (34 KB of .mpy, about
-#: 64 KiB once loaded), which leaves 32 KiB for the run; a board that freezes the modules into
+#: the default heap: the program's bytecode is loaded into the heap here (32 kB of .mpy, 64 KiB
+#: once loaded: ``fta-hil bench hil``), which leaves 32 KiB for the run; a board that freezes the modules into
 #: flash keeps the bytecode out of the heap (docs/firmware.md "Flashing it")
 DEFAULT_HEAP = "96k"
 #: collect in idle time once free heap is below this (bytes): a few ticks' churn

@@ -92,6 +92,20 @@ def _free_tcp_port() -> int:
         return int(s.getsockname()[1])
 
 
+def stop_session(proc: subprocess.Popen[Any], grace: float = 5.0) -> None:
+    """Stop ``proc``, started with ``start_new_session=True`` (its own process group): SIGTERM
+    to its group, SIGKILL after ``grace`` s; waits until it is gone."""
+    if proc.poll() is None:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGTERM)
+        try:
+            proc.wait(timeout=grace)
+        except subprocess.TimeoutExpired:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+
+
 def stop_children(procs: Sequence[subprocess.Popen[Any]], grace: float = 3.0) -> None:
     """Stop every child we started, by PID: SIGTERM, then SIGKILL after ``grace`` s; reaped."""
     for p in procs:

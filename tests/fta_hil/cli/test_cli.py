@@ -122,7 +122,7 @@ _PRINTS = {
     ("bench", "sim"): ("numba engine", "agent-steps/s"),
     ("bench", "faults"): ("clean", "rejoined: True"),
     ("bench", "firmware"): ("protocol 1 sign, implicit SO(3)", "MicroPython"),
-    ("bench", "hil"): ("per-tick cost", "latency p50/p99"),
+    ("bench", "hil"): ("KiB of heap once imported", "per-tick cost", "latency p50/p99"),
     ("bench", "hosts"): ("per added router", "equal to the reference bit for bit: True"),
     ("check", "theorem"): ("converged within bound",),
     ("simulate",): ("measured T",),
