@@ -75,9 +75,9 @@ def test_short_soak_reports_measured_figures() -> None:
         assert len(r["rss_mib"]) == workers
         for rss in r["rss_mib"]:
             assert math.isfinite(rss) and 20.0 < rss < 2048.0, r
-        assert all(k >= 2 for k in r["rss_samples"]), r  # every 0.2 s: about 5 an interval
+        assert all(k >= 2 for k in r["rss_samples"]), r  # every 0.1 s: about 5 an interval
         assert all(fd > 3 for fd in r["fds"]) and all(t >= 1 for t in r["threads"])
-        assert all(isinstance(m, int) and 0 <= m <= 100 for m in r["misses"])
+        assert all(isinstance(m, int) and 0 <= m <= 50 for m in r["misses"])
         assert r["misses_total"] == sum(r["misses"])
         assert all(0.0 <= j < 1.0 for j in r["jitter_p99_s"])
     assert f["samples"] >= sum(sum(r["rss_samples"]) for r in rows) >= 12 * workers * 2
@@ -87,7 +87,7 @@ def test_short_soak_reports_measured_figures() -> None:
         assert sum(per) == f["deadline_misses_reported"][w] == f["deadline_misses_counted"][w]
     assert f["deadline_misses"] == sum(f["deadline_misses_reported"])
     assert f["realtime"]["deadline_misses"] == f["deadline_misses"]
-    assert f["miss_fraction"] == pytest.approx(f["deadline_misses"] / (1200 * workers))
+    assert f["miss_fraction"] == pytest.approx(f["deadline_misses"] / (600 * workers))
     # the verdict's inputs
     for v in f["per_worker"]:
         assert v["agents"] == n // workers and v["samples_second_half"] >= 10
