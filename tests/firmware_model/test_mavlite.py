@@ -713,7 +713,13 @@ def test_parser_and_writer_retain_nothing_on_cpython() -> None:
     finally:
         tracemalloc.stop()
     assert n > 400
-    assert sum(s.size_diff for s in s1.compare_to(s0, "filename")) == 0
+    # nothing held per frame or per encode: one object kept per frame would be >= 16 B x 800
+    # frames, per encode >= 16 B x 3000 encodes. What may show is CPython's freelists: a freed
+    # slice, tuple or float is kept for reuse, still attributed to the line that made it, and
+    # which line freed the last one before a snapshot depends on what else ran (xdist's order):
+    # a few objects, a few hundred bytes
+    held = [s for s in s1.compare_to(s0, "lineno") if s.size_diff]
+    assert sum(s.size_diff for s in held) <= 1024, held
     # Transient: struct.unpack_from's tuple and its floats, and ints past the small-int cache
     # (counters, time_boot_ms, custom_mode) made before the ones they replace are freed;
     # measured about 1.1 kB on CPython 3.11, the same for one pass as for two.
