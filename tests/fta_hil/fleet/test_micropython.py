@@ -90,7 +90,8 @@ def test_micropython_controller_over_a_noisy_serial_line_equals_the_reference(
     fleet) that injects seeded garbage both ways: each side counts what it skipped and
     resynchronises, lockstep still equals the reference, and the line's bytes are accounted."""
     spec = _spec(external=[1], link="serial")
-    res = run_fleet(spec, tmp_path / "run", line_garbage=(0.2, 0.2), line_seed=3)
+    # ~20 chunks go up: the chance that none gets garbage is 0.7^20, 8e-4
+    res = run_fleet(spec, tmp_path / "run", line_garbage=(0.2, 0.3), line_seed=3)
     s = res.summary
     assert s["equal_to_reference"] is True
     (line,) = s["serial"]

@@ -26,7 +26,7 @@ def _example_over(spec_file: Path, i: int, device: Path) -> subprocess.Popen[str
                             start_new_session=True)
 
 
-@pytest.mark.parametrize("garbage", [(0.0, 0.0), (0.1, 0.1)])
+@pytest.mark.parametrize("garbage", [(0.0, 0.0), (0.1, 0.3)])  # up: ~20 chunks, none hit: 0.08 %
 def test_lockstep_over_a_serial_line_equals_the_reference_bit_for_bit(
         garbage: tuple[float, float], tmp_path: Path) -> None:
     """Paper Example 2, implicit, 0.2 s at 100 Hz: agent 1 flown by the example over its
@@ -77,7 +77,8 @@ def test_lockstep_over_a_serial_line_equals_the_reference_bit_for_bit(
         assert down["garbage_bytes"] >= down["garbage_injected"]
         assert up["garbage_bytes"] >= up["garbage_injected"]
     assert ser["overruns"] == down["overruns"] == up["overruns"] == 0
-    assert ser["utilisation_max"] < 0.5
+    if garbage == (0.0, 0.0):  # (injected bursts count as bytes on the line)
+        assert ser["utilisation_max"] < 0.5
     assert down["backlog_max_s"] < 0.01
 
 
