@@ -30,14 +30,12 @@ class _Client:
     client that stops reading loses frames (counted in ``overruns``, as a CAN controller's
     receive overrun) and never blocks the senders."""
 
-    QUEUE = 65536
-
-    def __init__(self, sock: socket.socket) -> None:
+    def __init__(self, sock: socket.socket, depth: int) -> None:
         self.sock = sock
         self.channel: str | None = None
         self.raw = False
         self.overruns = 0
-        self._q: queue.Queue[str | None] = queue.Queue(self.QUEUE)
+        self._q: queue.Queue[str | None] = queue.Queue(depth)
         threading.Thread(target=self._write, daemon=True, name="can-hub-writer").start()
 
     def send(self, text: str) -> None:
@@ -60,9 +58,16 @@ class _Client:
 
 class CanHub:
     """The hub (see the module docstring): a listening socket and one thread per client, all
-    daemon threads, stopped by :meth:`close`."""
+    daemon threads, stopped by :meth:`close`. ``depth`` frames wait for each client that is
+    slow to read; beyond that its frames are lost and counted (:meth:`overruns`)."""
 
-    def __init__(self, host: str = "127.0.0.1", port: int = 0) -> None:
+    #: frames queued per client by default (about 3 MB of socketcand text)
+    DEPTH = 65536
+
+    def __init__(self, host: str = "127.0.0.1", port: int = 0, *, depth: int = DEPTH) -> None:
+        if depth < 1:
+            raise ValueError(f"depth = {depth!r}: at least 1 frame per client")
+        self._depth = depth
         self._srv = socket.create_server((host, port))
         self.host, self.port = host, int(self._srv.getsockname()[1])
         self._clients: list[_Client] = []
@@ -77,6 +82,19 @@ class CanHub:
     def address(self) -> str:
         """``HOST:PORT``, as ``FTA_HIL_CAN_SOCKETCAND`` takes it."""
         return f"{self.host}:{self.port}"
+
+    def overruns(self) -> dict[str, int]:
+        """Frames lost so far by each connected client that lost any, by ``HOST:PORT`` of its
+        end (a CAN controller's receive overrun)."""
+        with self._lock:
+            clients = list(self._clients)
+        out: dict[str, int] = {}
+        for c in clients:
+            if c.overruns:
+                with contextlib.suppress(OSError):
+                    host, port = c.sock.getpeername()[:2]
+                    out[f"{host}:{port}"] = c.overruns
+        return out
 
     def __enter__(self) -> CanHub:
         return self
@@ -108,7 +126,7 @@ class CanHub:
             except OSError:
                 return
             sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-            c = _Client(sock)
+            c = _Client(sock, self._depth)
             with self._lock:
                 self._clients.append(c)
             threading.Thread(target=self._client, args=(c,), daemon=True, name="can-hub-client").start()
