@@ -159,8 +159,9 @@ class _Tap(can.Listener):
     """Writes to ``writer`` and counts; its ``stop`` (called by the notifier) leaves the writer
     open, so what is still queued can be written after the notifier stops."""
 
-    def __init__(self, writer: can.Listener) -> None:
+    def __init__(self, writer: can.Listener, unnumbered: bool = False) -> None:
         self.writer = writer
+        self.unnumbered = unnumbered
         self.frames = 0
         self.states = 0
 
@@ -168,6 +169,8 @@ class _Tap(can.Listener):
         pass
 
     def on_message_received(self, msg: can.Message) -> None:
+        if self.unnumbered:  # the recorder's own copy of the frame: the writer's default channel
+            msg.channel = None
         self.writer.on_message_received(msg)
         self.frames += 1
         if msg.is_extended_id and (msg.arbitration_id >> 16) == (PREFIX << 4) | KIND_STATE:
@@ -194,7 +197,11 @@ class CanRecorder:
         except BaseException:
             self._bus.shutdown()
             raise
-        self._counter = _Tap(self._writer)
+        # .asc and .blf number channels (a 16-bit field in .blf): python-can takes the digits that
+        # end the name ("vcan0" -> 0); a name with none, or too many, is written as channel 1
+        num = can.util.channel2int(channel)
+        unnumbered = p.suffix.lower() != ".log" and (num is None or not 0 <= num < 0xFFFF)
+        self._counter = _Tap(self._writer, unnumbered)
         self._notifier = can.Notifier(self._bus, [self._counter], timeout=0.05)
         self._closed = False
 

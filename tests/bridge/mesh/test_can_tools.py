@@ -147,12 +147,15 @@ def test_cantools_decodes_the_buses_frames_as_the_project_does() -> None:
 
 def test_a_recorded_log_replays_to_the_same_states(tmp_path: Path) -> None:
     """A CanRecorder on the channel writes each format; can.LogReader + MessageSync replay it
-    into another virtual channel, where a CanBus receives the states the sender sent, in order."""
+    into another virtual channel, where a CanBus receives the states the sender sent, in order.
+    .asc and .blf number channels by the digits ending the name (``x3`` -> 3); a name whose digits
+    do not fit .blf's 16 bits is written as the writer's default channel."""
     rng = random.Random(7)
     xs = _states(rng, 24)
-    for suffix in (".asc", ".blf", ".log"):
-        ch = "t" + uuid.uuid4().hex
-        path = tmp_path / f"mesh{suffix}"
+    for suffix, tail, number in [(s, t, n) for s in (".asc", ".blf", ".log")
+                                 for t, n in (("x3", 3), ("70000", 0))]:
+        ch = "t" + uuid.uuid4().hex + tail
+        path = tmp_path / f"mesh{tail}{suffix}"
         with CanRecorder(ch, path) as rec, CanBus(CanConfig(channel=ch)) as tx:
             tx.attach(0, [])
             tx.attach(1, [])
@@ -161,6 +164,7 @@ def test_a_recorded_log_replays_to_the_same_states(tmp_path: Path) -> None:
         assert rec.states == len(xs) and rec.frames >= len(xs) + 4  # + alive/leaving heartbeats
         logged = list(can.LogReader(str(path)))
         assert len(logged) == rec.frames
+        assert {m.channel for m in logged} == ({ch} if suffix == ".log" else {number})
         replay = "t" + uuid.uuid4().hex
         with CanBus(CanConfig(channel=replay)) as rx:
             rx.attach(9, [0, 1])

@@ -297,6 +297,9 @@ def test_relay_and_bridge_in_process_count_what_they_refuse() -> None:
                       "the broadcast at the relay")
             assert veh[0].recv(1000) == hb and veh[1].recv(1000) == hb
             until(lambda: br.counts.unknown_target == 1, 5, "the bridge's counts")
+            # the last heartbeats heard() sent may still be on their way through the router
+            until(lambda: br.counts.to_gcs == relay.counts.to_zenoh, 5,
+                  "every frame the relay published at the bridge")
     finally:
         for s in (*veh, gcs):
             s.close()
