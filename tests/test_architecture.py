@@ -18,12 +18,13 @@ PACKAGES = ("firmware_model", "bridge", "fta_hil")
 
 #: The layers of ``fta_hil``, lowest first; a module may import its own layer and those below.
 #: ``fta_hil`` itself (its ``__init__``) and ``errors`` are the floor; ``plots`` draws what the
-#: simulator and the fleet produce and sits with the simulator; ``pytest_plugin`` (users' test
-#: fixtures) drives the ``fleet`` command and sits on top.
+#: simulator and the fleet produce and sits with the simulator, and so does ``report`` (the HTML
+#: page of a run; the ``report`` command fills it with a fleet's table); ``pytest_plugin``
+#: (users' test fixtures) drives the ``fleet`` command and sits on top.
 FTA_HIL_LAYERS: dict[str, int] = {
     "fta_hil": 0, "fta_hil.errors": 0,
     "fta_hil.core": 1,
-    "fta_hil.sim": 2, "fta_hil.plots": 2,
+    "fta_hil.sim": 2, "fta_hil.plots": 2, "fta_hil.report": 2,
     "fta_hil.fleet": 3,
     "fta_hil.bench": 4, "fta_hil.fuzz": 4,
     "fta_hil.cli": 5,

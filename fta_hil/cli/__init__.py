@@ -12,7 +12,18 @@ import sys
 from collections.abc import Sequence
 from types import ModuleType
 
-from fta_hil.cli import agent, bench, check, fleet, gcs_bridge, join, params, router, simulate
+from fta_hil.cli import (
+    agent,
+    bench,
+    check,
+    fleet,
+    gcs_bridge,
+    join,
+    params,
+    report,
+    router,
+    simulate,
+)
 from fta_hil.cli.args import VersionAction, subparser
 from fta_hil.errors import FtaHilError
 
@@ -25,6 +36,7 @@ COMMANDS: dict[str, ModuleType] = {
     "agent": agent,
     "router": router,
     "join": join,
+    "report": report,
     "gcs-bridge": gcs_bridge,
     "params": params,
     "check": check,

@@ -6,8 +6,12 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
-__all__ = ["add_parser", "run"]
+if TYPE_CHECKING:
+    from fta_hil.fleet.spec import FleetSpec
+
+__all__ = ["add_parser", "run", "run_rows"]
 
 
 def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -29,7 +33,6 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
 
 
 def run(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
-    from fta_hil.cli.fleet import result_rows, spec_discretisation
     from fta_hil.fleet.parts import join_parts
 
     first = a.parts[0]
@@ -43,18 +46,28 @@ def run(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     if a.json:
         print(json.dumps(s, indent=2))
     else:
-        rows = result_rows(s, spec, graph=spec.describe_graph(), workers=s["workers"],
-                           rate=1.0 / spec.dt, discretisation=spec_discretisation(spec))
-        clocks = s.get("clocks") or []
-        if clocks:
-            worst = max(clocks, key=lambda c: abs(c["clock_offset_s"]))
-            rts = [c["round_trip_s"] for c in clocks if c["round_trip_s"] is not None]
-            late = [c["agent"] for c in clocks if c["late"]]
-            rows.append(("clocks", f"largest offset {worst['clock_offset_s'] * 1e3:+.3f} ms "
-                         f"(agent {worst['agent']}) against the proposer's"
-                         + (f", round trip up to {max(rts) * 1e3:.3f} ms" if rts else "")
-                         + (f"; late: agents {late}" if late else "")))
+        rows = run_rows(s, spec)
         w = max(len(k) for k, _ in rows)
         print("\n".join(f"{k:<{w}}  {v}" for k, v in rows))
         print(f"joined {len(s['parts'])} part(s); wrote summary.json, trajectory.npz to {out}")
     return 0 if s["equal_to_reference"] or spec.mode == "realtime" else 1
+
+
+def run_rows(s: dict[str, Any], spec: FleetSpec) -> list[tuple[str, str]]:
+    """The table ``fta-hil fleet`` and ``fta-hil join`` print, from a run's ``summary.json``
+    and ``spec.json`` alone (``fta-hil report`` shows the same rows): the fleet's result rows
+    and, for parts started by hand in real time, their clocks against the proposer's."""
+    from fta_hil.cli.fleet import result_rows, spec_discretisation
+
+    rows = result_rows(s, spec, graph=spec.describe_graph(), workers=s["workers"],
+                       rate=1.0 / spec.dt, discretisation=spec_discretisation(spec))
+    clocks = s.get("clocks") or []
+    if clocks:
+        worst = max(clocks, key=lambda c: abs(c["clock_offset_s"]))
+        rts = [c["round_trip_s"] for c in clocks if c["round_trip_s"] is not None]
+        late = [c["agent"] for c in clocks if c["late"]]
+        rows.append(("clocks", f"largest offset {worst['clock_offset_s'] * 1e3:+.3f} ms "
+                     f"(agent {worst['agent']}) against the proposer's"
+                     + (f", round trip up to {max(rts) * 1e3:.3f} ms" if rts else "")
+                     + (f"; late: agents {late}" if late else "")))
+    return rows

@@ -12,6 +12,7 @@ not at all, a part that stopped before the end (its agents and the tick).
 
 from __future__ import annotations
 
+import contextlib
 import json
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -24,7 +25,7 @@ from numpy.typing import NDArray
 from fta_hil.errors import ConfigError
 from fta_hil.fleet.spec import FleetSpec
 
-__all__ = ["Part", "expand_parts", "join_parts", "load_part", "part_rows"]
+__all__ = ["Part", "expand_parts", "join_parts", "load_part", "part_rows", "read_run"]
 
 Array = NDArray[np.float64]
 
@@ -234,3 +235,56 @@ def _keeps_reference(spec: FleetSpec) -> bool:
     from fta_hil.fleet.fault_plan import Faults
 
     return Faults.from_dict(spec.faults).keeps_reference(spec.mode)
+
+
+def read_run(run_dir: Path) -> Any:
+    """A finished run of ``fta-hil fleet`` or ``fta-hil join`` read back from its folder
+    (``summary.json``, ``trajectory.npz``, real time ``timing.npz``; the spec from
+    ``spec.json`` or, for a join, from the parts its summary names or the folder holds) as the
+    :class:`fta_hil.fleet.launch.FleetResult` the command had: what ``fta-hil report`` draws
+    and tabulates. A missing or unreadable file is a :class:`ConfigError` naming it."""
+    from fta_hil.fleet.launch import FleetResult
+
+    allowed = "the folder of a finished fta-hil fleet or join run"
+    summary = json.loads((run_dir / "summary.json").read_text())
+    spec = _run_spec(run_dir, summary)
+    arrays: dict[str, Array] = {}
+    names = ["trajectory.npz"] + (["timing.npz"] if spec.mode == "realtime" else [])
+    for name in names:
+        try:
+            with np.load(run_dir / name) as z:
+                arrays.update({k: np.asarray(z[k], dtype=np.float64) for k in z.files})
+        except OSError as e:
+            raise ConfigError("RUN_DIR", str(run_dir), allowed, f"{name}: "
+                              f"{e.strerror or e}" + (" (a real-time run's latency and jitter "
+                                                      "samples)" if name == "timing.npz" else "")
+                              ) from None
+        except ValueError as e:
+            raise ConfigError("RUN_DIR", str(run_dir), allowed, f"{name}: {e}") from None
+    z0 = np.zeros(0)
+    return FleetResult(spec, arrays["q"], arrays["omega"], float(summary.get("wall_time_s", 0.0)),
+                       summary.get("equal_to_reference"),
+                       summary.get("max_abs_diff_to_reference"), summary,
+                       arrays.get("latency", z0), arrays.get("jitter", z0),
+                       arrays.get("external_latency", z0))
+
+
+def _run_spec(run_dir: Path, summary: dict[str, Any]) -> FleetSpec:
+    """The run's spec: ``spec.json`` (``fta-hil fleet``), else the first readable part among
+    those the summary names and those in the folder (``fta-hil join``)."""
+    path = run_dir / "spec.json"
+    if path.is_file():
+        try:
+            return FleetSpec.from_json(path.read_text())
+        except (ValueError, KeyError, TypeError) as e:
+            raise ConfigError("RUN_DIR", str(run_dir), "a run folder whose spec.json fta-hil "
+                              "fleet wrote", f"{type(e).__name__}: {e}") from None
+    named = [Path(p["file"]) for p in summary.get("parts", [])]
+    candidates = [*named, *(run_dir / p.name for p in named), *sorted(run_dir.glob("agents*.npz"))]
+    for c in candidates:
+        if c.is_file():
+            with contextlib.suppress(ConfigError):
+                return load_part(c).spec
+    raise ConfigError("RUN_DIR", str(run_dir), "a fleet run's folder (spec.json) or a join's "
+                      "(its parts, agentsA-B.npz)", "no spec.json, and none of the parts "
+                      + (", ".join(map(str, named)) if named else "agents*.npz") + " is readable")

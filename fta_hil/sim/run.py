@@ -15,7 +15,8 @@ from fta_hil.core.scenarios import Scenario
 from fta_hil.core.theory import Verdict, assess
 from fta_hil.sim.engine import Progress, SimConfig, SimResult, simulate
 
-__all__ = ["RunOutcome", "run_scenario", "write_outputs"]
+__all__ = ["RunOutcome", "format_rows", "format_table", "run_scenario", "table_rows",
+           "write_outputs"]
 
 
 @dataclass
@@ -105,17 +106,34 @@ def write_outputs(run: RunOutcome, out: Path, *, plots: bool = True) -> list[Pat
 
 def format_table(run: RunOutcome) -> str:
     """The short human-readable table printed by ``fta-hil simulate``."""
-    s = run.summary
-    v = run.verdict
+    return format_rows(table_rows(run.summary))
+
+
+def format_rows(rows: list[tuple[str, str]]) -> str:
+    """(label, value) rows as the commands print them: labels left-aligned in one column."""
+    w = max(len(k) for k, _ in rows)
+    return "\n".join(f"{k:<{w}}  {val}" for k, val in rows)
+
+
+def table_rows(s: dict[str, Any]) -> list[tuple[str, str]]:
+    """The rows of ``fta-hil simulate``'s table, from a run's summary alone (the dict of
+    :func:`run_scenario`, or ``summary.json`` read back: ``fta-hil report``)."""
+    from fta_hil.core.graphs import Graph
+
+    v = s["theory"]
+    g = s["graph"]
+    graph = Graph.from_edges(int(g["n"]), g["edges"], g["weights"], kind=str(g["kind"]))
     T = s["convergence_time"]
+    bound = v["bound"]
     rows = [
         ("scenario", f"{s['scenario']}: {s['description']}"),
-        ("graph", run.scenario.graph.describe()),
+        ("graph", graph.describe()),
         ("protocol", s["protocol"]),
-        ("discretisation", f"dt = {run.config.dt:g} s, {s['steps']} steps, {run.config.integrator}"),
-        ("theorem", v.summary),
-        ("  why", v.theorem1_reason if v.protocol == 1 else v.theorem2_reason),
-        ("bound T", "-" if v.bound is None else f"{v.bound:.4g} s (c1 = {v.c1:.4g}, V0 = {v.V0:.4g} rad)"),
+        ("discretisation", f"dt = {s['dt']:g} s, {s['steps']} steps, {s['integrator']}"),
+        ("theorem", v["summary"]),
+        ("  why", v["theorem1_reason"] if v["protocol"] == 1 else v["theorem2_reason"]),
+        ("bound T", "-" if bound is None else
+         f"{bound:.4g} s (c1 = {v['c1']:.4g}, V0 = {v['V0']:.4g} rad)"),
         ("measured T", "not within tol" if T is None else f"{T:.4g} s (tol {s['tol']:.3g} rad)"),
         ("final disagreement", f"{s['final_disagreement']:.3e} rad"),
         ("consensus point", "[" + ", ".join(f"{c:+.4f}" for c in s["consensus_point"]) + "] rad"),
@@ -125,5 +143,4 @@ def format_table(run: RunOutcome) -> str:
     if s["left_ball"] is not None:
         lb = s["left_ball"]
         rows.append(("LEFT the pi-ball", f"agent {int(lb['agent']) + 1} at t = {lb['t']:.4g} s"))
-    w = max(len(k) for k, _ in rows)
-    return "\n".join(f"{k:<{w}}  {val}" for k, val in rows)
+    return rows
