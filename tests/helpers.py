@@ -149,3 +149,85 @@ def examples(n: int) -> int:
     same derandomized search has already run ``n`` times against the modules compiled from
     these very sources: the rerun checks the pure build on the first fifth of those cases."""
     return max(30, n // 5) if PURE_RERUN else n
+
+
+# ----------------------------------------------------------------------------- report pages
+
+
+class ReportPage:
+    """An ``fta-hil report`` page parsed with :mod:`html.parser`: its tables by class (rows of
+    (label, value) text), its images (``alt`` -> ``src``), every ``src``/``href`` value, the
+    tags it uses and its inline style sheet."""
+
+    def __init__(self, text: str) -> None:
+        from html.parser import HTMLParser
+
+        self.tables: dict[str, list[tuple[str, str]]] = {}
+        self.images: dict[str, str] = {}
+        self.refs: list[str] = []
+        self.tags: set[str] = set()
+        self.style = ""
+        page = self
+
+        class _Parser(HTMLParser):
+            def __init__(self) -> None:
+                super().__init__(convert_charrefs=True)
+                self.table: str | None = None
+                self.cells: list[str] = []
+                self.cell: list[str] | None = None
+                self.in_style = False
+
+            def handle_starttag(self, tag: str, attrs: list[tuple[str, str | None]]) -> None:
+                a = {k: v or "" for k, v in attrs}
+                page.tags.add(tag)
+                page.refs += [v for k, v in a.items() if k in ("src", "href", "srcset", "data")]
+                if tag == "table":
+                    self.table = a.get("class", "")
+                    page.tables[self.table] = []
+                elif tag == "tr":
+                    self.cells = []
+                elif tag == "td":
+                    self.cell = []
+                elif tag == "img":
+                    page.images[a.get("alt", "")] = a.get("src", "")
+                elif tag == "style":
+                    self.in_style = True
+
+            def handle_endtag(self, tag: str) -> None:
+                if tag == "td" and self.cell is not None:
+                    self.cells.append("".join(self.cell))
+                    self.cell = None
+                elif tag == "tr" and self.table is not None:
+                    page.tables[self.table].append((self.cells[0], self.cells[1]))
+                elif tag == "table":
+                    self.table = None
+                elif tag == "style":
+                    self.in_style = False
+
+            def handle_data(self, data: str) -> None:
+                if self.cell is not None:
+                    self.cell.append(data)
+                if self.in_style:
+                    page.style += data
+
+        p = _Parser()
+        p.feed(text)
+        p.close()
+
+    def png(self, name: str) -> bytes:
+        """The decoded bytes of image ``name``, which must be a PNG data URI."""
+        import base64
+
+        src = self.images[name]
+        prefix = "data:image/png;base64,"
+        assert src.startswith(prefix), src[:40]
+        return base64.b64decode(src[len(prefix):], validate=True)
+
+    def network_refs(self) -> list[str]:
+        """Whatever would be fetched: a ``src``/``href`` or CSS ``url()`` that is not a data
+        URI or an in-page anchor (``http://``, ``https://``, ``//``, a relative file)."""
+        import re
+
+        urls = self.refs + re.findall(r"url\(([^)]*)\)", self.style) + re.findall(
+            r"@import\s+(\S+)", self.style)
+        return [u for u in urls if not u.strip("'\" ").startswith(("data:", "#"))]

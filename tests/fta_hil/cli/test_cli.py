@@ -126,6 +126,14 @@ _PRINTS = {
     ("bench", "hosts"): ("per added router", "equal to the reference bit for bit: True"),
     ("check", "theorem"): ("converged within bound",),
     ("simulate",): ("measured T",),
+    ("report",): ("wrote ", "report.html"),
+}
+
+#: The run folders documented ``fta-hil report RUN_DIR`` lines read, and the documented command
+#: (shortened as :func:`_smaller` does) that writes each: it runs first, in the same folder.
+_RUN_DIRS = {
+    "runs/simulate": ["simulate", "--scenario", "paper-global", "--duration", "1"],
+    "runs/fleet": ["fleet", "--duration", "0.5", "--no-tlog"],
 }
 
 
@@ -228,6 +236,13 @@ def test_every_readme_command_runs(cmd: str, tmp_path: Path) -> None:
             assert runner in BENCHES[a[1]].run.__code__.co_names, (a, runner)
             assert f"{runner}(quick=True" in (ROOT / test_file).read_text(), (test_file, runner)
             continue
+        if a[0] == "report" and "--help" not in a:
+            maker = _RUN_DIRS[a[1]]
+            if maker[0] == "fleet":
+                off, gcs = free_fleet_ports()
+                maker = [*maker, "--port-offset", str(off), "--gcs-port", str(gcs)]
+            made = fta(*maker, cwd=tmp_path)
+            assert made.returncode == 0, f"{cmd}: {made.stderr[-2000:]}"
         if a[0] in ("simulate", "fleet") and "--help" not in a:
             a = [*a, "--out", str(tmp_path / "out"), "--no-plots"]
         if a[0] == "fleet" and "--port-offset" not in a:

@@ -21,7 +21,7 @@ from fta_hil.core.scenarios import build_scenario
 from fta_hil.errors import ConfigError, FleetError
 from fta_hil.fleet.launch import run_fleet, split_agents
 from fta_hil.fleet.spec import FleetSpec, PortPlan, spec_from_scenario
-from tests.helpers import ROOT, free_fleet_ports
+from tests.helpers import ROOT, ReportPage, free_fleet_ports
 
 
 def _spec(transport: str, duration: float = 0.5, n_name: str = "paper-global", **kw: object):  # type: ignore[no-untyped-def]
@@ -294,6 +294,18 @@ def test_agents_started_by_hand_join_through_a_router(tmp_path: Path) -> None:
             assert any(ln.startswith(label) and ln.endswith(f"  {value}") for ln in printed), (
                 label, value, j.stdout)
     assert any(ln.startswith("throughput") for ln in printed)
+    # its report (docs/fleet.md): join's table, and the plots join skipped drawn from the files
+    r = subprocess.run([*cli, "report", str(tmp_path / "out")], capture_output=True, text=True,
+                       timeout=120, check=False, cwd=ROOT)
+    assert r.returncode == 0, r.stderr
+    page = ReportPage((tmp_path / "out" / "report.html").read_text())
+    assert page.network_refs() == []
+    table = page.tables["summary"]
+    w = max(len(k) for k, _ in table)
+    assert [f"{k:<{w}}  {v}" for k, v in table] == printed[:-1]  # all but the "joined" line
+    assert sorted(page.images) == ["fleet_disagreement.png", "fleet_lyapunov.png",
+                                   "fleet_norms.png", "fleet_rates.png"]
+    assert all(page.png(name)[:4] == b"\x89PNG" for name in page.images)
 
 
 def test_toml_fleet_spec(tmp_path: Path) -> None:
