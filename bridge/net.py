@@ -22,7 +22,7 @@ import ipaddress
 import socket
 from dataclasses import dataclass
 
-__all__ = ["Endpoint", "UdpLink", "check_host", "free_udp_port", "is_loopback",
+__all__ = ["Endpoint", "UdpLink", "check_host", "free_udp_port", "is_loopback", "port_in_use",
            "require_loopback"]
 
 _ALLOWED = ("an IPv4 or IPv6 literal (e.g. 127.0.0.1, ::1, 192.0.2.10, 2001:db8::1), unicast: "
@@ -138,6 +138,28 @@ def free_udp_port(host: str = "127.0.0.1") -> int:
     with socket.socket(fam, socket.SOCK_DGRAM) as s:
         s.bind((host, 0))
         return int(s.getsockname()[1])
+
+
+def port_in_use(host: str, port: int, kind: str) -> str | None:
+    """Whether a socket of ``kind`` (``"udp"`` or ``"tcp"``) could bind ``host:port`` a moment
+    ago: None if it could (it is bound and closed at once), else why not (the OS's words).
+
+    Each protocol is probed as it is used: UDP as :class:`UdpLink` binds (no ``SO_REUSEADDR``,
+    so a socket that holds the port, with or without it, makes the bind fail), TCP as a
+    listener binds (``SO_REUSEADDR``, as servers such as Zenoh's set: a connection of a
+    previous run in ``TIME_WAIT`` does not count, another listener does). A UDP socket on a
+    port does not make that TCP port in use, nor the other way round."""
+    if kind not in ("udp", "tcp"):
+        raise ValueError(f"kind = {kind!r}; allowed: udp | tcp")
+    fam = socket.AF_INET6 if ":" in host else socket.AF_INET
+    with socket.socket(fam, socket.SOCK_DGRAM if kind == "udp" else socket.SOCK_STREAM) as s:
+        if kind == "tcp":
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind((host, port))
+        except OSError as e:
+            return e.strerror or str(e)
+    return None
 
 
 class UdpLink:

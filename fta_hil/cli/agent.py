@@ -85,7 +85,14 @@ def _mesh_args(a: argparse.Namespace) -> tuple[list[str], list[tuple[str, str]]]
 
 
 def run(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
-    from fta_hil.fleet.network import fleet_endpoints, network_section, notes
+    from fta_hil.fleet.network import (
+        check_ports_free,
+        endpoint_port,
+        fleet_endpoints,
+        fleet_ports,
+        network_section,
+        notes,
+    )
     from fta_hil.fleet.process import main as worker_main
     from fta_hil.fleet.spec import FleetSpec
 
@@ -108,6 +115,10 @@ def run(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
                           f"(the spec has {spec.n} agents)")
     mesh, used = _mesh_args(a)
     sync = _sync_args(a, spec)
+    ports = fleet_ports(spec, range(ids[0], ids[1] + 1))
+    if a.listen is not None:
+        ports.append(endpoint_port(a.listen, "--listen", "this process's Zenoh listen port"))
+    check_ports_free(ports)
     for line in notes(network_section([*used, *fleet_endpoints(spec)])):
         print(line, flush=True)
     a.out.mkdir(parents=True, exist_ok=True)

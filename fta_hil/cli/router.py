@@ -40,13 +40,14 @@ def check_router_endpoint(endpoint: str, field: str) -> str:
 
 def run(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     from bridge.mesh.zenoh_bus import main as router_main
-    from fta_hil.fleet.network import network_section, notes
+    from fta_hil.fleet.network import check_ports_free, endpoint_port, network_section, notes
 
     check_router_endpoint(a.listen, "--listen")
     conn = [check_router_endpoint(c, f"--connect[{k}]") for k, c in enumerate(a.connect)]
     if a.listen in conn:
         raise FtaHilError(f"--connect = {a.listen!r}; allowed: another router's endpoint (this "
                           "one listens there)")
+    check_ports_free([endpoint_port(a.listen, "--listen", "the router's listen port")])
     for line in notes(network_section([("--listen", a.listen),
                                        *(("--connect", c) for c in conn)])):
         print(line, flush=True)

@@ -39,7 +39,7 @@ from fta_hil.errors import ConfigError, FleetError
 from fta_hil.fleet.controllers import MicroPythonControllers, controllers_summary
 from fta_hil.fleet.fault_plan import Faults, Kill, remaining_components
 from fta_hil.fleet.links import ExternalLinks
-from fta_hil.fleet.network import fleet_endpoints, network_section
+from fta_hil.fleet.network import check_ports_free, fleet_endpoints, fleet_ports, network_section
 from fta_hil.fleet.plant import Plant
 from fta_hil.fleet.spec import FleetSpec
 
@@ -482,6 +482,7 @@ def run_fleet(spec: FleetSpec, out: Path, *, workers: int = 1, timeout: float | 
     :func:`check_can_log`); the summary's ``can_log`` says where and how many frames."""
     faults = _checked_faults(spec, workers, zenoh_mode)
     log_path = check_can_log(can_log, spec.transport)
+    check_ports_free(fleet_ports(spec))  # a port another socket holds: refused, nothing started
     blocks = plan_workers(spec, workers)
     spec_path = _prepare_out(spec, out)
     mesh_args, router_port = _mesh_args(spec, blocks, zenoh_mode)

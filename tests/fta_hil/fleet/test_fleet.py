@@ -81,9 +81,13 @@ def test_ground_station_sees_every_vehicle_and_the_tlog_is_readable(tmp_path: Pa
     assert dump.stdout.count("ATTITUDE_QUATERNION") >= spec.steps
 
 
-def test_a_failing_worker_stops_the_fleet_and_no_child_survives(tmp_path: Path) -> None:
+def test_a_failing_worker_stops_the_fleet_and_no_child_survives(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     spec = _spec("zenoh", duration=5.0)
-    # occupy vehicle 2's offboard port: its worker cannot bind and must fail
+    # occupy vehicle 2's offboard port: its worker cannot bind and must fail. The launcher
+    # refuses such a run before any process starts (tests/fta_hil/fleet/test_ports.py); that
+    # check is taken out here to reach a worker that fails once the others are running
+    monkeypatch.setattr("fta_hil.fleet.launch.check_ports_free", lambda uses: None)
     blocker = UdpLink(Endpoint("127.0.0.1", spec.ports.base_offboard + 2))
     before = set(_children())
     try:
