@@ -107,6 +107,10 @@ def test_fleet_refuses_a_port_in_use_before_anything_starts(kind: str, agent: in
                         "other socket holds: stop what holds it, or move the fleet's ports with "
                         "--port-offset N (in use: Address already in use)\n")
     assert not out.exists()  # refused before the output folder, a worker or a router
+    if kind == "offboard":  # docs/fleet.md shows this line for the default ports (offset 0)
+        shown = next(ln for ln in (ROOT / "docs" / "fleet.md").read_text().splitlines()
+                     if ln.startswith("fta-hil: error: --port-offset (agent 2's"))
+        assert shown.replace("= 14582 ", f"= {port} ") == p.stderr.rstrip("\n")
 
 
 def test_a_tcp_listener_on_a_fleets_udp_port_is_no_conflict(tmp_path: Path) -> None:
