@@ -135,11 +135,17 @@ def figures_of(run_dir: Path, known: dict[str, str], wanted: Sequence[str],
     figs: list[Figure] = []
     notes: list[str] = []
     drawn: dict[str, bytes] | None = None
+    # a run writes its plots after its summary: a PNG older than summary.json is a previous
+    # run's, left in the folder by a run with --no-plots
+    written = (run_dir / "summary.json").stat().st_mtime_ns
+    stale: list[str] = []
     for name in [n for n in known if n in wanted]:
         path = run_dir / name
-        if path.is_file():
+        if path.is_file() and path.stat().st_mtime_ns >= written:
             figs.append(Figure(name, known[name], path.read_bytes()))
             continue
+        if path.is_file():
+            stale.append(name)
         if drawn is None:
             with tempfile.TemporaryDirectory(prefix="fta-hil-report-") as tmp:
                 drawn = {Path(p).name: Path(p).read_bytes() for p in draw(Path(tmp))}
@@ -147,8 +153,10 @@ def figures_of(run_dir: Path, known: dict[str, str], wanted: Sequence[str],
             figs.append(Figure(name, known[name], drawn[name], from_folder=False))
     redrawn = [f.name for f in figs if not f.from_folder]
     if redrawn:
-        notes.append(f"{', '.join(redrawn)}: not in the folder (a run with --no-plots), drawn "
-                     "for this page from its trajectory.npz"
+        notes.append(f"{', '.join(redrawn)}: not in the folder (a run with --no-plots"
+                     + (f"; {', '.join(stale)} there are older than its summary.json, a previous "
+                        "run's" if stale else "")
+                     + "), drawn for this page from its trajectory.npz"
                      + (" and timing.npz" if any("latency" in n or "jitter" in n
                                                   for n in redrawn) else ""))
     for path in sorted(run_dir.glob("*.png")):
@@ -232,7 +240,8 @@ h2 { font-size: 1.15em; border-bottom: 1px solid #d0d7de; padding-bottom: 0.2em;
 table { border-collapse: collapse; }
 td { padding: 0.2em 0.9em 0.2em 0; vertical-align: top; }
 td.k { white-space: pre; color: #57606a; }
-td.v { font-family: ui-monospace, SFMono-Regular, Menlo, Consolas, monospace; font-size: 0.92em; }
+td.v { font-family: ui-monospace, SFMono-Regular, Menlo, Consolas, monospace; font-size: 0.92em;
+       white-space: pre-wrap; }
 .verdict { background: #f6f8fa; border: 1px solid #d0d7de; border-radius: 6px; padding: 0.6em 1em; }
 .verdict td.v { font-size: 1em; }
 figure { margin: 1em 0 1.6em; }

@@ -5,6 +5,7 @@ tests/fta_hil/fleet/test_fleet.py)."""
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 from pathlib import Path
 
@@ -68,13 +69,18 @@ def test_simulate_report_holds_the_printed_table_the_numbers_and_every_png(
     assert sorted(page.images) == pngs
     for name in pngs:
         assert page.png(name) == (run / name).read_bytes()
-    # without the folder's PNGs (a --no-plots run) the page draws them from trajectory.npz
-    for name in pngs:
+    # without the folder's PNGs (a --no-plots run) the page draws them from trajectory.npz;
+    # so it does for PNGs older than summary.json (a previous run's, left by a --no-plots run)
+    for name in pngs[:2]:
         (run / name).unlink()
+    newest = max((run / n).stat().st_mtime_ns for n in pngs[2:])
+    os.utime(run / "summary.json", ns=(newest + 10**9, newest + 10**9))
     r = fta("report", str(run), "-o", str(tmp_path / "elsewhere" / "page.html"))
     assert r.returncode == 0, r.stderr
     assert "4 drawn from the run's arrays" in r.stdout
     page2 = _page(tmp_path / "elsewhere" / "page.html")
+    assert "norms.png, rates.png there are older than its summary.json" in (
+        tmp_path / "elsewhere" / "page.html").read_text()
     assert sorted(page2.images) == pngs
     assert all(page2.png(n).startswith(PNG) and len(page2.png(n)) > 10_000 for n in pngs)
     assert page2.tables["summary"] == page.tables["summary"]
