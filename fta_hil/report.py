@@ -82,6 +82,8 @@ class Page:
     figures: list[Figure]
     summary: dict[str, Any]
     notes: list[str] = field(default_factory=list)
+    #: the heading of ``rows`` (default: the table the command printed)
+    table_title: str = ""
 
 
 def read_summary(run_dir: Path) -> dict[str, Any]:
@@ -282,7 +284,7 @@ def render(page: Page) -> str:
 <div class="verdict">
 {_table(page.verdict, "verdict")}
 </div>
-<h2>Summary (the table fta-hil {e(page.kind)} printed)</h2>
+<h2>{e(page.table_title or f"Summary (the table fta-hil {page.kind} printed)")}</h2>
 {_table(page.rows, "summary")}
 <h2>Plots</h2>
 {notes}
@@ -296,22 +298,22 @@ def render(page: Page) -> str:
 """
 
 
-def check_out(path: Path, run_dir: Path) -> Path:
-    """``-o FILE`` checked before anything is read or drawn: not a folder, and its folder
-    (``run_dir``'s for the default) exists or can be made and is writable."""
+def check_out(path: Path) -> Path:
+    """``-o FILE`` checked before anything is read or drawn, and without making anything: not
+    a folder, and the nearest folder of it that exists is writable (the rest is made when
+    the page is written)."""
     import os
 
     allowed = "a writable file path (default RUN_DIR/report.html)"
     if path.is_dir():
         raise ConfigError("-o", str(path), allowed, "it is a folder")
-    parent = path.parent
-    if not parent.exists() and parent != run_dir:
-        try:
-            parent.mkdir(parents=True, exist_ok=True)
-        except OSError as err:
-            raise ConfigError("-o", str(path), allowed, err.strerror or str(err)) from None
-    if parent.exists() and not os.access(parent, os.W_OK):
-        raise ConfigError("-o", str(path), allowed, f"{parent} is not writable")
+    anc = path.parent
+    while not anc.exists() and anc != anc.parent:
+        anc = anc.parent
+    if not anc.is_dir():
+        raise ConfigError("-o", str(path), allowed, f"{anc} is not a folder")
+    if not os.access(anc, os.W_OK):
+        raise ConfigError("-o", str(path), allowed, f"{anc} is not writable")
     return path
 
 

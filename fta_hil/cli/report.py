@@ -56,7 +56,9 @@ def fleet_page(run_dir: Path, kind: str) -> Page:
         verdict = verdict_rows(s, s["theorem"]["run_bound"])
     figs, notes = figures_of(run_dir, FLEET_PLOTS, [] if s.get("failed") else wanted, draw)
     title = (f"{kind}, {spec.n} agents, {spec.transport}, {spec.mode}, {1.0 / spec.dt:g} Hz")
-    return Page(title, kind, run_dir, rows, verdict, figs, s, notes)
+    return Page(title, kind, run_dir, rows, verdict, figs, s, notes,
+                table_title="What the failed run's summary kept (it printed its error, no "
+                "table)" if s.get("failed") else "")
 
 
 def _failed_rows(s: dict[str, Any]) -> list[tuple[str, str]]:
@@ -73,7 +75,7 @@ def run(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     from fta_hil.report import check_out, read_summary, run_kind, simulate_page, write_page
 
     run_dir: Path = a.run_dir
-    out = check_out(a.out if a.out is not None else run_dir / "report.html", run_dir)
+    out = check_out(a.out if a.out is not None else run_dir / "report.html")
     s = read_summary(run_dir)
     kind = run_kind(run_dir, s)
     page = simulate_page(run_dir, s) if kind == "simulate" else fleet_page(run_dir, kind)

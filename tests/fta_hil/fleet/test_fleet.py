@@ -96,6 +96,17 @@ def test_a_failing_worker_stops_the_fleet_and_no_child_survives(
     finally:
         blocker.close()
     assert set(_children()) <= before  # every worker was reaped
+    # the failed run's folder has its report: the error and the ticks done, no plots
+    from fta_hil.cli import main
+
+    assert main(["report", str(tmp_path)]) == 0
+    page = ReportPage((tmp_path / "report.html").read_text())
+    s = json.loads((tmp_path / "summary.json").read_text())
+    assert s["failed"] is True
+    rows = dict(page.tables["summary"])
+    assert "cannot bind UDP" in rows["failed"]
+    assert rows["ticks done"] == f"{s['ticks_done']} of {spec.steps}"
+    assert dict(page.tables["verdict"])["run"] == "FAILED" and page.images == {}
 
 
 def _children() -> list[int]:
