@@ -21,7 +21,7 @@ from fta_hil.core.scenarios import build_scenario
 from fta_hil.errors import ConfigError, FleetError
 from fta_hil.fleet.launch import run_fleet, split_agents
 from fta_hil.fleet.spec import FleetSpec, PortPlan, spec_from_scenario
-from tests.helpers import ROOT, free_fleet_ports
+from tests.helpers import ROOT, ReportPage, free_fleet_ports
 
 
 def _spec(transport: str, duration: float = 0.5, n_name: str = "paper-global", **kw: object):  # type: ignore[no-untyped-def]
@@ -81,9 +81,13 @@ def test_ground_station_sees_every_vehicle_and_the_tlog_is_readable(tmp_path: Pa
     assert dump.stdout.count("ATTITUDE_QUATERNION") >= spec.steps
 
 
-def test_a_failing_worker_stops_the_fleet_and_no_child_survives(tmp_path: Path) -> None:
+def test_a_failing_worker_stops_the_fleet_and_no_child_survives(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     spec = _spec("zenoh", duration=5.0)
-    # occupy vehicle 2's offboard port: its worker cannot bind and must fail
+    # occupy vehicle 2's offboard port: its worker cannot bind and must fail. The launcher
+    # refuses such a run before any process starts (tests/fta_hil/fleet/test_ports.py); that
+    # check is taken out here to reach a worker that fails once the others are running
+    monkeypatch.setattr("fta_hil.fleet.launch.check_ports_free", lambda uses: None)
     blocker = UdpLink(Endpoint("127.0.0.1", spec.ports.base_offboard + 2))
     before = set(_children())
     try:
@@ -92,6 +96,17 @@ def test_a_failing_worker_stops_the_fleet_and_no_child_survives(tmp_path: Path) 
     finally:
         blocker.close()
     assert set(_children()) <= before  # every worker was reaped
+    # the failed run's folder has its report: the error and the ticks done, no plots
+    from fta_hil.cli import main
+
+    assert main(["report", str(tmp_path)]) == 0
+    page = ReportPage((tmp_path / "report.html").read_text())
+    s = json.loads((tmp_path / "summary.json").read_text())
+    assert s["failed"] is True
+    rows = dict(page.tables["summary"])
+    assert "cannot bind UDP" in rows["failed"]
+    assert rows["ticks done"] == f"{s['ticks_done']} of {spec.steps}"
+    assert dict(page.tables["verdict"])["run"] == "FAILED" and page.images == {}
 
 
 def _children() -> list[int]:
@@ -294,6 +309,18 @@ def test_agents_started_by_hand_join_through_a_router(tmp_path: Path) -> None:
             assert any(ln.startswith(label) and ln.endswith(f"  {value}") for ln in printed), (
                 label, value, j.stdout)
     assert any(ln.startswith("throughput") for ln in printed)
+    # its report (docs/fleet.md): join's table, and the plots join skipped drawn from the files
+    r = subprocess.run([*cli, "report", str(tmp_path / "out")], capture_output=True, text=True,
+                       timeout=120, check=False, cwd=ROOT)
+    assert r.returncode == 0, r.stderr
+    page = ReportPage((tmp_path / "out" / "report.html").read_text())
+    assert page.network_refs() == []
+    table = page.tables["summary"]
+    w = max(len(k) for k, _ in table)
+    assert [f"{k:<{w}}  {v}" for k, v in table] == printed[:-1]  # all but the "joined" line
+    assert sorted(page.images) == ["fleet_disagreement.png", "fleet_lyapunov.png",
+                                   "fleet_norms.png", "fleet_rates.png"]
+    assert all(page.png(name)[:4] == b"\x89PNG" for name in page.images)
 
 
 def test_toml_fleet_spec(tmp_path: Path) -> None:
