@@ -19,6 +19,7 @@ from __future__ import annotations
 
 from collections.abc import Iterable
 from pathlib import Path
+from typing import Any
 
 import can
 
@@ -181,17 +182,21 @@ class CanRecorder:
     """Write every frame heard on ``channel`` to ``path`` with python-can's logger for its
     ending (:data:`LOG_SUFFIXES`), from a :class:`can.Notifier` thread, until :meth:`close`.
 
-    It opens a bus of its own (a passive node: it never sends), so on the ``virtual`` interface
-    it hears what every other bus of the channel sends; open it before the buses it records, and
+    It opens a bus of its own on ``interface`` (a passive node: it never sends), so it hears
+    what every other bus of the channel sends (``where``: a socketcand server's ``host`` and
+    ``port``); open it before the buses it records, and
     close it after them to keep their last frames (``close`` drains what is queued)."""
 
-    def __init__(self, channel: str, path: Path | str, interface: str = "virtual") -> None:
+    def __init__(self, channel: str, path: Path | str, interface: str = "virtual",
+                 **where: Any) -> None:
         p = Path(path)
         if p.suffix.lower() not in LOG_SUFFIXES:
             raise ValueError(f"path = {str(p)!r}: allowed endings: {', '.join(LOG_SUFFIXES)}")
         self.path = p
         self.format = LOG_SUFFIXES[p.suffix.lower()]
-        self._bus = open_can(interface, channel, receive_own_messages=False)
+        # where: a socketcand server's host and port (open_can); a passive node hears no echo
+        own = {} if interface == "socketcand" else {"receive_own_messages": False}
+        self._bus = open_can(interface, channel, **where, **own)
         try:
             self._writer = can.Logger(str(p))
         except BaseException:

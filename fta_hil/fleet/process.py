@@ -397,10 +397,11 @@ def _can_recorder(spec: FleetSpec, a: argparse.Namespace) -> CanRecorder | None:
     if spec.transport != "can":
         raise ConfigError("--can-log", str(a.can_log), "only with transport can",
                           f"transport {spec.transport!r}")
-    from bridge.mesh.can_bus import fleet_channel
+    from bridge.mesh.can_bus import site_settings
     from bridge.mesh.can_tools import CanRecorder
 
-    return CanRecorder(fleet_channel(spec.fleet), a.can_log)
+    where = site_settings(spec.fleet)  # the worker's own bus: virtual, socketcan or socketcand
+    return CanRecorder(where.pop("channel"), a.can_log, where.pop("interface"), **where)
 
 
 def _close_recorder(recorder: CanRecorder, result: Path) -> None:

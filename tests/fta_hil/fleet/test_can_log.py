@@ -67,6 +67,26 @@ def test_a_fleets_can_log_replays_to_its_states(tmp_path: Path) -> None:
     assert heard == direct
 
 
+def test_the_log_is_taken_on_the_workers_own_interface(tmp_path: Path,
+                                                      monkeypatch: pytest.MonkeyPatch) -> None:
+    """A worker on another interface (here socketcand, through the loopback hub, as the pytest
+    plugin's fta_can_bus runs it) records that bus, not an empty virtual channel of the same
+    name: every state of the run is in the log."""
+    from bridge.mesh.can_hub import CanHub
+
+    spec = _spec(duration=0.2)
+    log = tmp_path / "mesh.asc"
+    with CanHub() as hub:
+        monkeypatch.setenv("FTA_HIL_CAN_INTERFACE", "socketcand")
+        monkeypatch.setenv("FTA_HIL_CAN_SOCKETCAND", hub.address)
+        monkeypatch.setenv("FTA_HIL_CAN_CHANNEL", "fta-log-" + uuid.uuid4().hex)
+        res = run_fleet(spec, tmp_path / "run", can_log=log)
+        assert hub.frames > 0
+    assert res.equal_to_reference is True
+    assert res.summary["can_log"]["states"] == spec.n * spec.steps
+    assert res.summary["can_log"]["frames"] == len(list(can.LogReader(str(log))))
+
+
 @pytest.mark.parametrize(("name", "transport", "match"), [
     ("mesh.csv", "can", r"--can-log = '.*mesh\.csv' is not allowed; allowed: a writable file "
                         r"ending in \.asc, \.blf, \.log .*unknown ending '\.csv'"),
