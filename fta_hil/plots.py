@@ -167,10 +167,11 @@ def write_fleet_plots(res: Any, out: Path) -> PlotPaths:
     if spec.mode == "realtime":
         lat = np.asarray(getattr(res, "latency", np.zeros(0)), dtype=np.float64) * 1e3
         jit = np.asarray(getattr(res, "jitter", np.zeros(0)), dtype=np.float64) * 1e3
+        procs = int((summary.get("realtime") or {}).get("processes", 1))
         for name, vals, what in (("latency", lat, "attitude sent -> its rate command received"),
                                  ("jitter", jit, "tick start - scheduled start")):
             paths.append(_fleet_histogram(name, vals, what, dt, out / f"fleet_{name}.png",
-                                          paths.data))
+                                          paths.data, processes=procs))
     return paths
 
 
@@ -237,17 +238,21 @@ def _fleet_lyapunov(t: Array, x: Array, spec: Any, path: Path, data: dict[str, A
 
 
 def _fleet_histogram(name: str, vals: Array, what: str, dt: float, path: Path,
-                     data: dict[str, Any]) -> Path:
-    """Histogram of a real-time run's ``name`` samples (ms) with p50 and p99; its counts into
-    ``data`` (``{name}_samples``, ``_hist_total``, ``_hist_bins``, ``_p50_ms``, ``_p99_ms``)."""
+                     data: dict[str, Any], processes: int = 1) -> Path:
+    """Histogram of a real-time run's ``name`` samples (ms; every process's, pooled as in
+    ``timing.npz``) with their p50 and p99, the summary's; its counts into ``data``
+    (``{name}_samples``, ``_hist_total``, ``_hist_bins``, ``_p50_ms``, ``_p99_ms``)."""
+    from fta_hil.core.metrics import pooled_label, pooled_percentile
+
     fig, ax = plt.subplots(figsize=(7, 4))
     finite = vals[np.isfinite(vals)]
+    pooled = pooled_label(int(finite.size), processes)
     if finite.size:
         counts, edges, _ = ax.hist(finite, bins=min(60, max(5, finite.size // 5)),
                                    color="tab:blue" if name == "latency" else "tab:orange")
-        p50, p99 = np.percentile(finite, [50, 99])
+        p50, p99 = pooled_percentile(finite, 50), pooled_percentile(finite, 99)
         ax.axvline(p50, color="k", lw=1, label=f"p50 {p50:.3f} ms")
-        ax.axvline(p99, color="tab:red", lw=1, ls="--", label=f"p99 {p99:.3f} ms")
+        ax.axvline(p99, color="tab:red", lw=1, ls="--", label=f"p99 {p99:.3f} ms ({pooled})")
         ax.legend(loc="best", fontsize=8)
         data.update({f"{name}_p50_ms": float(p50), f"{name}_p99_ms": float(p99)})
     else:
@@ -255,7 +260,7 @@ def _fleet_histogram(name: str, vals: Array, what: str, dt: float, path: Path,
         ax.text(0.5, 0.5, "no samples", ha="center", transform=ax.transAxes)
     ax.set_xlabel(f"{name} [ms]: {what}")
     ax.set_ylabel("samples")
-    ax.set_title(f"fleet, real time at {1 / dt:g} Hz: {name}, {finite.size} samples")
+    ax.set_title(f"fleet, real time at {1 / dt:g} Hz: {name}, {pooled}")
     data.update({f"{name}_samples": int(vals.size), f"{name}_hist_total": int(np.sum(counts)),
                  f"{name}_hist_bins": int(max(0, len(edges) - 1))})
     return _save(fig, path)

@@ -17,11 +17,12 @@ from tests.helpers import ROOT
 PACKAGES = ("firmware_model", "bridge", "fta_hil")
 
 #: The layers of ``fta_hil``, lowest first; a module may import its own layer and those below.
-#: ``fta_hil`` itself (its ``__init__``) and ``errors`` are the floor; ``plots`` draws what the
+#: ``fta_hil`` itself (its ``__init__``), ``errors`` and ``progress`` (the bars every layer's long
+#: runs show) are the floor; ``plots`` draws what the
 #: simulator and the fleet produce and sits with the simulator; ``pytest_plugin`` (users' test
 #: fixtures) drives the ``fleet`` command and sits on top.
 FTA_HIL_LAYERS: dict[str, int] = {
-    "fta_hil": 0, "fta_hil.errors": 0,
+    "fta_hil": 0, "fta_hil.errors": 0, "fta_hil.progress": 0,
     "fta_hil.core": 1,
     "fta_hil.sim": 2, "fta_hil.plots": 2,
     "fta_hil.fleet": 3,

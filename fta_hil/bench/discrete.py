@@ -26,6 +26,7 @@ from numpy.typing import NDArray
 from fta_hil.core.graphs import Graph
 from fta_hil.core.metrics import convergence_time
 from fta_hil.core.protocols import Actuator, DiscKind, Discretisation, Protocol
+from fta_hil.progress import track
 from fta_hil.sim.engine import SimConfig, simulate
 
 __all__ = [
@@ -92,7 +93,7 @@ def discretisation_table(
     ``bl_width_gh * g * h``."""
     base = Protocol.protocol1(3, lipschitz_agents=[0])
     rows = []
-    for c in consensus:
+    for c in track(consensus, "bench discrete: attitudes"):
         x0 = example2_states(c)
         for h in periods:
             for kind in kinds:

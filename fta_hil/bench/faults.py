@@ -27,6 +27,7 @@ from fta_hil.core.scenarios import Scenario, random_rotvecs
 from fta_hil.fleet.fault_plan import Faults, Kill
 from fta_hil.fleet.launch import run_fleet
 from fta_hil.fleet.spec import PortPlan, spec_from_scenario
+from fta_hil.progress import track
 
 __all__ = ["run_bench_faults"]
 
@@ -62,7 +63,7 @@ def run_bench_faults(*, quick: bool = False, out: Callable[[str], None] = print,
     out(f"  {'case':32s} {'T (s)':>7} {'T/T_clean':>9} {'final dis. (rad)':>17}  notes")
     rows = []
     t_clean = None
-    for name, f in cases:
+    for name, f in track(cases, "bench faults: runs", describe=lambda c: c[0]):
         s = _run(f, n, duration, seed)
         T = s["convergence_time"]
         if name == "clean":

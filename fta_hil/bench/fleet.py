@@ -47,6 +47,7 @@ from fta_hil.core.protocols import Discretisation, Protocol
 from fta_hil.core.scenarios import Scenario, random_rotvecs
 from fta_hil.fleet.launch import run_fleet, stop_children
 from fta_hil.fleet.spec import FleetSpec, PortPlan, spec_from_scenario
+from fta_hil.progress import track
 
 __all__ = ["bare_agent_tick", "compiled_vs_pure", "external_controllers", "run_bench_fleet",
            "tick_breakdown"]
@@ -288,7 +289,8 @@ def _lockstep(quick: bool, reps: int, ref: dict[str, float], out: Out) -> list[d
         (64, "loopback", 1, "peer"), (128, "zenoh", 2, "peer"), (256, "zenoh", 2, "peer"),
         (128, "zenoh", 2, "router")]
     rows = []
-    for n, tr, w, zm in cases:
+    for n, tr, w, zm in track(cases, "bench fleet: lockstep",
+                              describe=lambda c: f"{c[0]} agents, {c[1]}, {c[2]} worker(s)"):
         runs = [_run(n, tr, w, "lockstep", 0.3 if quick else 2.0, zm) for _ in range(reps)]
         rates = sorted(r["agent_ticks_per_s"] for r in runs)
         it = _ref_it(1e6 / rates[-1], ref)
@@ -312,7 +314,7 @@ def _realtime(ns: list[int], quick: bool, figs: dict[str, Any], out: Out) -> Non
     failed = {"sleep": False, "spin": False}
     workers = 2
     # the two idle modes side by side, size by size, so both see the machine in the same state
-    for n in ns:
+    for n in track(ns, "bench fleet: real time", describe=lambda n: f"{n} agents"):
         for idle in ("sleep", "spin"):
             r = _run(n, "zenoh", workers, "realtime", 1.0 if quick else 4.0, idle=idle)
             rt = r["realtime"]

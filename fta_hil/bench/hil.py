@@ -33,6 +33,7 @@ from fta_hil.core.protocols import Discretisation
 from fta_hil.core.scenarios import build_scenario
 from fta_hil.fleet.launch import run_fleet
 from fta_hil.fleet.spec import PortPlan, spec_from_scenario
+from fta_hil.progress import track
 
 __all__ = ["fleet_run", "run_bench_hil"]
 
@@ -162,7 +163,7 @@ def run_bench_hil(*, quick: bool = False, out: Out = print) -> dict[str, Any]:
     out(f"  {'n':>3} {'link':>6} {'step mean/max us':>17} {'of period':>9} {'heap high':>10} "
         f"{'gc/s':>6} {'gc max us':>9} {'B/step':>7} {'agent-ticks/s':>13} {'equal':>6}")
     lockstep = []
-    for n in sizes:
+    for n in track(sizes, "bench hil: lockstep", describe=lambda n: f"{n} controllers"):
         r = fleet_run(n, "lockstep", "udp", ls_dur)
         lockstep.append(r)
         out(f"  {n:>3} {'udp':>6} {r['step_us_mean']:8.0f} /{r['step_us_max']:7.0f} "
@@ -174,7 +175,7 @@ def run_bench_hil(*, quick: bool = False, out: Out = print) -> dict[str, Any]:
     out(f"  {'n':>3} {'link':>6} {'misses':>7} {'jitter p50/p99 ms':>18} "
         f"{'latency p50/p99 ms':>19} {'answered':>15} {'ctrl overruns':>13} {'line util':>9}")
     realtime = []
-    for n in sizes:
+    for n in track(sizes, "bench hil: real time", describe=lambda n: f"{n} controllers"):
         for link in ("udp", "serial"):
             r = fleet_run(n, "realtime", link, rt_dur)
             realtime.append(r)

@@ -47,6 +47,7 @@ from typing import Any
 
 from fta_hil.fleet.launch import stop_children
 from fta_hil.fleet.spec import FleetSpec, PortPlan, spec_from_scenario
+from fta_hil.progress import track
 
 __all__ = ["hosts_run", "run_bench_hosts"]
 
@@ -158,7 +159,7 @@ def hosts_run(n: int, procs: int, routers: int, mode: str, duration: float,
                                           zip(logs, codes, strict=True) if c != 0]}
         if any(codes):
             return row
-        q, _, stats, _, _, _ = merge_parts(spec, [WorkerPart(list(range(a, b + 1)), r)
+        q, _, stats, _ = merge_parts(spec, [WorkerPart(list(range(a, b + 1)), r)
                                                   for (a, b), r in zip(blocks, results, strict=True)])
         eq, diff = compare_to_reference(spec, q)
         row.update(equal=eq, max_diff=diff)
@@ -242,7 +243,7 @@ def run_bench_hosts(*, quick: bool = False, out: Out = print, repeats: int = 2
     out(f"  {'routers':>7} {'procs':>5} {'delay ms':>8} {'ticks/s':>8} {'agent-ticks/s':>13} "
         f"{'tick ms':>7} {'+ms vs 0':>8} {'ref. it.':>8} {'equal':>6} {'exit':>10}")
     lockstep: list[dict[str, Any]] = []
-    for procs in proc_counts:
+    for procs in track(proc_counts, "bench hosts: lockstep", describe=lambda p: f"{p} processes"):
         base: dict[int, float] = {}
         for routers, delays in cases:
             for delay in delays:
@@ -271,7 +272,9 @@ def run_bench_hosts(*, quick: bool = False, out: Out = print, repeats: int = 2
         f"{'jitter p99 ms':>13} {'busy us/agent':>13} {'rtt same/other router ms':>24} "
         f"{'exit':>10}")
     realtime: list[dict[str, Any]] = []
-    for m, procs, routers in [(m, p, r) for m in rt_sizes for p in proc_counts for r in rt_routers]:
+    rt_cases = [(m, p, r) for m in rt_sizes for p in proc_counts for r in rt_routers]
+    for m, procs, routers in track(rt_cases, "bench hosts: real time",
+                                   describe=lambda c: f"{c[0]} agents, {c[1]} processes"):
         r = hosts_run(m, procs, routers, "realtime", rt_dur, lead=0.5)
         _check(r)
         realtime.append(r)

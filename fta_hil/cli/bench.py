@@ -205,7 +205,11 @@ def run(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     bench = BENCHES.get(a.what)
     if bench is None:
         raise ConfigError("bench", a.what, " | ".join(BENCHES))
-    figures, rc = bench.run(a)
+    from fta_hil.progress import Progress
+
+    # a row for the whole benchmark (its cases and fleets get rows of their own below it)
+    with Progress(f"bench {a.what}"):
+        figures, rc = bench.run(a)
     if figures is not None and getattr(a, "json", False):
         print(json.dumps(figures, indent=2, default=str))
     return rc

@@ -7,7 +7,7 @@ import json
 
 from fta_hil.cli.args import positive_float
 from fta_hil.errors import ConfigError
-from fta_hil.sim.engine import ProgressBar
+from fta_hil.progress import Progress
 
 __all__ = ["add_parser", "run"]
 
@@ -43,8 +43,9 @@ def run(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         raise ConfigError("--max-agents", a.max_agents, "an integer >= 2")
     from fta_hil.bench.theorem import check_theorem
 
-    res = check_theorem(a.trials, seed=a.seed, max_agents=a.max_agents, dt=a.dt, engine=a.engine,
-                        progress=ProgressBar("check theorem"))
+    with Progress("check theorem", float(a.trials), unit="trials") as bar:
+        res = check_theorem(a.trials, seed=a.seed, max_agents=a.max_agents, dt=a.dt,
+                            engine=a.engine, progress=bar)
     if a.json:
         print(json.dumps({"trials": res.trials, "within_bound": res.converged_within_bound,
                           "fraction": res.fraction, "T_over_bound": res.quantiles(),

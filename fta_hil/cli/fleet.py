@@ -410,10 +410,7 @@ def result_rows(s: dict[str, Any], spec: FleetSpec, *, graph: str, workers: int,
         if rt.get("skipped_ticks"):
             miss += f", of which {rt['skipped_ticks']} skipped after stalls"
         rows.append(("deadline misses", miss))
-        jit = f"{rt['jitter_p50_s'] * 1e3:.3f} / {rt['jitter_p99_s'] * 1e3:.3f} ms"
-        rows.append(("jitter p50/p99", jit))
-        rows.append(("att->cmd latency p50/p99",
-                     f"{rt['latency_p50_s'] * 1e3:.3f} / {rt['latency_p99_s'] * 1e3:.3f} ms"))
+        rows += timing_rows(rt)
     mpy = [c for c in s.get("controllers") or [] if c["kind"] == "micropython"]
     if mpy:
         heaps = [c["stats"]["heap"] for c in mpy if c.get("stats") and c["stats"].get("heap")]
@@ -457,6 +454,18 @@ def result_rows(s: dict[str, Any], spec: FleetSpec, *, graph: str, workers: int,
             rows.append((f"agent {kr['agent']}", txt))
     rows += param_rows(s)
     return rows
+
+
+def timing_rows(rt: dict[str, Any]) -> list[tuple[str, str]]:
+    """The table's jitter and latency rows: the summary's percentiles, pooled over every
+    process's samples (``timing.npz``; :mod:`fta_hil.fleet.timing`), and saying so."""
+    from fta_hil.core.metrics import pooled_label
+
+    procs = int(rt.get("processes", 1))
+    return [(label, f"{rt[f'{key}_p50_s'] * 1e3:.3f} / {rt[f'{key}_p99_s'] * 1e3:.3f} ms, "
+                    + pooled_label(int(rt.get(f"{key}_samples", 0)), procs))
+            for label, key in (("jitter p50/p99", "jitter"),
+                               ("att->cmd latency p50/p99", "latency"))]
 
 
 def theorem_text(s: dict[str, Any]) -> str:

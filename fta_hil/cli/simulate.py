@@ -14,7 +14,8 @@ from fta_hil.core.graphs import parse_graph
 from fta_hil.core.protocols import LIPSCHITZ_KINDS, Protocol
 from fta_hil.core.scenarios import SCENARIOS, Scenario, build_scenario, random_rotvecs
 from fta_hil.errors import ConfigError
-from fta_hil.sim.engine import ProgressBar, SimConfig
+from fta_hil.progress import Progress
+from fta_hil.sim.engine import SimConfig
 
 __all__ = ["add_parser", "run", "scenario_from_args"]
 
@@ -98,7 +99,8 @@ def run(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     from fta_hil.sim.run import format_table, run_scenario, write_outputs
 
     sc, cfg = scenario_from_args(a)
-    run = run_scenario(sc, cfg, progress=ProgressBar("simulate"))
+    with Progress("simulate", cfg.steps, unit="steps") as bar:
+        run = run_scenario(sc, cfg, progress=bar)
     paths = write_outputs(run, a.out, plots=not a.no_plots)
     if a.json:
         print(json.dumps(json.loads(paths[0].read_text()), indent=2))

@@ -1,4 +1,5 @@
-"""Metrics of a fleet state: disagreement, Lyapunov function, convergence time, decay rate."""
+"""Metrics of a fleet state: disagreement, Lyapunov function, convergence time, decay rate; and
+the one statistic of a real-time run's timing samples (:func:`pooled_percentile`)."""
 
 from __future__ import annotations
 
@@ -14,6 +15,8 @@ __all__ = [
     "fit_decay_rate",
     "lyapunov_v",
     "max_pairwise_disagreement",
+    "pooled_label",
+    "pooled_percentile",
 ]
 
 Array = NDArray[np.float64]
@@ -76,3 +79,15 @@ def fit_decay_rate(t: Array, y: Array, lo: float, hi: float) -> float | None:
         return None
     slope = np.polyfit(np.asarray(t)[sel], np.log(y[sel]), 1)[0]
     return float(-slope)
+
+
+def pooled_percentile(samples: Array, p: float) -> float:
+    """The ``p``-th percentile of timing samples (s or ms) pooled over every process of a run,
+    ``np.percentile`` (linear interpolation); NaN for no sample. The summary, the result table
+    and the plots of a real-time fleet all give this one (:mod:`fta_hil.fleet.timing`)."""
+    return float(np.percentile(samples, p)) if samples.size else math.nan
+
+
+def pooled_label(samples: int, processes: int) -> str:
+    """What a :func:`pooled_percentile` is of, as the table and the plots label it."""
+    return f"pooled over {samples} samples of {processes} process{'es' if processes != 1 else ''}"

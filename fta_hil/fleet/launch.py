@@ -41,7 +41,9 @@ from fta_hil.fleet.fault_plan import Faults, Kill, remaining_components
 from fta_hil.fleet.links import ExternalLinks
 from fta_hil.fleet.network import fleet_endpoints, network_section
 from fta_hil.fleet.plant import Plant
+from fta_hil.fleet.record import FleetProgress, killed_timing
 from fta_hil.fleet.spec import FleetSpec
+from fta_hil.fleet.timing import TimingSamples, realtime_section
 
 if TYPE_CHECKING:
     from fta_hil.core.theory import Verdict
@@ -189,7 +191,7 @@ def _prepare_out(spec: FleetSpec, out: Path) -> Path:
     out.mkdir(parents=True, exist_ok=True)
     for stale in [*out.glob("worker*.ready"), out / "go", out / "links.json",
                   *out.glob("worker*.traj.npy"), *out.glob("worker*.canlog.json"),
-                  *out.glob("restart*.traj.npy")]:
+                  *out.glob("restart*.traj.npy"), *out.glob("*.record.npy")]:
         stale.unlink(missing_ok=True)
     spec_path = out / "spec.json"
     spec_path.write_text(spec.to_json())
@@ -285,6 +287,9 @@ class _Proc:
     log: IO[bytes]
     role: str = "worker"  # or "restart"
     killed_at: float | None = None
+    #: its live record (:mod:`fta_hil.fleet.record`): ticks and misses as it runs, and a killed
+    #: process's samples
+    record: Path | None = None
 
 
 #: A restarted agent's process is started at the kill, loads its modules, and joins the mesh
@@ -316,6 +321,8 @@ class _Launch:
         self.interrupts = _Interrupts()
         #: the MicroPython controllers (spec.controller == "micropython"), once the links exist
         self.mpy: MicroPythonControllers | None = None
+        #: the progress bar on a terminal: ticks, and in real time the misses so far
+        self.progress = FleetProgress(spec.steps, self.realtime)
 
     def run(self, on_start: Callable[[Sequence[int]], None] | None) -> None:
         with self.interrupts, self._router(), self.links:  # the lines before the workers
@@ -334,7 +341,9 @@ class _Launch:
                         on_start([p.popen.pid for p in self.procs])
                     self._wait()
                     self.mpy.wait()  # each exits once its last tick is answered
+                    self.progress.close(self.procs, completed=True)
                 finally:  # the workers first, then the router they may still be joined to
+                    self.progress.close(self.procs, completed=False)
                     stop_children([p.popen for p in self.procs])
                     for p in self.procs:
                         p.log.close()
@@ -356,6 +365,8 @@ class _Launch:
                *self.mesh_args[w], *extra]
         if traj is not None:
             cmd += ["--traj", str(traj)]
+        record = out / f"{name}.record.npy"
+        cmd += ["--record", str(record)]
         if self.can_log is not None and role == "worker":  # CAN: one worker, the whole bus
             cmd += ["--can-log", str(self.can_log)]
         if self.realtime and role == "worker":
@@ -366,7 +377,7 @@ class _Launch:
         except BaseException:
             log.close()
             raise
-        pr = _Proc(popen, block, out / f"{name}.npz", traj, log, role)
+        pr = _Proc(popen, block, out / f"{name}.npz", traj, log, role, record=record)
         self.procs.append(pr)
         return pr
 
@@ -390,6 +401,7 @@ class _Launch:
                 for kl in self.faults.kills:
                     if kl.agent not in self.kills_done and now >= self.fleet_t0 + kl.at:
                         self.kills_done[kl.agent] = self._kill_and_restart(kl, self.fleet_t0)
+            self.progress.poll(self.procs)
             time.sleep(pause)
 
     def _raise_on_failure(self) -> None:
@@ -564,24 +576,32 @@ class WorkerPart:
     result: Path
     role: str = "worker"  # or "restart"
     killed_traj: Path | None = None
+    #: a killed process's live record (:mod:`fta_hil.fleet.record`): its timing up to the kill
+    killed_record: Path | None = None
 
 
 def merge_parts(spec: FleetSpec, parts: Sequence[WorkerPart]
-                ) -> tuple[Array, Array, list[dict[str, Any]], Array, Array, Array]:
-    """The workers' results as one fleet: quaternions, rates, each worker's statistics, and
-    (real time) every latency and jitter sample, and the external controllers' latencies.
-    (``fta-hil fleet`` merges its workers with it, ``fta-hil join`` the parts of ``agent``
-    processes.)"""
+                ) -> tuple[Array, Array, list[dict[str, Any]], TimingSamples]:
+    """The workers' results as one fleet: quaternions, rates, each process's statistics (a
+    killed one's, role ``"killed"``: its timing up to the kill, from its live record), and
+    (real time) every process's latency, jitter and busy samples and the external
+    controllers' latencies, pooled (:mod:`fta_hil.fleet.timing`). (``fta-hil fleet`` merges
+    its workers with it, ``fta-hil join`` the parts of ``agent`` processes.)"""
     q = np.full((spec.steps + 1, spec.n, 4), np.nan)
     omega = np.zeros((spec.steps, spec.n, 3))
     stats: list[dict[str, Any]] = []
-    lat_parts: list[Array] = []
-    jit_parts: list[Array] = []
-    ext_parts: list[Array] = []
+    pooled: dict[str, list[Array]] = {"latency": [], "jitter": [], "busy": [],
+                                      "external_latency": []}
     for p in parts:
         if p.killed_traj is not None:
             qk = np.load(p.killed_traj)  # written row by row up to the kill
             q[:, p.agents] = np.where(np.isnan(q[:, p.agents]), qk, q[:, p.agents])
+            rec = None if p.killed_record is None else killed_timing(p.killed_record)
+            if rec is not None:  # the samples it took before the kill
+                timing, *taken = rec
+                stats.append({"agents": list(p.agents), "role": "killed", "timing": timing})
+                for key, vals in zip(pooled, taken, strict=True):
+                    pooled[key].append(vals)
             continue
         z = np.load(p.result)
         st = json.loads(str(z["stats"]))
@@ -589,10 +609,12 @@ def merge_parts(spec: FleetSpec, parts: Sequence[WorkerPart]
         stats.append(st)
         first = int(st.get("timing", {}).get("first_tick", 0))
         if "latency" in z.files:
-            lat_parts.append(np.asarray(z["latency"], dtype=np.float64))
-            jit_parts.append(np.asarray(z["jitter"], dtype=np.float64)[first:])  # ticks it ran
+            pooled["latency"].append(np.asarray(z["latency"], dtype=np.float64))
+            for key in ("jitter", "busy"):  # the ticks it ran
+                if key in z.files:
+                    pooled[key].append(np.asarray(z[key], dtype=np.float64)[first:])
         if "external_latency" in z.files:
-            ext_parts.append(np.asarray(z["external_latency"], dtype=np.float64))
+            pooled["external_latency"].append(np.asarray(z["external_latency"], dtype=np.float64))
         q[first:, p.agents] = z["q"][first:]
         omega[first:, p.agents] = z["omega"][first:]
     # a worker that came up after tick 0 was due (a loaded host) joined at a later tick: until
@@ -604,17 +626,17 @@ def merge_parts(spec: FleetSpec, parts: Sequence[WorkerPart]
         gap = np.isnan(q[row, :, 0])
         if gap.any():
             q[row, gap] = q[row - 1, gap]
-    latency = np.concatenate(lat_parts) if lat_parts else np.zeros(0)
-    jitter = np.concatenate(jit_parts) if jit_parts else np.zeros(0)
-    ext = np.concatenate(ext_parts) if ext_parts else np.zeros(0)
-    return q, omega, stats, latency, jitter, ext
+    samples = TimingSamples(**{k: np.concatenate(v) if v else np.zeros(0)
+                               for k, v in pooled.items()})
+    return q, omega, stats, samples
 
 
 def _merge(spec: FleetSpec, procs: list[_Proc]
-           ) -> tuple[Array, Array, list[dict[str, Any]], Array, Array, Array]:
+           ) -> tuple[Array, Array, list[dict[str, Any]], TimingSamples]:
     """:func:`merge_parts` of a launch's processes."""
     return merge_parts(spec, [WorkerPart(p.agents, p.result, p.role,
-                                         p.traj if p.killed_at is not None else None)
+                                         p.traj if p.killed_at is not None else None,
+                                         p.record if p.killed_at is not None else None)
                               for p in procs])
 
 
@@ -631,30 +653,30 @@ def compare_to_reference(spec: FleetSpec, q: Array, changes: Sequence[dict[str, 
 
 
 def write_run_files(out: Path, spec: FleetSpec, q: Array, omega: Array, summary: dict[str, Any],
-                    latency: Array | None = None, jitter: Array | None = None,
-                    external_latency: Array | None = None) -> None:
-    """A run's ``summary.json``, ``trajectory.npz`` and (real time) ``timing.npz`` in ``out``."""
+                    samples: TimingSamples | None = None) -> None:
+    """A run's ``summary.json``, ``trajectory.npz`` and (real time) ``timing.npz`` (every
+    process's ``latency``, ``jitter``, ``busy`` and ``external_latency`` samples, s) in
+    ``out``."""
     out.mkdir(parents=True, exist_ok=True)
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     np.savez_compressed(out / "trajectory.npz", q=q, omega=omega,
                         x=so3.quat_log(q, libm=True), t=np.arange(spec.steps + 1) * spec.dt)
     if spec.mode == "realtime":
-        z = np.zeros(0)
-        np.savez_compressed(out / "timing.npz", latency=z if latency is None else latency,
-                            jitter=z if jitter is None else jitter,
-                            external_latency=z if external_latency is None else external_latency)
+        sm = samples if samples is not None else TimingSamples()
+        np.savez_compressed(out / "timing.npz", latency=sm.latency, jitter=sm.jitter,
+                            busy=sm.busy, external_latency=sm.external_latency)
 
 
 def _results(launch: _Launch, wall: float, workers: int, compare: bool) -> FleetResult:
     """Merge, compare with the reference, summarise, and write the run's files."""
     spec, out, faults = launch.spec, launch.out, launch.faults
-    q, omega, stats, latency, jitter, ext_latency = _merge(spec, launch.procs)
+    q, omega, stats, samples = _merge(spec, launch.procs)
     changes = param_changes(stats)
     eq: bool | None = None
     diff: float | None = None
     if compare and faults.keeps_reference(spec.mode):
         eq, diff = compare_to_reference(spec, q, changes)
-    summary = fleet_summary(spec, q, wall, stats, eq, diff, workers, changes)
+    summary = fleet_summary(spec, q, wall, stats, eq, diff, workers, changes, samples)
     summary["controllers"] = controllers_summary(spec, launch.blocks, _worker_pids(launch),
                                                  launch.mpy)
     summary["network"] = network_section(fleet_endpoints(spec))
@@ -664,8 +686,9 @@ def _results(launch: _Launch, wall: float, workers: int, compare: bool) -> Fleet
         summary["faults"] = _fault_report(spec, faults, launch.kills_done, stats, launch.fleet_t0)
     if launch.can_log is not None:
         summary["can_log"] = _can_log_summary(launch)
-    write_run_files(out, spec, q, omega, summary, latency, jitter, ext_latency)
-    return FleetResult(spec, q, omega, wall, eq, diff, summary, latency, jitter, ext_latency)
+    write_run_files(out, spec, q, omega, summary, samples)
+    return FleetResult(spec, q, omega, wall, eq, diff, summary, samples.latency, samples.jitter,
+                       samples.external_latency)
 
 
 def _can_log_summary(launch: _Launch) -> dict[str, Any]:
@@ -852,9 +875,11 @@ def signing_summary(spec: FleetSpec, stats: list[dict[str, Any]]) -> dict[str, A
 
 def fleet_summary(spec: FleetSpec, q: Array, wall: float, stats: list[dict[str, Any]],
                   eq: bool | None, diff: float | None, workers: int,
-                  changes: list[dict[str, Any]]) -> dict[str, Any]:
+                  changes: list[dict[str, Any]], samples: TimingSamples | None = None
+                  ) -> dict[str, Any]:
     """The summary of a whole fleet's trajectory ``q`` (``summary.json``, less the sections
-    of the launch: controllers, serial, faults, network), from the workers' ``stats``."""
+    of the launch: controllers, serial, faults, network), from the processes' ``stats`` and
+    (real time) their pooled timing ``samples`` (:func:`merge_parts`)."""
     x = so3.quat_log(q, libm=True)
     g = spec.graph()
     t = np.arange(spec.steps + 1, dtype=np.float64) * spec.dt
@@ -867,29 +892,7 @@ def fleet_summary(spec: FleetSpec, q: Array, wall: float, stats: list[dict[str, 
     T = convergence_time(t, dis, tol)
     agent_ticks = spec.n * spec.steps
     timing = [st["timing"] for st in stats if "timing" in st]
-    rt: dict[str, Any] | None = None
-    if timing:
-        rt = {
-            "deadline_misses": int(sum(t_["deadline_misses"] for t_ in timing)),
-            "skipped_ticks": int(sum(t_.get("skipped_ticks", 0) for t_ in timing)),
-            "miss_fraction": float(sum(t_["deadline_misses"] for t_ in timing)
-                                   / sum(t_["ticks"] for t_ in timing)),
-            "jitter_p50_s": float(max(t_["jitter_p50_s"] for t_ in timing)),
-            "jitter_p99_s": float(max(t_["jitter_p99_s"] for t_ in timing)),
-            "busy_p50_s": float(max(t_["busy_p50_s"] for t_ in timing)),
-            "busy_p99_s": float(max(t_["busy_p99_s"] for t_ in timing)),
-            "latency_p50_s": float(max(t_["latency_p50_s"] for t_ in timing)),
-            "latency_p99_s": float(max(t_["latency_p99_s"] for t_ in timing)),
-            "note": "worst worker per statistic; latency = ATTITUDE_QUATERNION sent -> its "
-                    "SET_ATTITUDE_TARGET received by the vehicle (same worker)",
-        }
-        ext = [t_ for t_ in timing if t_.get("external_latency_samples", 0) > 0]
-        # the external controllers' (docs/hil.md), apart: samples sent to a ready vehicle,
-        # those answered before the next tick, and the answers' latency (None: no answer)
-        rt["external_samples"] = int(sum(t_.get("external_samples", 0) for t_ in timing))
-        rt["external_answered"] = int(sum(t_["external_latency_samples"] for t_ in ext))
-        for key in ("external_latency_p50_s", "external_latency_p99_s"):
-            rt[key] = float(max(t_[key] for t_ in ext)) if ext else None
+    rt = realtime_section(timing, samples or TimingSamples()) if timing else None
     return {
         "failed": False,
         "mode": spec.mode,
@@ -919,7 +922,8 @@ def fleet_summary(spec: FleetSpec, q: Array, wall: float, stats: list[dict[str, 
         "wall_time_s": wall,
         "agent_ticks_per_s": agent_ticks / wall if wall > 0 else math.nan,
         # every worker's hot path compiled (mypyc) or not: see bridge.accel
-        "compiled": all(bool(st.get("compiled", False)) for st in stats) if stats else None,
+        "compiled": (all(bool(st.get("compiled", False)) for st in stats
+                         if st.get("role") != "killed") if stats else None),
         "realtime": rt,
         "signing": signing_summary(spec, stats),
         "workers_stats": stats,

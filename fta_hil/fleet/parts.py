@@ -141,8 +141,7 @@ def join_parts(items: Sequence[Path], out: Path, *, compare: bool = True) -> Any
                           "or folders of them")
     parts = sorted((load_part(p) for p in paths), key=lambda p: min(p.agents))
     spec = _check(parts)
-    q, omega, stats, lat, jit, ext = merge_parts(spec, [WorkerPart(p.agents, p.path)
-                                                        for p in parts])
+    q, omega, stats, samples = merge_parts(spec, [WorkerPart(p.agents, p.path) for p in parts])
     changes = param_changes(stats)
     eq: bool | None = None
     diff: float | None = None
@@ -150,7 +149,7 @@ def join_parts(items: Sequence[Path], out: Path, *, compare: bool = True) -> Any
         eq, diff = compare_to_reference(spec, q, changes)
     # the slowest process's set-up and run: the run's wall time as its last part saw it
     wall = max(float(st.get("setup_s", 0.0)) + float(st.get("run_s", 0.0)) for st in stats)
-    summary = fleet_summary(spec, q, wall, stats, eq, diff, len(parts), changes)
+    summary = fleet_summary(spec, q, wall, stats, eq, diff, len(parts), changes, samples)
     blocks = [p.agents for p in parts]
     summary["controllers"] = controllers_summary(spec, blocks, [], None)
     summary["network"] = merge_sections([st.get("network", {}) for st in stats]
@@ -160,8 +159,9 @@ def join_parts(items: Sequence[Path], out: Path, *, compare: bool = True) -> Any
     clocks = clock_rows(parts)
     if clocks:
         summary["clocks"] = clocks
-    write_run_files(out, spec, q, omega, summary, lat, jit, ext)
-    return FleetResult(spec, q, omega, wall, eq, diff, summary, lat, jit, ext)
+    write_run_files(out, spec, q, omega, summary, samples)
+    return FleetResult(spec, q, omega, wall, eq, diff, summary, samples.latency, samples.jitter,
+                       samples.external_latency)
 
 
 def clock_rows(parts: Sequence[Part]) -> list[dict[str, Any]]:

@@ -134,6 +134,8 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--not-before", type=float,
                     help="sleep until this monotonic time before joining the mesh (a restart)")
     ap.add_argument("--traj", type=Path, help="real time: write the trajectory here row by row")
+    ap.add_argument("--record", type=Path, help="keep the tick counter, misses and (real time) "
+                    "timing samples in this mapped file as the run goes (fta_hil.fleet.record)")
     ap.add_argument("--signing-key", type=Path, metavar="FILE",
                     help="MAVLink 2 signing key file (overrides the spec's signing_key_file)")
     ap.add_argument("--gcs", choices=("udp", "zenoh"),
@@ -177,8 +179,8 @@ def _new_worker(spec: FleetSpec, ids: list[int], bus: NeighbourBus, a: argparse.
                 ) -> LockstepWorker | RealtimeWorker:
     if spec.mode == "realtime":
         return RealtimeWorker(spec, ids, bus, tlog_dir=a.tlog_dir, first_tick=a.first_tick,
-                              traj_path=a.traj)
-    return LockstepWorker(spec, ids, bus, tlog_dir=a.tlog_dir)
+                              traj_path=a.traj, record_path=a.record)
+    return LockstepWorker(spec, ids, bus, tlog_dir=a.tlog_dir, record_path=a.record)
 
 
 class _Guard:

@@ -270,7 +270,7 @@ class LockstepWorker(_Worker):
     """Runs agents ``agent_ids`` of ``spec`` in lockstep over ``bus``."""
 
     def __init__(self, spec: FleetSpec, agent_ids: Sequence[int], bus: MeshBus,
-                 tlog_dir: Path | None = None) -> None:
+                 tlog_dir: Path | None = None, *, record_path: Path | None = None) -> None:
         if spec.mode != "lockstep":
             raise ConfigError("mode", spec.mode, "lockstep for LockstepWorker")
         from fta_hil.fleet.fault_plan import Faults
@@ -291,6 +291,13 @@ class LockstepWorker(_Worker):
         self._published: dict[int, tuple[float, float, float]] = {}
         #: samples re-sent to external controllers that had not answered yet
         self.resent = 0
+        #: the live record's counters (``record_path``, :mod:`fta_hil.fleet.record`): the
+        #: ticks done, for the launcher's progress
+        self._counters: Array | None = None
+        if record_path is not None:
+            from fta_hil.fleet.record import create_record
+
+            self._counters = create_record(record_path, spec.steps, len(self.agents), 0).counters
 
     def _wait_neighbours(self, k: int, timeout: float, agents: Sequence[Agent]
                          ) -> dict[int, dict[int, Any]]:
@@ -362,6 +369,7 @@ class LockstepWorker(_Worker):
             self.preflight(self.tick, wait_external=True)
         sf = self.spec.speed_factor
         t0 = time.monotonic()
+        counters = self._counters
         with _frozen_heap():
             for k in range(self.spec.steps):
                 if sf > 0:
@@ -369,6 +377,8 @@ class LockstepWorker(_Worker):
                     if delay > 0:
                         time.sleep(delay)
                 self.step()
+                if counters is not None:
+                    counters[0] = self.tick  # record.T_TICK: the ticks done
 
     def step(self) -> None:
         k = self.tick
@@ -513,7 +523,7 @@ class RealtimeWorker(_Worker):
 
     def __init__(self, spec: FleetSpec, agent_ids: Sequence[int], bus: MeshBus,
                  tlog_dir: Path | None = None, *, first_tick: int = 0,
-                 traj_path: Path | None = None) -> None:
+                 traj_path: Path | None = None, record_path: Path | None = None) -> None:
         from fta_hil.fleet.fault_plan import Faults
 
         faults = Faults.from_dict(spec.faults)
@@ -554,6 +564,17 @@ class RealtimeWorker(_Worker):
         self._ext_fds = [a.vehicle.offboard.udp.fileno() for a in self._externals]
         self._ext_latency = np.zeros(n * len(self._externals))
         self.n_ext_latency = 0
+        #: the live record (``record_path``, :mod:`fta_hil.fleet.record`): the same arrays in a
+        #: mapped file, and the counters the loop writes after each tick
+        self._counters: Array | None = None
+        if record_path is not None:
+            from fta_hil.fleet.record import create_record
+
+            rec = create_record(record_path, n, len(self.agents), len(self._externals),
+                                first_tick=first_tick)
+            self._counters = rec.counters
+            self._latency, self.jitter, self.busy = rec.latency, rec.jitter, rec.busy
+            self._ext_latency = rec.external_latency
         self.external_samples = 0
         #: agents whose attitude -> command chains run phase by phase together (plants, then
         #: controllers, then setpoints): the same code for several agents in a row runs warm,
@@ -607,6 +628,9 @@ class RealtimeWorker(_Worker):
         steps = self.spec.steps
         k = k0
         ext = bool(self._externals)
+        counters = self._counters
+        if counters is not None:
+            counters[5] = counters[0] = k0  # record.T_FIRST, T_TICK
         while k < steps:
             due = t0 + k * h
             if ext:  # the external controllers' answers as they arrive, until the spin
@@ -632,6 +656,12 @@ class RealtimeWorker(_Worker):
                 m = min(over, steps - k)
                 self._skip(k, m, end - (t0 + k * h))
                 k += m
+            if counters is not None:  # after the samples they count (record.T_*)
+                counters[1] = self.misses
+                counters[2] = self.skipped_ticks
+                counters[3] = self.n_latency
+                counters[4] = self.n_ext_latency
+                counters[0] = k
         if isinstance(self.q, np.memmap):
             self.q.flush()
 

@@ -11,6 +11,7 @@ from fta_hil.fuzz.onboard import fuzz_onboard
 from fta_hil.fuzz.report import FuzzReport, TargetReport
 from fta_hil.fuzz.udp import fuzz_offboard, fuzz_vehicle
 from fta_hil.fuzz.zenoh import fuzz_zenoh, fuzz_zenoh_decode
+from fta_hil.progress import track
 
 __all__ = ["FULL_COUNTS", "QUICK_COUNTS", "run_fuzz"]
 
@@ -49,7 +50,7 @@ def run_fuzz(*, quick: bool = False, seed: int = 0, count: int | None = None,
         ("zenoh/session", lambda: fuzz_zenoh(counts["zenoh"], seed)),
         ("fleet/gcs", lambda: fuzz_fleet(counts["fleet_ticks"], seed)),
     ]
-    for name, fn in steps:
+    for name, fn in track(steps, "fuzz: targets", describe=lambda st: st[0]):
         out(f"fuzzing {name} ...")
         try:
             r = fn()

@@ -18,11 +18,10 @@ An attitude that reaches the rotation angle pi has left the principal ball (the 
 from __future__ import annotations
 
 import math
-import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Literal, TextIO
+from typing import Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -366,36 +365,3 @@ def _run(engine: NumpyEngine, samples: _Samples, cfg: SimConfig, every: int, tol
         if progress is not None:
             progress(step / steps)
     return step, r, left
-
-
-class ProgressBar:
-    """A one-line progress bar on stderr that appears only once a run has lasted > 1 s."""
-
-    def __init__(self, label: str = "simulate", stream: TextIO | None = None) -> None:
-        self.label = label
-        self.stream: TextIO = stream if stream is not None else sys.stderr
-        self.t0 = time.perf_counter()
-        self.shown = False
-        self.done = False
-        self.last = 0.0
-
-    def __call__(self, frac: float) -> None:
-        now = time.perf_counter()
-        if self.done or (frac >= 1.0 and not self.shown):
-            return
-        if now - self.t0 < 1.0 or (now - self.last < 0.1 and frac < 1.0):
-            return
-        self.last = now
-        self.shown = True
-        width = 30
-        fill = round(width * frac)
-        elapsed = now - self.t0
-        eta = elapsed * (1 - frac) / frac if frac > 0 else float("nan")
-        bar = "#" * fill + "." * (width - fill)
-        msg = f"\r{self.label} [{bar}] {100 * frac:5.1f}% {elapsed:5.1f}s eta {eta:5.1f}s"
-        stream = self.stream
-        stream.write(msg)
-        if frac >= 1.0:
-            self.done = True
-            stream.write("\n")
-        stream.flush()
