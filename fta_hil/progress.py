@@ -142,6 +142,7 @@ class Progress:
             for task in rich.tasks:  # its clock from the run's start, not from the bar's
                 if task.id == self._task:
                     task.start_time = self.t0
+            rich.refresh()  # on screen now, not at the next tick of rich's refresh thread
 
     def _refresh(self) -> None:
         if not self.enabled:
