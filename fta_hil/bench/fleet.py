@@ -58,7 +58,8 @@ EXAMPLE = Path(__file__).resolve().parents[2] / "examples" / "firmware_over_mavl
 _PHASES = ("mesh", "plants", "controllers", "setpoints")
 
 
-def tick_breakdown(n: int, ticks: int, how: str) -> dict[str, float]:
+def tick_breakdown(n: int, ticks: int, how: str, *, record: Path | None = None
+                   ) -> dict[str, float]:
     """Microseconds per agent and tick of one :class:`fta_hil.fleet.workers.RealtimeWorker` of ``n``
     agents on the loopback mesh, by phase (``mesh``: drain and publish; ``plants``: setpoint
     applied, plant step, ground-station streams, ATTITUDE_QUATERNION out; ``controllers``:
@@ -66,8 +67,10 @@ def tick_breakdown(n: int, ticks: int, how: str) -> dict[str, float]:
     answers in) and in all (``tick``). ``how``: ``"back-to-back"`` (ticks run one after the
     other, the cost of the work itself), ``"sleep"`` or ``"spin"`` (at 100 Hz with that idle
     mode; ``tick`` is then the median tick). ``messages``: the MAVLink frames sent per agent and
-    tick (vehicle and offboard link: each one UDP ``sendto``)."""
+    tick (vehicle and offboard link: each one UDP ``sendto``). ``record``: the worker keeps its
+    samples in this live record (:mod:`fta_hil.fleet.record`), as a launched worker does."""
     from bridge.mesh.loopback import LoopbackBus, LoopbackHub
+    from fta_hil.fleet.process import _prefault
     from fta_hil.fleet.workers import RealtimeWorker
 
     sc = ring_scenario(n)
@@ -77,8 +80,9 @@ def tick_breakdown(n: int, ticks: int, how: str) -> dict[str, float]:
     bus = LoopbackBus(LoopbackHub())
     warm = min(20, ticks // 5)
     try:
-        w = RealtimeWorker(spec, list(range(n)), bus)
+        w = RealtimeWorker(spec, list(range(n)), bus, record_path=record)
         try:
+            _prefault(w)  # as a launched worker does: no page fault in the loop
             if how == "back-to-back":
                 for k in range(warm):  # caches and code paths warm, not counted
                     w.step_rt(k)
@@ -335,6 +339,38 @@ def _realtime(ns: list[int], quick: bool, figs: dict[str, Any], out: Out) -> Non
         f"{largest['sleep']} agents (idle sleep), {largest['spin']} agents (idle spin)")
 
 
+def record_cost(nb: int, quick: bool, out: Out) -> dict[str, float]:
+    """What the live record (:mod:`fta_hil.fleet.record`: the launcher's progress, a killed
+    process's samples) costs a real-time worker of ``nb`` agents: its tick back to back with
+    its samples in a record's mapped file and in plain memory (us per agent; interleaved
+    rounds, the best of each), and the counter stores the loop makes after each tick (outside
+    the tick), against an empty loop."""
+    from fta_hil.fleet.record import create_record
+
+    ticks, rounds = (100, 2) if quick else (300, 4)
+    with tempfile.TemporaryDirectory() as tmp:
+        plain, mapped = [], []
+        for r in range(rounds):
+            plain.append(tick_breakdown(nb, ticks, "back-to-back")["tick"])
+            mapped.append(tick_breakdown(nb, ticks, "back-to-back",
+                                         record=Path(tmp) / f"w{r}.record.npy")["tick"])
+        c = create_record(Path(tmp) / "c.record.npy", 10, 1).counters
+        n, reps = (20_000, 3) if quick else (200_000, 5)
+        names = {"c": c, "k": 7, "m": 0}
+        stores = _per_call_us("c[1] = m; c[2] = m; c[3] = k; c[4] = m; c[0] = k", names, n, reps)
+        empty = _per_call_us("pass", names, n, reps)
+    per_tick = max(0.0, stores - empty)
+    fig = {"tick_with_record_us": min(mapped), "tick_without_record_us": min(plain),
+           "record_over_plain": min(mapped) / min(plain), "counter_stores_us": per_tick,
+           "counter_stores_over_tick": per_tick / (min(plain) * nb)}
+    out(f"live record (progress, a killed process's samples), one worker of {nb} agents back to "
+        f"back, best of {rounds}: us per agent and tick with the samples in the record "
+        f"{fig['tick_with_record_us']:.1f}, in plain memory {fig['tick_without_record_us']:.1f} "
+        f"(ratio {fig['record_over_plain']:.3f}); the counter stores after a tick "
+        f"{per_tick:.3f} us = {100 * fig['counter_stores_over_tick']:.4f} % of the tick")
+    return fig
+
+
 def _breakdown(nb: int, quick: bool, ref: dict[str, float], out: Out) -> list[dict[str, Any]]:
     out(f"one real-time worker of {nb} agents (loopback mesh): us per agent and tick, by phase "
         f"(and the tick in reference-loop iterations)")
@@ -574,6 +610,7 @@ def run_bench_fleet(*, quick: bool = False, out: Out = print,
               quick, figs, out)
     nb = 16 if quick else 128
     figs["breakdown"] = _breakdown(nb, quick, ref, out)
+    figs["record"] = record_cost(nb, quick, out)
     bare = _bare(figs["breakdown"], quick, ref, out)
     figs["compiled_vs_pure"] = _compiled(nb, quick, ref, out)
     figs["split"] = _split(quick, out)
