@@ -347,7 +347,7 @@ def record_cost(nb: int, quick: bool, out: Out) -> dict[str, float]:
     the tick), against an empty loop."""
     from fta_hil.fleet.record import create_record
 
-    ticks, rounds = (100, 2) if quick else (300, 4)
+    ticks, rounds = (100, 1) if quick else (300, 4)
     with tempfile.TemporaryDirectory() as tmp:
         plain, mapped = [], []
         for r in range(rounds):

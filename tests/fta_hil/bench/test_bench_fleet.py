@@ -75,6 +75,20 @@ def test_the_reference_loop_is_timed_at_the_start_and_the_end(quick: Quick) -> N
     assert json.loads(json.dumps(figs, default=str))["floors"]["reference_loop"]["iterations"] == 1e6
 
 
+def test_the_live_record_is_measured_against_plain_memory(quick: Quick) -> None:
+    """The record's figures are the two back-to-back ticks and the counter stores, each as
+    printed (no target here: the bench says what they cost, docs/benchmarks.md reads it)."""
+    figs, lines = quick
+    r = figs["record"]
+    assert 0.0 < r["tick_with_record_us"] < 10_000.0 and 0.0 < r["tick_without_record_us"] < 10_000.0
+    assert _close(r["record_over_plain"], r["tick_with_record_us"] / r["tick_without_record_us"])
+    assert 0.0 <= r["counter_stores_us"] < 100.0
+    assert _close(r["counter_stores_over_tick"],
+                  r["counter_stores_us"] / (16 * r["tick_without_record_us"]))
+    (line,) = [ln for ln in lines if ln.startswith("live record")]
+    assert f"ratio {r['record_over_plain']:.3f}" in line and f"{r['counter_stores_us']:.3f} us" in line
+
+
 def test_the_bare_agent_tick_is_its_parts_and_below_the_measured_tick(quick: Quick) -> None:
     figs, lines = quick
     bare = figs["floors"]["bare_agent_tick"]
