@@ -191,7 +191,7 @@ def _prepare_out(spec: FleetSpec, out: Path) -> Path:
     out.mkdir(parents=True, exist_ok=True)
     for stale in [*out.glob("worker*.ready"), out / "go", out / "links.json",
                   *out.glob("worker*.traj.npy"), *out.glob("worker*.canlog.json"),
-                  *out.glob("restart*.traj.npy"), *out.glob("*.record.npy")]:
+                  *out.glob("restart*.traj.npy"), *out.glob("*.record.npy*")]:
         stale.unlink(missing_ok=True)
     spec_path = out / "spec.json"
     spec_path.write_text(spec.to_json())
