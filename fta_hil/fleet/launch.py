@@ -321,8 +321,9 @@ class _Launch:
         self.interrupts = _Interrupts()
         #: the MicroPython controllers (spec.controller == "micropython"), once the links exist
         self.mpy: MicroPythonControllers | None = None
-        #: the progress bar on a terminal: ticks, and in real time the misses so far
-        self.progress = FleetProgress(spec.steps, self.realtime)
+        #: the progress bar on a terminal (ticks, and in real time the misses so far), from the
+        #: first worker's start to the last one's end
+        self.progress: FleetProgress | None = None
 
     def run(self, on_start: Callable[[Sequence[int]], None] | None) -> None:
         with self.interrupts, self._router(), self.links:  # the lines before the workers
@@ -334,6 +335,7 @@ class _Launch:
             self.mpy = MicroPythonControllers(self.spec, self.out, self.links.described)
             with self.mpy:  # the controllers wait for their vehicles' first samples
                 try:
+                    self.progress = FleetProgress(self.spec.steps, self.realtime)
                     for w, block in enumerate(self.blocks):
                         self.interrupts.check()
                         self._launch(w, block)
@@ -343,7 +345,8 @@ class _Launch:
                     self.mpy.wait()  # each exits once its last tick is answered
                     self.progress.close(self.procs, completed=True)
                 finally:  # the workers first, then the router they may still be joined to
-                    self.progress.close(self.procs, completed=False)
+                    if self.progress is not None:
+                        self.progress.close(self.procs, completed=False)
                     stop_children([p.popen for p in self.procs])
                     for p in self.procs:
                         p.log.close()
@@ -401,7 +404,8 @@ class _Launch:
                 for kl in self.faults.kills:
                     if kl.agent not in self.kills_done and now >= self.fleet_t0 + kl.at:
                         self.kills_done[kl.agent] = self._kill_and_restart(kl, self.fleet_t0)
-            self.progress.poll(self.procs)
+            if self.progress is not None:
+                self.progress.poll(self.procs)
             time.sleep(pause)
 
     def _raise_on_failure(self) -> None:
