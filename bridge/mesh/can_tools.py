@@ -195,7 +195,7 @@ class CanRecorder:
         self.path = p
         self.format = LOG_SUFFIXES[p.suffix.lower()]
         # where: a socketcand server's host and port (open_can); a passive node hears no echo
-        own = {} if interface == "socketcand" else {"receive_own_messages": False}
+        own: dict[str, Any] = {} if interface == "socketcand" else {"receive_own_messages": False}
         self._bus = open_can(interface, channel, **where, **own)
         try:
             self._writer = can.Logger(str(p))
