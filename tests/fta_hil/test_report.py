@@ -117,8 +117,9 @@ def test_fleet_reports_lockstep_and_real_time_with_its_histograms(tmp_path: Path
                 assert page.png(name) == (run / name).read_bytes()
             continue
         rt = s["realtime"]
-        assert rows["jitter p50/p99"] == (f"{rt['jitter_p50_s'] * 1e3:.3f} / "
-                                          f"{rt['jitter_p99_s'] * 1e3:.3f} ms")
+        assert rows["jitter p50/p99"] == (
+            f"{rt['jitter_p50_s'] * 1e3:.3f} / {rt['jitter_p99_s'] * 1e3:.3f} ms, pooled over "
+            f"{rt['jitter_samples']} samples of {rt['processes']} process")
         assert not list(run.glob("*.png"))
         hist = ["fleet_jitter.png", "fleet_latency.png"]
         assert sorted(page.images) == sorted(plots + hist)
