@@ -19,10 +19,11 @@ from fta_hil.errors import ConfigError
 
 if TYPE_CHECKING:
     from fta_hil.core.scenarios import Scenario
+    from fta_hil.core.sensing import SensorModel
     from fta_hil.fleet.spec import FleetSpec
 
 __all__ = ["add_parser", "fleet_spec_from_file", "load_fleet_toml", "reparse", "result_rows",
-           "run", "signing_key_file", "spec_discretisation", "summary_rows"]
+           "run", "sensor_from_args", "signing_key_file", "spec_discretisation", "summary_rows"]
 
 
 def _media() -> str:
@@ -141,6 +142,21 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
                    help="--transport can: record the mesh's CAN frames to FILE with python-can's "
                    "logger for its ending: .asc (Vector ASC), .blf (Vector BLF), .log (candump); "
                    "read it with can.LogReader, decode it with bridge/mesh/fta_state.dbc")
+    # -- the measurement model (docs/sensors.md) --
+    f.add_argument("--att-noise", type=float, metavar="RAD",
+                   help="attitude-estimate noise: per-axis standard deviation of the body-frame "
+                   "rotation error of what each vehicle reports (rad; default 0, or the "
+                   "scenario's)")
+    f.add_argument("--gyro-noise", type=float, metavar="RAD_S",
+                   help="gyro white noise, per-axis standard deviation (rad/s; default 0)")
+    f.add_argument("--gyro-bias", type=float, metavar="RAD_S",
+                   help="gyro bias: per-axis standard deviation of each agent's constant bias, "
+                   "drawn once per agent (rad/s; default 0)")
+    f.add_argument("--sensor-delay", type=int, metavar="TICKS",
+                   help="sensor-to-controller delay in control periods (default 0)")
+    f.add_argument("--sensor-seed", type=int, metavar="SEED",
+                   help="seed of the sensor noise (default 0, or the scenario's)")
+    # -- end of the measurement model --
     f.add_argument("--no-tlog", action="store_true", help="do not record a .tlog per vehicle")
     f.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     f.add_argument("--out", type=Path, default=Path("runs/fleet"),
@@ -154,7 +170,29 @@ _FLEET_KEYS = {
     "gcs_host", "port_offset", "no_tlog", "no_plots", "out", "zenoh_mode", "signing_key", "external",
     "external_timeout", "controller", "micropython_heap", "link", "device", "baud", "gcs",
     "can_log",
+    "att_noise", "gyro_noise", "gyro_bias", "sensor_delay", "sensor_seed",  # docs/sensors.md
 }
+
+#: the measurement model's options, by the :class:`fta_hil.core.sensing.SensorModel` field
+_SENSOR_OPTIONS = {"att_noise": "--att-noise", "gyro_noise": "--gyro-noise",
+                   "gyro_bias": "--gyro-bias", "delay": "--sensor-delay", "seed": "--sensor-seed"}
+
+
+def sensor_from_args(a: argparse.Namespace, sc: Scenario, steps: int) -> SensorModel:
+    """The measurement model the options describe: each option given overrides the scenario's
+    setting; checked (named as the option) before anything starts."""
+    from dataclasses import asdict
+
+    from fta_hil.core.sensing import sensor_model
+
+    values = asdict(sc.sensor)
+    for key, opt in _SENSOR_OPTIONS.items():
+        v = getattr(a, opt[2:].replace("-", "_"), None)
+        if v is not None:
+            values[key] = v
+    model = sensor_model(values, fields=_SENSOR_OPTIONS)
+    model.check_steps(steps, "--sensor-delay")
+    return model
 
 
 def load_fleet_toml(path: Path, parser: argparse.ArgumentParser | None = None) -> dict[str, object]:
@@ -322,7 +360,8 @@ def fleet_spec_from_args(a: argparse.Namespace) -> tuple[FleetSpec, Scenario]:
                               signing_key_file=key_file, external=external,
                               external_timeout=a.external_timeout, controller=a.controller,
                               micropython_heap=a.micropython_heap, link=a.link,
-                              devices=devices, baud=a.baud)
+                              devices=devices, baud=a.baud,
+                              sensor=sensor_from_args(a, sc, round(duration / dt)))
     if a.gcs != "udp":
         if a.transport != "zenoh":
             raise ConfigError("--gcs", a.gcs, "udp, or zenoh with --transport zenoh",
@@ -389,6 +428,12 @@ def result_rows(s: dict[str, Any], spec: FleetSpec, *, graph: str, workers: int,
          f"{s['equal_to_reference']} (max |diff| {s['max_abs_diff_to_reference']:.3g})"),
         ("throughput", f"{s['agent_ticks_per_s']:.0f} agent-ticks/s (wall {s['wall_time_s']:.2f} s)"),
     ]
+    sn = s.get("sensor")
+    if sn:
+        rows.append(("sensors", f"att {sn['att_noise']:g} rad, gyro {sn['gyro_noise']:g} rad/s "
+                                f"+ bias {sn['gyro_bias']:g}, delay {sn['delay']} ticks: estimate "
+                                f"error mean {sn['estimate_error_mean_rad']:.3g} rad, max "
+                                f"{sn['estimate_error_max_rad']:.3g}"))
     net = s.get("network") or {}
     if net.get("non_loopback"):
         rows.append(("network", ", ".join(f"{e['field']} {e['address']}"

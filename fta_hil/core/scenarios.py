@@ -16,22 +16,29 @@ discretisation, and states what the paper predicts (``expect``):
 ``protocol2-local`` Protocol 2 on a ring of 4 with ``sum |x_i(0)|^2 = 0.8 pi^2 < pi^2``
                     (Theorem 2's local region): finite time.
 ``random``          A seeded random connected graph, one linear agent, initial angles up to 0.9 pi.
+``paper-global-noisy`` ``paper-global`` flown on what a real vehicle reports: a noisy attitude
+                    estimate (0.01 rad per axis), a noisy, biased gyro and a 3-tick delay
+                    (:data:`NOISY_SENSOR`, docs/sensors.md). The sign laws chatter around
+                    consensus in a band several times wider than without the model; a
+                    measurement model needs the fleet or its reference (``fta-hil fleet``), the
+                    vectorised simulator refuses it.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
 
 from fta_hil.core.graphs import Graph
 from fta_hil.core.protocols import Protocol
+from fta_hil.core.sensing import SensorModel
 from fta_hil.errors import ConfigError
 
-__all__ = ["SCENARIOS", "Scenario", "build_scenario", "random_rotvecs"]
+__all__ = ["NOISY_SENSOR", "SCENARIOS", "Scenario", "build_scenario", "random_rotvecs"]
 
 Array = NDArray[np.float64]
 
@@ -45,7 +52,9 @@ class Scenario:
     x0: Array
     dt: float
     duration: float
-    expect: str  # "finite-time" | "asymptotic" | "sliding" | "finite-time-local"
+    expect: str  # "finite-time" | "asymptotic" | "sliding" | "finite-time-local" | "noisy-band"
+    #: what the vehicles report instead of the truth (all zero: the truth; docs/sensors.md)
+    sensor: SensorModel = field(default_factory=SensorModel)
 
 
 def random_rotvecs(n: int, max_angle: float, rng: np.random.Generator) -> Array:
@@ -125,12 +134,31 @@ def _random(dt: float, gain: float, seed: int) -> Scenario:
     )
 
 
+#: ``paper-global-noisy``'s measurement model: an attitude estimate good to 0.01 rad (0.6 deg)
+#: per axis, a gyro with 0.005 rad/s of white noise and a 0.002 rad/s bias per axis, three
+#: control periods from sensor to controller (30 ms at the fleet's 100 Hz)
+NOISY_SENSOR = SensorModel(att_noise=0.01, gyro_noise=0.005, gyro_bias=0.002, delay=3, seed=0)
+
+
+def _paper_global_noisy(dt: float, gain: float, seed: int) -> Scenario:
+    sc = _paper_global(dt, gain, seed)
+    return Scenario(
+        "paper-global-noisy",
+        "Example 2 (paper-global) on a noisy attitude estimate, a noisy biased gyro and a "
+        "3-tick sensor delay",
+        sc.graph, sc.protocol, sc.x0, dt, sc.duration, "noisy-band",
+        SensorModel(NOISY_SENSOR.att_noise, NOISY_SENSOR.gyro_noise, NOISY_SENSOR.gyro_bias,
+                    NOISY_SENSOR.delay, seed),
+    )
+
+
 SCENARIOS: dict[str, Callable[[float, float, int], Scenario]] = {
     "paper-sliding": _paper_sliding,
     "paper-global": _paper_global,
     "paper-modified": _paper_modified,
     "protocol2-local": _protocol2_local,
     "random": _random,
+    "paper-global-noisy": _paper_global_noisy,
 }
 
 

@@ -23,10 +23,11 @@ from firmware_model.controller import Controller
 from firmware_model.params import ParamStore
 from fta_hil.core.graphs import Graph
 from fta_hil.fleet.plant import Plant
+from fta_hil.fleet.sensor import Sensor, sensor_for
 from fta_hil.fleet.spec import FleetSpec, mavlink_address
 
 __all__ = ["Agent", "build_agent", "build_controller", "external_tick", "own_state",
-           "realtime_chunk", "relay_states"]
+           "realtime_chunk", "relay_states", "sense"]
 
 _F32X4 = struct.Struct("<4f")
 
@@ -49,11 +50,23 @@ class Agent:
         self.external = offboard is None
         #: external: the neighbours' states relayed with the current sample (re-sent with it)
         self.relayed: list[tuple[int, float, float, float]] = []
+        #: the measurement model's sensor (what the vehicle reports; docs/sensors.md), or None:
+        #: the vehicle reports its plant's truth
+        self.sensor: Sensor | None = None
 
     def close(self) -> None:
         if self.offboard is not None:
             self.offboard.close()
         self.vehicle.close()
+
+
+def sense(a: Agent, k: int) -> None:
+    """The measurement model: the sensor (if any) takes tick ``k``'s truth, just after the
+    plant reached it (docs/sensors.md)."""
+    s = a.sensor
+    if s is not None:
+        p = a.plant
+        s.sample(k, p.attitude(), p.body_rates())
 
 
 def own_state(a: Agent) -> tuple[float, float, float]:
@@ -88,6 +101,7 @@ def external_tick(a: Agent, k: int, h: float, ms: int, heard: list[StateMsg]
     v.poll(k * h, only="offboard")
     w = v.applied_rates()
     a.plant.step(h, w)
+    sense(a, k + 1)
     v.service(k * h + h)
     x = own_state(a)  # before the sample goes out: the caller stamps its sending on return
     relay_states(a, ms, [(m.sender, m.x[0], m.x[1], m.x[2]) for m in heard])
@@ -116,6 +130,8 @@ def realtime_chunk(chunk: list[Agent], k: int, h: float, ms: int,
         w = v.applied_rates()
         omegas.append(w)
         a.plant.step(h, w)
+        if a.sensor is not None:
+            sense(a, k + 1)
         qs.append(a.plant.q)
         v.service(t + h)
         v.send_attitude_quaternion(only="offboard")
@@ -176,22 +192,25 @@ def build_agent(i: int, spec: FleetSpec, graph: Graph, tlog: BinaryIO | None, *,
     offboard link (its controller is outside the fleet). ``on_param_set``: called with every
     parameter change its vehicle accepts."""
     plant = Plant(tuple(spec.x0[i]))  # type: ignore[arg-type]
+    sensor = sensor_for(spec.sensor_model, i, plant.attitude()) if spec.sensor else None
     ctrl, store, neighbours = build_controller(i, spec, graph)
     ports = spec.ports.vehicle(i)
     # telemetry streams go to the ground station; the offboard link carries the controller's
     # ATTITUDE_QUATERNION every tick (and HEARTBEAT, as every link)
     streams = ("gcs",)
     sysid = mavlink_address(i)[0]
-    vehicle = MavlinkVehicle(sysid, ports, store, plant, tlog=tlog,
+    vehicle = MavlinkVehicle(sysid, ports, store, plant if sensor is None else sensor, tlog=tlog,
                              offboard_timeout=spec.offboard_timeout,
                              stream_links=streams, signing_key=signing_key,
                              on_param_set=on_param_set)
-    if i in spec.external:
-        return Agent(i, plant, store, ctrl, vehicle, None, neighbours)
-    try:
-        offboard = OffboardLink(sysid, ports.offboard_remote, ports.offboard_local,
-                                signing_key=signing_key)
-    except Exception:
-        vehicle.close()
-        raise
-    return Agent(i, plant, store, ctrl, vehicle, offboard, neighbours)
+    offboard = None
+    if i not in spec.external:
+        try:
+            offboard = OffboardLink(sysid, ports.offboard_remote, ports.offboard_local,
+                                    signing_key=signing_key)
+        except Exception:
+            vehicle.close()
+            raise
+    a = Agent(i, plant, store, ctrl, vehicle, offboard, neighbours)
+    a.sensor = sensor
+    return a

@@ -46,8 +46,9 @@ from fta_hil.fleet.spec import FleetSpec
 if TYPE_CHECKING:
     from fta_hil.core.theory import Verdict
 
-__all__ = ["FleetResult", "WorkerPart", "compare_to_reference", "fleet_summary", "merge_parts",
-           "param_changes", "reference_for", "run_fleet", "split_agents", "theorem_over_run",
+__all__ = ["FleetResult", "WorkerPart", "compare_to_reference", "fleet_summary",
+           "measured_arrays", "merge_parts", "param_changes", "reference_for", "run_fleet",
+           "sensor_summary", "split_agents", "theorem_over_run",
            "write_run_files"]
 
 Array = NDArray[np.float64]
@@ -547,7 +548,8 @@ def _failed_results(launch: _Launch, wall: float, workers: int, error: FleetErro
         summary["serial"] = launch.links.serial
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     np.savez_compressed(out / "trajectory.npz", q=q, omega=omega,
-                        x=so3.quat_log(q, libm=True), t=np.arange(done + 1) * spec.dt)
+                        x=so3.quat_log(q, libm=True), t=np.arange(done + 1) * spec.dt,
+                        **measured_arrays(spec, q, omega))  # type: ignore[arg-type]
 
 
 def _worker_pids(launch: _Launch) -> list[int]:
@@ -637,12 +639,40 @@ def write_run_files(out: Path, spec: FleetSpec, q: Array, omega: Array, summary:
     out.mkdir(parents=True, exist_ok=True)
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     np.savez_compressed(out / "trajectory.npz", q=q, omega=omega,
-                        x=so3.quat_log(q, libm=True), t=np.arange(spec.steps + 1) * spec.dt)
+                        x=so3.quat_log(q, libm=True), t=np.arange(spec.steps + 1) * spec.dt,
+                        **measured_arrays(spec, q, omega))  # type: ignore[arg-type]
     if spec.mode == "realtime":
         z = np.zeros(0)
         np.savez_compressed(out / "timing.npz", latency=z if latency is None else latency,
                             jitter=z if jitter is None else jitter,
                             external_latency=z if external_latency is None else external_latency)
+
+
+def measured_arrays(spec: FleetSpec, q: Array, omega: Array) -> dict[str, Array]:
+    """With a measurement model (docs/sensors.md), what the vehicles reported next to the
+    truth ``q``: ``q_measured`` (attitude estimates, as ``q``) and ``gyro_measured`` (rates,
+    ``(steps+1, n, 3)``); without one, nothing (the vehicles reported ``q``)."""
+    if not spec.sensor:
+        return {}
+    from fta_hil.fleet.sensor import measured_trajectory
+
+    qm, wm = measured_trajectory(spec.sensor_model, q, omega)
+    return {"q_measured": qm, "gyro_measured": wm}
+
+
+def sensor_summary(spec: FleetSpec, q: Array, omega: Array) -> dict[str, Any] | None:
+    """The summary's ``sensor`` section: the model and how far the reported attitudes were
+    from the truth (the angle of ``q_meas^-1 q``, rad: mean, p99, max over every agent and
+    tick); None without a model."""
+    if not spec.sensor:
+        return None
+    qm = measured_arrays(spec, q, omega)["q_measured"]
+    dot = np.abs(np.sum(qm * q, axis=-1))
+    err = 2.0 * np.arccos(np.clip(dot, 0.0, 1.0))
+    return {**spec.sensor_model.to_dict(), "delay_s": spec.sensor_model.delay * spec.dt,
+            "estimate_error_mean_rad": float(np.mean(err)),
+            "estimate_error_p99_rad": float(np.percentile(err, 99)),
+            "estimate_error_max_rad": float(np.max(err))}
 
 
 def _results(launch: _Launch, wall: float, workers: int, compare: bool) -> FleetResult:
@@ -658,6 +688,7 @@ def _results(launch: _Launch, wall: float, workers: int, compare: bool) -> Fleet
     summary["controllers"] = controllers_summary(spec, launch.blocks, _worker_pids(launch),
                                                  launch.mpy)
     summary["network"] = network_section(fleet_endpoints(spec))
+    summary["sensor"] = sensor_summary(spec, q, omega)
     if spec.link == "serial":
         summary["serial"] = launch.links.serial
     if faults.active:
@@ -741,7 +772,8 @@ def reference_for(spec: FleetSpec, changes: Sequence[dict[str, Any]] = (),
         return rt((a, b, c))
 
     wire = WireModel.mavlink(roundtrip if rt is not None else None, relayed_to=spec.external)
-    fleet = ReferenceFleet.build(g, None, np.asarray(spec.x0), dt=spec.dt, stores=stores, wire=wire)
+    fleet = ReferenceFleet.build(g, None, np.asarray(spec.x0), dt=spec.dt, stores=stores, wire=wire,
+                                 sensor=spec.sensor_model)
     n_steps = spec.steps if steps is None else steps
     out = np.empty((n_steps + 1, g.n, 4))
     out[0] = fleet.q

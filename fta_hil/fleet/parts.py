@@ -131,6 +131,7 @@ def join_parts(items: Sequence[Path], out: Path, *, compare: bool = True) -> Any
         fleet_summary,
         merge_parts,
         param_changes,
+        sensor_summary,
         write_run_files,
     )
     from fta_hil.fleet.network import fleet_endpoints, merge_sections, network_section
@@ -155,6 +156,7 @@ def join_parts(items: Sequence[Path], out: Path, *, compare: bool = True) -> Any
     summary["controllers"] = controllers_summary(spec, blocks, [], None)
     summary["network"] = merge_sections([st.get("network", {}) for st in stats]
                                         + [network_section(fleet_endpoints(spec))])
+    summary["sensor"] = sensor_summary(spec, q, omega)
     summary["parts"] = [{"file": str(p.path), "agents": p.agents, "host": p.stats.get("host"),
                          "spec_sha256": p.digest} for p in parts]
     clocks = clock_rows(parts)

@@ -28,7 +28,9 @@ from firmware_model.so3lite import quat_to_rotvec, rotvec_to_quat
 from fta_hil.core import so3
 from fta_hil.core.graphs import Graph
 from fta_hil.core.protocols import Protocol
+from fta_hil.core.sensing import SensorModel
 from fta_hil.errors import ConfigError
+from fta_hil.fleet.sensor import Sensor, sensor_for
 from fta_hil.sim.engine import _plant_step
 
 __all__ = ["ReferenceFleet", "WireModel", "params_for_agent", "relay_roundtrip", "run_reference"]
@@ -124,13 +126,18 @@ class ReferenceFleet:
     base_dt: float
     tick: int = 0
     wire: WireModel = WireModel()
+    #: the measurement model's sensors, one per agent (docs/sensors.md), or None: the truth
+    sensors: list[Sensor] | None = None
+    omega: Array | None = None  # the rates held over the last tick (the sensors' gyro truth)
 
     @classmethod
     def build(cls, graph: Graph, protocol: Protocol | None, x0: Array, *, dt: float,
               rate_div: int = 1, stores: Sequence[fwp.ParamStore] | None = None,
-              wire: WireModel | None = None) -> ReferenceFleet:
+              wire: WireModel | None = None, sensor: SensorModel | None = None
+              ) -> ReferenceFleet:
         """Fleet whose controllers run every ``rate_div`` base ticks of ``dt / rate_div`` s,
-        configured from ``protocol`` or, when given, from explicit parameter ``stores``."""
+        configured from ``protocol`` or, when given, from explicit parameter ``stores``; its
+        controllers see what ``sensor`` reports (default: the truth)."""
         if stores is None:
             if protocol is None:
                 raise ConfigError("protocol", None, "a Protocol, or explicit parameter stores")
@@ -154,14 +161,22 @@ class ReferenceFleet:
             for k in range(A.indptr[i], A.indptr[i + 1]):
                 c.add_neighbour(int(A.indices[k]), float(A.data[k]))
             ctrls.append(c)
-        return cls(graph, ctrls, so3.quat_exp(x, libm=True), base_dt, wire=wire or WireModel())
+        q = so3.quat_exp(x, libm=True)
+        sensors = None
+        if sensor is not None and sensor.active:  # the measurement model, primed at tick 0
+            sensors = [sensor_for(sensor, i, (float(r[0]), float(r[1]), float(r[2]), float(r[3])))
+                       for i, r in enumerate(q)]
+        return cls(graph, ctrls, q, base_dt, wire=wire or WireModel(),
+                   sensors=[s for s in sensors if s is not None] if sensors else None)
 
     def step(self) -> Array:
         """One lockstep base tick; returns the commands applied over it, ``(n, 3)`` rad/s."""
         k = self.tick
         ctrls = self.controllers
         wire = self.wire
-        qin = self.q.astype(np.float32).astype(np.float64) if wire.attitude_f32 else self.q
+        qin = self.q if self.sensors is None else self._sense(k)
+        if wire.attitude_f32:
+            qin = qin.astype(np.float32).astype(np.float64)
         for i, c in enumerate(ctrls):
             q = qin[i]
             c.set_attitude(float(q[0]), float(q[1]), float(q[2]), float(q[3]))
@@ -179,8 +194,24 @@ class ReferenceFleet:
         if wire.command_f32:
             omega = omega.astype(np.float32).astype(np.float64)
         self.q = _plant_step(self.q, omega, self.base_dt)
+        self.omega = omega
         self.tick = k + 1
         return omega
+
+    def _sense(self, k: int) -> Array:
+        """The measurement model: each sensor takes tick ``k``'s truth (tick 0's was taken when
+        it was primed) and reports its estimate, as each vehicle of a fleet does."""
+        assert self.sensors is not None
+        out = np.empty_like(self.q)
+        for i, s in enumerate(self.sensors):
+            if k > 0:
+                r = self.q[i]
+                assert self.omega is not None
+                w = self.omega[i]
+                s.sample(k, (float(r[0]), float(r[1]), float(r[2]), float(r[3])),
+                         (float(w[0]), float(w[1]), float(w[2])))
+            out[i] = s.q
+        return out
 
     @property
     def x(self) -> Array:
@@ -188,9 +219,12 @@ class ReferenceFleet:
 
 
 def run_reference(graph: Graph, protocol: Protocol, x0: Array, *, dt: float, steps: int,
-                  rate_div: int = 1, wire: WireModel | None = None) -> tuple[Array, Array]:
-    """States ``x`` (``(steps+1, n, 3)``) and commands (``(steps, n, 3)``) of a reference run."""
-    fleet = ReferenceFleet.build(graph, protocol, x0, dt=dt, rate_div=rate_div, wire=wire)
+                  rate_div: int = 1, wire: WireModel | None = None,
+                  sensor: SensorModel | None = None) -> tuple[Array, Array]:
+    """States ``x`` (``(steps+1, n, 3)``, the truth) and commands (``(steps, n, 3)``) of a
+    reference run (its controllers on what ``sensor`` reports)."""
+    fleet = ReferenceFleet.build(graph, protocol, x0, dt=dt, rate_div=rate_div, wire=wire,
+                                 sensor=sensor)
     xs = np.empty((steps + 1, graph.n, 3))
     ws = np.empty((steps, graph.n, 3))
     xs[0] = fleet.x

@@ -19,6 +19,7 @@ from numpy.typing import NDArray
 from bridge.mavlink.vehicle import VehiclePorts
 from bridge.mesh.registry import MESH_BACKENDS, MeshBackend, one_of
 from fta_hil.core.graphs import Graph
+from fta_hil.core.sensing import SensorModel, sensor_model
 from fta_hil.errors import ConfigError, FleetError
 
 Array = NDArray[np.float64]
@@ -227,8 +228,25 @@ class FleetSpec:
     #: the constructor of the graph (``line``, ``ring``, ...; ``edges``: a list), for its
     #: description in result tables (``fta-hil join`` prints what ``fleet`` does)
     graph_kind: str = "edges"
+    # -- the measurement model (docs/sensors.md) --
+    #: what the vehicles report instead of the truth: a :class:`fta_hil.core.sensing.SensorModel`
+    #: as its table (``att_noise``, ``gyro_noise``, ``gyro_bias``, ``delay``, ``seed``); ``{}``:
+    #: the truth (then left out of the JSON, so the digest is the one without a model)
+    sensor: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def sensor_model(self) -> SensorModel:
+        """The measurement model of :attr:`sensor` (all zero: off)."""
+        return sensor_model(self.sensor)
+
+    def _check_sensor(self) -> None:
+        m = sensor_model(self.sensor)
+        m.check_steps(self.steps)
+        object.__setattr__(self, "sensor", m.to_dict())
+    # -- end of the measurement model --
 
     def __post_init__(self) -> None:
+        self._check_sensor()
         if self.gcs not in GCS_LINKS:
             raise ConfigError("gcs", self.gcs, " | ".join(GCS_LINKS))
         if self.gcs == "zenoh" and self.transport != "zenoh":
@@ -274,6 +292,8 @@ class FleetSpec:
     def to_json(self) -> str:
         d = self.__dict__.copy()
         d["ports"] = self.ports.__dict__
+        if not d["sensor"]:  # no measurement model: the JSON (and digest) of before it existed
+            del d["sensor"]
         return json.dumps(d)
 
     @classmethod
@@ -434,9 +454,11 @@ def spec_from_scenario(sc: Any, *, duration: float | None = None, dt: float | No
                        external: list[int] | None = None,
                        external_timeout: float = 30.0, controller: str = "program",
                        micropython_heap: str = "96k", link: Literal["udp", "serial"] = "udp",
-                       devices: dict[str, str] | None = None, baud: int = 921600) -> FleetSpec:
+                       devices: dict[str, str] | None = None, baud: int = 921600,
+                       sensor: SensorModel | None = None) -> FleetSpec:
     """A :class:`FleetSpec` for a :class:`fta_hil.core.scenarios.Scenario` (firmware parameters from
-    :func:`fta_hil.fleet.reference.params_for_agent`)."""
+    :func:`fta_hil.fleet.reference.params_for_agent`; the measurement model ``sensor``, else the
+    scenario's)."""
     from fta_hil.fleet.reference import params_for_agent
 
     h = dt if dt is not None else sc.dt
@@ -460,4 +482,5 @@ def spec_from_scenario(sc: Any, *, duration: float | None = None, dt: float | No
                      signing_key_file=signing_key_file, external=list(external or []),
                      external_timeout=external_timeout, controller=controller,
                      micropython_heap=micropython_heap, link=link, devices=dict(devices or {}),
-                     baud=baud, graph_kind=str(getattr(g, "kind", "edges")))
+                     baud=baud, graph_kind=str(getattr(g, "kind", "edges")),
+                     sensor=(sensor if sensor is not None else sc.sensor).to_dict())

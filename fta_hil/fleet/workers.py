@@ -48,6 +48,7 @@ from fta_hil.fleet.agent import (
     own_state,
     realtime_chunk,
     relay_states,
+    sense,
 )
 from fta_hil.fleet.spec import FleetSpec, load_signing_key, mavlink_address
 
@@ -247,6 +248,8 @@ class _Worker:
             w = a.vehicle.applied_rates()
             omegas.append(w)
             a.plant.step(h, w)
+            if a.sensor is not None:  # the measurement model (docs/sensors.md)
+                sense(a, k + 1)
             qs.append(a.plant.q)
         self.omega[k] = omegas
         self.q[k + 1] = qs
@@ -604,6 +607,8 @@ class RealtimeWorker(_Worker):
             self.first_tick = k0
         for r, a in enumerate(self.agents):
             self.q[k0, r] = a.plant.q
+            if a.sensor is not None and k0:  # a restart: its body rested where it starts
+                a.sensor.prime(k0, a.plant.attitude())
         steps = self.spec.steps
         k = k0
         ext = bool(self._externals)

@@ -13,6 +13,7 @@ import numpy as np
 from fta_hil.core.metrics import fit_decay_rate
 from fta_hil.core.scenarios import Scenario
 from fta_hil.core.theory import Verdict, assess
+from fta_hil.errors import ConfigError
 from fta_hil.sim.engine import Progress, SimConfig, SimResult, simulate
 
 __all__ = ["RunOutcome", "run_scenario", "write_outputs"]
@@ -28,7 +29,13 @@ class RunOutcome:
 
 
 def run_scenario(sc: Scenario, cfg: SimConfig, *, progress: Progress | None = None) -> RunOutcome:
-    """Check the paper's conditions, then simulate; everything is validated before work starts."""
+    """Check the paper's conditions, then simulate; everything is validated before work starts.
+    A scenario with a measurement model (``sc.sensor``) is refused: the vectorised simulator
+    flies the truth; ``fta-hil fleet`` (and its reference) model the sensors."""
+    if sc.sensor.active:
+        raise ConfigError("scenario", sc.name, "a scenario without a measurement model",
+                          f"its sensors ({sc.sensor.describe()}) are modelled by the fleet and "
+                          f"its reference: fta-hil fleet --scenario {sc.name} (docs/sensors.md)")
     verdict = assess(sc.graph, sc.protocol, sc.x0)
     result = simulate(sc.graph, sc.protocol, sc.x0, cfg, progress=progress)
     T = result.convergence_time
