@@ -82,6 +82,13 @@ def _soak(a: argparse.Namespace) -> tuple[Any, int]:
                           zenoh_mode=a.zenoh_mode, rate=a.rate, interval=a.interval), 0
 
 
+def _sensors(a: argparse.Namespace) -> tuple[Any, int]:
+    from fta_hil.bench.sensors import run_bench_sensors
+
+    figs = run_bench_sensors(quick=a.quick)
+    return figs, 0 if figs["tick"]["equal_off"] and figs["tick"]["equal_on"] else 1
+
+
 def _firmware(a: argparse.Namespace) -> tuple[Any, int]:
     from fta_hil.bench.firmware import run_bench_firmware
 
@@ -165,6 +172,9 @@ BENCHES: dict[str, Bench] = {
                     "killed-and-restarted agent, side by side with a clean run", _faults,
                     quick="shorter runs (seconds)",
                     options=_seed("seed of the message-loss draws (default 0)")),
+    "sensors": Bench("the measurement model: the band consensus settles in with attitude noise, "
+                     "gyro noise and bias, sensor delays, and what the sensor costs a tick",
+                     _sensors, quick="4 s runs and 300-tick fleets (seconds)"),
     "soak": Bench("a real-time fleet left running for minutes: worker memory (RSS), "
                   "descriptors and deadline misses over time", _soak,
                   json="also print every figure as JSON", options=_soak_options,

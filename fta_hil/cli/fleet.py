@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import sys
@@ -34,6 +35,32 @@ def _media() -> str:
 
 def _spanning() -> str:
     return " | ".join(mesh_names(lambda b: b.spans_processes))
+
+
+#: the measurement model's options, by the :class:`fta_hil.core.sensing.SensorModel` field
+_SENSOR_OPTIONS = {"att_noise": "--att-noise", "gyro_noise": "--gyro-noise",
+                   "gyro_bias": "--gyro-bias", "delay": "--sensor-delay", "seed": "--sensor-seed"}
+
+
+def _sensor_option(key: str) -> type:
+    """The type of the measurement model's option for :class:`SensorModel` field ``key``: the
+    model's own check (:func:`fta_hil.core.sensing.sensor_model`), named as the option."""
+    from fta_hil.core.sensing import sensor_model
+
+    opt = _SENSOR_OPTIONS[key]
+
+    def conv(text: str) -> Any:
+        v: Any = text  # not a number: the model's check names it
+        with contextlib.suppress(ValueError):
+            v = int(text) if key in ("delay", "seed") else float(text)
+        try:
+            sensor_model({key: v}, fields=_SENSOR_OPTIONS)
+        except ConfigError as e:
+            raise argparse.ArgumentTypeError(str(e)) from None
+        return v
+
+    conv.__name__ = opt
+    return conv  # type: ignore[return-value]
 
 
 def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -143,18 +170,18 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
                    "logger for its ending: .asc (Vector ASC), .blf (Vector BLF), .log (candump); "
                    "read it with can.LogReader, decode it with bridge/mesh/fta_state.dbc")
     # -- the measurement model (docs/sensors.md) --
-    f.add_argument("--att-noise", type=float, metavar="RAD",
+    f.add_argument("--att-noise", type=_sensor_option("att_noise"), metavar="RAD",
                    help="attitude-estimate noise: per-axis standard deviation of the body-frame "
                    "rotation error of what each vehicle reports (rad; default 0, or the "
                    "scenario's)")
-    f.add_argument("--gyro-noise", type=float, metavar="RAD_S",
+    f.add_argument("--gyro-noise", type=_sensor_option("gyro_noise"), metavar="RAD_S",
                    help="gyro white noise, per-axis standard deviation (rad/s; default 0)")
-    f.add_argument("--gyro-bias", type=float, metavar="RAD_S",
+    f.add_argument("--gyro-bias", type=_sensor_option("gyro_bias"), metavar="RAD_S",
                    help="gyro bias: per-axis standard deviation of each agent's constant bias, "
                    "drawn once per agent (rad/s; default 0)")
-    f.add_argument("--sensor-delay", type=int, metavar="TICKS",
+    f.add_argument("--sensor-delay", type=_sensor_option("delay"), metavar="TICKS",
                    help="sensor-to-controller delay in control periods (default 0)")
-    f.add_argument("--sensor-seed", type=int, metavar="SEED",
+    f.add_argument("--sensor-seed", type=_sensor_option("seed"), metavar="SEED",
                    help="seed of the sensor noise (default 0, or the scenario's)")
     # -- end of the measurement model --
     f.add_argument("--no-tlog", action="store_true", help="do not record a .tlog per vehicle")
@@ -172,11 +199,6 @@ _FLEET_KEYS = {
     "can_log",
     "att_noise", "gyro_noise", "gyro_bias", "sensor_delay", "sensor_seed",  # docs/sensors.md
 }
-
-#: the measurement model's options, by the :class:`fta_hil.core.sensing.SensorModel` field
-_SENSOR_OPTIONS = {"att_noise": "--att-noise", "gyro_noise": "--gyro-noise",
-                   "gyro_bias": "--gyro-bias", "delay": "--sensor-delay", "seed": "--sensor-seed"}
-
 
 def sensor_from_args(a: argparse.Namespace, sc: Scenario, steps: int) -> SensorModel:
     """The measurement model the options describe: each option given overrides the scenario's

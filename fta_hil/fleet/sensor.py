@@ -57,23 +57,38 @@ def _mix(z: int) -> int:
     return z ^ (z >> 31)
 
 
+def _agent_key(seed: int, agent: int) -> int:
+    """The hash state after ``seed`` and ``agent`` (constant per sensor)."""
+    return _mix(_mix(seed & _M64) ^ (agent & _M64))
+
+
+def _tick_key(agent_key: int, tick: int) -> int:
+    """The hash state after ``tick`` too (once per sample)."""
+    return _mix(agent_key ^ (tick & _M64))
+
+
+def _uniform(tick_key: int, stream: int) -> float:
+    return float((_mix(tick_key ^ (stream & _M64)) >> 11) + 1) * _2_53
+
+
+def _gauss(tick_key: int, pair: int) -> tuple[float, float]:
+    u1 = _uniform(tick_key, 2 * pair)
+    u2 = _uniform(tick_key, 2 * pair + 1)
+    r = math.sqrt(-2.0 * math.log(u1))
+    th = _TWO_PI * u2
+    return r * math.cos(th), r * math.sin(th)
+
+
 def uniform(seed: int, agent: int, tick: int, stream: int) -> float:
-    """A uniform draw in ``(0, 1]`` (53 bits) for ``(seed, agent, tick, stream)``; ``tick``
-    may be negative (the ticks before the run: two's complement, 64 bits)."""
-    h = _mix(seed & _M64)
-    h = _mix(h ^ (agent & _M64))
-    h = _mix(h ^ (tick & _M64))
-    h = _mix(h ^ (stream & _M64))
-    return float((h >> 11) + 1) * _2_53
+    """A uniform draw in ``(0, 1]`` (53 bits) for ``(seed, agent, tick, stream)``: splitmix64's
+    finaliser chained over the four (``tick`` may be negative, the ticks before the run: two's
+    complement, 64 bits)."""
+    return _uniform(_tick_key(_agent_key(seed, agent), tick), stream)
 
 
 def gauss_pair(seed: int, agent: int, tick: int, pair: int) -> tuple[float, float]:
     """Two independent standard normals (Box-Muller) from streams ``2 pair`` and ``2 pair + 1``."""
-    u1 = uniform(seed, agent, tick, 2 * pair)
-    u2 = uniform(seed, agent, tick, 2 * pair + 1)
-    r = math.sqrt(-2.0 * math.log(u1))
-    th = _TWO_PI * u2
-    return r * math.cos(th), r * math.sin(th)
+    return _gauss(_tick_key(_agent_key(seed, agent), tick), pair)
 
 
 class Sensor:
@@ -89,8 +104,10 @@ class Sensor:
         self.gyro_noise = gyro_noise
         self.delay = delay
         self.seed = seed
-        b0, b1 = gauss_pair(seed, agent, 0, _BIAS_STREAM // 2)
-        b2, _ = gauss_pair(seed, agent, 0, _BIAS_STREAM // 2 + 1)
+        self._key = _agent_key(seed, agent)
+        t0 = _tick_key(self._key, 0)
+        b0, b1 = _gauss(t0, _BIAS_STREAM // 2)
+        b2, _ = _gauss(t0, _BIAS_STREAM // 2 + 1)
         #: the agent's constant gyro bias (rad/s, body FRD)
         self.bias: tuple[float, float, float] = (gyro_bias * b0, gyro_bias * b1, gyro_bias * b2)
         self._gyro = gyro_noise != 0.0 or gyro_bias != 0.0
@@ -117,13 +134,13 @@ class Sensor:
                 w: tuple[float, float, float]
                 ) -> tuple[tuple[float, float, float, float], tuple[float, float, float]]:
         """The measurement taken at tick ``k`` of the truth ``q``, ``w`` (no delay)."""
-        seed, agent = self.seed, self.agent
+        tk = _tick_key(self._key, k)
         qm = q
         g3 = 0.0
         if self.att_noise != 0.0:
             s = self.att_noise
-            g0, g1 = gauss_pair(seed, agent, k, 0)
-            g2, g3 = gauss_pair(seed, agent, k, 1)
+            g0, g1 = _gauss(tk, 0)
+            g2, g3 = _gauss(tk, 1)
             vx, vy, vz = s * g0, s * g1, s * g2
             t = math.sqrt(vx * vx + vy * vy + vz * vz)
             half = 0.5 * t
@@ -145,8 +162,8 @@ class Sensor:
         if self._gyro:
             sg = self.gyro_noise
             if self.att_noise == 0.0:
-                _, g3 = gauss_pair(seed, agent, k, 1)
-            h4, h5 = gauss_pair(seed, agent, k, 2)
+                _, g3 = _gauss(tk, 1)
+            h4, h5 = _gauss(tk, 2)
             bx_, by_, bz_ = self.bias
             wm = (w[0] + sg * g3 + bx_, w[1] + sg * h4 + by_, w[2] + sg * h5 + bz_)
         return qm, wm

@@ -7,6 +7,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import re
 from dataclasses import replace
 from pathlib import Path
 
@@ -280,16 +281,25 @@ def _args(*argv: str) -> argparse.Namespace:
 
 
 @pytest.mark.parametrize(("argv", "needle"), [
-    (["--att-noise", "-0.1"], r"--att-noise = -0\.1 .*0 \.\. 0\.5 rad"),
-    (["--gyro-noise", "inf"], r"--gyro-noise = inf"),
+    (["--att-noise", "-0.1"], r"--att-noise = -0\.1 is not allowed; allowed: a standard "
+                              r"deviation in 0 \.\. 0\.5 rad"),
+    (["--gyro-noise", "inf"], r"--gyro-noise = inf .*0 \.\. 100 rad/s"),
     (["--gyro-bias", "200"], r"--gyro-bias = 200\.0 .*0 \.\. 100 rad/s"),
-    (["--sensor-delay", "-2"], r"--sensor-delay = -2"),
-    (["--sensor-delay", "400", "--duration", "2"], r"--sensor-delay = 400 .*0 \.\. 199 ticks"),
-    (["--sensor-seed", "-1"], r"--sensor-seed = -1"),
+    (["--sensor-delay", "-2"], r"--sensor-delay = -2 .*ticks >= 0"),
+    (["--sensor-delay", "1.5"], r"--sensor-delay = '1\.5' .*an integer number of ticks"),
+    (["--sensor-seed", "-1"], r"--sensor-seed = -1 .*0 \.\. 18446744073709551615"),
 ])
-def test_the_command_line_refuses_bad_sensor_options_by_name(argv: list[str], needle: str) -> None:
-    with pytest.raises(ConfigError, match=needle):
-        fleet_spec_from_args(_args(*argv))
+def test_the_command_line_refuses_bad_sensor_options_by_name(
+        argv: list[str], needle: str, capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as e:
+        _args(*argv)
+    assert e.value.code == 2 and re.search(needle, capsys.readouterr().err)
+
+
+def test_a_delay_longer_than_the_run_is_refused_before_anything_starts() -> None:
+    with pytest.raises(ConfigError, match=r"--sensor-delay = 400 .*0 \.\. 199 ticks \(less "
+                                          r"than the run's 200 ticks\)"):
+        fleet_spec_from_args(_args("--sensor-delay", "400", "--duration", "2"))
 
 
 def test_options_and_toml_keys_set_the_model_over_the_scenarios(tmp_path: Path) -> None:
@@ -300,8 +310,9 @@ def test_options_and_toml_keys_set_the_model_over_the_scenarios(tmp_path: Path) 
     spec, _ = fleet_spec_from_args(_args("--spec", str(toml)))
     assert spec.sensor == {"att_noise": 0.02, "gyro_noise": 0.0, "gyro_bias": 0.001,
                            "delay": 2, "seed": 5}
-    toml.write_text("sensor_delay = 1.5\n")
-    with pytest.raises(ConfigError, match=r"--spec key 'sensor_delay' = 1\.5"):
+    toml.write_text("att_noise = -0.5\n")
+    with pytest.raises(ConfigError, match=r"--spec key 'att_noise' = -0\.5 is not allowed; "
+                                          r"allowed: a standard deviation in 0 \.\. 0\.5 rad"):
         load_fleet_toml(toml, subparser(build_parser(), "fleet"))
     plain, _ = fleet_spec_from_args(_args())
     assert plain.sensor == {}
