@@ -24,16 +24,19 @@ between agents or kept between ticks, so the noise does not depend on how agents
 workers, on restarts or on the order anything runs, and the reference
 (:mod:`fta_hil.fleet.reference`) computes the same bits with the same functions.
 
-Part of the compiled hot path (:mod:`bridge.accel`) when a model is on; pure ``math``.
+Part of the compiled hot path (:mod:`bridge.accel`) when a model is on: pure ``math`` and the
+firmware's SO(3) maps (:mod:`firmware_model.so3lite`).
 """
 
 from __future__ import annotations
 
+import array
 import math
 
 import numpy as np
 from numpy.typing import NDArray
 
+from firmware_model.so3lite import quat_mul, rotvec_to_quat
 from fta_hil.core.sensing import SensorModel
 
 __all__ = ["Sensor", "gauss_pair", "measured_trajectory", "sensor_for", "uniform"]
@@ -43,7 +46,6 @@ Array = NDArray[np.float64]
 _M64 = 0xFFFFFFFFFFFFFFFF
 _TWO_PI = 2.0 * math.pi
 _2_53 = 1.0 / 9007199254740992.0
-_SMALL = 1e-2
 #: the streams of one tick: normals (0, 1) and (2, 3) the attitude error's x, y and z (3 pairs
 #: with the gyro's x), (4, 5) the gyro's y and z; the bias draws streams 6..9 of tick 0
 _BIAS_STREAM = 6
@@ -114,6 +116,7 @@ class Sensor:
         self._q: list[tuple[float, float, float, float]] = [q0] * (delay + 1)
         self._w: list[tuple[float, float, float]] = [w0] * (delay + 1)
         self._pos = 0
+        self._scratch = array.array("d", [0.0] * 8)
         self.q: tuple[float, float, float, float] = q0
         self.w: tuple[float, float, float] = w0
         self.prime(k0, q0, w0)
@@ -141,21 +144,10 @@ class Sensor:
             s = self.att_noise
             g0, g1 = _gauss(tk, 0)
             g2, g3 = _gauss(tk, 1)
-            vx, vy, vz = s * g0, s * g1, s * g2
-            t = math.sqrt(vx * vx + vy * vy + vz * vz)
-            half = 0.5 * t
-            if half < _SMALL:
-                t2 = half * half
-                sinc = 1.0 - t2 / 6.0 + t2 * t2 / 120.0 - t2 * t2 * t2 / 5040.0
-            else:
-                sinc = math.sin(half) / half
-            c = 0.5 * sinc
-            bw, bx, by, bz = math.cos(half), c * vx, c * vy, c * vz
-            aw, ax, ay, az = q
-            mw = aw * bw - ax * bx - ay * by - az * bz
-            mx = aw * bx + ax * bw + ay * bz - az * by
-            my = aw * by - ax * bz + ay * bw + az * bx
-            mz = aw * bz + ax * by - ay * bx + az * bw
+            b = self._scratch  # exp(δ) at 0..3, q ⊗ exp(δ) at 4..7: the firmware's own maps
+            rotvec_to_quat(s * g0, s * g1, s * g2, b, 0)
+            quat_mul(q[0], q[1], q[2], q[3], b[0], b[1], b[2], b[3], b, 4)
+            mw, mx, my, mz = b[4], b[5], b[6], b[7]
             n = math.sqrt(mw * mw + mx * mx + my * my + mz * mz)
             qm = (mw / n, mx / n, my / n, mz / n)
         wm = w
