@@ -179,34 +179,76 @@ def test_lockstep_fleet_with_noise_and_delay_equals_the_reference_bit_for_bit(
     assert 0.005 < sn["estimate_error_mean_rad"] < sn["estimate_error_max_rad"] < 0.2
 
 
-def test_the_vehicles_send_the_estimate_not_the_truth(tmp_path: Path) -> None:
-    """What each vehicle sent (its .tlog): every ATTITUDE_QUATERNION of tick k carries
-    ``q_measured[k]`` and ``gyro_measured[k]`` (as float32), every ATTITUDE the estimate's
-    Euler angles; the truth is not what went out."""
-    spec = _noisy_spec("loopback", duration=0.5)
-    res = run_fleet(spec, tmp_path)
-    z = np.load(tmp_path / "trajectory.npz")
+def _check_tlogs(run: Path, spec: FleetSpec) -> None:
+    """Every ATTITUDE_QUATERNION a vehicle sent (its .tlog) stamped tick k carries
+    ``q_measured[k]`` and ``gyro_measured[k]`` (as float32), every ATTITUDE the estimate's Euler
+    angles (a vehicle's own frames: system id ``i + 1``)."""
+    from bridge.mavlink.vehicle import euler_zyx
+
+    z = np.load(run / "trajectory.npz")
     qm, wm = z["q_measured"], z["gyro_measured"]
     f32 = np.float32
     for i in range(spec.n):
-        log = mavutil.mavlink_connection(str(tmp_path / "tlog" / f"agent{i + 1}.tlog"))
+        log = mavutil.mavlink_connection(str(run / "tlog" / f"agent{i + 1}.tlog"))
         n_aq = n_att = 0
         while (m := log.recv_match(type=["ATTITUDE_QUATERNION", "ATTITUDE"])) is not None:
-            k = round(m.time_boot_ms / 10.0)
+            if m.get_srcSystem() != i + 1:
+                continue  # a neighbour's state relayed to an external controller (docs/hil.md)
+            k = round(m.time_boot_ms / (spec.dt * 1000.0))
             if m.get_type() == "ATTITUDE_QUATERNION":
                 sent = np.array([m.q1, m.q2, m.q3, m.q4, m.rollspeed, m.pitchspeed, m.yawspeed])
                 want = np.concatenate([qm[k, i], wm[k, i]]).astype(f32)
                 assert np.array_equal(sent.astype(f32), want), (i, k)
                 n_aq += 1
             else:
-                from bridge.mavlink.vehicle import euler_zyx
-
                 rpy = np.array(euler_zyx(*qm[k, i]), dtype=f32)
                 assert np.array_equal(np.array([m.roll, m.pitch, m.yaw], dtype=f32), rpy)
                 n_att += 1
         log.close()
-        assert n_aq >= spec.steps and n_att > 0
-    assert not np.array_equal(qm[3:], res.q[3:])
+        assert n_aq >= spec.steps * (0.9 if spec.mode == "realtime" else 1) and n_att > 0
+
+
+def test_the_vehicles_send_the_estimate_not_the_truth(tmp_path: Path) -> None:
+    """Lockstep: what each vehicle sent is the estimate of its tick, not the truth."""
+    spec = _noisy_spec("loopback", duration=0.5)
+    res = run_fleet(spec, tmp_path)
+    _check_tlogs(tmp_path, spec)
+    assert not np.array_equal(np.load(tmp_path / "trajectory.npz")["q_measured"][3:], res.q[3:])
+
+
+def test_a_realtime_fleet_flies_and_sends_the_estimates(tmp_path: Path) -> None:
+    """Real time (its own per-agent chain): each sample a vehicle sent, stamped with the tick
+    its plant reached, carries that tick's estimate."""
+    spec = replace(_noisy_spec("loopback", duration=0.5), mode="realtime")
+    res = run_fleet(spec, tmp_path)
+    assert res.summary["sensor"]["delay"] == 3
+    _check_tlogs(tmp_path, spec)
+
+
+def test_an_external_controller_flies_the_estimate_and_equals_the_reference(
+        tmp_path: Path) -> None:
+    """Agent 1's controller is the example program (docs/hil.md): its vehicle sends it the
+    estimate, its x_i for the mesh comes from that estimate, and the lockstep fleet still
+    equals the reference bit for bit."""
+    import subprocess
+    import sys
+
+    from tests.helpers import ROOT, reaped
+
+    spec = replace(_noisy_spec("loopback", duration=0.3), external=[1])
+    spec_file = tmp_path / "hil.json"
+    spec_file.write_text(spec.to_json())
+    proc = subprocess.Popen([sys.executable, str(ROOT / "examples" / "firmware_over_mavlink.py"),
+                             "--spec", str(spec_file), "--agent", "1", "--idle-exit", "20"],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT,
+                            start_new_session=True)
+    with reaped(proc):
+        res = run_fleet(spec, tmp_path / "run")
+        out = proc.communicate(timeout=60)[0]
+    assert proc.returncode == 0 and f"agent 1: answered {spec.steps} samples" in out, out
+    assert res.equal_to_reference is True and res.max_diff_to_reference == 0.0
+    assert not np.array_equal(reference_for(replace(spec, sensor={})), res.q)
+    _check_tlogs(tmp_path / "run", spec)
 
 
 # -- the named scenario ---------------------------------------------------------------------
