@@ -359,3 +359,46 @@ def test_options_and_toml_keys_set_the_model_over_the_scenarios(tmp_path: Path) 
     plain, _ = fleet_spec_from_args(_args())
     assert plain.sensor == {}
 
+
+
+def test_a_restarted_real_time_agent_reports_what_it_would_have_had_it_never_died(
+        tmp_path: Path) -> None:
+    """Agent 1 restarted at tick 40 (a real-time worker of its own, ``first_tick`` 40, from
+    the attitude its body kept, as the fault plan restarts it): what its vehicle sends from
+    there on is what the same sensor would have sent had the body rested at that attitude all
+    along (its ring primed with the ticks 37 .. 40, each with its own tick's noise), not a
+    replay of tick 0's."""
+    from bridge.mesh.loopback import LoopbackBus, LoopbackHub
+    from fta_hil.fleet.workers import RealtimeWorker
+
+    spec = replace(_noisy_spec("loopback", duration=0.6), mode="realtime")
+    k0 = 40
+    bus = LoopbackBus(LoopbackHub())
+    try:
+        with RealtimeWorker(spec, [1], bus, tmp_path / "tlog", first_tick=k0) as w:
+            w.run()
+            q, omega, first = w.q[:, 0].copy(), w.omega[:, 0].copy(), w.first_tick
+    finally:
+        bus.close()
+    q[:first] = q[first]  # the body rested where it restarts (rates zero)
+    omega[:first] = 0.0
+    # measured_trajectory's column j is agent j: agent 1's in column 1
+    qm, wm = measured_trajectory(spec.sensor_model, np.stack([q, q], axis=1),
+                                 np.stack([omega, omega], axis=1))
+    log = mavutil.mavlink_connection(str(tmp_path / "tlog" / "agent2.tlog"))
+    seen = 0
+    while (m := log.recv_match(type="ATTITUDE_QUATERNION")) is not None:
+        k = round(m.time_boot_ms / 10.0)
+        if k <= first:
+            continue  # the pre-flight's samples, before the worker's tick
+        sent = np.array([m.q1, m.q2, m.q3, m.q4, m.rollspeed, m.pitchspeed, m.yawspeed])
+        want = np.concatenate([qm[k, 1], wm[k, 1]])
+        assert np.array_equal(sent.astype(np.float32), want.astype(np.float32)), k
+        seen += 1
+    log.close()
+    assert seen > 10
+    # a sensor primed at tick 0 instead reports the start's estimate, not tick first - 3's
+    m = spec.sensor_model
+    q_first = (float(q[first, 0]), float(q[first, 1]), float(q[first, 2]), float(q[first, 3]))
+    s0 = Sensor(1, m.att_noise, m.gyro_noise, m.gyro_bias, m.delay, m.seed, q_first)
+    assert s0.attitude() != tuple(qm[first, 1])
