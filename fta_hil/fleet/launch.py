@@ -35,20 +35,22 @@ from numpy.typing import NDArray
 
 from fta_hil.core import so3
 from fta_hil.core.metrics import convergence_time, lyapunov_v, max_pairwise_disagreement
+from fta_hil.core.sensing import SensorModel
 from fta_hil.errors import ConfigError, FleetError
 from fta_hil.fleet.controllers import MicroPythonControllers, controllers_summary
 from fta_hil.fleet.fault_plan import Faults, Kill, remaining_components
 from fta_hil.fleet.links import ExternalLinks
 from fta_hil.fleet.network import fleet_endpoints, network_section
 from fta_hil.fleet.plant import Plant
+from fta_hil.fleet.sensor import Sensor
 from fta_hil.fleet.spec import FleetSpec
 
 if TYPE_CHECKING:
     from fta_hil.core.theory import Verdict
 
 __all__ = ["FleetResult", "WorkerPart", "compare_to_reference", "fleet_summary",
-           "measured_arrays", "merge_parts", "param_changes", "reference_for", "run_fleet",
-           "sensor_summary", "split_agents", "theorem_over_run",
+           "measured_arrays", "measured_trajectory", "merge_parts", "param_changes",
+           "reference_for", "run_fleet", "sensor_summary", "split_agents", "theorem_over_run",
            "write_run_files"]
 
 Array = NDArray[np.float64]
@@ -648,14 +650,41 @@ def write_run_files(out: Path, spec: FleetSpec, q: Array, omega: Array, summary:
                             external_latency=z if external_latency is None else external_latency)
 
 
+def measured_trajectory(model: SensorModel, q: Array, omega: Array) -> tuple[Array, Array]:
+    """What the vehicles reported at each tick of a run whose truth is ``q`` (``(steps+1, n,
+    4)``) and ``omega`` (``(steps, n, 3)``, the rates held over each tick): the attitude
+    estimates ``(steps+1, n, 4)`` and gyro rates ``(steps+1, n, 3)``, the very numbers the
+    vehicles sent (the same sensor replayed over the truth). Without a model: the truth, with
+    rates ``omega`` of the tick before (zero at tick 0)."""
+    steps, n = q.shape[0] - 1, q.shape[1]
+    qm = np.empty_like(q)
+    wm = np.zeros((steps + 1, n, 3))
+    for i in range(n):
+        s = Sensor(i, model.att_noise, model.gyro_noise, model.gyro_bias, model.delay,
+                   model.seed, _q4(q[0, i]), (0.0, 0.0, 0.0), 0)
+        qm[0, i] = s.q
+        wm[0, i] = s.w
+        for k in range(1, steps + 1):
+            s.sample(k, _q4(q[k, i]), _w3(omega[k - 1, i]))
+            qm[k, i] = s.q
+            wm[k, i] = s.w
+    return qm, wm
+
+
+def _q4(r: Array) -> tuple[float, float, float, float]:
+    return (float(r[0]), float(r[1]), float(r[2]), float(r[3]))
+
+
+def _w3(r: Array) -> tuple[float, float, float]:
+    return (float(r[0]), float(r[1]), float(r[2]))
+
+
 def measured_arrays(spec: FleetSpec, q: Array, omega: Array) -> dict[str, Array]:
     """With a measurement model (docs/sensors.md), what the vehicles reported next to the
     truth ``q``: ``q_measured`` (attitude estimates, as ``q``) and ``gyro_measured`` (rates,
     ``(steps+1, n, 3)``); without one, nothing (the vehicles reported ``q``)."""
     if not spec.sensor:
         return {}
-    from fta_hil.fleet.sensor import measured_trajectory
-
     qm, wm = measured_trajectory(spec.sensor_model, q, omega)
     return {"q_measured": qm, "gyro_measured": wm}
 

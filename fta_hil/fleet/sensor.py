@@ -25,7 +25,8 @@ workers, on restarts or on the order anything runs, and the reference
 (:mod:`fta_hil.fleet.reference`) computes the same bits with the same functions.
 
 Part of the compiled hot path (:mod:`bridge.accel`) when a model is on: pure ``math`` and the
-firmware's SO(3) maps (:mod:`firmware_model.so3lite`).
+firmware's SO(3) maps (:mod:`firmware_model.so3lite`); no numpy (the replay of a whole run,
+:func:`fta_hil.fleet.launch.measured_trajectory`, lives with the run's files).
 """
 
 from __future__ import annotations
@@ -33,15 +34,10 @@ from __future__ import annotations
 import array
 import math
 
-import numpy as np
-from numpy.typing import NDArray
-
 from firmware_model.so3lite import quat_mul, rotvec_to_quat
 from fta_hil.core.sensing import SensorModel
 
-__all__ = ["Sensor", "gauss_pair", "measured_trajectory", "sensor_for", "uniform"]
-
-Array = NDArray[np.float64]
+__all__ = ["Sensor", "gauss_pair", "sensor_for", "uniform"]
 
 _M64 = 0xFFFFFFFFFFFFFFFF
 _TWO_PI = 2.0 * math.pi
@@ -192,31 +188,3 @@ def sensor_for(model: SensorModel, agent: int, q0: tuple[float, float, float, fl
     return Sensor(agent, model.att_noise, model.gyro_noise, model.gyro_bias, model.delay,
                   model.seed, q0, (0.0, 0.0, 0.0), k0)
 
-
-def measured_trajectory(model: SensorModel, q: Array, omega: Array) -> tuple[Array, Array]:
-    """What the vehicles reported at each tick of a run whose truth is ``q`` (``(steps+1, n,
-    4)``) and ``omega`` (``(steps, n, 3)``, the rates held over each tick): the attitude
-    estimates ``(steps+1, n, 4)`` and gyro rates ``(steps+1, n, 3)``, the very numbers the
-    vehicles sent (the same sensor replayed over the truth). Without a model: the truth, with
-    rates ``omega`` of the tick before (zero at tick 0)."""
-    steps, n = q.shape[0] - 1, q.shape[1]
-    qm = np.empty_like(q)
-    wm = np.zeros((steps + 1, n, 3))
-    for i in range(n):
-        s = Sensor(i, model.att_noise, model.gyro_noise, model.gyro_bias, model.delay,
-                   model.seed, _q4(q[0, i]), (0.0, 0.0, 0.0), 0)
-        qm[0, i] = s.q
-        wm[0, i] = s.w
-        for k in range(1, steps + 1):
-            s.sample(k, _q4(q[k, i]), _w3(omega[k - 1, i]))
-            qm[k, i] = s.q
-            wm[k, i] = s.w
-    return qm, wm
-
-
-def _q4(r: Array) -> tuple[float, float, float, float]:
-    return (float(r[0]), float(r[1]), float(r[2]), float(r[3]))
-
-
-def _w3(r: Array) -> tuple[float, float, float]:
-    return (float(r[0]), float(r[1]), float(r[2]))

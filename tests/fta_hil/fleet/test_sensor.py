@@ -23,8 +23,8 @@ from fta_hil.core.metrics import max_pairwise_disagreement
 from fta_hil.core.scenarios import NOISY_SENSOR, build_scenario
 from fta_hil.core.sensing import SensorModel, sensor_model
 from fta_hil.errors import ConfigError
-from fta_hil.fleet.launch import reference_for, run_fleet
-from fta_hil.fleet.sensor import Sensor, gauss_pair, measured_trajectory, uniform
+from fta_hil.fleet.launch import measured_trajectory, reference_for, run_fleet
+from fta_hil.fleet.sensor import Sensor, gauss_pair, uniform
 from fta_hil.fleet.spec import FleetSpec, PortPlan, spec_from_scenario
 from fta_hil.sim.engine import SimConfig
 from fta_hil.sim.run import run_scenario
