@@ -35,6 +35,7 @@ from numpy.typing import NDArray
 
 from fta_hil.core import so3
 from fta_hil.core.metrics import convergence_time, lyapunov_v, max_pairwise_disagreement
+from fta_hil.core.sensing import SensorModel
 from fta_hil.errors import ConfigError, FleetError
 from fta_hil.fleet.controllers import MicroPythonControllers, controllers_summary
 from fta_hil.fleet.fault_plan import Faults, Kill, remaining_components
@@ -42,14 +43,16 @@ from fta_hil.fleet.links import ExternalLinks
 from fta_hil.fleet.network import check_ports_free, fleet_endpoints, fleet_ports, network_section
 from fta_hil.fleet.plant import Plant
 from fta_hil.fleet.record import FleetProgress, killed_timing
+from fta_hil.fleet.sensor import Sensor
 from fta_hil.fleet.spec import FleetSpec
 from fta_hil.fleet.timing import TimingSamples, realtime_section
 
 if TYPE_CHECKING:
     from fta_hil.core.theory import Verdict
 
-__all__ = ["FleetResult", "WorkerPart", "compare_to_reference", "fleet_summary", "merge_parts",
-           "param_changes", "reference_for", "run_fleet", "split_agents", "theorem_over_run",
+__all__ = ["FleetResult", "WorkerPart", "compare_to_reference", "fleet_summary",
+           "measured_arrays", "measured_trajectory", "merge_parts", "param_changes",
+           "reference_for", "run_fleet", "sensor_summary", "split_agents", "theorem_over_run",
            "write_run_files"]
 
 Array = NDArray[np.float64]
@@ -564,7 +567,8 @@ def _failed_results(launch: _Launch, wall: float, workers: int, error: FleetErro
         summary["serial"] = launch.links.serial
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     np.savez_compressed(out / "trajectory.npz", q=q, omega=omega,
-                        x=so3.quat_log(q, libm=True), t=np.arange(done + 1) * spec.dt)
+                        x=so3.quat_log(q, libm=True), t=np.arange(done + 1) * spec.dt,
+                        **measured_arrays(spec, q, omega))  # type: ignore[arg-type]
 
 
 def _worker_pids(launch: _Launch) -> list[int]:
@@ -665,11 +669,66 @@ def write_run_files(out: Path, spec: FleetSpec, q: Array, omega: Array, summary:
     out.mkdir(parents=True, exist_ok=True)
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     np.savez_compressed(out / "trajectory.npz", q=q, omega=omega,
-                        x=so3.quat_log(q, libm=True), t=np.arange(spec.steps + 1) * spec.dt)
+                        x=so3.quat_log(q, libm=True), t=np.arange(spec.steps + 1) * spec.dt,
+                        **measured_arrays(spec, q, omega))  # type: ignore[arg-type]
     if spec.mode == "realtime":
         sm = samples if samples is not None else TimingSamples()
         np.savez_compressed(out / "timing.npz", latency=sm.latency, jitter=sm.jitter,
                             busy=sm.busy, external_latency=sm.external_latency)
+
+
+def measured_trajectory(model: SensorModel, q: Array, omega: Array) -> tuple[Array, Array]:
+    """What the vehicles reported at each tick of a run whose truth is ``q`` (``(steps+1, n,
+    4)``) and ``omega`` (``(steps, n, 3)``, the rates held over each tick): the attitude
+    estimates ``(steps+1, n, 4)`` and gyro rates ``(steps+1, n, 3)``, the very numbers the
+    vehicles sent (the same sensor replayed over the truth). Without a model: the truth, with
+    rates ``omega`` of the tick before (zero at tick 0)."""
+    steps, n = q.shape[0] - 1, q.shape[1]
+    qm = np.empty_like(q)
+    wm = np.zeros((steps + 1, n, 3))
+    for i in range(n):
+        s = Sensor(i, model.att_noise, model.gyro_noise, model.gyro_bias, model.delay,
+                   model.seed, _q4(q[0, i]), (0.0, 0.0, 0.0), 0)
+        qm[0, i] = s.q
+        wm[0, i] = s.w
+        for k in range(1, steps + 1):
+            s.sample(k, _q4(q[k, i]), _w3(omega[k - 1, i]))
+            qm[k, i] = s.q
+            wm[k, i] = s.w
+    return qm, wm
+
+
+def _q4(r: Array) -> tuple[float, float, float, float]:
+    return (float(r[0]), float(r[1]), float(r[2]), float(r[3]))
+
+
+def _w3(r: Array) -> tuple[float, float, float]:
+    return (float(r[0]), float(r[1]), float(r[2]))
+
+
+def measured_arrays(spec: FleetSpec, q: Array, omega: Array) -> dict[str, Array]:
+    """With a measurement model (docs/sensors.md), what the vehicles reported next to the
+    truth ``q``: ``q_measured`` (attitude estimates, as ``q``) and ``gyro_measured`` (rates,
+    ``(steps+1, n, 3)``); without one, nothing (the vehicles reported ``q``)."""
+    if not spec.sensor:
+        return {}
+    qm, wm = measured_trajectory(spec.sensor_model, q, omega)
+    return {"q_measured": qm, "gyro_measured": wm}
+
+
+def sensor_summary(spec: FleetSpec, q: Array, omega: Array) -> dict[str, Any] | None:
+    """The summary's ``sensor`` section: the model and how far the reported attitudes were
+    from the truth (the angle of ``q_meas^-1 q``, rad: mean, p99, max over every agent and
+    tick); None without a model."""
+    if not spec.sensor:
+        return None
+    qm = measured_arrays(spec, q, omega)["q_measured"]
+    dot = np.abs(np.sum(qm * q, axis=-1))
+    err = 2.0 * np.arccos(np.clip(dot, 0.0, 1.0))
+    return {**spec.sensor_model.to_dict(), "delay_s": spec.sensor_model.delay * spec.dt,
+            "estimate_error_mean_rad": float(np.mean(err)),
+            "estimate_error_p99_rad": float(np.percentile(err, 99)),
+            "estimate_error_max_rad": float(np.max(err))}
 
 
 def _results(launch: _Launch, wall: float, workers: int, compare: bool) -> FleetResult:
@@ -685,6 +744,7 @@ def _results(launch: _Launch, wall: float, workers: int, compare: bool) -> Fleet
     summary["controllers"] = controllers_summary(spec, launch.blocks, _worker_pids(launch),
                                                  launch.mpy)
     summary["network"] = network_section(fleet_endpoints(spec))
+    summary["sensor"] = sensor_summary(spec, q, omega)
     if spec.link == "serial":
         summary["serial"] = launch.links.serial
     if faults.active:
@@ -769,7 +829,8 @@ def reference_for(spec: FleetSpec, changes: Sequence[dict[str, Any]] = (),
         return rt((a, b, c))
 
     wire = WireModel.mavlink(roundtrip if rt is not None else None, relayed_to=spec.external)
-    fleet = ReferenceFleet.build(g, None, np.asarray(spec.x0), dt=spec.dt, stores=stores, wire=wire)
+    fleet = ReferenceFleet.build(g, None, np.asarray(spec.x0), dt=spec.dt, stores=stores, wire=wire,
+                                 sensor=spec.sensor_model)
     n_steps = spec.steps if steps is None else steps
     out = np.empty((n_steps + 1, g.n, 4))
     out[0] = fleet.q
