@@ -135,12 +135,15 @@ def _udp_free(port: int) -> bool:
 def free_ports(n: int) -> tuple[int, int]:
     """``(port_offset, gcs_port)`` for a fleet of ``n`` agents: every UDP port of its plan
     (:meth:`fta_hil.fleet.spec.PortPlan.for_fleet`) was free on 127.0.0.1 a moment ago."""
-    from fta_hil.fleet.spec import PortPlan
+    from fta_hil.fleet.spec import PortPlan, fixed_port_range
 
     rng = random.SystemRandom()
-    top = 40000 if n <= PortPlan.PX4_MAX_AGENTS else 35000 - 3 * n
+    # below the kernel's ephemeral ports, so no socket it numbers itself takes one meanwhile
+    lo, hi = fixed_port_range(3 * n + 8)
+    base = 18570 if n <= PortPlan.PX4_MAX_AGENTS else PortPlan.WIDE_BASE + 2 * n
+    top = max(1001, hi - base) if hi > base + 1000 else 40000
     for _ in range(500):
-        off, gcs = rng.randrange(1000, top), rng.randrange(20000, 60000 - 8)
+        off, gcs = rng.randrange(1000, top), rng.randrange(lo, hi)
         plan = PortPlan.for_fleet(n, offset=off, gcs_port=gcs)
         ports = [e.port for i in range(n) for e in (plan.vehicle(i).offboard_local,
                                                     plan.vehicle(i).offboard_remote,

@@ -69,10 +69,13 @@ def free_fleet_ports(n: int = 10) -> tuple[int, int]:
     UDP port it will bind on 127.0.0.1, and the ground-station port, were free a moment ago.
     Unseeded on purpose (see the module's docstring)."""
     assert n <= 10, "fleets above 10 agents take ports from 30000 + offset"
+    from fta_hil.fleet.spec import fixed_port_range
+
     rng = random.SystemRandom()
+    lo, hi = fixed_port_range(n)  # below the kernel's ephemeral ports (see there)
     for _ in range(500):
-        off = rng.randrange(1000, 40000)
-        gcs = rng.randrange(20000, 60000)
+        off = rng.randrange(1000, max(1001, hi - max(FLEET_PORT_BASES)))
+        gcs = rng.randrange(lo, hi)
         ports = [base + off + i for base in FLEET_PORT_BASES for i in range(n)]
         if gcs not in ports and all(udp_port_is_free(p) for p in [*ports, gcs]):
             return off, gcs

@@ -38,6 +38,30 @@ def mavlink_address(i: int) -> tuple[int, int]:
     return i % SYSIDS_PER_NETWORK + 1, i // SYSIDS_PER_NETWORK
 
 
+def ephemeral_floor() -> int:
+    """The lowest port the kernel hands out by itself (a socket bound to port 0, a client's
+    source port): Linux's ``net.ipv4.ip_local_port_range``, else 32768 (Linux's default; BSDs'
+    and Windows' 49152 is above it)."""
+    try:
+        with open("/proc/sys/net/ipv4/ip_local_port_range") as f:
+            return int(f.read().split()[0])
+    except (OSError, ValueError, IndexError):
+        return 32768
+
+
+def fixed_port_range(width: int) -> tuple[int, int]:
+    """Where a block of ``width`` fixed ports chosen at random should start, ``[lo, hi)``: below
+    :func:`ephemeral_floor`, so that no socket the kernel numbers itself (another test's
+    ``bind(("127.0.0.1", 0))``, a TCP client) takes one between the probe and the bind; a block
+    too wide for that starts anywhere in 20000..60000."""
+    hi = min(ephemeral_floor(), 60000) - width
+    if hi - 20000 >= 1000:
+        return 20000, hi
+    if hi - 1024 >= 1000:
+        return 1024, hi
+    return 20000, 60000 - width
+
+
 def networks_for(n: int) -> int:
     """MAVLink networks (ground-station ports) a fleet of ``n`` agents needs."""
     return max(1, -(-n // SYSIDS_PER_NETWORK))
@@ -98,15 +122,16 @@ class PortPlan:
     @classmethod
     def free(cls, n: int, *, seed: int | None = None) -> PortPlan:
         """A plan whose ``3 n + 1`` UDP ports (one more per further MAVLink network) were all
-        free a moment ago (for tests and for fleets run side by side): random bases in
-        20000..60000, each range probed by binding."""
+        free a moment ago (for tests and for fleets run side by side): random bases below the
+        kernel's ephemeral ports (:func:`fixed_port_range`), each range probed by binding."""
         import random
         import socket
 
         rng = random.Random(seed)
         nets = networks_for(n)
+        lo, hi = fixed_port_range(3 * n + nets)
         for _ in range(200):
-            base = rng.randrange(20000, 60000 - 4 * n - 10)
+            base = rng.randrange(lo, hi)
             ports = list(range(base, base + 3 * n + nets))
             socks = []
             try:
