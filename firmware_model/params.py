@@ -74,8 +74,14 @@ NAME, TYPE, DEFAULT, MIN, MAX, UNIT, DESCRIPTION = 0, 1, 2, 3, 4, 5, 6
 
 def param_index(name: str) -> int:
     """Row of ``name`` in :data:`PARAMS`; ``-1`` when unknown."""
-    for k in range(len(PARAMS)):
-        if PARAMS[k][NAME] == name:
+    return index_in(PARAMS, name)
+
+
+def index_in(rows: "tuple[tuple[str, str, int | float, int | float, int | float, str, str], ...]",
+             name: str) -> int:
+    """Row of ``name`` in a table of rows shaped as :data:`PARAMS`; ``-1`` when unknown."""
+    for k in range(len(rows)):
+        if rows[k][NAME] == name:
             return k
     return -1
 
@@ -84,10 +90,17 @@ def check_value(name: str, value: object) -> float:
     """Validate ``value`` for parameter ``name``; return it as a float (integers exactly).
 
     Raises ``KeyError`` for an unknown name and ``ValueError`` naming value and range."""
-    k = param_index(name)
+    return check_in(PARAMS, name, value)
+
+
+def check_in(rows: "tuple[tuple[str, str, int | float, int | float, int | float, str, str], ...]",
+             name: str, value: object) -> float:
+    """:func:`check_value` against another table of rows shaped as :data:`PARAMS` (the
+    vehicle's own parameters, :mod:`bridge.mavlink.px4_params`)."""
+    k = index_in(rows, name)
     if k < 0:
-        raise KeyError("unknown parameter " + repr(name) + "; known: " + ", ".join(p[0] for p in PARAMS))
-    row = PARAMS[k]
+        raise KeyError("unknown parameter " + repr(name) + "; known: " + ", ".join(p[0] for p in rows))
+    row = rows[k]
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise ValueError(name + " = " + repr(value) + " is not a number; allowed: " + _range_text(row))
     v = float(value)

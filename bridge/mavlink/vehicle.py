@@ -10,7 +10,9 @@ It serves HEARTBEAT (1 Hz), SYS_STATUS (1 Hz), ATTITUDE, ATTITUDE_QUATERNION and
 (rates changeable by MAV_CMD_SET_MESSAGE_INTERVAL; HEARTBEAT never below 1 Hz: a request for
 slower or off is DENIED, since every client of the link relies on it), the PARAM protocol over
 the controller's parameter table (:mod:`firmware_model.params`; every value as
-MAV_PARAM_TYPE_REAL32, integers exact), COMMAND_LONG with COMMAND_ACK (SET_MESSAGE_INTERVAL,
+MAV_PARAM_TYPE_REAL32, integers exact) followed, for a rigid plant, by the autopilot's own
+rate-loop parameters (``rate_params``: PX4's MC_*RATE_*, :mod:`bridge.mavlink.px4_params`),
+COMMAND_LONG with COMMAND_ACK (SET_MESSAGE_INTERVAL,
 REQUEST_MESSAGE incl. AUTOPILOT_VERSION and PROTOCOL_VERSION, DO_SET_MODE, COMPONENT_ARM_DISARM,
 UNSUPPORTED otherwise; COMMAND_INT and SET_MODE for DO_SET_MODE), an empty mission
 (MISSION_COUNT 0) to MISSION_REQUEST_LIST, and answers MAVLink FTP with a NAK so clients fall
@@ -65,6 +67,7 @@ from bridge.mavlink.codec import (
     encode_statustext,
 )
 from bridge.mavlink.extra import PROTOCOL_VERSION_ID, ProtocolVersion
+from bridge.mavlink.px4_params import RATE_PARAMS, RateParams
 from bridge.mavlink.signing import SignatureVerdict, SignatureVerifier, WallClockSigning
 from bridge.net import Endpoint, UdpLink
 from firmware_model.params import PARAMS, ParamStore, check_value, param_index
@@ -239,6 +242,7 @@ class MavlinkVehicle:
         wall_clock_us: Callable[[], int] | None = None,
         on_param_set: Callable[[ParamChange], None] | None = None,
         stream_links: tuple[str, ...] = ("offboard", "gcs"),
+        rate_params: RateParams | None = None,
     ) -> None:
         if isinstance(sysid, bool) or not isinstance(sysid, int) or not 1 <= sysid <= 255:
             raise ValueError(f"sysid = {sysid!r}; allowed: integer in [1, 255]")
@@ -248,6 +252,10 @@ class MavlinkVehicle:
             raise ValueError(f"signing key of {len(signing_key)} bytes; allowed: exactly 32 bytes")
         self.sysid = sysid
         self.params = params
+        #: the autopilot's own parameters (a rigid plant's rate loop: PX4's MC_*RATE_*), served
+        #: after the firmware's rows; None: the firmware's only
+        self.rate_params = rate_params
+        self._n_params = len(PARAMS) + (len(RATE_PARAMS) if rate_params is not None else 0)
         self.state = state
         self.offboard_timeout = offboard_timeout
         if not (math.isfinite(max_body_rate) and max_body_rate > 0):
@@ -710,33 +718,65 @@ class MavlinkVehicle:
         sp.count += 1
         self.counters.setpoints += 1
 
+    def _param_row(self, k: int) -> tuple[str, str, int | float, int | float, int | float, str,
+                                           str]:
+        """Row ``k`` of the table served: the firmware's rows, then the autopilot's."""
+        n = len(PARAMS)
+        return PARAMS[k] if k < n else RATE_PARAMS[k - n]
+
+    def _param_get(self, k: int) -> float:
+        n = len(PARAMS)
+        if k < n:
+            return self.params.values[k]
+        assert self.rate_params is not None
+        return self.rate_params.values[k - n]
+
+    def _param_find(self, name: str) -> int:
+        """Index of ``name`` in the table served; -1 when unknown."""
+        k = param_index(name)
+        if k < 0 and self.rate_params is not None:
+            r = self.rate_params.index(name)
+            return len(PARAMS) + r if r >= 0 else -1
+        return k
+
+    def _param_store(self, k: int, name: str, value: float) -> None:
+        """Validate and store (``KeyError`` / ``ValueError`` naming the range on refusal)."""
+        if k < len(PARAMS):
+            check_value(name, value)
+            self.params.set(name, value)
+        else:
+            assert self.rate_params is not None
+            self.rate_params.set(name, value)
+
     def _param_value(self, k: int) -> Any:
         # every parameter as MAV_PARAM_TYPE_REAL32 holding its value (integers: exact, their
         # maxima are below 2^24): MAVProxy, MAVSDK and QGroundControl all read a REAL32 as the
         # float it is, whereas each decodes an INT32 its own way (bytewise or not, by autopilot)
-        return self.offboard.mav.param_value_encode(PARAMS[k][0].encode(), self.params.values[k],
-                                                    mav2.MAV_PARAM_TYPE_REAL32, len(PARAMS), k)
+        return self.offboard.mav.param_value_encode(self._param_row(k)[0].encode(),
+                                                    self._param_get(k),
+                                                    mav2.MAV_PARAM_TYPE_REAL32, self._n_params, k)
 
     def _on_param_request_list(self, link: _Link, msg: Any, now: float) -> None:
-        for k in range(len(PARAMS)):
+        for k in range(self._n_params):
             self._send(self._param_value(k), only=link.name)
 
     def _on_param_request_read(self, link: _Link, msg: Any, now: float) -> None:
         k = int(msg.param_index)
         if k < 0:
-            k = param_index(_param_id(msg.param_id))
-        if 0 <= k < len(PARAMS):
+            k = self._param_find(_param_id(msg.param_id))
+        if 0 <= k < self._n_params:
             self._send(self._param_value(k), only=link.name)
 
     def _on_param_set(self, link: _Link, msg: Any, now: float) -> None:
         name = _param_id(msg.param_id)
-        k = param_index(name)
+        k = self._param_find(name)
         if k < 0:
             self.counters.params_rejected += 1
             self.statustext(mav2.MAV_SEVERITY_WARNING, f"unknown parameter {name[:30]}")
             return
+        row = self._param_row(k)
         raw = float(msg.param_value)
-        if PARAMS[k][1] == "i":
+        if row[1] == "i":
             value: float = float(struct.unpack("<i", struct.pack("<f", raw))[0])
             if msg.param_type not in (mav2.MAV_PARAM_TYPE_INT32, mav2.MAV_PARAM_TYPE_INT16,
                                       mav2.MAV_PARAM_TYPE_INT8, mav2.MAV_PARAM_TYPE_UINT8,
@@ -745,19 +785,17 @@ class MavlinkVehicle:
         else:
             value = raw
         try:
-            check_value(name, value)
-            old = self.params.values[k]
-            self.params.set(name, value)
+            old = self._param_get(k)
+            self._param_store(k, name, value)
             self.counters.params_set += 1
         except (KeyError, ValueError):
             self.counters.params_rejected += 1
-            row = PARAMS[k]
             # STATUSTEXT holds 50 characters: name, value and the allowed range, tersely
             self.statustext(mav2.MAV_SEVERITY_WARNING,
                             f"{name}={value:.6g} refused: [{row[3]:g},{row[4]:g}]"[:50])
         else:  # outside the try: a failing hook is not a refused value
             if self._param_hook is not None:
-                self._param_hook(ParamChange(name, old, self.params.values[k], now, link.name,
+                self._param_hook(ParamChange(name, old, self._param_get(k), now, link.name,
                                              msg.get_srcSystem(), msg.get_srcComponent()))
         # PARAM_SET is always answered with the value now in force (unchanged on rejection)
         self._send(self._param_value(k))

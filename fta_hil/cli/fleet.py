@@ -14,6 +14,7 @@ from bridge.mesh.registry import MESH_BACKENDS, mesh_names
 from fta_hil.cli.args import agent_list, host_arg, int_in, nonneg_float, positive_float, subparser
 from fta_hil.cli.simulate import scenario_from_args
 from fta_hil.core.protocols import DISC_KINDS
+from fta_hil.core.rigid import PLANT_KINDS, PRESETS
 from fta_hil.core.scenarios import SCENARIOS
 from fta_hil.errors import ConfigError
 
@@ -21,8 +22,8 @@ if TYPE_CHECKING:
     from fta_hil.core.scenarios import Scenario
     from fta_hil.fleet.spec import FleetSpec
 
-__all__ = ["add_parser", "fleet_spec_from_file", "load_fleet_toml", "reparse", "result_rows",
-           "run", "signing_key_file", "spec_discretisation", "summary_rows"]
+__all__ = ["add_parser", "fleet_spec_from_file", "load_fleet_toml", "plant_options", "reparse",
+           "result_rows", "run", "signing_key_file", "spec_discretisation", "summary_rows"]
 
 
 def _media() -> str:
@@ -141,6 +142,23 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
                    help="--transport can: record the mesh's CAN frames to FILE with python-can's "
                    "logger for its ending: .asc (Vector ASC), .blf (Vector BLF), .log (candump); "
                    "read it with can.LogReader, decode it with bridge/mesh/fta_state.dbc")
+    # ---- the plant (docs/plant.md) ----
+    f.add_argument("--plant", choices=PLANT_KINDS, default=None,
+                   help="kinematic: the paper's model, the commanded body rates are the body "
+                   "rates (the default; a scenario may say otherwise); rigid: Euler's equations "
+                   "behind a PX4-style rate loop (P, I, D, FF per axis)")
+    f.add_argument("--inertia", metavar="J", default=None,
+                   help=f"--plant rigid: {' | '.join(PRESETS)} (the default: quadrotor), "
+                   "Jxx,Jyy,Jzz or 9 numbers of a symmetric 3x3 (kg m^2, body FRD)")
+    f.add_argument("--torque-limit", metavar="N_M", default=None,
+                   help="--plant rigid: full-scale torque per axis, one number or X,Y,Z (N m; "
+                   "default the preset's)")
+    f.add_argument("--rate-loop-hz", type=nonneg_float("--rate-loop-hz"), default=None,
+                   help="--plant rigid: the rate loop's rate, a whole multiple of --rate "
+                   "(default the preset's, 400 Hz for quadrotor, to whole sub-steps)")
+    f.add_argument("--rate-param", action="append", default=None, metavar="NAME=VALUE",
+                   help="--plant rigid: a PX4 rate-loop parameter (MC_ROLLRATE_P=0.2, ...; "
+                   "repeatable); the vehicles serve them over PARAM (fta-hil params --rate-loop)")
     f.add_argument("--no-tlog", action="store_true", help="do not record a .tlog per vehicle")
     f.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     f.add_argument("--out", type=Path, default=Path("runs/fleet"),
@@ -153,7 +171,7 @@ _FLEET_KEYS = {
     "mode", "rate", "duration", "speed_factor", "idle", "workers", "discretisation", "gcs_port",
     "gcs_host", "port_offset", "no_tlog", "no_plots", "out", "zenoh_mode", "signing_key", "external",
     "external_timeout", "controller", "micropython_heap", "link", "device", "baud", "gcs",
-    "can_log",
+    "can_log", "plant", "inertia", "torque_limit", "rate_loop_hz", "rate_param",
 }
 
 
@@ -187,6 +205,20 @@ def load_fleet_toml(path: Path, parser: argparse.ArgumentParser | None = None) -
             v = ",".join(str(t) for t in v)
         elif key == "external" and isinstance(v, int) and not isinstance(v, bool):
             v = str(v)
+        if key in ("inertia", "torque_limit") and isinstance(v, list):  # the option's a,b,c
+            flat = [t for r in v for t in (r if isinstance(r, list) else [r])]
+            if not all(isinstance(t, (int, float)) and not isinstance(t, bool) for t in flat):
+                raise ConfigError(f"--spec key {k!r}", v, "numbers: [x, y, z] or a 3x3 list")
+            v = ",".join(repr(float(t)) for t in flat)
+        if key == "rate_param":  # a table NAME = value, or "NAME=VALUE" strings as the option
+            if isinstance(v, dict):
+                v = [f"{n}={val!r}" for n, val in v.items()]
+            items = [v] if isinstance(v, str) else v
+            if not isinstance(items, list) or not all(isinstance(t, str) for t in items):
+                raise ConfigError(f"--spec key {k!r}", v, "a table NAME = value, e.g. "
+                                  "{ MC_ROLLRATE_P = 0.2 }")
+            out[key] = list(items)
+            continue
         if key == "device":  # "1=/dev/ttyACM0" or a list of them, as --device takes
             items = [v] if isinstance(v, str) else v
             if not isinstance(items, list) or not all(isinstance(s, str) for s in items):
@@ -315,6 +347,7 @@ def fleet_spec_from_args(a: argparse.Namespace) -> tuple[FleetSpec, Scenario]:
                               f"{devices[str(agent)]!r} already")
         devices[str(agent)] = path
     check_link(a.link, devices, a.baud, external, fields=("--link", "--device", "--baud"))
+    plant = plant_options(a, sc, dt)
     spec = spec_from_scenario(sc, duration=duration, dt=dt, transport=a.transport, ports=ports,
                               protocol=proto, tlog=not a.no_tlog, speed_factor=a.speed_factor,
                               idle=a.idle,
@@ -322,7 +355,7 @@ def fleet_spec_from_args(a: argparse.Namespace) -> tuple[FleetSpec, Scenario]:
                               signing_key_file=key_file, external=external,
                               external_timeout=a.external_timeout, controller=a.controller,
                               micropython_heap=a.micropython_heap, link=a.link,
-                              devices=devices, baud=a.baud)
+                              devices=devices, baud=a.baud, plant=plant)
     if a.gcs != "udp":
         if a.transport != "zenoh":
             raise ConfigError("--gcs", a.gcs, "udp, or zenoh with --transport zenoh",
@@ -334,6 +367,54 @@ def fleet_spec_from_args(a: argparse.Namespace) -> tuple[FleetSpec, Scenario]:
 
         spec = replace(spec, gcs=a.gcs)
     return spec, sc
+
+
+_PLANT_OPTIONS = {"plant": "--plant", "inertia": "--inertia", "torque_limit": "--torque-limit",
+                  "rate_loop_hz": "--rate-loop-hz", "rate_params": "--rate-param"}
+
+
+def _numbers(option: str, text: str, allowed: str) -> list[float]:
+    try:
+        return [float(t) for t in text.split(",")]
+    except ValueError:
+        raise ConfigError(option, text, allowed) from None
+
+
+def plant_options(a: argparse.Namespace, sc: Scenario, dt: float) -> dict[str, Any]:
+    """The plant's spec fields from the options over the scenario's (``Scenario.plant``),
+    checked now with the options named (``--inertia = ...``)."""
+    from fta_hil.core.rigid import check_plant
+
+    out: dict[str, Any] = dict(sc.plant)
+    if a.plant is not None:
+        out["plant"] = a.plant
+    if a.inertia is not None:
+        t = a.inertia.strip()
+        out["inertia"] = t if t in PRESETS else _numbers(
+            "--inertia", t, f"{' | '.join(PRESETS)}, Jxx,Jyy,Jzz or 9 numbers (kg m^2)")
+    if a.torque_limit is not None:
+        tl = _numbers("--torque-limit", a.torque_limit, "N m > 0: one number or X,Y,Z")
+        out["torque_limit"] = tl[0] if len(tl) == 1 else tl
+    if a.rate_loop_hz is not None:
+        out["rate_loop_hz"] = a.rate_loop_hz
+    if a.rate_param:
+        rp: dict[str, float] = dict(out.get("rate_params", {}))
+        for text in a.rate_param:
+            name, eq, val = text.partition("=")
+            try:
+                rp[name.strip()] = float(val)
+            except ValueError:
+                raise ConfigError("--rate-param", text, "NAME=VALUE, e.g. MC_ROLLRATE_P=0.2"
+                                  ) from None
+            if not eq:
+                raise ConfigError("--rate-param", text, "NAME=VALUE, e.g. MC_ROLLRATE_P=0.2")
+        out["rate_params"] = rp
+    d: dict[str, Any] = {"plant": "kinematic", "inertia": "quadrotor", "torque_limit": None,
+                         "rate_loop_hz": 0.0, "rate_params": {}}
+    d.update(out)
+    check_plant(d["plant"], d["inertia"], d["torque_limit"], d["rate_loop_hz"], d["rate_params"],
+                dt, names=_PLANT_OPTIONS)
+    return out
 
 
 def fleet_spec_from_file(path: Path) -> FleetSpec:
@@ -389,6 +470,13 @@ def result_rows(s: dict[str, Any], spec: FleetSpec, *, graph: str, workers: int,
          f"{s['equal_to_reference']} (max |diff| {s['max_abs_diff_to_reference']:.3g})"),
         ("throughput", f"{s['agent_ticks_per_s']:.0f} agent-ticks/s (wall {s['wall_time_s']:.2f} s)"),
     ]
+    pl = s.get("plant") or {}
+    if pl.get("plant") == "rigid":
+        J = pl["inertia"]
+        rows.append(("plant", f"rigid, {pl['preset'] or 'custom'}: J diag "
+                                 f"{J[0]:.4g}, {J[4]:.4g}, {J[8]:.4g} kg m^2, torque limit "
+                                 f"{', '.join(f'{t:g}' for t in pl['torque_limit'])} N m, rate "
+                                 f"loop {pl['rate_loop_hz']:g} Hz"))
     net = s.get("network") or {}
     if net.get("non_loopback"):
         rows.append(("network", ", ".join(f"{e['field']} {e['address']}"

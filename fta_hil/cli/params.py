@@ -1,4 +1,4 @@
-"""`fta-hil params`: the firmware parameter table."""
+"""`fta-hil params`: the firmware parameter table (and the rigid plant's rate-loop table)."""
 
 from __future__ import annotations
 
@@ -14,10 +14,15 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
                         description="Print the firmware parameter table (firmware_model/params.py), "
                         "the parameters every vehicle serves over the MAVLink PARAM protocol.")
     pp.add_argument("--markdown", action="store_true", help="as the Markdown of docs/parameters.md")
+    pp.add_argument("--rate-loop", action="store_true", help="the rigid plant's rate-loop table "
+                    "instead (bridge/mavlink/px4_params.py: PX4's MC_*RATE_*, served by the "
+                    "vehicles of a --plant rigid fleet after the firmware's)")
 
 
 def params_markdown() -> str:
-    """docs/parameters.md, generated from ``firmware_model.params.PARAMS``."""
+    """docs/parameters.md, generated from ``firmware_model.params.PARAMS`` and the rate loop's
+    ``bridge.mavlink.px4_params.RATE_PARAMS``."""
+    from bridge.mavlink.px4_params import RATE_PARAMS
     from firmware_model.params import PARAMS
 
     lines = [
@@ -33,16 +38,33 @@ def params_markdown() -> str:
     ]
     for name, typ, default, lo, hi, unit, desc in PARAMS:
         lines.append(f"| `{name}` | {typ} | {default} | {lo} | {hi} | {unit} | {desc} |")
+    lines += [
+        "",
+        "## The rigid plant's rate loop",
+        "",
+        "Generated from `bridge/mavlink/px4_params.py`: the autopilot's own parameters, under",
+        "PX4's names and with PX4's defaults, that the vehicles of a `--plant rigid` fleet serve",
+        "after the firmware's rows (indices from 16 on) and their rate loops read",
+        "([plant.md](plant.md)). Gains act on a normalised torque, 1 = the axis' torque limit.",
+        "A preset may start from other values (`cubesat-3u`: plant.md).",
+        "",
+        "| name | type | default | min | max | unit | description |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for name, typ, default, lo, hi, unit, desc in RATE_PARAMS:
+        lines.append(f"| `{name}` | {typ} | {default} | {lo} | {hi} | {unit} | {desc} |")
     return "\n".join(lines) + "\n"
 
 
 def run(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    from bridge.mavlink.px4_params import RATE_PARAMS
     from firmware_model.params import PARAMS
 
     if a.markdown:
         print(params_markdown(), end="")
         return 0
-    w = max(len(p[0]) for p in PARAMS)
-    for name, typ, default, lo, hi, unit, desc in PARAMS:
+    rows = RATE_PARAMS if a.rate_loop else PARAMS
+    w = max(len(p[0]) for p in rows)
+    for name, typ, default, lo, hi, unit, desc in rows:
         print(f"{name:<{w}}  {typ}  default {default!s:<8} [{lo}, {hi}] {unit:<6} {desc}")
     return 0

@@ -16,13 +16,18 @@ discretisation, and states what the paper predicts (``expect``):
 ``protocol2-local`` Protocol 2 on a ring of 4 with ``sum |x_i(0)|^2 = 0.8 pi^2 < pi^2``
                     (Theorem 2's local region): finite time.
 ``random``          A seeded random connected graph, one linear agent, initial angles up to 0.9 pi.
+``paper-global-rigid`` ``paper-global`` on the rigid plant (``plant``): each agent a quadrotor
+                    (PX4 SITL's iris inertia and torque) whose PX4-style rate loop tracks the
+                    commanded rates (docs/plant.md). The vectorised simulator models the
+                    kinematic plant only: this one runs as a fleet (``fta-hil fleet``).
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -46,6 +51,9 @@ class Scenario:
     dt: float
     duration: float
     expect: str  # "finite-time" | "asymptotic" | "sliding" | "finite-time-local"
+    #: the plant's fields of a fleet spec (``plant``, ``inertia``, ...: fta_hil.core.rigid);
+    #: empty: the paper's kinematic plant
+    plant: dict[str, Any] = field(default_factory=dict)
 
 
 def random_rotvecs(n: int, max_angle: float, rng: np.random.Generator) -> Array:
@@ -80,6 +88,16 @@ def _paper_global(dt: float, gain: float, seed: int) -> Scenario:
         Graph.line(3),
         Protocol.protocol1(3, lipschitz_agents=[0], gain=gain, lipschitz_gain=gain),
         _X3.copy(), dt, 8.0, "finite-time",
+    )
+
+
+def _paper_global_rigid(dt: float, gain: float, seed: int) -> Scenario:
+    sc = _paper_global(dt, gain, seed)
+    return Scenario(
+        "paper-global-rigid",
+        "Example 2 on rigid quadrotors: PX4-style rate loops track the commanded rates",
+        sc.graph, sc.protocol, sc.x0, dt, sc.duration, "finite-time",
+        {"plant": "rigid", "inertia": "quadrotor"},
     )
 
 
@@ -128,6 +146,7 @@ def _random(dt: float, gain: float, seed: int) -> Scenario:
 SCENARIOS: dict[str, Callable[[float, float, int], Scenario]] = {
     "paper-sliding": _paper_sliding,
     "paper-global": _paper_global,
+    "paper-global-rigid": _paper_global_rigid,
     "paper-modified": _paper_modified,
     "protocol2-local": _protocol2_local,
     "random": _random,

@@ -17,15 +17,17 @@ from collections.abc import Callable
 from typing import Any, BinaryIO
 
 from bridge.mavlink.offboard import OffboardLink
+from bridge.mavlink.px4_params import RateParams
 from bridge.mavlink.vehicle import MavlinkVehicle, ParamChange
 from bridge.mesh.base import StateMsg
 from firmware_model.controller import Controller
 from firmware_model.params import ParamStore
 from fta_hil.core.graphs import Graph
-from fta_hil.fleet.plant import Plant
+from fta_hil.core.rigid import RigidModel
+from fta_hil.fleet.plant import Plant, RigidPlant
 from fta_hil.fleet.spec import FleetSpec, mavlink_address
 
-__all__ = ["Agent", "build_agent", "build_controller", "external_tick", "own_state",
+__all__ = ["Agent", "build_agent", "build_controller", "build_plant", "external_tick", "own_state",
            "realtime_chunk", "relay_states"]
 
 _F32X4 = struct.Struct("<4f")
@@ -168,6 +170,18 @@ def build_controller(i: int, spec: FleetSpec, graph: Graph | None = None
     return ctrl, store, neighbours
 
 
+def build_plant(i: int, spec: FleetSpec, model: RigidModel | None = None
+                ) -> tuple[Plant, RateParams | None]:
+    """Agent ``i``'s plant as ``spec`` says (``model``: its rigid plant, resolved already),
+    and the rate loop's parameters its vehicle serves (None: kinematic, no rate loop)."""
+    x0 = (float(spec.x0[i][0]), float(spec.x0[i][1]), float(spec.x0[i][2]))
+    m = model if model is not None else spec.rigid()
+    if m is None:
+        return Plant(x0), None
+    rp = RateParams(m.rate_params)
+    return RigidPlant(x0, m.inertia, m.torque_limit, m.substeps, rp), rp
+
+
 def build_agent(i: int, spec: FleetSpec, graph: Graph, tlog: BinaryIO | None, *,
                signing_key: bytes | None = None,
                on_param_set: Callable[[ParamChange], None] | None = None) -> Agent:
@@ -175,7 +189,7 @@ def build_agent(i: int, spec: FleetSpec, graph: Graph, tlog: BinaryIO | None, *,
     ``spec`` (an :class:`fta_hil.fleet.agent.Agent`); an agent of ``spec.external`` gets no
     offboard link (its controller is outside the fleet). ``on_param_set``: called with every
     parameter change its vehicle accepts."""
-    plant = Plant(tuple(spec.x0[i]))  # type: ignore[arg-type]
+    plant, rate_params = build_plant(i, spec)
     ctrl, store, neighbours = build_controller(i, spec, graph)
     ports = spec.ports.vehicle(i)
     # telemetry streams go to the ground station; the offboard link carries the controller's
@@ -185,7 +199,7 @@ def build_agent(i: int, spec: FleetSpec, graph: Graph, tlog: BinaryIO | None, *,
     vehicle = MavlinkVehicle(sysid, ports, store, plant, tlog=tlog,
                              offboard_timeout=spec.offboard_timeout,
                              stream_links=streams, signing_key=signing_key,
-                             on_param_set=on_param_set)
+                             on_param_set=on_param_set, rate_params=rate_params)
     if i in spec.external:
         return Agent(i, plant, store, ctrl, vehicle, None, neighbours)
     try:

@@ -728,11 +728,14 @@ def reference_for(spec: FleetSpec, changes: Sequence[dict[str, Any]] = (),
     all) under its wire model (MAVLink's float32 attitudes and commands; the mesh backend's
     codec on neighbour states; the relay to external controllers), with the run's parameter
     ``changes`` (:func:`param_changes`) applied at the tick each was first in force."""
-    from firmware_model.params import ParamStore
+    from bridge.mavlink.px4_params import RateParams
+    from firmware_model.params import ParamStore, param_index
     from fta_hil.fleet.reference import ReferenceFleet, WireModel
 
     g = spec.graph()
     stores = [ParamStore(p) for p in spec.params]
+    rigid = spec.rigid()
+    rate_stores = None if rigid is None else [RateParams(rigid.rate_params) for _ in range(g.n)]
     codec = spec.mesh.codec
     rt = None if codec.step == 0.0 else codec.roundtrip  # exact: states pass untouched
 
@@ -741,7 +744,8 @@ def reference_for(spec: FleetSpec, changes: Sequence[dict[str, Any]] = (),
         return rt((a, b, c))
 
     wire = WireModel.mavlink(roundtrip if rt is not None else None, relayed_to=spec.external)
-    fleet = ReferenceFleet.build(g, None, np.asarray(spec.x0), dt=spec.dt, stores=stores, wire=wire)
+    fleet = ReferenceFleet.build(g, None, np.asarray(spec.x0), dt=spec.dt, stores=stores, wire=wire,
+                                 rigid=rigid, rate_stores=rate_stores)
     n_steps = spec.steps if steps is None else steps
     out = np.empty((n_steps + 1, g.n, 4))
     out[0] = fleet.q
@@ -750,7 +754,11 @@ def reference_for(spec: FleetSpec, changes: Sequence[dict[str, Any]] = (),
     for k in range(n_steps):
         while nxt < len(due) and int(due[nxt]["tick"]) <= k:
             ch = due[nxt]
-            stores[int(ch["agent"])].set(str(ch["name"]), float(ch["new"]))
+            name, agent = str(ch["name"]), int(ch["agent"])
+            if rate_stores is not None and param_index(name) < 0:  # the vehicle's rate loop
+                rate_stores[agent].set(name, float(ch["new"]))
+            else:
+                stores[agent].set(name, float(ch["new"]))
             nxt += 1
         fleet.step()
         out[k + 1] = fleet.q
@@ -902,6 +910,8 @@ def fleet_summary(spec: FleetSpec, q: Array, wall: float, stats: list[dict[str, 
         "link": spec.link,
         "dt": spec.dt,
         "steps": spec.steps,
+        # the plant: kinematic (the paper's), or rigid with its inertia, torque and rate loop
+        "plant": spec.plant_summary(),
         # the verdict for the parameters in force at the end (the spec's, when no change
         # altered it); theorem: the initial and final verdicts and the bound for the run
         "theory": {k: final[k] for k in ("summary", "theorem1", "theorem2", "bound")},

@@ -21,6 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from bridge.mavlink.px4_params import RateParams
 from firmware_model import laws as fwl
 from firmware_model import params as fwp
 from firmware_model.controller import Controller
@@ -28,7 +29,9 @@ from firmware_model.so3lite import quat_to_rotvec, rotvec_to_quat
 from fta_hil.core import so3
 from fta_hil.core.graphs import Graph
 from fta_hil.core.protocols import Protocol
+from fta_hil.core.rigid import RigidModel
 from fta_hil.errors import ConfigError
+from fta_hil.fleet.plant import RigidPlant
 from fta_hil.sim.engine import _plant_step
 
 __all__ = ["ReferenceFleet", "WireModel", "params_for_agent", "relay_roundtrip", "run_reference"]
@@ -124,13 +127,19 @@ class ReferenceFleet:
     base_dt: float
     tick: int = 0
     wire: WireModel = WireModel()
+    #: the rigid plants (docs/plant.md), the same class a fleet's vehicles fly; None: the
+    #: kinematic plant, stepped for the whole fleet at once (``_plant_step``)
+    plants: list[RigidPlant] | None = None
 
     @classmethod
     def build(cls, graph: Graph, protocol: Protocol | None, x0: Array, *, dt: float,
               rate_div: int = 1, stores: Sequence[fwp.ParamStore] | None = None,
-              wire: WireModel | None = None) -> ReferenceFleet:
+              wire: WireModel | None = None, rigid: RigidModel | None = None,
+              rate_stores: Sequence[RateParams] | None = None) -> ReferenceFleet:
         """Fleet whose controllers run every ``rate_div`` base ticks of ``dt / rate_div`` s,
-        configured from ``protocol`` or, when given, from explicit parameter ``stores``."""
+        configured from ``protocol`` or, when given, from explicit parameter ``stores``; on
+        ``rigid`` plants (their rate loops' parameters ``rate_stores``, default the model's),
+        else on the kinematic plant."""
         if stores is None:
             if protocol is None:
                 raise ConfigError("protocol", None, "a Protocol, or explicit parameter stores")
@@ -154,7 +163,16 @@ class ReferenceFleet:
             for k in range(A.indptr[i], A.indptr[i + 1]):
                 c.add_neighbour(int(A.indices[k]), float(A.data[k]))
             ctrls.append(c)
-        return cls(graph, ctrls, so3.quat_exp(x, libm=True), base_dt, wire=wire or WireModel())
+        plants = None
+        if rigid is not None:
+            if rate_stores is not None and len(rate_stores) != graph.n:
+                raise ConfigError("rate_stores", len(rate_stores), f"{graph.n} (one per agent)")
+            plants = [RigidPlant((float(x[i][0]), float(x[i][1]), float(x[i][2])), rigid.inertia,
+                                 rigid.torque_limit, rigid.substeps,
+                                 rate_stores[i] if rate_stores is not None
+                                 else RateParams(rigid.rate_params)) for i in range(graph.n)]
+        return cls(graph, ctrls, so3.quat_exp(x, libm=True), base_dt, wire=wire or WireModel(),
+                   plants=plants)
 
     def step(self) -> Array:
         """One lockstep base tick; returns the commands applied over it, ``(n, 3)`` rad/s."""
@@ -178,7 +196,12 @@ class ReferenceFleet:
         omega = np.array([list(c.step(k)) for c in ctrls])
         if wire.command_f32:
             omega = omega.astype(np.float32).astype(np.float64)
-        self.q = _plant_step(self.q, omega, self.base_dt)
+        if self.plants is None:
+            self.q = _plant_step(self.q, omega, self.base_dt)
+        else:
+            for i, p in enumerate(self.plants):
+                p.step(self.base_dt, (float(omega[i, 0]), float(omega[i, 1]), float(omega[i, 2])))
+            self.q = np.array([p.q for p in self.plants])
         self.tick = k + 1
         return omega
 

@@ -19,6 +19,7 @@ from numpy.typing import NDArray
 from bridge.mavlink.vehicle import VehiclePorts
 from bridge.mesh.registry import MESH_BACKENDS, MeshBackend, one_of
 from fta_hil.core.graphs import Graph
+from fta_hil.core.rigid import RigidModel, check_plant
 from fta_hil.errors import ConfigError, FleetError
 
 Array = NDArray[np.float64]
@@ -227,8 +228,22 @@ class FleetSpec:
     #: the constructor of the graph (``line``, ``ring``, ...; ``edges``: a list), for its
     #: description in result tables (``fta-hil join`` prints what ``fleet`` does)
     graph_kind: str = "edges"
+    # ---- the plant (docs/plant.md; checked by fta_hil.core.rigid.check_plant) ----
+    #: "kinematic" (the paper's: the commanded body rates are the body rates) or "rigid"
+    #: (Euler's equations behind a PX4-style rate loop); the others are the rigid plant's only
+    plant: str = "kinematic"
+    #: a preset ("quadrotor", "cubesat-3u"), [Jxx, Jyy, Jzz] or a 3x3 list (kg m^2, body FRD)
+    inertia: Any = "quadrotor"
+    #: the rate loop's full-scale torque per body axis (N m; one number or three); None: the
+    #: preset's
+    torque_limit: Any = None
+    #: the rate loop's rate (Hz): a whole number of sub-steps of a tick; 0: the preset's
+    rate_loop_hz: float = 0.0
+    #: PX4 rate-loop parameters (MC_ROLLRATE_P, ...) over the preset's, every vehicle alike
+    rate_params: dict[str, float] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
+        self.rigid()  # the plant's fields, each refused by name before anything starts
         if self.gcs not in GCS_LINKS:
             raise ConfigError("gcs", self.gcs, " | ".join(GCS_LINKS))
         if self.gcs == "zenoh" and self.transport != "zenoh":
@@ -248,6 +263,16 @@ class FleetSpec:
         heap_bytes(self.micropython_heap)
         object.__setattr__(self, "devices", check_link(self.link, self.devices, self.baud,
                                                        self.external))
+
+    def rigid(self) -> RigidModel | None:
+        """The rigid plant the spec describes, resolved for its tick (None: kinematic)."""
+        return check_plant(self.plant, self.inertia, self.torque_limit, self.rate_loop_hz,
+                           self.rate_params, self.dt)
+
+    def plant_summary(self) -> dict[str, Any]:
+        """What the plant is, for ``summary.json`` (``plant``)."""
+        m = self.rigid()
+        return {"plant": "kinematic"} if m is None else m.summary()
 
     @property
     def mesh(self) -> MeshBackend:
@@ -434,9 +459,11 @@ def spec_from_scenario(sc: Any, *, duration: float | None = None, dt: float | No
                        external: list[int] | None = None,
                        external_timeout: float = 30.0, controller: str = "program",
                        micropython_heap: str = "96k", link: Literal["udp", "serial"] = "udp",
-                       devices: dict[str, str] | None = None, baud: int = 921600) -> FleetSpec:
+                       devices: dict[str, str] | None = None, baud: int = 921600,
+                       plant: dict[str, Any] | None = None) -> FleetSpec:
     """A :class:`FleetSpec` for a :class:`fta_hil.core.scenarios.Scenario` (firmware parameters from
-    :func:`fta_hil.fleet.reference.params_for_agent`)."""
+    :func:`fta_hil.fleet.reference.params_for_agent`); ``plant``: the plant's fields
+    (``plant``, ``inertia``, ...) over the scenario's (``Scenario.plant``)."""
     from fta_hil.fleet.reference import params_for_agent
 
     h = dt if dt is not None else sc.dt
@@ -460,4 +487,5 @@ def spec_from_scenario(sc: Any, *, duration: float | None = None, dt: float | No
                      signing_key_file=signing_key_file, external=list(external or []),
                      external_timeout=external_timeout, controller=controller,
                      micropython_heap=micropython_heap, link=link, devices=dict(devices or {}),
-                     baud=baud, graph_kind=str(getattr(g, "kind", "edges")))
+                     baud=baud, graph_kind=str(getattr(g, "kind", "edges")),
+                     **{**dict(getattr(sc, "plant", {})), **dict(plant or {})})

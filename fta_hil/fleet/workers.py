@@ -40,6 +40,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from bridge.mavlink.vehicle import ParamChange
+from firmware_model.params import param_index
 from fta_hil.errors import ConfigError, FleetError
 from fta_hil.fleet.agent import (
     Agent,
@@ -99,6 +100,8 @@ class _Worker:
         #: ``k + 1`` after (a change taken later, on an offboard link, meets controllers that
         #: have stepped already)
         self._change_tick = 0
+        #: the tick whose plant step comes next (a rate-loop parameter taken now is in force there)
+        self._plant_tick = 0
         key = load_signing_key(spec)
         try:
             for i in agent_ids:
@@ -229,8 +232,11 @@ class _Worker:
         force, who (agent, sysid, MAVLink network), what (name, old and new value), from whom
         (the sender's sysid and compid) and on which link (gcs | offboard)."""
         sysid, network = mavlink_address(i)
+        # a rigid plant's rate-loop parameter is first in force at the plant step of the tick
+        # being run (the plants step last in a tick), whichever link it came on
+        tick = self._change_tick if param_index(ch.name) >= 0 else self._plant_tick
         self.param_changes.append({
-            "t_s": ch.time_s, "tick": self._change_tick, "agent": i, "sysid": sysid,
+            "t_s": ch.time_s, "tick": tick, "agent": i, "sysid": sysid,
             "network": network, "name": ch.name, "old": ch.old, "new": ch.new, "link": ch.link,
             "sender_sysid": ch.sender_sysid, "sender_compid": ch.sender_compid})
 
@@ -378,7 +384,7 @@ class LockstepWorker(_Worker):
         t = k * h
         ms = self._ms(k)
         timeout = self.spec.peer_timeout
-        self._change_tick = k
+        self._change_tick = self._plant_tick = k
         for a in self._gcs_ready():
             a.vehicle.poll(t, only="gcs")  # ground-station commands and parameter edits
         self._change_tick = k + 1
@@ -658,7 +664,7 @@ class RealtimeWorker(_Worker):
         t = k * h
         now = time.perf_counter
         bus = self.bus
-        self._change_tick = k
+        self._change_tick = self._plant_tick = k
         for a in self._gcs_ready():  # ground-station commands and parameter edits
             a.vehicle.poll(t, only="gcs")
         self._change_tick = k + 1

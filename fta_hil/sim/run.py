@@ -13,6 +13,7 @@ import numpy as np
 from fta_hil.core.metrics import fit_decay_rate
 from fta_hil.core.scenarios import Scenario
 from fta_hil.core.theory import Verdict, assess
+from fta_hil.errors import ConfigError
 from fta_hil.sim.engine import Progress, SimConfig, SimResult, simulate
 
 __all__ = ["RunOutcome", "run_scenario", "write_outputs"]
@@ -28,7 +29,13 @@ class RunOutcome:
 
 
 def run_scenario(sc: Scenario, cfg: SimConfig, *, progress: Progress | None = None) -> RunOutcome:
-    """Check the paper's conditions, then simulate; everything is validated before work starts."""
+    """Check the paper's conditions, then simulate; everything is validated before work starts.
+    The simulator models the paper's kinematic plant: a scenario on another plant is refused."""
+    kind = sc.plant.get("plant", "kinematic")
+    if kind != "kinematic":
+        raise ConfigError("plant", kind, "kinematic (the vectorised simulator's plant)",
+                          f"scenario {sc.name} runs on the {kind} plant: run it with "
+                          f"`fta-hil fleet --scenario {sc.name}` (docs/plant.md)")
     verdict = assess(sc.graph, sc.protocol, sc.x0)
     result = simulate(sc.graph, sc.protocol, sc.x0, cfg, progress=progress)
     T = result.convergence_time

@@ -121,7 +121,8 @@ def test_random_scenario_is_seeded_and_within_bound() -> None:
 
 def test_every_scenario_is_listed_and_unknown_names_are_refused() -> None:
     assert set(SCENARIOS) == {
-        "paper-sliding", "paper-global", "paper-modified", "protocol2-local", "random"
+        "paper-sliding", "paper-global", "paper-global-rigid", "paper-modified", "protocol2-local",
+        "random"
     }
     with pytest.raises(ConfigError, match=r"scenario = 'paper'.*paper-global"):
         build_scenario("paper")
