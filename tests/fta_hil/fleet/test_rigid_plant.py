@@ -1,0 +1,251 @@
+"""The rigid plant (docs/plant.md): Euler's equations integrated as stated, the PX4-style rate
+loop, its parameters over MAVLink PARAM, its limit (a stiff loop is the kinematic plant), and
+the refusals of bad inertia, torque and rate-loop values."""
+
+from __future__ import annotations
+
+import io
+import math
+from collections.abc import Iterator
+
+import numpy as np
+import pytest
+from pymavlink.dialects.v20 import common as mav2
+
+from bridge.mavlink.px4_params import RATE_PARAMS, RateParams
+from bridge.mavlink.vehicle import MavlinkVehicle, VehiclePorts
+from bridge.net import Endpoint, free_udp_port
+from firmware_model.params import PARAMS, ParamStore
+from fta_hil.core.rigid import PRESETS, check_plant, rigid_model
+from fta_hil.errors import ConfigError
+from fta_hil.fleet.plant import Plant, RigidPlant, rigid_substep
+from tests.bridge.mavlink.test_vehicle import Peer
+
+Matrix3 = tuple[float, float, float, float, float, float, float, float, float]
+
+#: an asymmetric, non-diagonal inertia (kg m^2): principal moments ~0.99, 2.0, 3.0
+J_ASYM: Matrix3 = (1.0, 0.1, 0.05, 0.1, 2.0, 0.02, 0.05, 0.02, 3.0)
+
+
+def _rot(q: tuple[float, float, float, float]) -> np.ndarray:
+    w, x, y, z = q
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+
+
+def _free_drift(ds: float, steps: int) -> tuple[float, float]:
+    """Torque-free from w0 = (0.3, 1.0, -0.4) rad/s: the relative drift of the inertial angular
+    momentum ``|R J w - L0| / |L0|`` and of the kinetic energy after ``steps`` sub-steps."""
+    J = np.array(J_ASYM).reshape(3, 3)
+    Ji = tuple(float(v) for v in np.linalg.inv(J).ravel())
+    q, w = (1.0, 0.0, 0.0, 0.0), (0.3, 1.0, -0.4)
+    L0, E0 = J @ np.array(w), 0.5 * np.array(w) @ J @ np.array(w)
+    for _ in range(steps):
+        q, w = rigid_substep(q, w, (0.0, 0.0, 0.0), ds, J_ASYM, Ji)  # type: ignore[arg-type]
+    wv = np.array(w)
+    L = _rot(q) @ J @ wv
+    return float(np.linalg.norm(L - L0) / np.linalg.norm(L0)), float(abs(0.5 * wv @ J @ wv - E0) / E0)
+
+
+def test_torque_free_conserves_inertial_angular_momentum_and_energy() -> None:
+    # 10^5 sub-steps of 1 ms (100 s, ~16 turns): the tolerance docs/plant.md states, 1e-11
+    dL, dE = _free_drift(1e-3, 100_000)
+    assert dL < 1e-11 and dE < 1e-11, (dL, dE)
+    # fourth order: doubling the sub-step over the same 20 s multiplies the drift by ~2^4 (a
+    # second-order attitude update, e.g. the Magnus term's sign wrong, gives ~2^2)
+    coarse, fine = _free_drift(4e-3, 5000)[0], _free_drift(2e-3, 10000)[0]
+    assert 10.0 < coarse / fine < 24.0, (coarse, fine)
+
+
+def test_the_intermediate_axis_flips_and_the_others_do_not() -> None:
+    """Dzhanibekov: a spin about the intermediate principal axis (J = 1, 2, 3) with a 1e-3 rad/s
+    wobble turns over (w_y reverses), while the same wobble on the smallest or largest axis
+    stays a wobble."""
+    J: Matrix3 = (1.0, 0.0, 0.0, 0.0, 2.0, 0.0, 0.0, 0.0, 3.0)
+    Ji: Matrix3 = (1.0, 0.0, 0.0, 0.0, 0.5, 0.0, 0.0, 0.0, 1.0 / 3.0)
+    out = {}
+    for axis in range(3):
+        w0 = [1e-3, 1e-3, 1e-3]
+        w0[axis] = 1.0
+        q, w = (1.0, 0.0, 0.0, 0.0), (w0[0], w0[1], w0[2])
+        lo, first_flip = 1.0, None
+        for k in range(4000):  # 40 s of 10 ms
+            q, w = rigid_substep(q, w, (0.0, 0.0, 0.0), 0.01, J, Ji)
+            if w[axis] < lo:
+                lo = w[axis]
+            if first_flip is None and w[axis] < 0.0:
+                first_flip = (k + 1) * 0.01
+        out[axis] = (lo, first_flip)
+    assert out[0][0] > 0.999 and out[2][0] > 0.999, out  # stable: |w| on the axis stays ~1
+    lo, t_flip = out[1]
+    assert lo < -0.999 and t_flip is not None, out  # turned over entirely
+    # the flip's timing: the linearised growth rate about the intermediate axis is
+    # w sqrt((J2-J1)(J3-J2)/(J1 J3)) = sqrt(1/3); from 1e-3 to O(1) takes ~ln(1e3)/0.577 = 12 s
+    assert 8.0 < t_flip < 20.0, t_flip
+
+
+def _track(plant: Plant, cmds: list[tuple[float, float, float]], h: float) -> list[tuple[float, ...]]:
+    qs = []
+    for c in cmds:
+        plant.step(h, c)
+        qs.append(plant.q)
+    return qs
+
+
+def _angle_between(a: tuple[float, ...], b: tuple[float, ...]) -> float:
+    d = abs(sum(x * y for x, y in zip(a, b, strict=True)))
+    return 2.0 * math.acos(min(1.0, d))
+
+
+def test_a_stiff_rate_loop_converges_to_the_kinematic_plant() -> None:
+    """The same commanded rates (a smooth profile held per 10 ms tick) into the kinematic plant
+    and into rigid plants with ever stiffer loops (MC_*RATE_K; P only, loop bandwidth K P
+    torque / J, 500 K rad/s on x): the largest attitude difference over 2 s shrinks like 1/K,
+    measured 4.9e-3, 1.2e-3, 2.5e-4 rad for K = 0.5, 2, 8, i.e. below 2.5e-3 / K rad. (A
+    first-order loop of bandwidth b lags a command that changes by dw a tick by dw / b.)"""
+    h, J = 0.01, (0.01, 0.0, 0.0, 0.0, 0.02, 0.0, 0.0, 0.0, 0.03)
+    cmds = [(math.sin(k * h), math.sin(2 * k * h), 0.5 * math.sin(3 * k * h)) for k in range(200)]
+    ref = _track(Plant((0.2, -0.1, 0.3)), cmds, h)
+    errs = []
+    for K in (0.5, 2.0, 8.0):
+        over = {f"MC_{a}RATE_{g}": 0.0 for a in ("ROLL", "PITCH", "YAW") for g in ("I", "D")}
+        over |= {f"MC_{a}RATE_{t}": v for a in ("ROLL", "PITCH", "YAW")
+                 for t, v in (("P", 1.0), ("K", K))}
+        rp = RateParams(over)
+        plant = RigidPlant((0.2, -0.1, 0.3), J, (10.0, 10.0, 10.0), 100, rp)  # 10 kHz loop
+        qs = _track(plant, cmds, h)
+        errs.append(max(_angle_between(a, b) for a, b in zip(qs, ref, strict=True)))
+    assert errs[0] > errs[1] > errs[2], errs
+    assert all(e * K < 2.5e-3 for e, K in zip(errs, (0.5, 2.0, 8.0), strict=True)), errs
+    assert 3.0 < errs[0] / errs[1] < 5.5 and 3.0 < errs[1] / errs[2] < 5.5, errs  # ~ x4 per x4
+
+
+def test_the_rate_loop_is_pxs_pid_on_the_torque_limit() -> None:
+    """The first sub-step after a setpoint step: torque = (K P e + FF sp) * torque limit, no
+    D kick (D acts on the measured rate, not the error) and no integral yet; a steady command
+    is tracked (the integrator removes the gyroscopic torque's offset); a command beyond
+    what the torque can reach saturates without winding the integrator past INT_LIM."""
+    pre = PRESETS["quadrotor"]
+    J: Matrix3 = (pre.inertia[0], 0.0, 0.0, 0.0, pre.inertia[1], 0.0, 0.0, 0.0, pre.inertia[2])
+    rp = RateParams({"MC_ROLLRATE_FF": 0.1})
+    p = RigidPlant((0.0, 0.0, 0.0), J, pre.torque_limit, 1, rp)
+    p.step(0.0025, (0.5, 0.0, -0.2))  # one 400 Hz sub-step
+    assert p.torque == pytest.approx(((0.15 * 0.5 + 0.1 * 0.5) * 2.8, 0.0, 0.2 * -0.2 * 0.8),
+                                     rel=1e-15)
+    for _ in range(2400):  # 6 s (PX4's yaw gains on this torque: a ~3 rad/s loop)
+        p.step(0.0025, (0.5, 0.3, -0.2))
+    assert p.body_rates() == pytest.approx((0.5, 0.3, -0.2), abs=3e-3)
+    assert p.omega == (0.5, 0.3, -0.2)
+    for _ in range(400):
+        p.step(0.0025, (200.0, 0.0, 0.0))  # beyond reach in 1 s (96 rad/s^2): saturated
+    assert p.torque[0] == 2.8
+    assert abs(p._integral[0]) <= 0.3
+
+
+@pytest.fixture
+def rigid_vehicle() -> Iterator[tuple[MavlinkVehicle, Peer, RigidPlant]]:
+    gcs = Peer(255, mav2.MAV_COMP_ID_MISSIONPLANNER)
+    off = Peer(250, mav2.MAV_COMP_ID_ONBOARD_COMPUTER)
+    ports = VehiclePorts(Endpoint("127.0.0.1", free_udp_port()), Endpoint("127.0.0.1", off.link.port),
+                         Endpoint("127.0.0.1", free_udp_port()), Endpoint("127.0.0.1", gcs.link.port))
+    m = rigid_model("quadrotor", None, 100.0, {}, 0.01)  # one sub-step a tick: see its torque
+    rp = RateParams(m.rate_params)
+    plant = RigidPlant((0.1, 0.0, 0.0), m.inertia, m.torque_limit, m.substeps, rp)
+    v = MavlinkVehicle(3, ports, ParamStore(), plant, tlog=io.BytesIO(), rate_params=rp)
+    try:
+        yield v, gcs, plant
+    finally:
+        v.close()
+        gcs.close()
+        off.close()
+
+
+def test_the_vehicle_serves_the_rate_loop_over_param_and_reports_the_bodys_rates(
+        rigid_vehicle: tuple[MavlinkVehicle, Peer, RigidPlant]) -> None:
+    v, gcs, plant = rigid_vehicle
+    port = v.gcs.udp.port
+    n = len(PARAMS) + len(RATE_PARAMS)
+    gcs.send(gcs.mav.param_request_list_encode(3, 1), port)
+    vals = [m for m in gcs.recv(v) if m.get_type() == "PARAM_VALUE"]
+    assert [p.param_index for p in vals] == list(range(n)) and {p.param_count for p in vals} == {n}
+    by = {p.param_id: p.param_value for p in vals}
+    assert by["MC_ROLLRATE_P"] == pytest.approx(0.15) and by["MC_YR_INT_LIM"] == pytest.approx(0.3)
+    assert by["FTA_GAIN"] == 1.0  # the firmware's rows first, unchanged
+    # a running vehicle: 0.5 s of 10 ms ticks under a roll-rate command
+    for k in range(50):
+        plant.step(0.01, (1.0, 0.0, 0.0))
+        v.service(k * 0.01)
+    gcs.send(gcs.mav.param_set_encode(3, 1, b"MC_ROLLRATE_P", 0.3, mav2.MAV_PARAM_TYPE_REAL32), port)
+    pv = [m for m in gcs.recv(v) if m.get_type() == "PARAM_VALUE"]
+    assert (pv[0].param_id, pv[0].param_value, pv[0].param_index) == (
+        "MC_ROLLRATE_P", pytest.approx(0.3), len(PARAMS))
+    assert plant.params.get("MC_ROLLRATE_P") == pytest.approx(0.3)
+    # the next step uses it: its roll torque with P at 0.3 (the 0.15 before would give another)
+    e, integ, acc = 1.0 - plant.w[0], plant._integral[0], plant._accel[0]
+    plant.step(0.01, (1.0, 0.0, 0.0))
+    kp = plant.params.get("MC_ROLLRATE_P")  # 0.3 as float32 carries it
+    assert plant.torque[0] == pytest.approx((kp * e + integ - 0.003 * acc) * 2.8, rel=1e-12)
+    assert plant.torque[0] != pytest.approx((0.15 * e + integ - 0.003 * acc) * 2.8, rel=1e-3)
+    # out of range: refused by name and range, the value kept
+    gcs.send(gcs.mav.param_set_encode(3, 1, b"MC_ROLLRATE_K", 500.0, mav2.MAV_PARAM_TYPE_REAL32),
+             port)
+    msgs = gcs.recv(v)
+    assert any(m.get_type() == "STATUSTEXT" and "MC_ROLLRATE_K=500 refused: [0.01,100]" in m.text
+               for m in msgs)
+    assert plant.params.get("MC_ROLLRATE_K") == 1.0
+    # ATTITUDE carries the body's own rates, not the setpoint
+    gcs.send(gcs.mav.command_long_encode(3, 1, mav2.MAV_CMD_REQUEST_MESSAGE, 0,
+                                         mav2.MAVLINK_MSG_ID_ATTITUDE, 0, 0, 0, 0, 0, 0), port)
+    att = [m for m in gcs.recv(v) if m.get_type() == "ATTITUDE"][-1]
+    assert att.rollspeed == pytest.approx(plant.w[0], rel=1e-6)
+    assert abs(att.rollspeed - 1.0) > 1e-3 and plant.omega == (1.0, 0.0, 0.0)
+
+
+@pytest.mark.parametrize(("kw", "match"), [
+    ({"inertia": [[1, 0.5, 0], [0, 1, 0], [0, 0, 1]]}, r"inertia = .*not symmetric: J\[0\]\[1\]"),
+    ({"inertia": [1.0, -2.0, 1.0]}, r"inertia = .*not positive definite"),
+    ({"inertia": [1.0, 1.0, 3.0]}, r"inertia = .*J1 \+ J2 >= J3"),
+    ({"inertia": "drone"}, r"inertia = 'drone'.*quadrotor \| cubesat-3u"),
+    ({"inertia": [1.0, 2.0, 2.5]}, r"torque_limit = None.*custom inertia has no preset"),
+    ({"torque_limit": [1.0, 0.0, 1.0]}, r"torque_limit = \[1.0, 0.0, 1.0\].*N m > 0"),
+    ({"rate_loop_hz": 50.0}, r"rate_loop_hz = 50.0.*below the control rate 100 Hz"),
+    ({"rate_loop_hz": 250.0}, r"rate_loop_hz = 250.0.*2.5 sub-steps.*not a whole number"),
+    ({"rate_params": {"MC_ROLLRATE_Q": 1.0}}, r"rate_params = .*unknown parameter 'MC_ROLLRATE_Q'"),
+    ({"rate_params": {"MC_ROLLRATE_K": 0.0}}, r"rate_params = .*MC_ROLLRATE_K = 0.0 is out of "
+                                              r"range; allowed: number in \[0.01, 100.0\]"),
+])
+def test_bad_rigid_plant_values_are_refused_by_name(kw: dict[str, object], match: str) -> None:
+    args = {"inertia": "quadrotor", "torque_limit": None, "rate_loop_hz": 0.0, "rate_params": {}}
+    args.update(kw)
+    with pytest.raises(ConfigError, match=match):
+        check_plant("rigid", args["inertia"], args["torque_limit"], args["rate_loop_hz"],
+                    args["rate_params"], 0.01)
+
+
+def test_the_kinematic_plant_takes_no_rigid_option_and_the_cli_names_its_options() -> None:
+    with pytest.raises(ConfigError, match=r"torque_limit = 1.0.*with plant = kinematic"):
+        check_plant("kinematic", "quadrotor", 1.0, 0.0, {}, 0.01)
+    with pytest.raises(ConfigError, match=r"plant = 'flexible'.*kinematic \| rigid"):
+        check_plant("flexible", "quadrotor", None, 0.0, {}, 0.01)
+    from fta_hil.cli import build_parser
+    from fta_hil.cli.fleet import fleet_spec_from_args
+
+    def spec_of(*argv: str):  # type: ignore[no-untyped-def]
+        return fleet_spec_from_args(build_parser().parse_args(["fleet", *argv]))[0]
+
+    with pytest.raises(ConfigError, match=r"--rate-loop-hz = 50.0 .*below the control rate"):
+        spec_of("--plant", "rigid", "--rate-loop-hz", "50")
+    with pytest.raises(ConfigError, match=r"--inertia = .*not positive definite"):
+        spec_of("--plant", "rigid", "--inertia", "1,-1,1", "--torque-limit", "1")
+    with pytest.raises(ConfigError, match=r"--rate-param = 'MC_ROLLRATE_P'.*NAME=VALUE"):
+        spec_of("--plant", "rigid", "--rate-param", "MC_ROLLRATE_P")
+    with pytest.raises(ConfigError, match=r"--inertia = 'cubesat-3u'.*with plant = kinematic"):
+        spec_of("--inertia", "cubesat-3u")
+    s = spec_of("--plant", "rigid", "--inertia", "cubesat-3u", "--rate", "10",
+                "--rate-param", "MC_YAWRATE_P=5")
+    m = s.rigid()
+    assert m is not None and (m.preset, m.substeps, m.rate_loop_hz) == ("cubesat-3u", 10, 100.0)
+    assert m.rate_params["MC_YAWRATE_P"] == 5.0 and m.rate_params["MC_ROLLRATE_P"] == 41.867
+    assert m.inertia[0] == pytest.approx(4.0 * (0.1**2 + 0.34**2) / 12.0, rel=1e-15)
+    assert spec_of().rigid() is None and spec_of().plant == "kinematic"
