@@ -54,6 +54,12 @@ def _fleet(a: argparse.Namespace) -> tuple[Any, int]:
     return run_bench_fleet(quick=a.quick), 0
 
 
+def _plant(a: argparse.Namespace) -> tuple[Any, int]:
+    from fta_hil.bench.plant import run_bench_plant
+
+    return run_bench_plant(quick=a.quick), 0
+
+
 def _hil(a: argparse.Namespace) -> tuple[Any, int]:
     from fta_hil.bench.hil import run_bench_hil
 
@@ -171,6 +177,10 @@ BENCHES: dict[str, Bench] = {
                   description="Run a real-time fleet (100 Hz) for --minutes and report, per "
                   "interval, every worker's RSS and open descriptors (sampled by PID), its "
                   "deadline misses and jitter p99, and whether memory grows past warm-up."),
+    "plant": Bench("the rigid plant: conservation and order of its integrator, the "
+                   "intermediate-axis flip, a stiffening rate loop against the kinematic plant, "
+                   "paper-global-rigid, the cost of a step", _plant,
+                   quick="10^4 sub-steps, fewer repetitions (seconds)"),
     "firmware": Bench("controller step cost on CPython and MicroPython, allocations per tick",
                       _firmware, quick="fewer repetitions (seconds)"),
     "codec": Bench("the hot MAVLink codec against pymavlink: encode + parse of one "

@@ -5,10 +5,8 @@ the refusals of bad inertia, torque and rate-loop values."""
 from __future__ import annotations
 
 import io
-import math
 from collections.abc import Iterator
 
-import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mav2
 
@@ -16,45 +14,22 @@ from bridge.mavlink.px4_params import RATE_PARAMS, RateParams
 from bridge.mavlink.vehicle import MavlinkVehicle, VehiclePorts
 from bridge.net import Endpoint, free_udp_port
 from firmware_model.params import PARAMS, ParamStore
+from fta_hil.bench.plant import flip_time, free_drift, stiff_loop_errors
 from fta_hil.core.rigid import PRESETS, check_plant, rigid_model
 from fta_hil.errors import ConfigError
-from fta_hil.fleet.plant import Plant, RigidPlant, rigid_substep
+from fta_hil.fleet.plant import RigidPlant
 from tests.bridge.mavlink.test_vehicle import Peer
 
 Matrix3 = tuple[float, float, float, float, float, float, float, float, float]
 
-#: an asymmetric, non-diagonal inertia (kg m^2): principal moments ~0.99, 2.0, 3.0
-J_ASYM: Matrix3 = (1.0, 0.1, 0.05, 0.1, 2.0, 0.02, 0.05, 0.02, 3.0)
-
-
-def _rot(q: tuple[float, float, float, float]) -> np.ndarray:
-    w, x, y, z = q
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
-
-
-def _free_drift(ds: float, steps: int) -> tuple[float, float]:
-    """Torque-free from w0 = (0.3, 1.0, -0.4) rad/s: the relative drift of the inertial angular
-    momentum ``|R J w - L0| / |L0|`` and of the kinetic energy after ``steps`` sub-steps."""
-    J = np.array(J_ASYM).reshape(3, 3)
-    Ji = tuple(float(v) for v in np.linalg.inv(J).ravel())
-    q, w = (1.0, 0.0, 0.0, 0.0), (0.3, 1.0, -0.4)
-    L0, E0 = J @ np.array(w), 0.5 * np.array(w) @ J @ np.array(w)
-    for _ in range(steps):
-        q, w = rigid_substep(q, w, (0.0, 0.0, 0.0), ds, J_ASYM, Ji)  # type: ignore[arg-type]
-    wv = np.array(w)
-    L = _rot(q) @ J @ wv
-    return float(np.linalg.norm(L - L0) / np.linalg.norm(L0)), float(abs(0.5 * wv @ J @ wv - E0) / E0)
-
 
 def test_torque_free_conserves_inertial_angular_momentum_and_energy() -> None:
     # 10^5 sub-steps of 1 ms (100 s, ~16 turns): the tolerance docs/plant.md states, 1e-11
-    dL, dE = _free_drift(1e-3, 100_000)
+    dL, dE = free_drift(1e-3, 100_000)
     assert dL < 1e-11 and dE < 1e-11, (dL, dE)
     # fourth order: doubling the sub-step over the same 20 s multiplies the drift by ~2^4 (a
     # second-order attitude update, e.g. the Magnus term's sign wrong, gives ~2^2)
-    coarse, fine = _free_drift(4e-3, 5000)[0], _free_drift(2e-3, 10000)[0]
+    coarse, fine = free_drift(4e-3, 5000)[0], free_drift(2e-3, 10000)[0]
     assert 10.0 < coarse / fine < 24.0, (coarse, fine)
 
 
@@ -62,21 +37,7 @@ def test_the_intermediate_axis_flips_and_the_others_do_not() -> None:
     """Dzhanibekov: a spin about the intermediate principal axis (J = 1, 2, 3) with a 1e-3 rad/s
     wobble turns over (w_y reverses), while the same wobble on the smallest or largest axis
     stays a wobble."""
-    J: Matrix3 = (1.0, 0.0, 0.0, 0.0, 2.0, 0.0, 0.0, 0.0, 3.0)
-    Ji: Matrix3 = (1.0, 0.0, 0.0, 0.0, 0.5, 0.0, 0.0, 0.0, 1.0 / 3.0)
-    out = {}
-    for axis in range(3):
-        w0 = [1e-3, 1e-3, 1e-3]
-        w0[axis] = 1.0
-        q, w = (1.0, 0.0, 0.0, 0.0), (w0[0], w0[1], w0[2])
-        lo, first_flip = 1.0, None
-        for k in range(4000):  # 40 s of 10 ms
-            q, w = rigid_substep(q, w, (0.0, 0.0, 0.0), 0.01, J, Ji)
-            if w[axis] < lo:
-                lo = w[axis]
-            if first_flip is None and w[axis] < 0.0:
-                first_flip = (k + 1) * 0.01
-        out[axis] = (lo, first_flip)
+    out = {axis: flip_time(axis) for axis in range(3)}
     assert out[0][0] > 0.999 and out[2][0] > 0.999, out  # stable: |w| on the axis stays ~1
     lo, t_flip = out[1]
     assert lo < -0.999 and t_flip is not None, out  # turned over entirely
@@ -85,37 +46,13 @@ def test_the_intermediate_axis_flips_and_the_others_do_not() -> None:
     assert 8.0 < t_flip < 20.0, t_flip
 
 
-def _track(plant: Plant, cmds: list[tuple[float, float, float]], h: float) -> list[tuple[float, ...]]:
-    qs = []
-    for c in cmds:
-        plant.step(h, c)
-        qs.append(plant.q)
-    return qs
-
-
-def _angle_between(a: tuple[float, ...], b: tuple[float, ...]) -> float:
-    d = abs(sum(x * y for x, y in zip(a, b, strict=True)))
-    return 2.0 * math.acos(min(1.0, d))
-
-
 def test_a_stiff_rate_loop_converges_to_the_kinematic_plant() -> None:
     """The same commanded rates (a smooth profile held per 10 ms tick) into the kinematic plant
     and into rigid plants with ever stiffer loops (MC_*RATE_K; P only, loop bandwidth K P
     torque / J, 500 K rad/s on x): the largest attitude difference over 2 s shrinks like 1/K,
     measured 4.9e-3, 1.2e-3, 2.5e-4 rad for K = 0.5, 2, 8, i.e. below 2.5e-3 / K rad. (A
     first-order loop of bandwidth b lags a command that changes by dw a tick by dw / b.)"""
-    h, J = 0.01, (0.01, 0.0, 0.0, 0.0, 0.02, 0.0, 0.0, 0.0, 0.03)
-    cmds = [(math.sin(k * h), math.sin(2 * k * h), 0.5 * math.sin(3 * k * h)) for k in range(200)]
-    ref = _track(Plant((0.2, -0.1, 0.3)), cmds, h)
-    errs = []
-    for K in (0.5, 2.0, 8.0):
-        over = {f"MC_{a}RATE_{g}": 0.0 for a in ("ROLL", "PITCH", "YAW") for g in ("I", "D")}
-        over |= {f"MC_{a}RATE_{t}": v for a in ("ROLL", "PITCH", "YAW")
-                 for t, v in (("P", 1.0), ("K", K))}
-        rp = RateParams(over)
-        plant = RigidPlant((0.2, -0.1, 0.3), J, (10.0, 10.0, 10.0), 100, rp)  # 10 kHz loop
-        qs = _track(plant, cmds, h)
-        errs.append(max(_angle_between(a, b) for a, b in zip(qs, ref, strict=True)))
+    errs = stiff_loop_errors((0.5, 2.0, 8.0))
     assert errs[0] > errs[1] > errs[2], errs
     assert all(e * K < 2.5e-3 for e, K in zip(errs, (0.5, 2.0, 8.0), strict=True)), errs
     assert 3.0 < errs[0] / errs[1] < 5.5 and 3.0 < errs[1] / errs[2] < 5.5, errs  # ~ x4 per x4
