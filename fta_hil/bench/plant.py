@@ -127,6 +127,23 @@ def scenario_figures(name: str, dt: float = 0.01) -> dict[str, Any]:
             "final_rad": float(d[-1]), "bound_s": assess(sc.graph, sc.protocol, sc.x0).bound}
 
 
+def preset_bandwidths() -> dict[str, tuple[list[float], list[float]]]:
+    """Per preset, the rate loop's bandwidth ``K P torque_limit / J`` per axis (rad/s) with its
+    own gains and with PX4's defaults."""
+    from fta_hil.core.rigid import PRESETS
+
+    out = {}
+    default = RateParams()
+    for name, pre in PRESETS.items():
+        own = RateParams(pre.rate_params)
+        rows = []
+        for rp in (own, default):
+            rows.append([rp.get(f"MC_{a}RATE_K") * rp.get(f"MC_{a}RATE_P") * pre.torque_limit[i]
+                         / pre.inertia[i] for i, a in enumerate(("ROLL", "PITCH", "YAW"))])
+        out[name] = (rows[0], rows[1])
+    return out
+
+
 def plant_step(plant: Plant, w: tuple[float, float, float]) -> Callable[[], None]:
     """``plant.step(0.01, w)`` as a callable for ``timeit``."""
     def one() -> None:
@@ -185,6 +202,11 @@ def run_bench_plant(quick: bool = False) -> dict[str, Any]:
         T = "not within tol" if s["T_s"] is None else f"{s['T_s']:.2f} s"
         print(f"  {s['scenario']:<19} T = {T} (bound {s['bound_s']:.3g} s), max over the last "
               f"second {s['band_last_s_rad']:.2e} rad, final {s['final_rad']:.2e} rad")
+    bw = preset_bandwidths()
+    print("Presets: the rate loop's bandwidth K P torque_limit / J per axis (rad/s)")
+    for name, (own, px4) in bw.items():
+        print(f"  {name:<11} {', '.join(f'{v:.3g}' for v in own)}   (with PX4's default gains: "
+              f"{', '.join(f'{v:.3g}' for v in px4)})")
     cost = _step_cost(quick)
     print("One 10 ms plant step (pure Python unless compiled), beside the reference loop "
           f"({cost['reference_ns_per_iteration']:.1f} ns an iteration):")
@@ -193,7 +215,7 @@ def run_bench_plant(quick: bool = False) -> dict[str, Any]:
     print(f"  rigid (400 Hz, 4x)  {cost['rigid_us']:7.2f} us = "
           f"{cost['rigid_ref_iterations']:6.0f} reference iterations "
           f"({cost['rigid_over_kinematic']:.1f} x kinematic)")
-    return {"momentum_drift": dL, "energy_drift": dE, "order_ratio": coarse / fine,
+    return {"bandwidths": bw, "momentum_drift": dL, "energy_drift": dE, "order_ratio": coarse / fine,
             "substeps": steps, "flips": [{"axis": a + 1, "lowest": lo, "first_reverse_s": f}
                                          for a, (lo, f) in enumerate(flips)],
             "stiff_loop": [{"K": K, "max_angle_rad": e} for K, e in zip(gains, errs, strict=True)],

@@ -472,6 +472,7 @@ def result_rows(s: dict[str, Any], spec: FleetSpec, *, graph: str, workers: int,
     ]
     pl = s.get("plant") or {}
     if pl.get("plant") == "rigid":
+        rows[2] = ("theorem", f"{rows[2][1]} (the paper's, for the kinematic plant)")
         J = pl["inertia"]
         rows.append(("plant", f"rigid, {pl['preset'] or 'custom'}: J diag "
                                  f"{J[0]:.4g}, {J[4]:.4g}, {J[8]:.4g} kg m^2, torque limit "

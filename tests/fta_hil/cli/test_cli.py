@@ -124,6 +124,7 @@ _PRINTS = {
     ("bench", "firmware"): ("protocol 1 sign, implicit SO(3)", "MicroPython"),
     ("bench", "hil"): ("KiB of heap once imported", "per-tick cost", "latency p50/p99"),
     ("bench", "hosts"): ("per added router", "equal to the reference bit for bit: True"),
+    ("bench", "plant"): ("fourth order", "paper-global-rigid  T = 1.94 s", "x kinematic"),
     ("check", "theorem"): ("converged within bound",),
     ("simulate",): ("measured T",),
 }
