@@ -211,20 +211,12 @@ def load_fleet_toml(path: Path, parser: argparse.ArgumentParser | None = None) -
                 raise ConfigError(f"--spec key {k!r}", v, "numbers: [x, y, z] or a 3x3 list")
             v = ",".join(repr(float(t)) for t in flat)
         if key == "rate_param":  # a table NAME = value, or "NAME=VALUE" strings as the option
-            if isinstance(v, dict):
-                v = [f"{n}={val!r}" for n, val in v.items()]
-            items = [v] if isinstance(v, str) else v
-            if not isinstance(items, list) or not all(isinstance(t, str) for t in items):
-                raise ConfigError(f"--spec key {k!r}", v, "a table NAME = value, e.g. "
-                                  "{ MC_ROLLRATE_P = 0.2 }")
-            out[key] = list(items)
+            table = [f"{n}={val!r}" for n, val in v.items()] if isinstance(v, dict) else v
+            out[key] = _strings(k, table, "a table NAME = value, e.g. { MC_ROLLRATE_P = 0.2 }")
             continue
         if key == "device":  # "1=/dev/ttyACM0" or a list of them, as --device takes
-            items = [v] if isinstance(v, str) else v
-            if not isinstance(items, list) or not all(isinstance(s, str) for s in items):
-                raise ConfigError(f"--spec key {k!r}", v, "AGENT=PATH[:BAUD] or a list of them, "
-                                  "e.g. [\"1=/dev/ttyACM0:921600\"]")
-            out[key] = list(items)
+            out[key] = _strings(k, v, "AGENT=PATH[:BAUD] or a list of them, e.g. "
+                                "[\"1=/dev/ttyACM0:921600\"]")
             continue
         if key == "lipschitz_agents" and isinstance(v, list):
             if not all(isinstance(t, int) and not isinstance(t, bool) for t in v):
@@ -234,6 +226,14 @@ def load_fleet_toml(path: Path, parser: argparse.ArgumentParser | None = None) -
             v = _check_toml_value(parser, k, key, v)
         out[key] = v
     return out
+
+
+def _strings(k: str, v: object, allowed: str) -> list[str]:
+    """A TOML value that is one string or a list of them, as a list (a repeatable option)."""
+    items = [v] if isinstance(v, str) else v
+    if not isinstance(items, list) or not all(isinstance(t, str) for t in items):
+        raise ConfigError(f"--spec key {k!r}", v, allowed)
+    return list(items)
 
 
 def _check_toml_value(parser: argparse.ArgumentParser, k: str, key: str, v: object) -> object:

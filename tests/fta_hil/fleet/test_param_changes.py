@@ -24,7 +24,13 @@ from fta_hil.cli.fleet import param_rows, theorem_text
 from fta_hil.core.protocols import Discretisation
 from fta_hil.core.scenarios import build_scenario
 from fta_hil.core.theory import finite_time_bound
-from fta_hil.fleet.launch import param_changes, reference_for, run_fleet, theorem_over_run
+from fta_hil.fleet.launch import (
+    FleetResult,
+    param_changes,
+    reference_for,
+    run_fleet,
+    theorem_over_run,
+)
 from fta_hil.fleet.spec import FleetSpec, PortPlan, spec_from_scenario
 
 GCS_SYSID, GCS_COMPID = 246, 190  # the client's MAVLink address (a ground station's)
@@ -79,35 +85,44 @@ class _Client:
         self.sock.close()
 
 
+def run_with_client(spec: FleetSpec, out: Path, act: Callable[[_Client], None]) -> FleetResult:
+    """``spec`` run in the background while ``act`` drives a ground station on it, from the
+    moment vehicle 2 streams (the run has started); the run's result."""
+    client = _Client(spec)
+    try:
+        with ThreadPoolExecutor(1) as ex:
+            fut = ex.submit(run_fleet, spec, out)
+            client.wait_for(lambda m: m.get_srcSystem() == 2, "a frame from vehicle 2")
+            act(client)
+            return fut.result(timeout=120)
+    finally:
+        client.close()
+
+
 def test_a_ground_stations_param_set_mid_run_is_recorded_and_the_theorem_follows_it(
         tmp_path: Path) -> None:
     spec = _spec(duration=3.0, speed_factor=1.0)  # 300 ticks of 10 ms, 3 s of wall time
     g, x0 = spec.graph(), np.asarray(spec.x0)
     assert [p["FTA_GAIN"] for p in spec.params] == [1.0, 1.0, 1.0]
-    client = _Client(spec)
-    try:
-        with ThreadPoolExecutor(1) as ex:
-            fut = ex.submit(run_fleet, spec, tmp_path / "run")
-            # the run has started: vehicle 2 streams to the ground station
-            client.wait_for(lambda m: m.get_srcSystem() == 2, "a frame from vehicle 2")
-            # a change the theorem does not read, on vehicle 1
-            client.param_set(0, "FTA_CAPTURE_K", 16.0)
-            client.param_value(1, "FTA_CAPTURE_K", 16.0, "vehicle 1's FTA_CAPTURE_K = 16")
-            # the one it does: vehicle 2's gain halved
-            client.param_set(1, "FTA_GAIN", 0.5)
-            client.param_value(2, "FTA_GAIN", 0.5, "vehicle 2's FTA_GAIN = 0.5")
-            # refused (out of [1e-6, 100]): the vehicle says why and keeps 0.5
-            client.param_set(1, "FTA_GAIN", 1000.0)
-            client.wait_for(lambda m: m.get_type() == "STATUSTEXT" and m.get_srcSystem() == 2
-                            and "FTA_GAIN=1000 refused" in m.text, "vehicle 2's refusal")
-            client.param_value(2, "FTA_GAIN", 0.5, "vehicle 2 still at FTA_GAIN = 0.5")
-            # on vehicle 3's offboard link (as an offboard program would): in force one tick
-            # after it is taken (its controller has stepped by then)
-            client.param_set(2, "FTA_GAIN", 0.75, link="offboard")
-            client.param_value(3, "FTA_GAIN", 0.75, "vehicle 3's FTA_GAIN = 0.75")
-            res = fut.result(timeout=120)
-    finally:
-        client.close()
+
+    def act(client: _Client) -> None:
+        # a change the theorem does not read, on vehicle 1
+        client.param_set(0, "FTA_CAPTURE_K", 16.0)
+        client.param_value(1, "FTA_CAPTURE_K", 16.0, "vehicle 1's FTA_CAPTURE_K = 16")
+        # the one it does: vehicle 2's gain halved
+        client.param_set(1, "FTA_GAIN", 0.5)
+        client.param_value(2, "FTA_GAIN", 0.5, "vehicle 2's FTA_GAIN = 0.5")
+        # refused (out of [1e-6, 100]): the vehicle says why and keeps 0.5
+        client.param_set(1, "FTA_GAIN", 1000.0)
+        client.wait_for(lambda m: m.get_type() == "STATUSTEXT" and m.get_srcSystem() == 2
+                        and "FTA_GAIN=1000 refused" in m.text, "vehicle 2's refusal")
+        client.param_value(2, "FTA_GAIN", 0.5, "vehicle 2 still at FTA_GAIN = 0.5")
+        # on vehicle 3's offboard link (as an offboard program would): in force one tick
+        # after it is taken (its controller has stepped by then)
+        client.param_set(2, "FTA_GAIN", 0.75, link="offboard")
+        client.param_value(3, "FTA_GAIN", 0.75, "vehicle 3's FTA_GAIN = 0.75")
+
+    res = run_with_client(spec, tmp_path / "run", act)
     s = res.summary
     ch = s["param_changes"]
     assert [(c["sysid"], c["agent"], c["name"], c["old"], c["new"], c["link"]) for c in ch] == [

@@ -4,7 +4,6 @@ scenario ``paper-global-rigid`` converges, and the vectorised simulator refuses 
 
 from __future__ import annotations
 
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import replace
 from pathlib import Path
 
@@ -21,7 +20,7 @@ from fta_hil.fleet.launch import reference_for, run_fleet
 from fta_hil.fleet.spec import FleetSpec, PortPlan, spec_from_scenario
 from fta_hil.sim.engine import SimConfig
 from fta_hil.sim.run import run_scenario
-from tests.fta_hil.fleet.test_param_changes import _Client
+from tests.fta_hil.fleet.test_param_changes import _Client, run_with_client
 
 
 def _spec(transport: str, duration: float, speed_factor: float = 0.0,
@@ -59,18 +58,14 @@ def test_a_ground_stations_rate_gain_change_mid_run_is_in_the_reference_too(
     tick whose plant step first used it, and the reference that applies them there equals the
     fleet bit for bit (the one without them does not)."""
     spec = _spec("loopback", 2.0, speed_factor=1.0)
-    client = _Client(spec)
-    try:
-        with ThreadPoolExecutor(1) as ex:
-            fut = ex.submit(run_fleet, spec, tmp_path / "run")
-            client.wait_for(lambda m: m.get_srcSystem() == 2, "a frame from vehicle 2")
-            client.param_set(1, "MC_ROLLRATE_P", 0.05)
-            client.param_value(2, "MC_ROLLRATE_P", np.float32(0.05), "vehicle 2's MC_ROLLRATE_P")
-            client.param_set(2, "MC_ROLLRATE_P", 0.4, link="offboard")
-            client.param_value(3, "MC_ROLLRATE_P", np.float32(0.4), "vehicle 3's MC_ROLLRATE_P")
-            res = fut.result(timeout=120)
-    finally:
-        client.close()
+
+    def act(client: _Client) -> None:
+        client.param_set(1, "MC_ROLLRATE_P", 0.05)
+        client.param_value(2, "MC_ROLLRATE_P", np.float32(0.05), "vehicle 2's MC_ROLLRATE_P")
+        client.param_set(2, "MC_ROLLRATE_P", 0.4, link="offboard")
+        client.param_value(3, "MC_ROLLRATE_P", np.float32(0.4), "vehicle 3's MC_ROLLRATE_P")
+
+    res = run_with_client(spec, tmp_path / "run", act)
     ch = res.summary["param_changes"]
     assert [(c["agent"], c["name"], c["old"], c["link"]) for c in ch] == [
         (1, "MC_ROLLRATE_P", 0.15, "gcs"), (2, "MC_ROLLRATE_P", 0.15, "offboard")]

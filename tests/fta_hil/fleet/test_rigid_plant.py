@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import io
 from collections.abc import Iterator
+from pathlib import Path
 
 import pytest
 from pymavlink.dialects.v20 import common as mav2
@@ -186,3 +187,21 @@ def test_the_kinematic_plant_takes_no_rigid_option_and_the_cli_names_its_options
     assert m.rate_params["MC_YAWRATE_P"] == 5.0 and m.rate_params["MC_ROLLRATE_P"] == 41.867
     assert m.inertia[0] == pytest.approx(4.0 * (0.1**2 + 0.34**2) / 12.0, rel=1e-15)
     assert spec_of().rigid() is None and spec_of().plant == "kinematic"
+
+
+def test_a_toml_spec_takes_the_rigid_plant_in_tomls_own_types(tmp_path: Path) -> None:
+    from fta_hil.cli.fleet import fleet_spec_from_file
+
+    p = tmp_path / "fleet.toml"
+    p.write_text('plant = "rigid"\n'
+                 'inertia = [[0.03, 0.0, 0.0], [0.0, 0.03, 0.001], [0.0, 0.001, 0.05]]\n'
+                 'torque_limit = [2.8, 1.7, 0.8]\nrate_loop_hz = 1000\n'
+                 'rate_param = { MC_ROLLRATE_P = 0.2, MC_YAWRATE_I = 0.05 }\n')
+    m = fleet_spec_from_file(p).rigid()
+    assert m is not None and m.preset is None and (m.substeps, m.rate_loop_hz) == (10, 1000.0)
+    assert m.inertia == (0.03, 0.0, 0.0, 0.0, 0.03, 0.001, 0.0, 0.001, 0.05)
+    assert m.torque_limit == (2.8, 1.7, 0.8)
+    assert (m.rate_params["MC_ROLLRATE_P"], m.rate_params["MC_YAWRATE_I"]) == (0.2, 0.05)
+    p.write_text('plant = "rigid"\nrate_param = { MC_ROLLRATE_P = "fast" }\n')
+    with pytest.raises(ConfigError, match=r"--rate-param = .MC_ROLLRATE_P=.fast.. is not allowed"):
+        fleet_spec_from_file(p)
