@@ -32,7 +32,7 @@ def _spec(transport: str, duration: float, speed_factor: float = 0.0,
                               speed_factor=speed_factor, plant=dict(plant) or None)
 
 
-@pytest.mark.parametrize(("transport", "workers"), [("loopback", 1), ("zenoh", 2)])
+@pytest.mark.parametrize(("transport", "workers"), [("loopback", 1), ("can", 1), ("zenoh", 2)])
 def test_a_rigid_lockstep_fleet_equals_the_reference_bit_for_bit(transport: str, workers: int,
                                                                  tmp_path: Path) -> None:
     # 200 ticks; a 3U CubeSat's inertia with the quadrotor's torque and its own rate loop rate,
