@@ -51,6 +51,17 @@ def test_a_rigid_lockstep_fleet_equals_the_reference_bit_for_bit(transport: str,
     assert float(np.max(np.abs(kin - res.q))) > 1e-2
 
 
+def test_a_rigid_fleet_runs_in_real_time(tmp_path: Path) -> None:
+    """The real-time tick's per-agent chain (the compiled hot path) steps the rigid plants too:
+    100 ticks at 100 Hz on the wall clock, the disagreement falling as in lockstep."""
+    spec = replace(_spec("loopback", 1.0), mode="realtime")
+    res = run_fleet(spec, tmp_path)
+    s = res.summary
+    assert s["plant"]["plant"] == "rigid" and s["realtime"] is not None
+    assert s["final_disagreement"] < 0.7 * s["initial_disagreement"]  # lockstep: 2.96 -> 1.68
+    assert s["max_abs_diff_to_reference"] is not None and s["max_abs_diff_to_reference"] < 0.5
+
+
 def test_a_ground_stations_rate_gain_change_mid_run_is_in_the_reference_too(
         tmp_path: Path) -> None:
     """MC_ROLLRATE_P set over pymavlink on vehicle 2's ground-station link and on vehicle 3's
