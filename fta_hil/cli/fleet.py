@@ -14,7 +14,7 @@ from bridge.mesh.registry import MESH_BACKENDS, mesh_names
 from fta_hil.cli.args import agent_list, host_arg, int_in, nonneg_float, positive_float, subparser
 from fta_hil.cli.simulate import scenario_from_args
 from fta_hil.core.protocols import DISC_KINDS
-from fta_hil.core.rigid import PLANT_KINDS, PRESETS
+from fta_hil.core.rigid import PLANT_KINDS, PRESETS, plant_text
 from fta_hil.core.scenarios import SCENARIOS
 from fta_hil.errors import ConfigError
 
@@ -383,7 +383,7 @@ def _numbers(option: str, text: str, allowed: str) -> list[float]:
 def plant_options(a: argparse.Namespace, sc: Scenario, dt: float) -> dict[str, Any]:
     """The plant's spec fields from the options over the scenario's (``Scenario.plant``),
     checked now with the options named (``--inertia = ...``)."""
-    from fta_hil.core.rigid import check_plant
+    from fta_hil.core.rigid import plant_of
 
     out: dict[str, Any] = dict(sc.plant)
     if a.plant is not None:
@@ -409,11 +409,7 @@ def plant_options(a: argparse.Namespace, sc: Scenario, dt: float) -> dict[str, A
             if not eq:
                 raise ConfigError("--rate-param", text, "NAME=VALUE, e.g. MC_ROLLRATE_P=0.2")
         out["rate_params"] = rp
-    d: dict[str, Any] = {"plant": "kinematic", "inertia": "quadrotor", "torque_limit": None,
-                         "rate_loop_hz": 0.0, "rate_params": {}}
-    d.update(out)
-    check_plant(d["plant"], d["inertia"], d["torque_limit"], d["rate_loop_hz"], d["rate_params"],
-                dt, names=_PLANT_OPTIONS)
+    plant_of(out, dt, names=_PLANT_OPTIONS)
     return out
 
 
@@ -470,14 +466,10 @@ def result_rows(s: dict[str, Any], spec: FleetSpec, *, graph: str, workers: int,
          f"{s['equal_to_reference']} (max |diff| {s['max_abs_diff_to_reference']:.3g})"),
         ("throughput", f"{s['agent_ticks_per_s']:.0f} agent-ticks/s (wall {s['wall_time_s']:.2f} s)"),
     ]
-    pl = s.get("plant") or {}
-    if pl.get("plant") == "rigid":
+    pl = plant_text(s.get("plant") or {})
+    if pl is not None:
         rows[2] = ("theorem", f"{rows[2][1]} (the paper's, for the kinematic plant)")
-        J = pl["inertia"]
-        rows.append(("plant", f"rigid, {pl['preset'] or 'custom'}: J diag "
-                                 f"{J[0]:.4g}, {J[4]:.4g}, {J[8]:.4g} kg m^2, torque limit "
-                                 f"{', '.join(f'{t:g}' for t in pl['torque_limit'])} N m, rate "
-                                 f"loop {pl['rate_loop_hz']:g} Hz"))
+        rows.append(("plant", pl))
     net = s.get("network") or {}
     if net.get("non_loopback"):
         rows.append(("network", ", ".join(f"{e['field']} {e['address']}"

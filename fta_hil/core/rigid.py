@@ -19,8 +19,8 @@ from typing import Any
 from bridge.mavlink.px4_params import RATE_PARAMS, RateParams
 from fta_hil.errors import ConfigError
 
-__all__ = ["PLANT_FIELDS", "PLANT_KINDS", "PRESETS", "Preset", "RigidModel", "check_plant", "inertia_matrix",
-           "rigid_model"]
+__all__ = ["PLANT_DEFAULTS", "PLANT_FIELDS", "PLANT_KINDS", "PRESETS", "Preset", "RigidModel",
+           "check_plant", "inertia_matrix", "lowpass2p", "plant_of", "plant_text", "rigid_model"]
 
 #: what the plant is: ``kinematic`` (the paper's model: the commanded body rates are the body
 #: rates) or ``rigid`` (Euler's equations behind a PX4-style rate loop)
@@ -74,6 +74,19 @@ _SAT = Preset("cubesat-3u", _SAT_J, (_SAT_T, _SAT_T, _SAT_T), 100.0,
 
 PRESETS: dict[str, Preset] = {p.name: p for p in (_QUAD, _SAT)}
 
+def lowpass2p(fc: float, fs: float) -> tuple[float, float, float, float, float]:
+    """PX4's ``math::LowPassFilter2p`` (second-order Butterworth, direct form II) at cutoff
+    ``fc`` for sample rate ``fs`` (Hz): ``(b0, b1, b2, a1, a2)``; a pass-through ``(1, 0, 0, 0,
+    0)`` when the cutoff is 0 or not below the Nyquist rate, as PX4's."""
+    if fc <= 0.0 or fc >= 0.5 * fs:
+        return (1.0, 0.0, 0.0, 0.0, 0.0)
+    ohm = math.tan(math.pi * fc / fs)
+    c2 = 2.0 * math.cos(math.pi / 4.0) * ohm
+    c = 1.0 + c2 + ohm * ohm
+    b0 = ohm * ohm / c
+    return (b0, 2.0 * b0, b0, 2.0 * (ohm * ohm - 1.0) / c, (1.0 - c2 + ohm * ohm) / c)
+
+
 #: the rate loop's rate: from the control rate to this (Hz)
 RATE_LOOP_MAX_HZ = 20000.0
 
@@ -96,6 +109,17 @@ class RigidModel:
         return {"plant": "rigid", "inertia": list(self.inertia), "preset": self.preset,
                 "torque_limit": list(self.torque_limit), "rate_loop_hz": self.rate_loop_hz,
                 "substeps": self.substeps, "rate_params": dict(self.rate_params)}
+
+
+def plant_text(summary: dict[str, Any]) -> str | None:
+    """A result table's ``plant`` row from a summary's ``plant`` section (:meth:`RigidModel.summary`);
+    None for the kinematic plant (no row)."""
+    if summary.get("plant") != "rigid":
+        return None
+    J = summary["inertia"]
+    return (f"rigid, {summary['preset'] or 'custom'}: J diag {J[0]:.4g}, {J[4]:.4g}, {J[8]:.4g} "
+            f"kg m^2, torque limit {', '.join(f'{t:g}' for t in summary['torque_limit'])} N m, "
+            f"rate loop {summary['rate_loop_hz']:g} Hz")
 
 
 def _number(v: object) -> float | None:
@@ -242,5 +266,21 @@ def check_plant(plant: object, inertia: object, torque_limit: object, rate_loop_
     return rigid_model(inertia, torque_limit, rate_loop_hz, rate_params, dt, names=nm)
 
 
-#: the fields of a fleet spec (and of a scenario's ``plant``) that say what the plant is
-PLANT_FIELDS = ("plant", "inertia", "torque_limit", "rate_loop_hz", "rate_params")
+#: the fields of a fleet spec (and of a scenario's ``plant``) that say what the plant is, and
+#: their defaults (the kinematic plant)
+PLANT_DEFAULTS: dict[str, Any] = {"plant": "kinematic", "inertia": "quadrotor", "torque_limit": None,
+                                  "rate_loop_hz": 0.0, "rate_params": {}}
+PLANT_FIELDS = tuple(PLANT_DEFAULTS)
+
+
+def plant_of(fields: dict[str, Any], dt: float, *, names: dict[str, str] | None = None
+             ) -> RigidModel | None:
+    """:func:`check_plant` of some of the plant's fields (:data:`PLANT_FIELDS`; the others at
+    their defaults), e.g. a scenario's ``plant``; an unknown field is refused by name."""
+    nm = names or {}
+    for k in fields:
+        if k not in PLANT_DEFAULTS:
+            raise ConfigError(nm.get(k, k), fields[k], "one of " + ", ".join(PLANT_FIELDS))
+    d = {**PLANT_DEFAULTS, **fields}
+    return check_plant(d["plant"], d["inertia"], d["torque_limit"], d["rate_loop_hz"],
+                       d["rate_params"], dt, names=nm)

@@ -18,8 +18,7 @@ discretisation, and states what the paper predicts (``expect``):
 ``random``          A seeded random connected graph, one linear agent, initial angles up to 0.9 pi.
 ``paper-global-rigid`` ``paper-global`` on the rigid plant (``plant``): each agent a quadrotor
                     (PX4 SITL's iris inertia and torque) whose PX4-style rate loop tracks the
-                    commanded rates (docs/plant.md). The vectorised simulator models the
-                    kinematic plant only: this one runs as a fleet (``fta-hil fleet``).
+                    commanded rates (docs/plant.md); the simulator runs it on numpy.
 """
 
 from __future__ import annotations

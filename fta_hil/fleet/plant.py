@@ -16,6 +16,7 @@ import math
 from bridge.mavlink import px4_params as px4
 from bridge.mavlink.px4_params import RateParams
 from fta_hil.core import so3
+from fta_hil.core.rigid import lowpass2p
 from fta_hil.errors import ConfigError
 
 __all__ = ["Plant", "RigidPlant", "advance", "euler_rates", "rigid_substep"]
@@ -219,16 +220,7 @@ class RigidPlant(Plant):
         """PX4's ``math::LowPassFilter2p`` (second-order Butterworth) at IMU_DGYRO_CUTOFF for
         the sample rate ``1 / ds``; off (pass-through) when the cutoff is 0 or not below the
         Nyquist rate, as PX4's."""
-        fs = 1.0 / ds
-        fc = self.params.values[px4.DGYRO_CUTOFF]
-        if fc <= 0.0 or fc >= 0.5 * fs:
-            self._lp = (1.0, 0.0, 0.0, 0.0, 0.0)
-        else:
-            ohm = math.tan(math.pi * fc / fs)
-            c2 = 2.0 * math.cos(math.pi / 4.0) * ohm
-            c = 1.0 + c2 + ohm * ohm
-            b0 = ohm * ohm / c
-            self._lp = (b0, 2.0 * b0, b0, 2.0 * (ohm * ohm - 1.0) / c, (1.0 - c2 + ohm * ohm) / c)
+        self._lp = lowpass2p(self.params.values[px4.DGYRO_CUTOFF], 1.0 / ds)
         self._ds = ds
 
     def step(self, h: float, omega: tuple[float, float, float]) -> None:

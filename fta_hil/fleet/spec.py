@@ -488,4 +488,15 @@ def spec_from_scenario(sc: Any, *, duration: float | None = None, dt: float | No
                      external_timeout=external_timeout, controller=controller,
                      micropython_heap=micropython_heap, link=link, devices=dict(devices or {}),
                      baud=baud, graph_kind=str(getattr(g, "kind", "edges")),
-                     **{**dict(getattr(sc, "plant", {})), **dict(plant or {})})
+                     **_plant_fields({**dict(getattr(sc, "plant", {})), **dict(plant or {})}))
+
+
+def _plant_fields(fields: dict[str, Any]) -> dict[str, Any]:
+    """The plant's fields of a spec (:data:`fta_hil.core.rigid.PLANT_FIELDS`); another name is
+    refused by name (not a TypeError from the constructor)."""
+    from fta_hil.core.rigid import PLANT_FIELDS
+
+    for k in fields:
+        if k not in PLANT_FIELDS:
+            raise ConfigError(f"plant field {k!r}", fields[k], ", ".join(PLANT_FIELDS))
+    return fields

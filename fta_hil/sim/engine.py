@@ -6,7 +6,8 @@ Every agent's attitude is one row of an ``(n, 4)`` quaternion array. One step of
 2. ``omega = protocol(x)`` (neighbour sums over the graph, then ``f_i`` or ``sign_c``),
 3. the plant holds ``omega`` over the step (zero-order hold, as a fixed-rate controller applies
    it) and is advanced exactly on SO(3): ``R <- R exp(dt hat(omega))``, i.e.
-   ``q <- q * exp_q(dt omega)``.
+   ``q <- q * exp_q(dt omega)``; or, on the rigid plant (``SimConfig.plant``), rate loops track
+   ``omega`` through Euler's equations (:mod:`fta_hil.sim.rigid`, docs/plant.md).
 
 ``integrator="xdot"`` instead integrates the paper's ``dx/dt = L_x omega`` (RK4, same held
 ``omega``); both are the same flow, and their agreement is tested.
@@ -31,7 +32,9 @@ from fta_hil.core import so3
 from fta_hil.core.graphs import Graph
 from fta_hil.core.metrics import convergence_time, lyapunov_v, max_pairwise_disagreement
 from fta_hil.core.protocols import Protocol, RateLaw
+from fta_hil.core.rigid import RigidModel
 from fta_hil.errors import AttitudeDomainError, ConfigError
+from fta_hil.sim.rigid import RigidFleet
 
 __all__ = ["SimConfig", "SimResult", "default_tolerance", "simulate"]
 
@@ -52,6 +55,8 @@ class SimConfig:
     most 20 000 samples). ``record_states``: keep per-agent ``x`` and ``omega`` at each sample.
     ``engine``: ``"numpy"`` or ``"numba"`` (fused kernels; identical law, see ``kernels``).
     ``settle``: stop early once the disagreement has stayed within ``tol`` for this long (s).
+    ``plant``: the rigid plant (docs/plant.md; engine numpy, integrator so3), None: the
+    paper's kinematic plant.
     """
 
     dt: float = 1e-3
@@ -62,6 +67,7 @@ class SimConfig:
     record_states: bool = True
     engine: Literal["numpy", "numba"] = "numpy"
     settle: float | None = None
+    plant: RigidModel | None = None
 
     def __post_init__(self) -> None:
         for name in ("dt", "duration"):
@@ -80,6 +86,12 @@ class SimConfig:
             raise ConfigError("settle", self.settle, "a finite number of seconds > 0")
         if self.engine not in ("numpy", "numba"):
             raise ConfigError("engine", self.engine, "numpy | numba")
+        if self.plant is not None:
+            if self.engine != "numpy":
+                raise ConfigError("engine", self.engine, "numpy with the rigid plant (the numba "
+                                  "kernels fuse the kinematic plant)")
+            if self.integrator != "so3":
+                raise ConfigError("integrator", self.integrator, "so3 with the rigid plant")
 
     @property
     def steps(self) -> int:
@@ -133,8 +145,11 @@ def default_tolerance(graph: Graph, protocol: Protocol, dt: float, d0: float) ->
 class NumpyEngine:
     """Reference engine: plain numpy, one step at a time."""
 
-    def __init__(self, graph: Graph, protocol: Protocol, q0: Array, integrator: str) -> None:
+    def __init__(self, graph: Graph, protocol: Protocol, q0: Array, integrator: str,
+                 plant: RigidModel | None = None) -> None:
         self.graph = graph
+        #: the rigid plants (None: the kinematic plant, the exact zero-order hold)
+        self.rigid = RigidFleet(graph.n, plant) if plant is not None else None
         self.protocol = protocol
         self.q = q0.copy()
         self.integrator = integrator
@@ -166,7 +181,11 @@ class NumpyEngine:
         """Advance ``nsteps`` steps; return ``(step, agent)`` of a ball exit, else ``None``."""
         for k in range(nsteps):
             if self.integrator == "so3":
-                qn = _plant_step(self.q, self.omega, h)
+                rigid = self.rigid
+                if rigid is None:
+                    qn = _plant_step(self.q, self.omega, h)
+                else:
+                    qn, state = rigid.step(self.q, self.omega, h)
                 bad = qn[:, 0] <= 0.0
                 if np.count_nonzero(bad):  # np.any(bad), at a fraction of its call overhead
                     return k, int(np.argmax(bad))
@@ -180,6 +199,8 @@ class NumpyEngine:
                 self.q = self._qp_of = qn
                 self.x = xn
                 self._qp = qp
+                if rigid is not None:
+                    rigid.commit(state)
             else:
                 xn = _rk4_xdot(self.x, self.omega, h)
                 nrm = np.linalg.norm(xn, axis=1)
@@ -230,7 +251,7 @@ def _make_engine(graph: Graph, protocol: Protocol, q0: Array, cfg: SimConfig) ->
 
         eng: NumpyEngine = NumbaEngine(graph, protocol, q0)  # type: ignore[assignment]
     else:
-        eng = NumpyEngine(graph, protocol, q0, cfg.integrator)
+        eng = NumpyEngine(graph, protocol, q0, cfg.integrator, cfg.plant)
     if hasattr(eng, "start"):
         eng.start(cfg.dt)
     return eng

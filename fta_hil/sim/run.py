@@ -4,16 +4,16 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from fta_hil.core.metrics import fit_decay_rate
+from fta_hil.core.rigid import plant_of, plant_text
 from fta_hil.core.scenarios import Scenario
 from fta_hil.core.theory import Verdict, assess
-from fta_hil.errors import ConfigError
 from fta_hil.sim.engine import Progress, SimConfig, SimResult, simulate
 
 __all__ = ["RunOutcome", "run_scenario", "write_outputs"]
@@ -30,12 +30,11 @@ class RunOutcome:
 
 def run_scenario(sc: Scenario, cfg: SimConfig, *, progress: Progress | None = None) -> RunOutcome:
     """Check the paper's conditions, then simulate; everything is validated before work starts.
-    The simulator models the paper's kinematic plant: a scenario on another plant is refused."""
-    kind = sc.plant.get("plant", "kinematic")
-    if kind != "kinematic":
-        raise ConfigError("plant", kind, "kinematic (the vectorised simulator's plant)",
-                          f"scenario {sc.name} runs on the {kind} plant: run it with "
-                          f"`fta-hil fleet --scenario {sc.name}` (docs/plant.md)")
+    A scenario on the rigid plant (``Scenario.plant``) runs on it (engine numpy)."""
+    if sc.plant and cfg.plant is None:  # the scenario's plant, resolved for the run's period
+        model = plant_of(sc.plant, cfg.dt)
+        if model is not None:
+            cfg = replace(cfg, plant=model)
     verdict = assess(sc.graph, sc.protocol, sc.x0)
     result = simulate(sc.graph, sc.protocol, sc.x0, cfg, progress=progress)
     T = result.convergence_time
@@ -59,6 +58,8 @@ def run_scenario(sc: Scenario, cfg: SimConfig, *, progress: Progress | None = No
         "duration": cfg.duration,
         "integrator": cfg.integrator,
         "engine": cfg.engine,
+        # the plant: kinematic (the paper's), or rigid with its inertia, torque and rate loop
+        "plant": {"plant": "kinematic"} if cfg.plant is None else cfg.plant.summary(),
         "steps": result.steps,
         "x0": sc.x0.tolist(),
         "theory": verdict.as_dict(),
@@ -127,6 +128,10 @@ def format_table(run: RunOutcome) -> str:
         ("final disagreement", f"{s['final_disagreement']:.3e} rad"),
         ("consensus point", "[" + ", ".join(f"{c:+.4f}" for c in s["consensus_point"]) + "] rad"),
     ]
+    pl = plant_text(s["plant"])
+    if pl is not None:
+        rows[4] = ("theorem", f"{v.summary} (the paper's, for the kinematic plant)")
+        rows.insert(4, ("plant", pl))
     if s["decay_rate_fit"] is not None and s["expect"] == "asymptotic":
         rows.append(("fitted decay rate", f"{s['decay_rate_fit']:.4f} 1/s"))
     if s["left_ball"] is not None:

@@ -1,6 +1,6 @@
 """Fleets on the rigid plant (docs/plant.md): lockstep equals the in-process reference bit for
 bit over loopback and Zenoh, with a ground station's MC_ROLLRATE_P change mid-run; the named
-scenario ``paper-global-rigid`` converges, and the vectorised simulator refuses it."""
+scenario ``paper-global-rigid`` converges."""
 
 from __future__ import annotations
 
@@ -15,11 +15,8 @@ from fta_hil.core.metrics import max_pairwise_disagreement
 from fta_hil.core.protocols import Discretisation
 from fta_hil.core.scenarios import build_scenario
 from fta_hil.core.theory import assess
-from fta_hil.errors import ConfigError
 from fta_hil.fleet.launch import reference_for, run_fleet
 from fta_hil.fleet.spec import FleetSpec, PortPlan, spec_from_scenario
-from fta_hil.sim.engine import SimConfig
-from fta_hil.sim.run import run_scenario
 from tests.fta_hil.fleet.test_param_changes import _Client, run_with_client
 
 
@@ -86,7 +83,7 @@ def test_a_ground_stations_rate_gain_change_mid_run_is_in_the_reference_too(
     assert not np.array_equal(reference_for(spec), res.q)
 
 
-def test_paper_global_rigid_converges_and_the_simulator_refuses_it() -> None:
+def test_paper_global_rigid_converges() -> None:
     """The paper's Example 2 on rigid quadrotors (iris inertia and torque, PX4's default rate
     gains, 400 Hz rate loop) at the fleet's 100 Hz: the disagreement falls within the fleet's
     tolerance (20 g dt = 0.2 rad) in 1.94 s, inside Theorem 1's bound for the kinematic plant,
@@ -105,6 +102,3 @@ def test_paper_global_rigid_converges_and_the_simulator_refuses_it() -> None:
     bound = assess(sc.graph, sc.protocol, sc.x0).bound
     assert bound is not None and 1.5 < T <= bound, (T, bound)
     assert float(np.max(d[-100:])) < 0.015 and float(d[-1]) < 0.005, (d[-100:].max(), d[-1])
-    with pytest.raises(ConfigError, match=r"plant = 'rigid'.*fta-hil fleet --scenario "
-                                          r"paper-global-rigid"):
-        run_scenario(sc, SimConfig(dt=0.01, duration=1.0))
