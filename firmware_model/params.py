@@ -72,32 +72,21 @@ PARAMS: tuple[tuple[str, str, int | float, int | float, int | float, str, str], 
 NAME, TYPE, DEFAULT, MIN, MAX, UNIT, DESCRIPTION = 0, 1, 2, 3, 4, 5, 6
 
 
-def param_index(name: str) -> int:
-    """Row of ``name`` in :data:`PARAMS`; ``-1`` when unknown."""
-    return index_in(PARAMS, name)
-
-
-def index_in(rows: "tuple[tuple[str, str, int | float, int | float, int | float, str, str], ...]",
-             name: str) -> int:
-    """Row of ``name`` in a table of rows shaped as :data:`PARAMS`; ``-1`` when unknown."""
+def param_index(name: str, rows: "tuple[tuple[str, str, int | float, int | float, int | float, str, str], ...]" = PARAMS) -> int:  # noqa: E501
+    """Row of ``name`` in :data:`PARAMS` (or another table of its shape, ``rows``: the
+    vehicle's own, :mod:`bridge.mavlink.px4_params`); ``-1`` when unknown."""
     for k in range(len(rows)):
         if rows[k][NAME] == name:
             return k
     return -1
 
 
-def check_value(name: str, value: object) -> float:
-    """Validate ``value`` for parameter ``name``; return it as a float (integers exactly).
+def check_value(name: str, value: object, rows: "tuple[tuple[str, str, int | float, int | float, int | float, str, str], ...]" = PARAMS) -> float:  # noqa: E501
+    """Validate ``value`` for parameter ``name`` (of ``rows``, default :data:`PARAMS`); return it
+    as a float (integers exactly).
 
     Raises ``KeyError`` for an unknown name and ``ValueError`` naming value and range."""
-    return check_in(PARAMS, name, value)
-
-
-def check_in(rows: "tuple[tuple[str, str, int | float, int | float, int | float, str, str], ...]",
-             name: str, value: object) -> float:
-    """:func:`check_value` against another table of rows shaped as :data:`PARAMS` (the
-    vehicle's own parameters, :mod:`bridge.mavlink.px4_params`)."""
-    k = index_in(rows, name)
+    k = param_index(name, rows)
     if k < 0:
         raise KeyError("unknown parameter " + repr(name) + "; known: " + ", ".join(p[0] for p in rows))
     row = rows[k]

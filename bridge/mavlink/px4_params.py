@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import array
 
-from firmware_model.params import DEFAULT, check_in, index_in
+from firmware_model.params import DEFAULT, check_value, param_index
 
 __all__ = ["RATE_PARAMS", "RateParams", "rate_param_names"]
 
@@ -82,20 +82,20 @@ class RateParams:
 
     def index(self, name: str) -> int:
         """Row of ``name``; -1 when unknown."""
-        return index_in(RATE_PARAMS, name)
+        return param_index(name, RATE_PARAMS)
 
     def check(self, name: str, value: object) -> float:
-        return check_in(RATE_PARAMS, name, value)
+        return check_value(name, value, RATE_PARAMS)
 
     def set(self, name: str, value: object) -> float:
         """Validate and store; return the stored value. On error nothing changes."""
-        v = check_in(RATE_PARAMS, name, value)
-        self.values[index_in(RATE_PARAMS, name)] = v
+        v = check_value(name, value, RATE_PARAMS)
+        self.values[param_index(name, RATE_PARAMS)] = v
         self.version += 1
         return v
 
     def get(self, name: str) -> float:
-        k = index_in(RATE_PARAMS, name)
+        k = param_index(name, RATE_PARAMS)
         if k < 0:
             raise KeyError("unknown parameter " + repr(name))
         return self.values[k]
