@@ -255,7 +255,8 @@ class RigidPlant(Plant):
                 f = ei / _I_FACTOR_RATE
                 f = max(0.0, 1.0 - f * f)
                 ri = integ[a] + f * ki[a] * ei * ds
-                integ[a] = min(max(ri, -lim[a]), lim[a])
+                if math.isfinite(ri):  # as PX4: an invalid result is not propagated
+                    integ[a] = min(max(ri, -lim[a]), lim[a])
                 u[a] = ua
             tau = (u[0] * tl[0], u[1] * tl[1], u[2] * tl[2])
             q, wn = rigid_substep(q, w, tau, ds, self.J, self.Ji)

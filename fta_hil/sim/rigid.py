@@ -69,7 +69,8 @@ class RigidFleet:
             u = np.clip(u, -1.0, 1.0)
             f = ei / _I_FACTOR_RATE
             f = np.maximum(0.0, 1.0 - f * f)
-            integ = np.clip(integ + f * self.ki * ei * ds, -self.lim, self.lim)
+            ri = integ + f * self.ki * ei * ds
+            integ = np.where(np.isfinite(ri), np.clip(ri, -self.lim, self.lim), integ)
             tau = u * self.torque_limit
             k1 = self._euler(w, tau)
             k2 = self._euler(w + hs * k1, tau)
