@@ -72,22 +72,24 @@ PARAMS: tuple[tuple[str, str, int | float, int | float, int | float, str, str], 
 NAME, TYPE, DEFAULT, MIN, MAX, UNIT, DESCRIPTION = 0, 1, 2, 3, 4, 5, 6
 
 
-def param_index(name: str) -> int:
-    """Row of ``name`` in :data:`PARAMS`; ``-1`` when unknown."""
-    for k in range(len(PARAMS)):
-        if PARAMS[k][NAME] == name:
+def param_index(name: str, rows: "tuple[tuple[str, str, int | float, int | float, int | float, str, str], ...]" = PARAMS) -> int:  # noqa: E501
+    """Row of ``name`` in :data:`PARAMS` (or another table of its shape, ``rows``: the
+    vehicle's own, :mod:`bridge.mavlink.px4_params`); ``-1`` when unknown."""
+    for k in range(len(rows)):
+        if rows[k][NAME] == name:
             return k
     return -1
 
 
-def check_value(name: str, value: object) -> float:
-    """Validate ``value`` for parameter ``name``; return it as a float (integers exactly).
+def check_value(name: str, value: object, rows: "tuple[tuple[str, str, int | float, int | float, int | float, str, str], ...]" = PARAMS) -> float:  # noqa: E501
+    """Validate ``value`` for parameter ``name`` (of ``rows``, default :data:`PARAMS`); return it
+    as a float (integers exactly).
 
     Raises ``KeyError`` for an unknown name and ``ValueError`` naming value and range."""
-    k = param_index(name)
+    k = param_index(name, rows)
     if k < 0:
-        raise KeyError("unknown parameter " + repr(name) + "; known: " + ", ".join(p[0] for p in PARAMS))
-    row = PARAMS[k]
+        raise KeyError("unknown parameter " + repr(name) + "; known: " + ", ".join(p[0] for p in rows))
+    row = rows[k]
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise ValueError(name + " = " + repr(value) + " is not a number; allowed: " + _range_text(row))
     v = float(value)

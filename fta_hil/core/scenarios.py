@@ -22,6 +22,9 @@ discretisation, and states what the paper predicts (``expect``):
                     consensus in a band several times wider than without the model; a
                     measurement model needs the fleet or its reference (``fta-hil fleet``), the
                     vectorised simulator refuses it.
+``paper-global-rigid`` ``paper-global`` on the rigid plant (``plant``): each agent a quadrotor
+                    (PX4 SITL's iris inertia and torque) whose PX4-style rate loop tracks the
+                    commanded rates (docs/plant.md); the simulator runs it on numpy.
 """
 
 from __future__ import annotations
@@ -29,6 +32,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -55,6 +59,9 @@ class Scenario:
     expect: str  # "finite-time" | "asymptotic" | "sliding" | "finite-time-local" | "noisy-band"
     #: what the vehicles report instead of the truth (all zero: the truth; docs/sensors.md)
     sensor: SensorModel = field(default_factory=SensorModel)
+    #: the plant's fields of a fleet spec (``plant``, ``inertia``, ...: fta_hil.core.rigid);
+    #: empty: the paper's kinematic plant
+    plant: dict[str, Any] = field(default_factory=dict)
 
 
 def random_rotvecs(n: int, max_angle: float, rng: np.random.Generator) -> Array:
@@ -89,6 +96,16 @@ def _paper_global(dt: float, gain: float, seed: int) -> Scenario:
         Graph.line(3),
         Protocol.protocol1(3, lipschitz_agents=[0], gain=gain, lipschitz_gain=gain),
         _X3.copy(), dt, 8.0, "finite-time",
+    )
+
+
+def _paper_global_rigid(dt: float, gain: float, seed: int) -> Scenario:
+    sc = _paper_global(dt, gain, seed)
+    return Scenario(
+        "paper-global-rigid",
+        "Example 2 on rigid quadrotors: PX4-style rate loops track the commanded rates",
+        sc.graph, sc.protocol, sc.x0, dt, sc.duration, "finite-time",
+        plant={"plant": "rigid", "inertia": "quadrotor"},
     )
 
 
@@ -155,6 +172,7 @@ def _paper_global_noisy(dt: float, gain: float, seed: int) -> Scenario:
 SCENARIOS: dict[str, Callable[[float, float, int], Scenario]] = {
     "paper-sliding": _paper_sliding,
     "paper-global": _paper_global,
+    "paper-global-rigid": _paper_global_rigid,
     "paper-modified": _paper_modified,
     "protocol2-local": _protocol2_local,
     "random": _random,

@@ -21,6 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from bridge.mavlink.px4_params import RateParams
 from firmware_model import laws as fwl
 from firmware_model import params as fwp
 from firmware_model.controller import Controller
@@ -28,8 +29,10 @@ from firmware_model.so3lite import quat_to_rotvec, rotvec_to_quat
 from fta_hil.core import so3
 from fta_hil.core.graphs import Graph
 from fta_hil.core.protocols import Protocol
+from fta_hil.core.rigid import RigidModel
 from fta_hil.core.sensing import SensorModel
 from fta_hil.errors import ConfigError
+from fta_hil.fleet.plant import RigidPlant
 from fta_hil.fleet.sensor import Sensor, sensor_for
 from fta_hil.sim.engine import _plant_step
 
@@ -128,16 +131,22 @@ class ReferenceFleet:
     wire: WireModel = WireModel()
     #: the measurement model's sensors, one per agent (docs/sensors.md), or None: the truth
     sensors: list[Sensor] | None = None
-    omega: Array | None = None  # the rates held over the last tick (the sensors' gyro truth)
+    omega: Array | None = None  # the body rates over the last tick (the sensors' gyro truth)
+    #: the rigid plants (docs/plant.md), the same class a fleet's vehicles fly; None: the
+    #: kinematic plant, stepped for the whole fleet at once (``_plant_step``)
+    plants: list[RigidPlant] | None = None
 
     @classmethod
     def build(cls, graph: Graph, protocol: Protocol | None, x0: Array, *, dt: float,
               rate_div: int = 1, stores: Sequence[fwp.ParamStore] | None = None,
-              wire: WireModel | None = None, sensor: SensorModel | None = None
-              ) -> ReferenceFleet:
+              wire: WireModel | None = None, sensor: SensorModel | None = None,
+              rigid: RigidModel | None = None,
+              rate_stores: Sequence[RateParams] | None = None) -> ReferenceFleet:
         """Fleet whose controllers run every ``rate_div`` base ticks of ``dt / rate_div`` s,
-        configured from ``protocol`` or, when given, from explicit parameter ``stores``; its
-        controllers see what ``sensor`` reports (default: the truth)."""
+        configured from ``protocol`` or, when given, from explicit parameter ``stores``; on
+        ``rigid`` plants (their rate loops' parameters ``rate_stores``, default the model's),
+        else on the kinematic plant; its controllers see what ``sensor`` reports (default: the
+        truth)."""
         if stores is None:
             if protocol is None:
                 raise ConfigError("protocol", None, "a Protocol, or explicit parameter stores")
@@ -161,13 +170,22 @@ class ReferenceFleet:
             for k in range(A.indptr[i], A.indptr[i + 1]):
                 c.add_neighbour(int(A.indices[k]), float(A.data[k]))
             ctrls.append(c)
+        plants = None
+        if rigid is not None:
+            if rate_stores is not None and len(rate_stores) != graph.n:
+                raise ConfigError("rate_stores", len(rate_stores), f"{graph.n} (one per agent)")
+            plants = [RigidPlant((float(x[i][0]), float(x[i][1]), float(x[i][2])), rigid.inertia,
+                                 rigid.torque_limit, rigid.substeps,
+                                 rate_stores[i] if rate_stores is not None
+                                 else RateParams(rigid.rate_params)) for i in range(graph.n)]
         q = so3.quat_exp(x, libm=True)
         sensors = None
         if sensor is not None and sensor.active:  # the measurement model, primed at tick 0
             sensors = [sensor_for(sensor, i, (float(r[0]), float(r[1]), float(r[2]), float(r[3])))
                        for i, r in enumerate(q)]
         return cls(graph, ctrls, q, base_dt, wire=wire or WireModel(),
-                   sensors=[s for s in sensors if s is not None] if sensors else None)
+                   sensors=[s for s in sensors if s is not None] if sensors else None,
+                   plants=plants)
 
     def step(self) -> Array:
         """One lockstep base tick; returns the commands applied over it, ``(n, 3)`` rad/s."""
@@ -193,8 +211,14 @@ class ReferenceFleet:
         omega = np.array([list(c.step(k)) for c in ctrls])
         if wire.command_f32:
             omega = omega.astype(np.float32).astype(np.float64)
-        self.q = _plant_step(self.q, omega, self.base_dt)
-        self.omega = omega
+        if self.plants is None:
+            self.q = _plant_step(self.q, omega, self.base_dt)
+            self.omega = omega
+        else:
+            for i, p in enumerate(self.plants):
+                p.step(self.base_dt, (float(omega[i, 0]), float(omega[i, 1]), float(omega[i, 2])))
+            self.q = np.array([p.q for p in self.plants])
+            self.omega = np.array([p.body_rates() for p in self.plants])  # as a vehicle's sensor
         self.tick = k + 1
         return omega
 

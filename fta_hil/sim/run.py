@@ -4,13 +4,14 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from fta_hil.core.metrics import fit_decay_rate
+from fta_hil.core.rigid import plant_of, plant_text
 from fta_hil.core.scenarios import Scenario
 from fta_hil.core.theory import Verdict, assess
 from fta_hil.errors import ConfigError
@@ -32,11 +33,16 @@ class RunOutcome:
 def run_scenario(sc: Scenario, cfg: SimConfig, *, progress: Progress | None = None) -> RunOutcome:
     """Check the paper's conditions, then simulate; everything is validated before work starts.
     A scenario with a measurement model (``sc.sensor``) is refused: the vectorised simulator
-    flies the truth; ``fta-hil fleet`` (and its reference) model the sensors."""
+    flies the truth; ``fta-hil fleet`` (and its reference) model the sensors. A scenario on the
+    rigid plant (``Scenario.plant``) runs on it (engine numpy)."""
     if sc.sensor.active:
         raise ConfigError("scenario", sc.name, "a scenario without a measurement model",
                           f"its sensors ({sc.sensor.describe()}) are modelled by the fleet and "
                           f"its reference: fta-hil fleet --scenario {sc.name} (docs/sensors.md)")
+    if sc.plant and cfg.plant is None:  # the scenario's plant, resolved for the run's period
+        model = plant_of(sc.plant, cfg.dt)
+        if model is not None:
+            cfg = replace(cfg, plant=model)
     verdict = assess(sc.graph, sc.protocol, sc.x0)
     result = simulate(sc.graph, sc.protocol, sc.x0, cfg, progress=progress)
     T = result.convergence_time
@@ -60,6 +66,8 @@ def run_scenario(sc: Scenario, cfg: SimConfig, *, progress: Progress | None = No
         "duration": cfg.duration,
         "integrator": cfg.integrator,
         "engine": cfg.engine,
+        # the plant: kinematic (the paper's), or rigid with its inertia, torque and rate loop
+        "plant": {"plant": "kinematic"} if cfg.plant is None else cfg.plant.summary(),
         "steps": result.steps,
         "x0": sc.x0.tolist(),
         "theory": verdict.as_dict(),
@@ -145,6 +153,10 @@ def table_rows(s: dict[str, Any]) -> list[tuple[str, str]]:
         ("final disagreement", f"{s['final_disagreement']:.3e} rad"),
         ("consensus point", "[" + ", ".join(f"{c:+.4f}" for c in s["consensus_point"]) + "] rad"),
     ]
+    pl = plant_text(s["plant"])
+    if pl is not None:
+        rows[4] = ("theorem", f"{v.summary} (the paper's, for the kinematic plant)")
+        rows.insert(4, ("plant", pl))
     if s["decay_rate_fit"] is not None and s["expect"] == "asymptotic":
         rows.append(("fitted decay rate", f"{s['decay_rate_fit']:.4f} 1/s"))
     if s["left_ball"] is not None:
