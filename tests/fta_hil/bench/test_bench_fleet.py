@@ -44,6 +44,10 @@ def _fake_split(spec: Any, seconds: float) -> dict[str, float]:
     return {"miss_fraction": 0.0, "latency_p50_s": 3e-4, "latency_p99_s": 1e-3}
 
 
+#: one xdist worker runs the module, so its module fixture (a whole quick bench) runs once
+pytestmark = pytest.mark.xdist_group("bench-fleet")
+
+
 @pytest.fixture(scope="module")
 def quick() -> Quick:
     mp = pytest.MonkeyPatch()

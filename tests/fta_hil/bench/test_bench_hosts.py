@@ -17,6 +17,9 @@ import pytest
 
 from fta_hil.bench.hosts import _blocks, run_bench_hosts
 
+#: one xdist worker runs the module, so its module fixture (a whole quick bench) runs once
+pytestmark = pytest.mark.xdist_group("bench-hosts")
+
 
 @pytest.fixture(scope="module")
 def quick() -> tuple[dict[str, Any], list[str]]:
