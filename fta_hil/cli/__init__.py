@@ -12,7 +12,18 @@ import sys
 from collections.abc import Sequence
 from types import ModuleType
 
-from fta_hil.cli import agent, bench, check, fleet, gcs_bridge, join, params, router, simulate
+from fta_hil.cli import (
+    agent,
+    bench,
+    check,
+    fleet,
+    gcs_bridge,
+    join,
+    params,
+    router,
+    simulate,
+    view,
+)
 from fta_hil.cli.args import VersionAction, subparser
 from fta_hil.errors import FtaHilError
 
@@ -26,6 +37,7 @@ COMMANDS: dict[str, ModuleType] = {
     "router": router,
     "join": join,
     "gcs-bridge": gcs_bridge,
+    "view": view,
     "params": params,
     "check": check,
     "bench": bench,

@@ -20,9 +20,10 @@ from fta_hil.errors import ConfigError
 if TYPE_CHECKING:
     from fta_hil.core.scenarios import Scenario
     from fta_hil.fleet.spec import FleetSpec
+    from fta_hil.view.plan import ViewPlan
 
 __all__ = ["add_parser", "fleet_spec_from_file", "load_fleet_toml", "reparse", "result_rows",
-           "run", "signing_key_file", "spec_discretisation", "summary_rows"]
+           "run", "signing_key_file", "spec_discretisation", "summary_rows", "view_plan"]
 
 
 def _media() -> str:
@@ -142,6 +143,19 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
                    "logger for its ending: .asc (Vector ASC), .blf (Vector BLF), .log (candump); "
                    "read it with can.LogReader, decode it with bridge/mesh/fta_state.dbc")
     f.add_argument("--no-tlog", action="store_true", help="do not record a .tlog per vehicle")
+    f.add_argument("--live", action="store_true",
+                   help="live Foxglove view: an `fta-hil view` process reads the vehicles' "
+                   "ground-station streams (it takes --gcs-port) and serves them on "
+                   "ws://127.0.0.1:--live-port, recording the MCAP from what it received "
+                   "(docs/live.md)")
+    f.add_argument("--live-port", type=int_in("--live-port", 0, 65535), default=8765,
+                   help="--live: the Foxglove WebSocket port on 127.0.0.1 (default 8765; 0: any "
+                   "free one)")
+    f.add_argument("--view-rate", type=positive_float("--view-rate"), default=30.0,
+                   help="frames per simulated second of the view and of run.mcap (default 30)")
+    f.add_argument("--mcap", type=Path, metavar="FILE",
+                   help="where the run's MCAP goes (default OUT/run.mcap)")
+    f.add_argument("--no-mcap", action="store_true", help="do not write the run's MCAP")
     f.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     f.add_argument("--out", type=Path, default=Path("runs/fleet"),
                    help="output folder (default runs/fleet)")
@@ -153,7 +167,7 @@ _FLEET_KEYS = {
     "mode", "rate", "duration", "speed_factor", "idle", "workers", "discretisation", "gcs_port",
     "gcs_host", "port_offset", "no_tlog", "no_plots", "out", "zenoh_mode", "signing_key", "external",
     "external_timeout", "controller", "micropython_heap", "link", "device", "baud", "gcs",
-    "can_log",
+    "can_log", "live", "live_port", "view_rate", "mcap", "no_mcap",
 }
 
 
@@ -178,7 +192,7 @@ def load_fleet_toml(path: Path, parser: argparse.ArgumentParser | None = None) -
         key = k.replace("-", "_")
         if key not in _FLEET_KEYS:
             raise ConfigError(f"--spec key {k!r}", v, ", ".join(sorted(_FLEET_KEYS)))
-        if key in ("out", "signing_key", "can_log"):  # relative paths: to the working directory
+        if key in ("out", "signing_key", "can_log", "mcap"):  # relative paths: to the working directory
             v = Path(str(v))
         if key == "external" and isinstance(v, list):  # a list of indices: the option's A,B
             if not all(isinstance(t, int) and not isinstance(t, bool) for t in v):
@@ -238,6 +252,11 @@ def run(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
 
     spec, sc = fleet_spec_from_args(a)
     check_can_log(a.can_log, a.transport)
+    view = view_plan(a)
+    if a.write_spec is None:
+        from fta_hil.fleet.live import check_view
+
+        check_view(spec, view, a.out)
     if a.write_spec is not None:
         a.write_spec.parent.mkdir(parents=True, exist_ok=True)
         a.write_spec.write_text(spec.to_json())
@@ -256,7 +275,7 @@ def run(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     for line in notes(network_section(fleet_endpoints(spec))):
         print(line, file=sys.stderr if a.json else sys.stdout, flush=True)
     res = run_fleet(spec, a.out, workers=a.workers, zenoh_mode=a.zenoh_mode, on_links=show_links,
-                    can_log=a.can_log)
+                    can_log=a.can_log, view=view)
     s = res.summary
     if not a.no_plots:
         from fta_hil.plots import write_fleet_plots
@@ -268,8 +287,21 @@ def run(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         rows = summary_rows(s, spec, sc, a)
         w = max(len(k) for k, _ in rows)
         print("\n".join(f"{k:<{w}}  {v}" for k, v in rows))
-        print(f"wrote summary.json, trajectory.npz{'' if a.no_tlog else ', tlog/'} to {a.out}")
+        mcap = (s.get("view") or {}).get("mcap")
+        print(f"wrote summary.json, trajectory.npz{'' if a.no_tlog else ', tlog/'}"
+              f"{', ' + Path(mcap).name if mcap else ''} to {a.out}")
     return 0 if s["equal_to_reference"] or a.mode == "realtime" else 1
+
+
+def view_plan(a: argparse.Namespace) -> ViewPlan:
+    """The run's view from ``--live``, ``--live-port``, ``--view-rate``, ``--mcap`` and
+    ``--no-mcap``."""
+    from fta_hil.view.plan import ViewPlan
+
+    if a.no_mcap and a.mcap is not None:
+        raise ConfigError("--no-mcap", True, "without --mcap", f"--mcap {a.mcap} asks for one")
+    return ViewPlan(live=a.live, port=a.live_port, rate=a.view_rate, record=not a.no_mcap,
+                    mcap=a.mcap)
 
 
 def fleet_spec_from_args(a: argparse.Namespace) -> tuple[FleetSpec, Scenario]:
@@ -398,6 +430,9 @@ def result_rows(s: dict[str, Any], spec: FleetSpec, *, graph: str, workers: int,
         rej = sg["rejected_total"]
         rows.append(("signing", f"on; refused: {rej['unsigned_rejected']} unsigned, "
                                 f"{rej['bad_signature']} bad signature, {rej['replayed']} replayed"))
+    vw = s.get("view")
+    if vw:
+        rows.append(("view", view_text(vw)))
     cl = s.get("can_log")
     if cl:
         rows.append(("CAN log", f"{cl['frames']} frames ({cl['states']} states), {cl['format']}: "
@@ -457,6 +492,17 @@ def result_rows(s: dict[str, Any], spec: FleetSpec, *, graph: str, workers: int,
             rows.append((f"agent {kr['agent']}", txt))
     rows += param_rows(s)
     return rows
+
+
+def view_text(v: dict[str, Any]) -> str:
+    """The table's row for the run's view (summary ``view``): what recorded the MCAP, frames."""
+    where = v.get("mcap") or "no MCAP"
+    if not v.get("live"):
+        return f"{v['frames']} frames at {v['rate_hz']:g} Hz from the trajectory: {where}"
+    if v.get("error"):
+        return f"live view FAILED ({v['error'].splitlines()[0]}); the run is unaffected"
+    return (f"live at {v['url'] or 'no server'}: {v.get('frames', 0)} frames from "
+            f"{v.get('vehicles', 0)} vehicles, {v.get('cpu_s', 0.0):.2f} s CPU: {where}")
 
 
 def theorem_text(s: dict[str, Any]) -> str:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import numpy as np
 from numpy.typing import NDArray
@@ -11,6 +12,7 @@ from fta_hil.core.graphs import Graph
 
 __all__ = [
     "convergence_time",
+    "disagreement_band",
     "fit_decay_rate",
     "lyapunov_v",
     "max_pairwise_disagreement",
@@ -48,6 +50,13 @@ def max_pairwise_disagreement(x: Array) -> float:
         best = max(best, math.sqrt(float(np.maximum.reduce(np.einsum("ijk,ijk->ij", d, d),
                                                             axis=None))))
     return best
+
+
+def disagreement_band(dt: float, gains: Sequence[float]) -> float:
+    """The band (rad) a fleet's disagreement must settle in to count as converged: ``20 h g``
+    for period ``dt`` = h (s) and the largest gain g (rad/s), the sign law's chattering at a fixed
+    rate with room to spare (its convergence tolerance)."""
+    return 20.0 * dt * max(gains)
 
 
 def lyapunov_v(graph: Graph, x: Array) -> float:

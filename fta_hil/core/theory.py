@@ -81,6 +81,14 @@ class Verdict:
             return "Lemma 1/2 only: asymptotic consensus, finite time not guaranteed"
         return "no guarantee: sliding consensus may leave the pi-ball (Example 1)"
 
+    @property
+    def guaranteed_rate(self) -> float | None:
+        """Slope (rad/s) of the line ``V(0) - rate t`` that Theorem 1 keeps ``V`` under
+        (``kappa g c1 sqrt(lambda_2)``, its bound ``V(0) / rate``); None without Theorem 1."""
+        if self.bound is None or not self.c1 or not self.kappa or not self.gain:
+            return None
+        return self.kappa * self.gain * self.c1 * math.sqrt(self.lambda2)
+
     def as_dict(self) -> dict[str, object]:
         d = asdict(self)
         d["summary"] = self.summary

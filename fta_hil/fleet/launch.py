@@ -34,14 +34,21 @@ import numpy as np
 from numpy.typing import NDArray
 
 from fta_hil.core import so3
-from fta_hil.core.metrics import convergence_time, lyapunov_v, max_pairwise_disagreement
+from fta_hil.core.metrics import (
+    convergence_time,
+    disagreement_band,
+    lyapunov_v,
+    max_pairwise_disagreement,
+)
 from fta_hil.errors import ConfigError, FleetError
 from fta_hil.fleet.controllers import MicroPythonControllers, controllers_summary
 from fta_hil.fleet.fault_plan import Faults, Kill, remaining_components
 from fta_hil.fleet.links import ExternalLinks
+from fta_hil.fleet.live import LiveView, check_view, write_run_mcap
 from fta_hil.fleet.network import fleet_endpoints, network_section
 from fta_hil.fleet.plant import Plant
 from fta_hil.fleet.spec import FleetSpec
+from fta_hil.view.plan import DEFAULT_VIEW, ViewPlan
 
 if TYPE_CHECKING:
     from fta_hil.core.theory import Verdict
@@ -301,8 +308,11 @@ class _Launch:
                  faults: Faults, mesh_args: list[list[str]], router_port: int | None,
                  limit: float, links: ExternalLinks | None = None,
                  on_links: Callable[[list[dict[str, Any]]], None] | None = None,
-                 can_log: Path | None = None) -> None:
+                 can_log: Path | None = None, view: ViewPlan | None = None) -> None:
         self.spec, self.out, self.spec_path, self.blocks = spec, out, spec_path, blocks
+        self.view = view if view is not None else ViewPlan(record=False)
+        #: the live view's process (``view.live``; else it starts nothing)
+        self.live = LiveView(spec, self.view, out, spec_path)
         self.can_log = can_log
         self.links = links if links is not None else ExternalLinks(spec, out)
         self.on_links = on_links
@@ -318,7 +328,11 @@ class _Launch:
         self.mpy: MicroPythonControllers | None = None
 
     def run(self, on_start: Callable[[Sequence[int]], None] | None) -> None:
-        with self.interrupts, self._router(), self.links:  # the lines before the workers
+        # the lines and the live view before the workers; the view stops after them
+        with self.interrupts, self._router(), self.links, self.live:
+            if self.live.url is not None:
+                print(f"live view: {self.live.url} (Foxglove WebSocket; docs/live.md)",
+                      file=sys.stderr, flush=True)
             if self.spec.gcs == "zenoh" and self.router_port is not None:
                 print(f"ground station: fta-hil gcs-bridge --router tcp/127.0.0.1:"
                       f"{self.router_port} --fleet {self.spec.fleet}", file=sys.stderr, flush=True)
@@ -455,7 +469,7 @@ def run_fleet(spec: FleetSpec, out: Path, *, workers: int = 1, timeout: float | 
               on_start: Callable[[Sequence[int]], None] | None = None,
               on_links: Callable[[list[dict[str, Any]]], None] | None = None,
               line_garbage: tuple[float, float] = (0.0, 0.0), line_seed: int = 0,
-              can_log: Path | str | None = None) -> FleetResult:
+              can_log: Path | str | None = None, view: ViewPlan = DEFAULT_VIEW) -> FleetResult:
     """Run the fleet; raise :class:`FleetError` (after stopping everything) if a worker fails.
 
     Zenoh: ``zenoh_mode="peer"`` (each worker listens on its own port and connects to the
@@ -479,16 +493,23 @@ def run_fleet(spec: FleetSpec, out: Path, *, workers: int = 1, timeout: float | 
 
     ``can_log`` (transport ``can``): the worker records every frame of its CAN channel to this
     file with python-can's logger for its ending (``.asc``, ``.blf``, candump ``.log``;
-    :func:`check_can_log`); the summary's ``can_log`` says where and how many frames."""
+    :func:`check_can_log`); the summary's ``can_log`` says where and how many frames.
+
+    ``view`` (:class:`fta_hil.view.plan.ViewPlan`): by default the run's MCAP
+    (``OUT/run.mcap``, docs/live.md) is written after the run from its trajectory; with
+    ``live`` an ``fta-hil view`` process reads the vehicles' ground-station streams during the
+    run, serves them to Foxglove and records the MCAP (:mod:`fta_hil.fleet.live`); the
+    summary's ``view`` says what was written."""
     faults = _checked_faults(spec, workers, zenoh_mode)
     log_path = check_can_log(can_log, spec.transport)
+    check_view(spec, view, out)
     blocks = plan_workers(spec, workers)
     spec_path = _prepare_out(spec, out)
     mesh_args, router_port = _mesh_args(spec, blocks, zenoh_mode)
     limit = timeout if timeout is not None else 120.0 + spec.steps * spec.n * 2e-3
     links = ExternalLinks(spec, out, line_garbage=line_garbage, line_seed=line_seed)
     launch = _Launch(spec, out, spec_path, blocks, faults, mesh_args, router_port, limit, links,
-                     on_links, log_path)
+                     on_links, log_path, view)
     t0 = time.perf_counter()
     try:
         launch.run(on_start)
@@ -664,6 +685,8 @@ def _results(launch: _Launch, wall: float, workers: int, compare: bool) -> Fleet
         summary["faults"] = _fault_report(spec, faults, launch.kills_done, stats, launch.fleet_t0)
     if launch.can_log is not None:
         summary["can_log"] = _can_log_summary(launch)
+    summary["view"] = (launch.live.summary() if launch.view.live
+                       else write_run_mcap(spec, launch.view, out, q, omega))
     write_run_files(out, spec, q, omega, summary, latency, jitter, ext_latency)
     return FleetResult(spec, q, omega, wall, eq, diff, summary, latency, jitter, ext_latency)
 
@@ -862,8 +885,7 @@ def fleet_summary(spec: FleetSpec, q: Array, wall: float, stats: list[dict[str, 
     V = np.array([lyapunov_v(g, xk) for xk in x])
     theorem = theorem_over_run(spec, changes)
     final, bound = theorem["final"], theorem["run_bound"]
-    gmax = max(p["FTA_GAIN"] for p in spec.params)
-    tol = 20.0 * spec.dt * gmax
+    tol = disagreement_band(spec.dt, [p["FTA_GAIN"] for p in spec.params])
     T = convergence_time(t, dis, tol)
     agent_ticks = spec.n * spec.steps
     timing = [st["timing"] for st in stats if "timing" in st]

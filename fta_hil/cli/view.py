@@ -1,0 +1,126 @@
+"""`fta-hil view`: a live Foxglove view of a fleet, read as a ground station reads it."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+from pathlib import Path
+from types import FrameType
+
+from fta_hil.cli.args import int_in, positive_float
+from fta_hil.errors import ConfigError
+from fta_hil.view.plan import DEFAULT_PORT, DEFAULT_RATE_HZ, check_rate
+
+__all__ = ["add_parser", "run"]
+
+
+def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    """The command's options."""
+    v = sub.add_parser(
+        "view", help="live Foxglove view of a fleet (its ground-station port), with an MCAP",
+        description="Bind a fleet's ground-station port(s) on 127.0.0.1 as a ground station does, "
+        "ask every vehicle heard for ATTITUDE_QUATERNION and ATTITUDE_TARGET at --rate, and serve "
+        "what arrives on a Foxglove WebSocket at ws://127.0.0.1:--port (frames world -> agent_i, "
+        "the scene, disagreement, V, rate commands, the theorem's verdict; docs/live.md). Works "
+        "for a fleet it did not start; `fta-hil fleet --live` starts one itself. Runs until "
+        "Ctrl-C or --duration.")
+    v.add_argument("--spec", type=Path, help="the fleet: its TOML spec, the JSON of fleet "
+                   "--write-spec, or a run folder (spec.json); gives the graph (edges, V) and the "
+                   "verdict. Without it: frames only, of --agents vehicles")
+    v.add_argument("--agents", type=int_in("--agents", 1, 254 * 16),
+                   help="without --spec: how many vehicles to show (agent i = system i+1 of "
+                   "network i // 254)")
+    v.add_argument("--gcs-port", type=int_in("--gcs-port", 1024, 65535),
+                   help="the fleet's ground-station port (and the next ones for fleets of more "
+                   "than 254 vehicles); default the spec's, else 14550")
+    v.add_argument("--port", type=int_in("--port", 0, 65535), default=DEFAULT_PORT,
+                   help=f"Foxglove WebSocket port on 127.0.0.1 (default {DEFAULT_PORT}; 0: any "
+                   "free one)")
+    v.add_argument("--no-server", action="store_true", help="no WebSocket server (record only)")
+    v.add_argument("--rate", type=positive_float("--rate"), default=DEFAULT_RATE_HZ,
+                   help=f"frames per simulated second, and the stream rate asked of the "
+                   f"vehicles (default {DEFAULT_RATE_HZ:g} Hz)")
+    v.add_argument("--mcap", type=Path, help="also record what arrives to this MCAP file")
+    v.add_argument("--duration", type=positive_float("--duration"),
+                   help="stop after this many wall seconds (default: at Ctrl-C)")
+    v.add_argument("--ready-file", type=Path, help=argparse.SUPPRESS)
+    v.add_argument("--stats", type=Path, help="write the view's figures (JSON) here at the end")
+    v.add_argument("--die-with-parent", type=int, metavar="PID", help=argparse.SUPPRESS)
+
+
+class _Stop:
+    """SIGTERM or SIGINT: finish the recording and exit (the launcher stops a view by SIGTERM)."""
+
+    def __init__(self) -> None:
+        self.flag = False
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            signal.signal(sig, self._on)
+
+    def _on(self, signum: int, frame: FrameType | None) -> None:
+        self.flag = True
+
+    def __call__(self) -> bool:
+        return self.flag
+
+
+def run(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    from fta_hil.fleet.spec import SYSIDS_PER_NETWORK, PortPlan, networks_for
+    from fta_hil.view.channels import ViewModel
+
+    stop = _Stop()
+    if a.die_with_parent is not None:
+        from fta_hil.fleet.process import _die_with_parent
+
+        _die_with_parent(a.die_with_parent)
+    rate = check_rate(a.rate, "--rate")
+    if a.spec is not None:
+        from fta_hil.cli.fleet import fleet_spec_from_file
+        from fta_hil.fleet.live import view_model
+
+        spec = fleet_spec_from_file(a.spec)
+        n = spec.n
+        model = view_model(spec)
+        gcs = a.gcs_port if a.gcs_port is not None else spec.ports.gcs_port
+    elif a.agents is not None:
+        n = a.agents
+        model = ViewModel.frames_only(n, 0.0)
+        gcs = a.gcs_port if a.gcs_port is not None else PortPlan().gcs_port
+    else:
+        raise ConfigError("--spec/--agents", None, "a fleet spec (--spec) or its size (--agents)")
+    ports = PortPlan(gcs_port=gcs).gcs_ports(n)
+    if ports[-1] > 65535:
+        raise ConfigError("--gcs-port", gcs, f"1024 .. {65535 - networks_for(n) + 1} for {n} "
+                          "vehicles (one port per 254)")
+
+    def agent_of(network: int, sysid: int) -> int | None:
+        return network * SYSIDS_PER_NETWORK + sysid - 1 if 1 <= sysid <= SYSIDS_PER_NETWORK else None
+
+    from fta_hil.view.live import MavlinkSource, run_live
+    from fta_hil.view.sink import ViewSink
+
+    with MavlinkSource(ports, n, rate=rate, agent_of=agent_of) as source, \
+            ViewSink(model, mcap=a.mcap, port=None if a.no_server else a.port,
+                     fields=("--mcap", "--port")) as sink:
+        where = ", ".join(f"udp 127.0.0.1:{p}" for p in ports)
+        print(f"listening for {n} vehicles on {where} (the ground-station port: a ground "
+              "station cannot bind it too)", flush=True)
+        if sink.url is not None:
+            print(f"Foxglove: open a connection (Foxglove WebSocket) to {sink.url}; layout: "
+                  "docs/foxglove-layout.json", flush=True)
+        if a.mcap is not None:
+            print(f"recording to {a.mcap}", flush=True)
+        if a.ready_file is not None:
+            tmp = a.ready_file.with_suffix(".tmp")
+            tmp.write_text(json.dumps({"url": sink.url}))
+            tmp.replace(a.ready_file)
+        figs = run_live(source, sink, stop=stop, duration=a.duration)
+        figs["url"] = sink.url
+        figs["mcap"] = None if a.mcap is None else str(a.mcap)
+    if a.stats is not None:
+        a.stats.write_text(json.dumps(figs, indent=2) + "\n")
+    print(f"view: {figs['frames']} frames from {figs['vehicles']} vehicles, "
+          f"{figs['datagrams']} datagrams, {figs['cpu_s']:.2f} s CPU in {figs['wall_s']:.2f} s",
+          file=sys.stderr if a.ready_file is not None else sys.stdout, flush=True)
+    return 0

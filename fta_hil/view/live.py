@@ -1,0 +1,268 @@
+"""The live view: a fleet read the way a ground station reads it, shown on Foxglove.
+
+:class:`MavlinkSource` binds the ground-station port(s) on 127.0.0.1 as QGroundControl does
+(one UDP port per MAVLink network of the fleet), hears every vehicle that streams to it, and asks
+each one it hears (``MAV_CMD_SET_MESSAGE_INTERVAL``, as QGroundControl and MAVSDK do, retried
+until acknowledged) for ATTITUDE_QUATERNION and ATTITUDE_TARGET at the view's rate, and to stop
+ATTITUDE (the view does not use it: the fleet's workers then send less). Datagrams are decoded by
+the project's hot-path codec (:class:`bridge.mavlink.codec.FastParser`: one struct unpack per
+message); nothing of the fleet waits for the view, so a view that lags, stops or loses its
+viewers changes nothing in the run.
+
+:func:`run_live` turns what the source heard into frames at the view's rate (simulated time,
+from the vehicles' ``time_boot_ms``) and logs them on a :class:`~fta_hil.view.sink.ViewSink`.
+"""
+
+from __future__ import annotations
+
+import math
+import resource
+import select
+import socket
+import time
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from bridge.mavlink.codec import AttitudeQuaternion, AttitudeTarget, FastParser, RawFrame
+from fta_hil.errors import ConfigError
+from fta_hil.view.sink import ViewSink
+
+__all__ = ["MavlinkSource", "run_live"]
+
+Array = NDArray[np.float64]
+
+_MSG_ATTITUDE = 30
+_MSG_ATTITUDE_QUATERNION = 31
+_MSG_ATTITUDE_TARGET = 83
+_MSG_COMMAND_ACK = 77
+_CMD_SET_MESSAGE_INTERVAL = 511
+#: the view's own MAVLink address: a ground station's (255), component MAV_COMP_ID_MISSIONPLANNER
+VIEW_SYSID, VIEW_COMPID = 255, 190
+#: a request not acknowledged within this long (wall s) is sent again, at most _RETRIES times
+_RETRY_S = 1.0
+_RETRIES = 5
+#: a vehicle whose sample time goes back by more than this (s) was restarted: a new run
+_RESTART_S = 1.0
+_RCVBUF = 4 << 20
+
+
+class MavlinkSource:
+    """The latest attitude and rate command of each of ``n`` agents, heard on the ground-station
+    ``ports`` (UDP on 127.0.0.1; network ``k`` on ``ports[k]``). ``agent_of(network, sysid)``
+    is the agent of a vehicle (None: not one of the fleet's). ``rate`` (Hz): the streams
+    requested. Bind errors name ``field``."""
+
+    def __init__(self, ports: Sequence[int], n: int, *, rate: float,
+                 agent_of: Callable[[int, int], int | None], field: str = "--gcs-port") -> None:
+        from pymavlink.dialects.v20 import common as mav2
+
+        self.n, self.rate, self.agent_of = n, rate, agent_of
+        self.socks: list[socket.socket] = []
+        try:
+            for p in ports:
+                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                self.socks.append(s)
+                s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, _RCVBUF)
+                try:
+                    s.bind(("127.0.0.1", p))
+                except OSError as e:
+                    raise ConfigError(field, p, "a UDP port free on 127.0.0.1 (the fleet's "
+                                      "ground-station port: no other ground station on it)",
+                                      e.strerror or str(e)) from None
+                s.setblocking(False)
+        except BaseException:
+            self.close()
+            raise
+        self._parsers = [FastParser() for _ in ports]
+        self._mav = mav2.MAVLink(None, srcSystem=VIEW_SYSID, srcComponent=VIEW_COMPID)
+        self.q = np.full((n, 4), np.nan)
+        self.q_t = np.full(n, np.nan)
+        self.omega = np.zeros((n, 3))
+        self.omega_t = np.full(n, np.nan)
+        #: simulated time of the newest sample (s; None: nothing heard yet)
+        self.clock: float | None = None
+        #: set when a vehicle's time went back (a new run): the caller starts over
+        self.restarted = False
+        # (network, sysid) -> [address, {msgid: (sent_at, tries)} of requests not yet acked]
+        self._vehicles: dict[tuple[int, int], list[Any]] = {}
+        self.stats = {"datagrams": 0, "attitude_quaternion": 0, "attitude_target": 0,
+                      "not_in_fleet": 0, "requests_sent": 0, "requests_acked": 0,
+                      "bad_frames": 0, "restarts": 0}
+
+    def _requests(self) -> dict[int, float]:
+        """msgid -> interval (us) asked of every vehicle: the two streams at the view's rate,
+        ATTITUDE off (-1)."""
+        us = 1e6 / self.rate
+        return {_MSG_ATTITUDE_QUATERNION: us, _MSG_ATTITUDE_TARGET: us, _MSG_ATTITUDE: -1.0}
+
+    def _request(self, sock: socket.socket, addr: Any, sysid: int, msgid: int,
+                 interval_us: float, tries: int) -> None:
+        msg = self._mav.command_long_encode(sysid, 1, _CMD_SET_MESSAGE_INTERVAL, tries,
+                                            float(msgid), interval_us, 0, 0, 0, 0, 0)
+        try:
+            sock.sendto(msg.pack(self._mav), addr)
+        except OSError:
+            return  # the vehicle's port is gone (it stopped): nothing to ask
+        self.stats["requests_sent"] += 1
+
+    def _heard(self, net: int, sysid: int, addr: Any) -> None:
+        key = (net, sysid)
+        if key in self._vehicles:
+            self._vehicles[key][0] = addr
+            return
+        now = time.monotonic()
+        pending = {}
+        for msgid, us in self._requests().items():
+            self._request(self.socks[net], addr, sysid, msgid, us, 0)
+            pending[msgid] = (now, 1)
+        self._vehicles[key] = [addr, pending]
+
+    def _retry(self) -> None:
+        now = time.monotonic()
+        req = self._requests()
+        for (net, sysid), (addr, pending) in self._vehicles.items():
+            for msgid, (sent, tries) in list(pending.items()):
+                if now - sent >= _RETRY_S:
+                    if tries >= _RETRIES:
+                        del pending[msgid]  # never acknowledged: keep the default stream
+                        continue
+                    self._request(self.socks[net], addr, sysid, msgid, req[msgid], tries)
+                    pending[msgid] = (now, tries + 1)
+
+    def _ack(self, net: int, frame: RawFrame) -> None:
+        body = frame.data[10:-2] + bytes(3)  # MAVLink 2 payload, zero-extended
+        command = body[0] | (body[1] << 8)
+        if command != _CMD_SET_MESSAGE_INTERVAL:
+            return
+        v = self._vehicles.get((net, frame.sysid))
+        if v is not None and v[1]:
+            # acks carry no message id: the oldest pending request is the one answered (the
+            # vehicle handles its link's commands in order)
+            msgid = min(v[1], key=lambda m: v[1][m][0])
+            del v[1][msgid]
+            self.stats["requests_acked"] += 1
+
+    def _restart(self) -> None:
+        """A new run on the same ports: forget every sample and ask every vehicle again."""
+        self.q[:] = np.nan
+        self.q_t[:] = np.nan
+        self.omega[:] = 0.0
+        self.omega_t[:] = np.nan
+        self.clock = None
+        self._vehicles.clear()
+        self.restarted = True
+        self.stats["restarts"] += 1
+
+    def poll(self, timeout: float) -> int:
+        """Wait up to ``timeout`` s for datagrams, then take every one waiting; return how
+        many were taken."""
+        ready, _, _ = select.select(self.socks, [], [], timeout)
+        got = 0
+        for s in ready:
+            net = self.socks.index(s)
+            parser = self._parsers[net]
+            while True:
+                try:
+                    data, addr = s.recvfrom(2048)
+                except (BlockingIOError, InterruptedError):
+                    break
+                except OSError:  # e.g. ECONNREFUSED of an earlier send on some systems
+                    continue
+                got += 1
+                self._datagram(net, parser, data, addr)
+        self._retry()
+        self.stats["datagrams"] += got
+        return got
+
+    def _datagram(self, net: int, parser: FastParser, data: bytes, addr: Any) -> None:
+        before = parser.reject_total
+        for f in parser.feed(data):
+            if f.compid != 1:
+                continue
+            agent = self.agent_of(net, f.sysid)
+            if agent is None or not 0 <= agent < self.n:
+                self.stats["not_in_fleet"] += 1
+                continue
+            self._heard(net, f.sysid, addr)
+            if isinstance(f, AttitudeQuaternion):
+                t = f.time_boot_ms / 1000.0
+                last = self.q_t[agent]
+                if not math.isnan(last) and t < last - _RESTART_S:
+                    self._restart()
+                    self._heard(net, f.sysid, addr)
+                self.q[agent] = (f.q1, f.q2, f.q3, f.q4)
+                self.q_t[agent] = t
+                self.clock = t if self.clock is None else max(self.clock, t)
+                self.stats["attitude_quaternion"] += 1
+            elif isinstance(f, AttitudeTarget):
+                self.omega[agent] = (f.body_roll_rate, f.body_pitch_rate, f.body_yaw_rate)
+                self.omega_t[agent] = f.time_boot_ms / 1000.0
+                self.stats["attitude_target"] += 1
+            elif isinstance(f, RawFrame) and f.msgid == _MSG_COMMAND_ACK and f.crc_checked:
+                self._ack(net, f)
+        self.stats["bad_frames"] += parser.reject_total - before
+
+    @property
+    def vehicles(self) -> int:
+        """Vehicles heard so far."""
+        return len(self._vehicles)
+
+    def close(self) -> None:
+        for s in self.socks:
+            s.close()
+        self.socks = []
+
+    def __enter__(self) -> MavlinkSource:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def run_live(source: MavlinkSource, sink: ViewSink, *, stop: Callable[[], bool],
+             duration: float | None = None, poll_s: float = 0.05) -> dict[str, Any]:
+    """Log a frame on ``sink`` each time the fleet's simulated time (the newest sample's)
+    passes the next multiple of ``1 / source.rate``, until ``stop()`` or ``duration`` wall
+    seconds; then take what is still waiting, log a last frame and return the figures
+    (frames, the source's counts, the view's CPU seconds and wall time)."""
+    rate = source.rate
+    view = sink.view
+    t_wall = time.monotonic()
+    cpu0 = _cpu_s()
+    next_t: float | None = None
+    last_logged: float | None = None
+    frames = 0
+
+    def frame() -> None:
+        nonlocal next_t, last_logged, frames
+        t = source.clock
+        assert t is not None
+        view.log_frame(t, source.q, source.q_t, source.omega, source.omega_t)
+        sink.broadcast_time(t)
+        frames += 1
+        last_logged = t
+        next_t = (math.floor(t * rate + 1e-9) + 1) / rate
+
+    while not stop() and (duration is None or time.monotonic() - t_wall < duration):
+        source.poll(poll_s)
+        if source.restarted:
+            source.restarted = False
+            next_t = last_logged = None
+            view.restart()
+        if source.clock is not None and (next_t is None or source.clock >= next_t):
+            frame()
+    while source.poll(0.0):  # what the fleet sent before it stopped
+        pass
+    if source.clock is not None and source.clock != last_logged:
+        frame()
+    return {"frames": frames, "counts": dict(view.counts), "rate_hz": rate,
+            "vehicles": source.vehicles, **source.stats,
+            "cpu_s": _cpu_s() - cpu0, "wall_s": time.monotonic() - t_wall}
+
+
+def _cpu_s() -> float:
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
