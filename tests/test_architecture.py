@@ -23,7 +23,7 @@ PACKAGES = ("firmware_model", "bridge", "fta_hil")
 FTA_HIL_LAYERS: dict[str, int] = {
     "fta_hil": 0, "fta_hil.errors": 0,
     "fta_hil.core": 1,
-    "fta_hil.sim": 2, "fta_hil.plots": 2,
+    "fta_hil.sim": 2, "fta_hil.plots": 2, "fta_hil.view": 2,
     "fta_hil.fleet": 3,
     "fta_hil.bench": 4, "fta_hil.fuzz": 4,
     "fta_hil.cli": 5,

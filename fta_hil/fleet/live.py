@@ -115,6 +115,7 @@ class LiveView:
                 raise FleetError(f"the live view did not start:\n{tail}")
             time.sleep(0.01)
         self.url = json.loads(self._ready.read_text())["url"]
+        self._ready.unlink()
         return self
 
     def _stop(self) -> None:

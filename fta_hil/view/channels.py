@@ -288,10 +288,14 @@ class FleetView:
         n_heard = int(np.count_nonzero(heard))
         dis = V = None
         if n_heard == self.model.n:
-            x = so3.quat_log(q, libm=True)
-            dis = max_pairwise_disagreement(x)
-            if self.model.graph is not None:
-                V = lyapunov_v(self.model.graph, x)
+            try:
+                x = so3.quat_log(q, libm=True)
+            except ValueError:  # an attitude at pi (no unique log): no metrics this frame
+                pass
+            else:
+                dis = max_pairwise_disagreement(x)
+                if self.model.graph is not None:
+                    V = lyapunov_v(self.model.graph, x)
         self._log_json("/fleet/metrics", {
             "t": t, "disagreement": dis, "band": self.model.band, "V": V,
             "V_guaranteed": self.model.guaranteed_v(t), "agents_heard": n_heard}, t)

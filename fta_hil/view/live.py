@@ -90,7 +90,7 @@ class MavlinkSource:
         self._vehicles: dict[tuple[int, int], list[Any]] = {}
         self.stats = {"datagrams": 0, "attitude_quaternion": 0, "attitude_target": 0,
                       "not_in_fleet": 0, "requests_sent": 0, "requests_acked": 0,
-                      "bad_frames": 0, "restarts": 0}
+                      "bad_frames": 0, "non_finite": 0, "restarts": 0}
 
     def _requests(self) -> dict[int, float]:
         """msgid -> interval (us) asked of every vehicle: the two streams at the view's rate,
@@ -188,6 +188,9 @@ class MavlinkSource:
                 continue
             self._heard(net, f.sysid, addr)
             if isinstance(f, AttitudeQuaternion):
+                if not all(map(math.isfinite, (f.q1, f.q2, f.q3, f.q4))):
+                    self.stats["non_finite"] += 1
+                    continue
                 t = f.time_boot_ms / 1000.0
                 last = self.q_t[agent]
                 if not math.isnan(last) and t < last - _RESTART_S:
@@ -198,6 +201,10 @@ class MavlinkSource:
                 self.clock = t if self.clock is None else max(self.clock, t)
                 self.stats["attitude_quaternion"] += 1
             elif isinstance(f, AttitudeTarget):
+                if not all(map(math.isfinite, (f.body_roll_rate, f.body_pitch_rate,
+                                               f.body_yaw_rate))):
+                    self.stats["non_finite"] += 1
+                    continue
                 self.omega[agent] = (f.body_roll_rate, f.body_pitch_rate, f.body_yaw_rate)
                 self.omega_t[agent] = f.time_boot_ms / 1000.0
                 self.stats["attitude_target"] += 1

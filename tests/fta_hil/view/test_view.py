@@ -1,0 +1,281 @@
+"""The Foxglove view: every run's MCAP read back with the ``mcap`` package, the live view's
+WebSocket spoken by a client of Foxglove's protocol, bad input refused before a fleet starts.
+
+Real components: launched fleets (worker processes over loopback UDP), the ``fta-hil view``
+process the launcher starts, the SDK's WebSocket server, a ``websockets`` client.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import io
+import json
+import math
+import socket
+import struct
+import threading
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+from mcap_protobuf.decoder import DecoderFactory
+
+from fta_hil.core import so3
+from fta_hil.core.metrics import lyapunov_v, max_pairwise_disagreement
+from fta_hil.core.protocols import Discretisation
+from fta_hil.core.scenarios import build_scenario
+from fta_hil.errors import ConfigError
+from fta_hil.fleet.launch import FleetResult, run_fleet
+from fta_hil.fleet.spec import FleetSpec, PortPlan, spec_from_scenario
+from fta_hil.view.channels import JSON_SCHEMAS, STATIC_PERIOD_S, TOPICS
+from fta_hil.view.plan import ViewPlan
+from fta_hil.view.replay import decimated_ticks
+from tests.helpers import free_tcp_port
+
+#: the protocol the SDK's server speaks (0.30: ``foxglove.sdk.v1``; the same messages as the
+#: older ``foxglove.websocket.v1``: serverInfo, advertise, subscribe, binary message data)
+SUBPROTOCOL = "foxglove.sdk.v1"
+
+
+def _spec(duration: float, speed_factor: float = 0.0) -> FleetSpec:
+    sc = build_scenario("paper-global")  # the paper's Example 2: 3 agents on a line
+    proto = sc.protocol.with_discretisation(Discretisation("implicit"))
+    return spec_from_scenario(sc, duration=duration, dt=0.01, ports=PortPlan.free(sc.graph.n),
+                              protocol=proto, tlog=False, speed_factor=speed_factor)
+
+
+def _read(path: Path) -> tuple[dict[str, tuple[str, str]], dict[str, list[tuple[int, Any]]]]:
+    """(topic -> (encoding, schema name)) and (topic -> [(log time ns, decoded message)]):
+    protobuf decoded through the file's own schemas, JSON parsed."""
+    topics: dict[str, tuple[str, str]] = {}
+    msgs: dict[str, list[tuple[int, Any]]] = {}
+    protobuf = DecoderFactory()
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        assert summary is not None and summary.statistics is not None
+        for ch in summary.channels.values():
+            topics[ch.topic] = (ch.message_encoding, summary.schemas[ch.schema_id].name)
+        for schema, ch, m in reader.iter_messages(log_time_order=True):
+            if ch.message_encoding == "json":
+                dec: Any = json.loads(m.data)
+            else:
+                decode = protobuf.decoder_for(ch.message_encoding, schema)
+                assert decode is not None
+                dec = decode(m.data)
+            msgs.setdefault(ch.topic, []).append((m.log_time, dec))
+        for cid, count in summary.statistics.channel_message_counts.items():
+            assert count == len(msgs.get(summary.channels[cid].topic, []))
+    return topics, msgs
+
+
+def _check_channels(topics: dict[str, tuple[str, str]]) -> None:
+    assert topics == {t: ("json" if s in JSON_SCHEMAS else "protobuf", s)
+                      for t, s in TOPICS.items()}
+
+
+def _tick(sec: int, nanos: int, dt: float) -> int:
+    k = (sec + nanos * 1e-9) / dt
+    assert abs(k - round(k)) < 1e-6  # samples are stamped k h exactly
+    return round(k)
+
+
+def test_every_run_writes_run_mcap_equal_to_its_trajectory(tmp_path: Path) -> None:
+    """The default run: run.mcap beside trajectory.npz, written after the run at 30 Hz from the
+    trajectory: each channel with its schema, one frame per decimated tick, quaternions and
+    rate commands equal to trajectory.npz there (exactly: protobuf doubles), the metrics those
+    of the frame, the verdict and the scene once a simulated second."""
+    spec = _spec(duration=1.0)
+    res = run_fleet(spec, tmp_path)
+    assert res.equal_to_reference is True
+    z = np.load(tmp_path / "trajectory.npz")
+    q, omega = z["q"], z["omega"]
+    path = tmp_path / "run.mcap"
+    assert res.summary["view"]["mcap"] == str(path) and not res.summary["view"]["live"]
+    topics, msgs = _read(path)
+    _check_channels(topics)
+    ticks = decimated_ticks(spec.steps, spec.dt, 30.0)
+    assert list(ticks[:3]) == [0, 3, 6] and ticks[-1] == spec.steps == 100
+    frames = msgs["/fleet/transforms"]
+    assert len(frames) == len(msgs["/fleet/metrics"]) == len(msgs["/fleet/rates"]) == len(ticks)
+    statics = math.floor(spec.steps * spec.dt / STATIC_PERIOD_S) + 1  # t = 0 and 1 s
+    assert len(msgs["/fleet/scene"]) == len(msgs["/fleet/theorem"]) == statics == 2
+    g = spec.graph()
+    for k, (log_ns, tf), (_, met), (_, rates) in zip(ticks, frames, msgs["/fleet/metrics"],
+                                                      msgs["/fleet/rates"], strict=True):
+        assert log_ns == round(k * spec.dt * 1e9)
+        assert [t.child_frame_id for t in tf.transforms] == ["agent_0", "agent_1", "agent_2"]
+        for i, t in enumerate(tf.transforms):
+            assert t.parent_frame_id == "world"
+            assert _tick(t.timestamp.seconds, t.timestamp.nanos, spec.dt) == k
+            r = t.rotation
+            assert [r.w, r.x, r.y, r.z] == list(q[k, i])
+        want = omega[k - 1] if k > 0 else np.zeros((3, 3))
+        assert [[a["x"], a["y"], a["z"]] for a in rates["agents"]] == want.tolist()
+        x = so3.quat_log(q[k], libm=True)
+        assert met["disagreement"] == max_pairwise_disagreement(x)
+        assert met["V"] == lyapunov_v(g, x)
+        assert met["band"] == res.summary["tol"]
+    theorem = msgs["/fleet/theorem"][0][1]
+    assert theorem["bound_s"] == res.summary["theory"]["bound"] and theorem["theorem1"] is True
+    assert theorem["edges"] == [[0, 1], [1, 2]]
+    # the guaranteed line starts at V(0) and falls at Theorem 1's rate, V0 / bound
+    assert msgs["/fleet/metrics"][0][1]["V_guaranteed"] == pytest.approx(theorem["V0"])
+    assert theorem["rate"] == pytest.approx(theorem["V0"] / theorem["bound_s"])
+    scene = msgs["/fleet/scene"][0][1]
+    edges = next(e for e in scene.entities if e.id == "edges")
+    assert edges.frame_id == "world" and len(edges.lines[0].points) == 2 * 2
+    axes = [e for e in scene.entities if e.id.startswith("agent_")]
+    assert [e.frame_id for e in axes] == ["agent_0", "agent_1", "agent_2"]
+    assert all(len(e.arrows) == 3 for e in axes)
+    # the bodies do not overlap: every pair farther apart than two axis lengths
+    pos = np.array([[t.translation.x, t.translation.y, t.translation.z]
+                    for t in frames[0][1].transforms])
+    d = np.linalg.norm(pos[:, None] - pos[None], axis=-1)
+    assert d[np.triu_indices(3, 1)].min() > 2.0
+
+
+def test_no_mcap_writes_none(tmp_path: Path) -> None:
+    res = run_fleet(_spec(duration=0.05), tmp_path, view=ViewPlan(record=False))
+    assert res.summary["view"] is None and not (tmp_path / "run.mcap").exists()
+
+
+async def _watch(url: str, done: threading.Event) -> dict[str, int]:
+    """Subscribe to every channel the server advertises; once each has delivered a message,
+    close the connection (while the fleet runs). Returns the messages received per topic."""
+    import websockets
+
+    got: dict[str, int] = {}
+    async with websockets.connect(url, subprotocols=[SUBPROTOCOL]) as ws:  # type: ignore[list-item]
+        assert ws.subprotocol == SUBPROTOCOL
+        channels: dict[int, str] = {}
+        while len(channels) < len(TOPICS):
+            msg = json.loads(await ws.recv())
+            if msg["op"] == "advertise":
+                channels.update({c["id"]: c["topic"] for c in msg["channels"]})
+                assert {c["topic"]: c["schemaName"] for c in msg["channels"]}.items() <= \
+                    TOPICS.items()
+        subs = dict(enumerate(channels))
+        await ws.send(json.dumps({"op": "subscribe", "subscriptions": [
+            {"id": sid, "channelId": cid} for sid, cid in subs.items()]}))
+        while len(got) < len(TOPICS):
+            data = await ws.recv()
+            if isinstance(data, bytes) and data[0] == 1:  # message data: op, sub id, log time
+                _, sid, _ = struct.unpack_from("<BIQ", data)
+                topic = channels[subs[sid]]
+                got[topic] = got.get(topic, 0) + 1
+        assert not done.is_set()  # the fleet still runs as the viewer leaves
+    return got
+
+
+def test_live_view_serves_every_channel_and_a_viewer_leaving_changes_nothing(
+        tmp_path: Path) -> None:
+    """``--live``: a client of Foxglove's protocol subscribes to the view's server while the
+    fleet runs (paced at real time), receives each channel, and disconnects mid-run; the run
+    still equals the reference bit for bit, and the MCAP the view recorded from the wire holds
+    every vehicle's quaternions equal to trajectory.npz at their ticks, to float32."""
+    spec = _spec(duration=1.5, speed_factor=1.0)
+    plan = ViewPlan(live=True, port=free_tcp_port())
+    started, done = threading.Event(), threading.Event()
+    out: dict[str, Any] = {}
+
+    def fleet() -> None:
+        try:
+            out["res"] = run_fleet(spec, tmp_path, view=plan, on_start=lambda _: started.set())
+        except BaseException as e:  # re-raised below
+            out["err"] = e
+        finally:
+            done.set()
+            started.set()
+
+    th = threading.Thread(target=fleet)
+    th.start()
+    try:
+        assert started.wait(60)
+        assert "err" not in out, out.get("err")
+        got = asyncio.run(asyncio.wait_for(_watch(f"ws://127.0.0.1:{plan.port}", done), 30))
+    finally:
+        th.join(120)
+    assert "err" not in out, out.get("err")
+    res: FleetResult = out["res"]
+    assert set(got) == set(TOPICS)
+    assert res.equal_to_reference is True
+    view = res.summary["view"]
+    assert view["live"] and view["url"] == f"ws://127.0.0.1:{plan.port}" and "error" not in view
+    assert view["vehicles"] == 3 and view["requests_acked"] == view["requests_sent"] == 9
+    z = np.load(tmp_path / "trajectory.npz")
+    q32, om32 = z["q"].astype(np.float32), z["omega"].astype(np.float32)
+    topics, msgs = _read(tmp_path / "run.mcap")
+    _check_channels(topics)
+    assert {t: len(m) for t, m in msgs.items()} == view["counts"]
+    seen = np.zeros((spec.steps + 1, spec.n), dtype=bool)
+    for _, tf in msgs["/fleet/transforms"]:
+        for t in tf.transforms:
+            i = int(t.child_frame_id.removeprefix("agent_"))
+            k = _tick(t.timestamp.seconds, t.timestamp.nanos, spec.dt)
+            r = t.rotation
+            assert np.array_equal(np.array([r.w, r.x, r.y, r.z], dtype=np.float32), q32[k, i])
+            seen[k, i] = True
+    for _, rates in msgs["/fleet/rates"]:
+        for a in rates["agents"]:
+            k = round(a["t_s"] / spec.dt)
+            want = om32[k - 1, a["agent"]] if k > 0 else np.zeros(3, dtype=np.float32)
+            assert np.array_equal(np.array([a["x"], a["y"], a["z"]], dtype=np.float32), want)
+    # ~30 samples per simulated second of every vehicle, to the end of the run (the view kept
+    # recording after the viewer left); the last frame shows the last tick's attitudes
+    per_agent = seen.sum(axis=0)
+    assert per_agent.min() >= 30 * spec.steps * spec.dt * 0.8
+    assert seen[-5:].any(axis=0).all()
+    # the last frame's metrics are those of the last attitudes heard (float32 from the wire)
+    last = msgs["/fleet/metrics"][-1][1]
+    qs = np.array([[t.rotation.w, t.rotation.x, t.rotation.y, t.rotation.z]
+                   for t in msgs["/fleet/transforms"][-1][1].transforms])
+    x = so3.quat_log(qs, libm=True)
+    assert last["agents_heard"] == 3 and last["disagreement"] == max_pairwise_disagreement(x)
+    assert last["V"] == lyapunov_v(spec.graph(), x) and last["band"] == res.summary["tol"]
+
+
+def _refused(tmp_path: Path, argv: list[str]) -> str:
+    """``fta-hil fleet ARGV`` in this process: exit 2 and the error line (nothing started)."""
+    from fta_hil.cli import main
+
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err):
+        rc = main(["fleet", "--out", str(tmp_path / "out"), "--no-plots", *argv])
+    assert rc == 2
+    assert not (tmp_path / "out" / "worker0.log").exists()  # refused before any worker
+    return err.getvalue()
+
+
+def test_bad_input_is_refused_before_the_fleet_starts(tmp_path: Path) -> None:
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        msg = _refused(tmp_path, ["--live", "--live-port", str(port)])
+        assert f"--live-port = {port} is not allowed" in msg and "in use on 127.0.0.1" in msg
+        with pytest.raises(ConfigError, match=r"^--live-port = "):
+            run_fleet(_spec(0.05), tmp_path / "api", view=ViewPlan(live=True, port=port))
+    blocker = tmp_path / "a-file"
+    blocker.write_text("")
+    msg = _refused(tmp_path, ["--mcap", str(blocker / "run.mcap")])
+    assert f"--mcap = '{blocker / 'run.mcap'}' is not allowed; allowed: a writable file" in msg
+    msg = _refused(tmp_path, ["--mcap", str(tmp_path)])
+    assert "it is a folder" in msg
+    assert "--no-mcap = True is not allowed" in _refused(tmp_path, ["--no-mcap", "--mcap", "x"])
+    assert "--view-rate = 5000.0 is not allowed; allowed: a rate in (0, 1000] Hz" in _refused(
+        tmp_path, ["--view-rate", "5000"])
+    spec = _spec(0.05)
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as gcs:  # a ground station holds it
+        gcs.bind(("127.0.0.1", spec.ports.gcs_port))
+        with pytest.raises(ConfigError, match=rf"^--gcs-port = {spec.ports.gcs_port} is not "
+                           "allowed; allowed: a UDP port free on 127.0.0.1 for the live view"):
+            run_fleet(spec, tmp_path / "gcs", view=ViewPlan(live=True, port=0))
+    with pytest.raises(ConfigError, match=r"^--live = True is not allowed; allowed: with --gcs udp"):
+        run_fleet(replace(spec, ports=replace(spec.ports, gcs_host="192.0.2.1")),
+                  tmp_path / "far", view=ViewPlan(live=True, port=0))
+    assert not any((tmp_path / d / "worker0.log").exists() for d in ("api", "gcs", "far"))
