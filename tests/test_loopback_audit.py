@@ -45,7 +45,7 @@ from typing import Any
 
 import pytest
 
-from tests.helpers import FLEET_PORT_BASES, ROOT, free_fleet_ports, reaped
+from tests.helpers import FLEET_PORT_BASES, ROOT, free_fleet_ports, free_tcp_port, reaped
 
 INET_TABLES = ("tcp", "tcp6", "udp", "udp6")
 #: sockets that are not IP at all (local IPC, kernel messages): allowed, counted
@@ -458,10 +458,18 @@ def test_zenoh_configs_of_the_fleet_have_multicast_scouting_off(
 
 
 def test_loopback_mesh_fleet_uses_loopback_udp_only(tmp_path: Path) -> None:
-    run, off = audit_fleet(["--transport", "loopback", "--speed-factor", "1", "--duration", "2.5"],
-                           tmp_path)
+    """With the live view on: its process (a descendant) is audited with the rest."""
+    port = free_tcp_port()
+    run, off = audit_fleet(["--transport", "loopback", "--speed-factor", "1", "--duration", "2.5",
+                            "--live", "--live-port", str(port)], tmp_path)
     _check_common(run, 3, off)
-    assert not _tcp(run)  # MAVLink over UDP, the mesh in-process: no TCP at all
+    # MAVLink over UDP, the mesh in-process: the one TCP socket is the live view's Foxglove
+    # server, listening on 127.0.0.1 only; the view reads the ground-station port over UDP
+    assert {(s.local, s.state) for s in _tcp(run)} == {(("127.0.0.1", port), "LISTEN")}
+    assert run.summary is not None and run.summary["view"]["live"] is True
+    gcs_port = json.loads((tmp_path / "spec.json").read_text())["ports"]["gcs_port"]
+    view = {s.local for s in run.socks if s.proto == "udp" and s.pid not in run.worker_pids}
+    assert ("127.0.0.1", gcs_port) in view
     assert run.summary is not None and run.summary["equal_to_reference"] is True
     assert run.summary["network"] == {"loopback_only": True, "non_loopback": [],
                                       "multicast_scouting": False}
