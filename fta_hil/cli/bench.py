@@ -14,7 +14,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from bridge.mesh.registry import mesh_names
-from fta_hil.cli.args import positive_float
+from fta_hil.cli.args import int_in, positive_float
 from fta_hil.errors import ConfigError
 
 __all__ = ["BENCHES", "add_parser", "run"]
@@ -52,6 +52,20 @@ def _fleet(a: argparse.Namespace) -> tuple[Any, int]:
     from fta_hil.bench.fleet import run_bench_fleet
 
     return run_bench_fleet(quick=a.quick), 0
+
+
+def _live(a: argparse.Namespace) -> tuple[Any, int]:
+    from fta_hil.bench.live import run_bench_live
+
+    figs = run_bench_live(quick=a.quick, agents=a.agents, rounds=a.rounds)
+    return figs, 0 if not any(r.get("error") for r in figs["runs"]) else 1
+
+
+def _live_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--agents", type=int_in("--agents", 3, 1000), default=None,
+                   help="fleet size, a ring (default 256; --quick: 16)")
+    p.add_argument("--rounds", type=int_in("--rounds", 1, 20), default=None,
+                   help="off/on pairs of runs (default 2; --quick: 1)")
 
 
 def _hil(a: argparse.Namespace) -> tuple[Any, int]:
@@ -154,6 +168,10 @@ BENCHES: dict[str, Bench] = {
     "fleet": Bench("lockstep throughput and real-time deadline misses, jitter and latency of "
                    "launched fleets, with in-fleet and external controllers", _fleet,
                    quick="small fleets (seconds)"),
+    "live": Bench("the live Foxglove view's cost to a real-time fleet: deadline misses with the "
+                  "view off and on side by side, the view's CPU, and what run.mcap adds to a "
+                  "run", _live, quick="16 agents, 1 s (seconds)",
+                  options=_live_options),
     "hil": Bench("the on-board program under MicroPython in the loop: its per-tick cost and "
                  "heap, lockstep throughput, real-time misses, jitter and latency over UDP and "
                  "serial", _hil, quick="3 controllers, short runs (seconds)"),

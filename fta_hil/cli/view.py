@@ -46,6 +46,9 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     v.add_argument("--duration", type=positive_float("--duration"),
                    help="stop after this many wall seconds (default: at Ctrl-C)")
     v.add_argument("--ready-file", type=Path, help=argparse.SUPPRESS)
+    v.add_argument("--nice", type=int_in("--nice", 0, 19), default=10,
+                   help="lower the view's scheduling priority by this much (default 10): on a "
+                   "busy host a real-time fleet's workers come first, the view lags instead")
     v.add_argument("--stats", type=Path, help="write the view's figures (JSON) here at the end")
     v.add_argument("--die-with-parent", type=int, metavar="PID", help=argparse.SUPPRESS)
 
@@ -70,6 +73,10 @@ def run(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     from fta_hil.view.channels import ViewModel
 
     stop = _Stop()
+    if a.nice:
+        import os
+
+        os.nice(a.nice)
     if a.die_with_parent is not None:
         from fta_hil.fleet.process import _die_with_parent
 
