@@ -498,7 +498,8 @@ def view_text(v: dict[str, Any]) -> str:
     """The table's row for the run's view (summary ``view``): what recorded the MCAP, frames."""
     where = v.get("mcap") or "no MCAP"
     if not v.get("live"):
-        return f"{v['frames']} frames at {v['rate_hz']:g} Hz from the trajectory: {where}"
+        return (f"{v['frames']} frames at {v['rate_hz']:g} Hz from the trajectory, written in "
+                f"{v['write_s']:.3f} s: {where}")
     if v.get("error"):
         return f"live view FAILED ({v['error'].splitlines()[0]}); the run is unaffected"
     return (f"live at {v['url'] or 'no server'}: {v.get('frames', 0)} frames from "

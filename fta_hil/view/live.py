@@ -156,9 +156,10 @@ class MavlinkSource:
         self.restarted = True
         self.stats["restarts"] += 1
 
-    def poll(self, timeout: float) -> int:
-        """Wait up to ``timeout`` s for datagrams, then take every one waiting; return how
-        many were taken."""
+    def poll(self, timeout: float, after: Callable[[], None] | None = None) -> int:
+        """Wait up to ``timeout`` s for datagrams, then take every one waiting, calling
+        ``after()`` after each (a view that fell behind still sees every moment in order);
+        return how many were taken."""
         ready, _, _ = select.select(self.socks, [], [], timeout)
         got = 0
         for s in ready:
@@ -173,6 +174,8 @@ class MavlinkSource:
                     continue
                 got += 1
                 self._datagram(net, parser, data, addr)
+                if after is not None:
+                    after()
         self._retry()
         self.stats["datagrams"] += got
         return got
@@ -253,15 +256,18 @@ def run_live(source: MavlinkSource, sink: ViewSink, *, stop: Callable[[], bool],
         last_logged = t
         next_t = (math.floor(t * rate + 1e-9) + 1) / rate
 
-    while not stop() and (duration is None or time.monotonic() - t_wall < duration):
-        source.poll(poll_s)
+    def after() -> None:  # each datagram: a frame once the fleet's time passed the next one
+        nonlocal next_t, last_logged
         if source.restarted:
             source.restarted = False
             next_t = last_logged = None
             view.restart()
         if source.clock is not None and (next_t is None or source.clock >= next_t):
             frame()
-    while source.poll(0.0):  # what the fleet sent before it stopped
+
+    while not stop() and (duration is None or time.monotonic() - t_wall < duration):
+        source.poll(poll_s, after)
+    while source.poll(0.0, after):  # what the fleet sent before it stopped
         pass
     if source.clock is not None and source.clock != last_logged:
         frame()
