@@ -58,6 +58,10 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     s.add_argument("--out", type=Path, default=Path("runs/simulate"),
                    help="output folder (default runs/simulate)")
     s.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    s.add_argument("--no-mcap", action="store_true", help="do not write run.mcap (the run for "
+                   "Foxglove: docs/live.md)")
+    s.add_argument("--view-rate", type=positive_float("--view-rate"), default=30.0,
+                   help="frames per simulated second of run.mcap (default 30)")
     s.add_argument("--json", action="store_true", help="print summary.json instead of the table")
 
 
@@ -96,10 +100,14 @@ def scenario_from_args(a: argparse.Namespace) -> tuple[Scenario, SimConfig]:
 
 def run(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     from fta_hil.sim.run import format_table, run_scenario, write_outputs
+    from fta_hil.view.plan import check_mcap_path, check_rate
 
     sc, cfg = scenario_from_args(a)
+    rate = None if a.no_mcap else check_rate(a.view_rate)
+    if rate is not None:
+        check_mcap_path(a.out / "run.mcap", "--out")
     run = run_scenario(sc, cfg, progress=ProgressBar("simulate"))
-    paths = write_outputs(run, a.out, plots=not a.no_plots)
+    paths = write_outputs(run, a.out, plots=not a.no_plots, mcap_rate=rate)
     if a.json:
         print(json.dumps(json.loads(paths[0].read_text()), indent=2))
     else:

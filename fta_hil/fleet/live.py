@@ -72,9 +72,10 @@ def write_run_mcap(spec: FleetSpec, plan: ViewPlan, out: Path, q: NDArray[np.flo
     path = plan.mcap_path(out)
     if path is None:
         return None
-    from fta_hil.view.replay import write_mcap
+    from fta_hil.view.replay import held_before, write_mcap
 
-    return write_mcap(path, view_model(spec), q, omega, rate=plan.rate)
+    t = np.arange(len(q), dtype=np.float64) * spec.dt
+    return write_mcap(path, view_model(spec), t, q, held_before(omega), rate=plan.rate)
 
 
 class LiveView:

@@ -82,8 +82,11 @@ def _jsonable(o: Any) -> Any:
     return o
 
 
-def write_outputs(run: RunOutcome, out: Path, *, plots: bool = True) -> list[Path]:
-    """Write ``summary.json``, ``trajectory.npz`` and (``plots``) the PNGs into ``out``."""
+def write_outputs(run: RunOutcome, out: Path, *, plots: bool = True,
+                  mcap_rate: float | None = 30.0) -> list[Path]:
+    """Write ``summary.json``, ``trajectory.npz``, (``plots``) the PNGs and (``mcap_rate``, with
+    the states recorded) ``run.mcap`` into ``out``: the view's channels
+    (:mod:`fta_hil.view.channels`) at ``mcap_rate`` frames per simulated second."""
     out.mkdir(parents=True, exist_ok=True)
     paths = [out / "summary.json", out / "trajectory.npz"]
     paths[0].write_text(json.dumps(_jsonable(run.summary), indent=2) + "\n")
@@ -96,11 +99,28 @@ def write_outputs(run: RunOutcome, out: Path, *, plots: bool = True) -> list[Pat
     if r.x is not None and r.omega is not None:
         arrays.update(x=r.x, omega=r.omega)
     np.savez_compressed(paths[1], **arrays)
+    if mcap_rate is not None and r.x is not None and r.omega is not None:
+        paths.append(_write_mcap(run, out / "run.mcap", mcap_rate))
     if plots:
         from fta_hil.plots import write_plots
 
         paths += write_plots(r, run.verdict, out, title=run.scenario.name)
     return paths
+
+
+def _write_mcap(run: RunOutcome, path: Path, rate: float) -> Path:
+    """``run.mcap`` of a run with recorded states: each sample's attitudes, and with it the
+    command of the sample before (held over the step that ends there when samples are every
+    step, as by default up to 20 000 steps)."""
+    from fta_hil.core import so3
+    from fta_hil.view.channels import ViewModel
+    from fta_hil.view.replay import held_before, write_mcap
+
+    r, sc = run.result, run.scenario
+    assert r.x is not None and r.omega is not None
+    model = ViewModel.of_protocol(sc.graph, sc.protocol, sc.x0, run.config.dt, r.tol)
+    write_mcap(path, model, r.t, so3.quat_exp(r.x), held_before(r.omega[:-1]), rate=rate)
+    return path
 
 
 def format_table(run: RunOutcome) -> str:

@@ -41,6 +41,8 @@ from fta_hil.core.metrics import lyapunov_v, max_pairwise_disagreement
 if TYPE_CHECKING:
     import foxglove
 
+    from fta_hil.core.protocols import Protocol
+
 __all__ = ["JSON_SCHEMAS", "STATIC_PERIOD_S", "TOPICS", "FleetView", "ViewModel", "layout"]
 
 Array = NDArray[np.float64]
@@ -151,9 +153,17 @@ class ViewModel:
         """The model of a fleet: what :func:`fta_hil.core.theory.assess` says of its firmware's
         protocol from ``x0`` (as the fleet's plots do)."""
         from fta_hil.core.protocols import Protocol
+
+        return cls.of_protocol(graph, Protocol.of_firmware(params), x0, dt, band)
+
+    @classmethod
+    def of_protocol(cls, graph: Graph, protocol: Protocol, x0: Array, dt: float,
+                    band: float | None) -> ViewModel:
+        """The model of a configuration (a simulation's): what
+        :func:`fta_hil.core.theory.assess` says of ``protocol`` on ``graph`` from ``x0``."""
         from fta_hil.core.theory import assess
 
-        v = assess(graph, Protocol.of_firmware(params), np.asarray(x0))
+        v = assess(graph, protocol, np.asarray(x0))
         rate = v.guaranteed_rate
         theorem = {"summary": v.summary, "theorem1": v.theorem1, "theorem2": v.theorem2,
                    "bound_s": v.bound, "V0": v.V0, "rate": rate, "band": band,

@@ -14,40 +14,45 @@ from numpy.typing import NDArray
 from fta_hil.view.channels import FleetView, ViewModel
 from fta_hil.view.sink import ViewSink
 
-__all__ = ["decimated_ticks", "write_mcap"]
+__all__ = ["decimated", "held_before", "write_mcap"]
 
 Array = NDArray[np.float64]
 
 
-def decimated_ticks(steps: int, dt: float, rate: float) -> NDArray[np.int64]:
-    """The ticks a view at ``rate`` (Hz) shows of a run of ``steps`` ticks of ``dt`` (s): every
-    ``max(1, round(1 / (rate dt)))``-th from tick 0, and the last."""
-    stride = max(1, round(1.0 / (rate * dt)))
-    ticks = np.arange(0, steps + 1, stride, dtype=np.int64)
-    if ticks[-1] != steps:
-        ticks = np.append(ticks, steps)
-    return ticks
+def decimated(t: Array, rate: float) -> NDArray[np.int64]:
+    """The samples a view at ``rate`` (Hz) shows of samples at times ``t`` (s, increasing):
+    the first at or after each multiple of ``1 / rate`` (as a vehicle's stream at that rate
+    picks its ticks), and the last."""
+    grid = np.arange(0.0, float(t[-1]) + 0.5 / rate, 1.0 / rate)
+    idx = np.unique(np.searchsorted(t, grid - 1e-9 * max(1.0, float(t[-1]))))
+    idx = idx[idx < len(t)]
+    if idx[-1] != len(t) - 1:
+        idx = np.append(idx, len(t) - 1)
+    return idx.astype(np.int64)
 
 
-def write_mcap(path: Path, model: ViewModel, q: Array, omega: Array, *, rate: float,
+def held_before(omega: Array) -> Array:
+    """Per sample ``k`` of ``omega`` (``(steps, n, 3)``, ``omega[k]`` held over step ``k``):
+    the command held over the step ending at sample ``k``, ``omega[k-1]``, zero at ``k = 0``
+    (nothing commanded yet), as a vehicle's ATTITUDE_TARGET stamped ``k h`` reports it. Shape
+    ``(steps + 1, n, 3)``."""
+    return np.concatenate([np.zeros((1, *omega.shape[1:])), omega], axis=0)
+
+
+def write_mcap(path: Path, model: ViewModel, t: Array, q: Array, omega: Array, *, rate: float,
                field: str = "--mcap") -> dict[str, Any]:
-    """Write ``path`` from a run's quaternions ``q`` (``(steps+1, n, 4)``) and applied rate
-    commands ``omega`` (``(steps, n, 3)``, ``omega[k]`` held over tick ``k``), at the ticks of
-    :func:`decimated_ticks`. A frame at tick ``k`` shows ``q[k]`` and the command held over the
-    period ending there, ``omega[k-1]`` (zero at tick 0: nothing was commanded yet), as a
-    vehicle's ATTITUDE_TARGET stamped ``k h`` reports it. Returns what was written (path,
-    frames, per-topic counts, seconds taken)."""
+    """Write ``path`` from a run's samples: times ``t`` (s), quaternions ``q`` (``(m, n, 4)``,
+    ``(w, x, y, z)``) and the rate commands ``omega`` (``(m, n, 3)``, rad/s) shown with each
+    (:func:`held_before` of a fleet's), at the samples of :func:`decimated`. Returns what was
+    written (path, frames, per-topic counts, seconds taken)."""
     t0 = time.perf_counter()
-    steps = q.shape[0] - 1
-    dt = model.dt
-    ticks = decimated_ticks(steps, dt, rate)
-    zero = np.zeros((model.n, 3))
+    idx = decimated(t, rate)
     with ViewSink(model, mcap=path, fields=(field, "--live-port")) as sink:
         view: FleetView = sink.view
-        for k in ticks:
-            t = float(k) * dt
-            stamps = np.full(model.n, t)
-            view.log_frame(t, q[k], stamps, omega[k - 1] if k > 0 else zero, stamps)
+        for k in idx:
+            tk = float(t[k])
+            stamps = np.full(model.n, tk)
+            view.log_frame(tk, q[k], stamps, omega[k], stamps)
         counts = dict(view.counts)
-    return {"live": False, "mcap": str(path), "source": "trajectory", "frames": len(ticks), "counts": counts,
-            "rate_hz": rate, "write_s": time.perf_counter() - t0}
+    return {"live": False, "mcap": str(path), "source": "trajectory", "frames": len(idx),
+            "counts": counts, "rate_hz": rate, "write_s": time.perf_counter() - t0}

@@ -29,8 +29,8 @@ def test_bench_live_quick() -> None:
     for r in runs:
         assert 0.0 <= r["miss_fraction"] <= 1.0
     mc = figs["post_run_mcap"]
-    assert mc["frames"] == 35 and mc["mcap_bytes"] > 10_000 and mc["mcap_write_s"] > 0
+    assert mc["frames"] == 31 and mc["mcap_bytes"] > 10_000 and mc["mcap_write_s"] > 0
     assert figs["worst_miss_on"] == on["miss_fraction"]
     assert any("view off" in ln and "view on" in ln for ln in lines)
-    assert any(ln.startswith("run.mcap after the run (16 agents, 100 ticks -> 35 frames)")
+    assert any(ln.startswith("run.mcap after the run (16 agents, 100 ticks -> 31 frames)")
                for ln in lines)

@@ -33,7 +33,7 @@ from fta_hil.fleet.launch import FleetResult, run_fleet
 from fta_hil.fleet.spec import FleetSpec, PortPlan, spec_from_scenario
 from fta_hil.view.channels import JSON_SCHEMAS, STATIC_PERIOD_S, TOPICS
 from fta_hil.view.plan import ViewPlan
-from fta_hil.view.replay import decimated_ticks
+from fta_hil.view.replay import decimated
 from tests.helpers import free_tcp_port
 
 #: the protocol the SDK's server speaks (0.30: ``foxglove.sdk.v1``; the same messages as the
@@ -98,8 +98,9 @@ def test_every_run_writes_run_mcap_equal_to_its_trajectory(tmp_path: Path) -> No
     assert res.summary["view"]["mcap"] == str(path) and not res.summary["view"]["live"]
     topics, msgs = _read(path)
     _check_channels(topics)
-    ticks = decimated_ticks(spec.steps, spec.dt, 30.0)
-    assert list(ticks[:3]) == [0, 3, 6] and ticks[-1] == spec.steps == 100
+    ticks = decimated(z["t"], 30.0)  # the first tick at or after each 1/30 s, and the last
+    assert list(ticks[:5]) == [0, 4, 7, 10, 14] and ticks[-1] == spec.steps == 100
+    assert len(ticks) == 31
     frames = msgs["/fleet/transforms"]
     assert len(frames) == len(msgs["/fleet/metrics"]) == len(msgs["/fleet/rates"]) == len(ticks)
     statics = math.floor(spec.steps * spec.dt / STATIC_PERIOD_S) + 1  # t = 0 and 1 s
@@ -279,3 +280,39 @@ def test_bad_input_is_refused_before_the_fleet_starts(tmp_path: Path) -> None:
         run_fleet(replace(spec, ports=replace(spec.ports, gcs_host="192.0.2.1")),
                   tmp_path / "far", view=ViewPlan(live=True, port=0))
     assert not any((tmp_path / d / "worker0.log").exists() for d in ("api", "gcs", "far"))
+
+
+def test_the_layout_shows_every_channel() -> None:
+    """docs/foxglove-layout.json: every panel is placed, and every path it plots names a
+    channel of the view and a field of that channel's schema; between them the panels show
+    every channel (the 3D panel the transforms, in world, and the scene)."""
+    import re
+
+    from tests.helpers import ROOT
+
+    lay = json.loads((ROOT / "docs" / "foxglove-layout.json").read_text())
+
+    def leaves(node: Any) -> list[str]:
+        return [node] if isinstance(node, str) else leaves(node["first"]) + leaves(node["second"])
+
+    assert sorted(leaves(lay["layout"])) == sorted(lay["configById"])
+    shown: set[str] = set()
+    for pid, cfg in lay["configById"].items():
+        kind = pid.split("!")[0]
+        if kind == "3D":
+            assert cfg["followTfFrame"] == "world"
+            shown |= {"/fleet/transforms"} | {t for t, c in cfg["topics"].items() if c["visible"]}
+        elif kind == "Plot":
+            for p in cfg["paths"]:
+                topic, _, rest = p["value"].partition(".")
+                schema = JSON_SCHEMAS[TOPICS[topic]]
+                fields = re.findall(r"(?:^|\.)([A-Za-z_]+)", rest)
+                props = schema["properties"]
+                for f in fields:  # agents[:]{agent==0}.x: agents, then x of an item
+                    assert f in props, (pid, p["value"], f)
+                    props = props[f].get("items", {}).get("properties", props)
+                shown.add(topic)
+        elif kind == "RawMessages":
+            assert cfg["topicPath"] in TOPICS
+            shown.add(cfg["topicPath"])
+    assert shown == set(TOPICS)
