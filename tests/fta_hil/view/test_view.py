@@ -316,3 +316,77 @@ def test_the_layout_shows_every_channel() -> None:
             assert cfg["topicPath"] in TOPICS
             shown.add(cfg["topicPath"])
     assert shown == set(TOPICS)
+
+
+def test_a_view_started_by_hand_shows_a_fleet_it_did_not_start(tmp_path: Path) -> None:
+    """``fta-hil view --agents 3`` (no spec: frames only), started before a fleet it knows
+    nothing of but its ground-station port, records each vehicle's attitudes as they were on
+    the wire; without a graph there are no edges and no V, and the verdict says why."""
+    import subprocess
+    import sys
+
+    from fta_hil.fleet.launch import stop_session
+    from tests.helpers import ROOT, reaped
+
+    spec = _spec(duration=0.5)
+    mcap, stats = tmp_path / "view.mcap", tmp_path / "view.json"
+    cmd = [sys.executable, "-m", "fta_hil.cli", "view", "--agents", "3", "--gcs-port",
+           str(spec.ports.gcs_port), "--no-server", "--mcap", str(mcap), "--stats", str(stats)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            cwd=ROOT, start_new_session=True)
+    with reaped(proc):
+        assert proc.stdout is not None
+        lines = [proc.stdout.readline()]
+        while not lines[-1].startswith("recording to"):  # printed once it listens
+            assert lines[-1], lines
+            lines.append(proc.stdout.readline())
+        assert lines[0].startswith(f"listening for 3 vehicles on udp 127.0.0.1:"
+                                   f"{spec.ports.gcs_port}")
+        res = run_fleet(spec, tmp_path / "fleet", view=ViewPlan(record=False))
+        stop_session(proc)
+        assert proc.returncode == 0
+    assert res.equal_to_reference is True and res.summary["view"] is None
+    figs = json.loads(stats.read_text())
+    assert figs["vehicles"] == 3 and figs["requests_acked"] == 9 and figs["bad_frames"] == 0
+    topics, msgs = _read(mcap)
+    _check_channels(topics)
+    q32 = res.q.astype(np.float32)
+    n_tf = 0
+    for _, tf in msgs["/fleet/transforms"]:
+        for t in tf.transforms:
+            k = _tick(t.timestamp.seconds, t.timestamp.nanos, spec.dt)
+            i = int(t.child_frame_id.removeprefix("agent_"))
+            assert np.array_equal(np.array([t.rotation.w, t.rotation.x, t.rotation.y,
+                                            t.rotation.z], dtype=np.float32), q32[k, i])
+            n_tf += 1
+    assert n_tf >= 3 * 30 * 0.5 * 0.8
+    theorem = msgs["/fleet/theorem"][0][1]
+    assert theorem["summary"].startswith("no spec") and theorem["bound_s"] is None
+    assert [e.id for e in msgs["/fleet/scene"][0][1].entities] == ["agent_0", "agent_1",
+                                                                   "agent_2"]
+    met = msgs["/fleet/metrics"][-1][1]
+    assert met["V"] is None and met["V_guaranteed"] is None and met["agents_heard"] == 3
+    assert met["disagreement"] is not None
+
+
+def test_simulate_writes_run_mcap_of_its_samples(tmp_path: Path) -> None:
+    """``fta-hil simulate`` (in process): run.mcap at 30 Hz of the recorded states, the
+    quaternions exp(x) of trajectory.npz's rotation vectors at the decimated samples."""
+    from fta_hil.core.scenarios import build_scenario
+    from fta_hil.sim.engine import SimConfig
+    from fta_hil.sim.run import run_scenario, write_outputs
+
+    sc = build_scenario("paper-global")
+    run = run_scenario(sc, SimConfig(dt=1e-3, duration=0.5))
+    paths = write_outputs(run, tmp_path, plots=False)
+    assert paths[-1] == tmp_path / "run.mcap"
+    z = np.load(tmp_path / "trajectory.npz")
+    topics, msgs = _read(tmp_path / "run.mcap")
+    _check_channels(topics)
+    idx = decimated(z["t"], 30.0)
+    assert len(msgs["/fleet/transforms"]) == len(idx) == 16
+    q = so3.quat_exp(z["x"])
+    for k, (_, tf) in zip(idx, msgs["/fleet/transforms"], strict=True):
+        assert [[t.rotation.w, t.rotation.x, t.rotation.y, t.rotation.z]
+                for t in tf.transforms] == q[k].tolist()
+    assert msgs["/fleet/theorem"][0][1]["bound_s"] == run.verdict.bound
