@@ -2,8 +2,9 @@
 
 :class:`MavlinkSource` binds the ground-station port(s) on 127.0.0.1 as QGroundControl does
 (one UDP port per MAVLink network of the fleet), hears every vehicle that streams to it, and asks
-each one it hears (``MAV_CMD_SET_MESSAGE_INTERVAL``, as QGroundControl and MAVSDK do, retried
-until acknowledged) for ATTITUDE_QUATERNION and ATTITUDE_TARGET at the view's rate, and to stop
+each one it hears (``MAV_CMD_SET_MESSAGE_INTERVAL``, as QGroundControl and MAVSDK do, paced at
+400 a second so that a large fleet does not get them all in one tick, retried until
+acknowledged) for ATTITUDE_QUATERNION and ATTITUDE_TARGET at the view's rate, and to stop
 ATTITUDE (the view does not use it: the fleet's workers then send less). Datagrams are decoded by
 the project's hot-path codec (:class:`bridge.mavlink.codec.FastParser`: one struct unpack per
 message); nothing of the fleet waits for the view, so a view that lags, stops or loses its
@@ -20,6 +21,7 @@ import resource
 import select
 import socket
 import time
+from collections import deque
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -47,6 +49,10 @@ _RETRIES = 5
 #: a vehicle whose sample time goes back by more than this (s) was restarted: a new run
 _RESTART_S = 1.0
 _RCVBUF = 4 << 20
+#: stream requests sent per second at most, and in one burst (a fleet's vehicles handle
+#: commands in their ticks: 768 of them at once, for 256 vehicles, cost a real-time fleet ticks)
+_REQUESTS_PER_S = 400.0
+_REQUEST_BURST = 16.0
 
 
 class MavlinkSource:
@@ -86,8 +92,11 @@ class MavlinkSource:
         self.clock: float | None = None
         #: set when a vehicle's time went back (a new run): the caller starts over
         self.restarted = False
-        # (network, sysid) -> [address, {msgid: (sent_at, tries)} of requests not yet acked]
+        # (network, sysid) -> [address, {msgid: (sent at or None: queued, tries)} of the
+        # requests not yet acknowledged]; the queue of requests to send, oldest first
         self._vehicles: dict[tuple[int, int], list[Any]] = {}
+        self._queue: deque[tuple[tuple[int, int], int]] = deque()
+        self._tokens, self._token_t = float(_REQUEST_BURST), time.monotonic()
         self.stats = {"datagrams": 0, "attitude_quaternion": 0, "attitude_target": 0,
                       "not_in_fleet": 0, "requests_sent": 0, "requests_acked": 0,
                       "bad_frames": 0, "non_finite": 0, "restarts": 0}
@@ -110,27 +119,42 @@ class MavlinkSource:
 
     def _heard(self, net: int, sysid: int, addr: Any) -> None:
         key = (net, sysid)
-        if key in self._vehicles:
-            self._vehicles[key][0] = addr
+        v = self._vehicles.get(key)
+        if v is not None:
+            v[0] = addr
             return
+        # every request queued: sent at the pace of _REQUESTS_PER_S (_pace), so that a fleet
+        # of hundreds heard at once does not get hundreds of commands in one of its ticks
+        self._vehicles[key] = [addr, dict.fromkeys(self._requests(), (None, 0))]
+        self._queue.extend((key, msgid) for msgid in self._requests())
+
+    def _pace(self) -> None:
+        """Send the queued requests the budget allows (a token bucket of _REQUESTS_PER_S)."""
         now = time.monotonic()
-        pending = {}
-        for msgid, us in self._requests().items():
-            self._request(self.socks[net], addr, sysid, msgid, us, 0)
-            pending[msgid] = (now, 1)
-        self._vehicles[key] = [addr, pending]
+        self._tokens = min(_REQUEST_BURST, self._tokens + (now - self._token_t) * _REQUESTS_PER_S)
+        self._token_t = now
+        req = self._requests()
+        while self._queue and self._tokens >= 1.0:
+            key, msgid = self._queue.popleft()
+            v = self._vehicles.get(key)
+            if v is None or msgid not in v[1]:
+                continue  # answered meanwhile, or the vehicles were forgotten (a new run)
+            addr, pending = v
+            tries = pending[msgid][1]
+            self._request(self.socks[key[0]], addr, key[1], msgid, req[msgid], tries)
+            pending[msgid] = (now, tries + 1)
+            self._tokens -= 1.0
 
     def _retry(self) -> None:
         now = time.monotonic()
-        req = self._requests()
-        for (net, sysid), (addr, pending) in self._vehicles.items():
+        for key, (_, pending) in self._vehicles.items():
             for msgid, (sent, tries) in list(pending.items()):
-                if now - sent >= _RETRY_S:
+                if sent is not None and now - sent >= _RETRY_S:
                     if tries >= _RETRIES:
                         del pending[msgid]  # never acknowledged: keep the default stream
                         continue
-                    self._request(self.socks[net], addr, sysid, msgid, req[msgid], tries)
-                    pending[msgid] = (now, tries + 1)
+                    pending[msgid] = (None, tries)
+                    self._queue.append((key, msgid))
 
     def _ack(self, net: int, frame: RawFrame) -> None:
         body = frame.data[10:-2] + bytes(3)  # MAVLink 2 payload, zero-extended
@@ -138,11 +162,11 @@ class MavlinkSource:
         if command != _CMD_SET_MESSAGE_INTERVAL:
             return
         v = self._vehicles.get((net, frame.sysid))
-        if v is not None and v[1]:
-            # acks carry no message id: the oldest pending request is the one answered (the
+        sent = {m: t for m, (t, _) in v[1].items() if t is not None} if v is not None else {}
+        if v is not None and sent:
+            # acks carry no message id: the oldest request sent is the one answered (the
             # vehicle handles its link's commands in order)
-            msgid = min(v[1], key=lambda m: v[1][m][0])
-            del v[1][msgid]
+            del v[1][min(sent, key=sent.__getitem__)]
             self.stats["requests_acked"] += 1
 
     def _restart(self) -> None:
@@ -153,6 +177,7 @@ class MavlinkSource:
         self.omega_t[:] = np.nan
         self.clock = None
         self._vehicles.clear()
+        self._queue.clear()
         self.restarted = True
         self.stats["restarts"] += 1
 
@@ -177,6 +202,7 @@ class MavlinkSource:
                 if after is not None:
                     after()
         self._retry()
+        self._pace()
         self.stats["datagrams"] += got
         return got
 
