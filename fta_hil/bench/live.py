@@ -40,6 +40,7 @@ def _run(n: int, duration: float, live: bool, d: Path) -> dict[str, Any]:
     row: dict[str, Any] = {"n": n, "view": "on" if live else "off",
                            "miss_fraction": rt["miss_fraction"],
                            "jitter_p99_s": rt["jitter_p99_s"], "latency_p99_s": rt["latency_p99_s"],
+                           "busy_p50_s": rt["busy_p50_s"],
                            "run_s": max(st["run_s"] for st in res.summary["workers_stats"])}
     if live:
         v = res.summary["view"]
@@ -82,7 +83,7 @@ def run_bench_live(*, quick: bool = False, agents: int | None = None, rounds: in
     out(f"real time at 100 Hz, {n} agents (ring), 2 workers (zenoh peers), {duration:g} s runs; "
         "view on: fta-hil view reads the ground-station port (30 Hz streams) and serves "
         "Foxglove")
-    out(f"  {'view':>4} {'misses':>8} {'jitter p99 ms':>13} {'latency p99 ms':>14} "
+    out(f"  {'view':>4} {'misses':>8} {'busy p50 ms':>11} {'jitter p99 ms':>13} {'latency p99 ms':>14} "
         f"{'view CPU (core)':>15} {'frames':>6} {'datagrams/s':>11}")
     rows: list[dict[str, Any]] = []
     with tempfile.TemporaryDirectory() as tmp:
@@ -99,14 +100,18 @@ def run_bench_live(*, quick: bool = False, agents: int | None = None, rounds: in
                     rate = f"{row['datagrams'] / row['run_s']:.0f}"
                     frames = str(row["frames"])
                 out(f"  {row['view']:>4} {100 * row['miss_fraction']:7.2f}% "
+                    f"{row['busy_p50_s'] * 1e3:11.3f} "
                     f"{row['jitter_p99_s'] * 1e3:13.3f} {row['latency_p99_s'] * 1e3:14.3f} "
                     f"{view:>15} {frames:>6} {rate:>11}")
         cost = _mcap_cost(rows[0], Path(tmp), out)
     off = [r["miss_fraction"] for r in rows if r["view"] == "off"]
     on = [r["miss_fraction"] for r in rows if r["view"] == "on"]
-    out(f"misses, worst run: view off {100 * max(off):.2f} %, view on {100 * max(on):.2f} % "
-        f"(target < 1 %: {'met' if max(on) < 0.01 else 'NOT met'})")
+    out(f"misses, median of {rounds} run(s): view off {100 * float(np.median(off)):.2f} %, view on "
+        f"{100 * float(np.median(on)):.2f} %; worst: off {100 * max(off):.2f} %, on "
+        f"{100 * max(on):.2f} % (target with the view on < 1 %: "
+        f"{'met' if max(on) < 0.01 else 'NOT met'})")
     for row in rows:
         del row["q"], row["omega"], row["spec"]
     return {"agents": n, "duration_s": duration, "runs": rows, "worst_miss_off": max(off),
-            "worst_miss_on": max(on), "post_run_mcap": cost}
+            "worst_miss_on": max(on), "median_miss_off": float(np.median(off)),
+            "median_miss_on": float(np.median(on)), "post_run_mcap": cost}

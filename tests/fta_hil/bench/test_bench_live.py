@@ -31,6 +31,6 @@ def test_bench_live_quick() -> None:
     mc = figs["post_run_mcap"]
     assert mc["frames"] == 31 and mc["mcap_bytes"] > 10_000 and mc["mcap_write_s"] > 0
     assert figs["worst_miss_on"] == on["miss_fraction"]
-    assert any("view off" in ln and "view on" in ln for ln in lines)
+    assert any(ln.startswith("misses, median of 1 run(s): view off") for ln in lines)
     assert any(ln.startswith("run.mcap after the run (16 agents, 100 ticks -> 31 frames)")
                for ln in lines)
