@@ -18,7 +18,8 @@ PACKAGES = ("firmware_model", "bridge", "fta_hil")
 
 #: The layers of ``fta_hil``, lowest first; a module may import its own layer and those below.
 #: ``fta_hil`` itself (its ``__init__``) and ``errors`` are the floor; ``plots`` draws what the
-#: simulator and the fleet produce and sits with the simulator; ``pytest_plugin`` (users' test
+#: simulator and the fleet produce and sits with the simulator, and so does ``view`` (their
+#: trajectories as Foxglove messages; the fleet's launcher starts it); ``pytest_plugin`` (users' test
 #: fixtures) drives the ``fleet`` command and sits on top.
 FTA_HIL_LAYERS: dict[str, int] = {
     "fta_hil": 0, "fta_hil.errors": 0,

@@ -259,11 +259,14 @@ class MavlinkSource:
 
 
 def run_live(source: MavlinkSource, sink: ViewSink, *, stop: Callable[[], bool],
-             duration: float | None = None, poll_s: float = 0.05) -> dict[str, Any]:
+             duration: float | None = None, poll_s: float = 0.05,
+             batch_s: float = 0.01) -> dict[str, Any]:
     """Log a frame on ``sink`` each time the fleet's simulated time (the newest sample's)
     passes the next multiple of ``1 / source.rate``, until ``stop()`` or ``duration`` wall
     seconds; then take what is still waiting, log a last frame and return the figures
-    (frames, the source's counts, the view's CPU seconds and wall time)."""
+    (frames, the source's counts, the view's CPU seconds and wall time). Datagrams are taken
+    in batches ``batch_s`` apart (the socket buffers hold them meanwhile: 150 of them at 256
+    vehicles and 30 Hz)."""
     rate = source.rate
     view = sink.view
     t_wall = time.monotonic()
@@ -292,7 +295,10 @@ def run_live(source: MavlinkSource, sink: ViewSink, *, stop: Callable[[], bool],
             frame()
 
     while not stop() and (duration is None or time.monotonic() - t_wall < duration):
-        source.poll(poll_s, after)
+        if source.poll(poll_s, after) and batch_s > 0:
+            # take the datagrams in batches: a view woken by every one of them (thousands a
+            # second) would take the cores from the fleet's workers that many times
+            time.sleep(batch_s)
     while source.poll(0.0, after):  # what the fleet sent before it stopped
         pass
     if source.clock is not None and source.clock != last_logged:

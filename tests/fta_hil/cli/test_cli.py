@@ -136,6 +136,7 @@ _RUN_WHOLE_BY_THEIR_TESTS = {
     ("bench", "fleet"): ("tests/fta_hil/bench/test_bench_fleet.py", "run_bench_fleet"),
     ("bench", "sim"): ("tests/fta_hil/bench/test_bench_sim.py", "run_bench_sim"),
     ("bench", "hosts"): ("tests/fta_hil/bench/test_bench_hosts.py", "run_bench_hosts"),
+    ("bench", "live"): ("tests/fta_hil/bench/test_bench_live.py", "run_bench_live"),
 }
 
 
