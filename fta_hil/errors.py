@@ -6,9 +6,11 @@ and also inherits the builtin a caller would naturally catch (`ValueError`).
 
 from __future__ import annotations
 
+from pathlib import Path
+
 from bridge.errors import ConfigError as BridgeConfigError
 
-__all__ = ["AttitudeDomainError", "ConfigError", "FtaHilError", "GraphError"]
+__all__ = ["AttitudeDomainError", "ConfigError", "FtaHilError", "GraphError", "check_writable"]
 
 
 class FtaHilError(Exception):
@@ -39,3 +41,19 @@ class AttitudeDomainError(ConfigError):
 
 class FleetError(FtaHilError, RuntimeError):
     """A fleet could not proceed (a peer did not answer in time, a child process died)."""
+
+
+def check_writable(path: Path, field: str, allowed: str) -> Path:
+    """``path`` once a file can be written there (its folder made, the file opened for
+    appending; one created to try is removed again), before anything starts; else
+    :class:`ConfigError` naming ``field``, with ``allowed`` and the system's reason."""
+    existed = path.exists()
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with open(path, "ab"):
+            pass
+    except OSError as e:
+        raise ConfigError(field, str(path), allowed, e.strerror or str(e)) from None
+    if not existed:
+        path.unlink()
+    return path

@@ -40,7 +40,7 @@ from fta_hil.core.metrics import (
     lyapunov_v,
     max_pairwise_disagreement,
 )
-from fta_hil.errors import ConfigError, FleetError
+from fta_hil.errors import ConfigError, FleetError, check_writable
 from fta_hil.fleet.controllers import MicroPythonControllers, controllers_summary
 from fta_hil.fleet.fault_plan import Faults, Kill, remaining_components
 from fta_hil.fleet.links import ExternalLinks
@@ -179,16 +179,7 @@ def check_can_log(path: Path | str | None, transport: str, field: str = "--can-l
                           f"--transport {transport}: no CAN traffic to record")
     if p.suffix.lower() not in LOG_SUFFIXES:
         raise ConfigError(field, str(p), allowed, f"unknown ending {p.suffix or '(none)'!r}")
-    existed = p.exists()
-    try:
-        p.parent.mkdir(parents=True, exist_ok=True)
-        with open(p, "ab"):
-            pass
-    except OSError as e:
-        raise ConfigError(field, str(p), allowed, e.strerror or str(e)) from None
-    if not existed:
-        p.unlink()
-    return p.resolve()
+    return check_writable(p, field, allowed).resolve()
 
 
 def _prepare_out(spec: FleetSpec, out: Path) -> Path:

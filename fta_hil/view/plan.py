@@ -12,7 +12,7 @@ import socket
 from dataclasses import dataclass
 from pathlib import Path
 
-from fta_hil.errors import ConfigError
+from fta_hil.errors import ConfigError, check_writable
 
 __all__ = [
     "DEFAULT_MCAP",
@@ -93,16 +93,7 @@ def check_mcap_path(path: Path, field: str = "--mcap") -> Path:
     p = Path(path)
     if p.is_dir():
         raise ConfigError(field, str(p), allowed, "it is a folder")
-    existed = p.exists()
-    try:
-        p.parent.mkdir(parents=True, exist_ok=True)
-        with open(p, "ab"):
-            pass
-    except OSError as e:
-        raise ConfigError(field, str(p), allowed, e.strerror or str(e)) from None
-    if not existed:
-        p.unlink()
-    return p
+    return check_writable(p, field, allowed)
 
 
 def check_server_port(port: int, field: str = "--live-port") -> int:

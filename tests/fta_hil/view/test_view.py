@@ -329,7 +329,7 @@ def test_a_view_started_by_hand_shows_a_fleet_it_did_not_start(tmp_path: Path) -
     from fta_hil.fleet.launch import stop_session
     from tests.helpers import ROOT, reaped
 
-    spec = _spec(duration=0.5)
+    spec = _spec(duration=0.5, speed_factor=1.0)  # paced as a watched fleet: 0.5 s
     mcap, stats = tmp_path / "view.mcap", tmp_path / "view.json"
     cmd = [sys.executable, "-m", "fta_hil.cli", "view", "--agents", "3", "--gcs-port",
            str(spec.ports.gcs_port), "--no-server", "--mcap", str(mcap), "--stats", str(stats)]
