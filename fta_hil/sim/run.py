@@ -99,12 +99,12 @@ def write_outputs(run: RunOutcome, out: Path, *, plots: bool = True,
     if r.x is not None and r.omega is not None:
         arrays.update(x=r.x, omega=r.omega)
     np.savez_compressed(paths[1], **arrays)
-    if mcap_rate is not None and r.x is not None and r.omega is not None:
-        paths.append(_write_mcap(run, out / "run.mcap", mcap_rate))
     if plots:
         from fta_hil.plots import write_plots
 
         paths += write_plots(r, run.verdict, out, title=run.scenario.name)
+    if mcap_rate is not None and r.x is not None and r.omega is not None:
+        paths.append(_write_mcap(run, out / "run.mcap", mcap_rate))
     return paths
 
 
