@@ -14,6 +14,7 @@ from fta_hil.core.metrics import fit_decay_rate
 from fta_hil.core.scenarios import Scenario
 from fta_hil.core.theory import Verdict, assess
 from fta_hil.sim.engine import Progress, SimConfig, SimResult, simulate
+from fta_hil.view.plan import MAX_VIEW_AGENTS
 
 __all__ = ["RunOutcome", "run_scenario", "write_outputs"]
 
@@ -85,7 +86,8 @@ def _jsonable(o: Any) -> Any:
 def write_outputs(run: RunOutcome, out: Path, *, plots: bool = True,
                   mcap_rate: float | None = 30.0) -> list[Path]:
     """Write ``summary.json``, ``trajectory.npz``, (``plots``) the PNGs and (``mcap_rate``, with
-    the states recorded) ``run.mcap`` into ``out``: the view's channels
+    the states recorded, up to :data:`~fta_hil.view.plan.MAX_VIEW_AGENTS` agents)
+    ``run.mcap`` into ``out``: the view's channels
     (:mod:`fta_hil.view.channels`) at ``mcap_rate`` frames per simulated second."""
     out.mkdir(parents=True, exist_ok=True)
     paths = [out / "summary.json", out / "trajectory.npz"]
@@ -103,7 +105,8 @@ def write_outputs(run: RunOutcome, out: Path, *, plots: bool = True,
         from fta_hil.plots import write_plots
 
         paths += write_plots(r, run.verdict, out, title=run.scenario.name)
-    if mcap_rate is not None and r.x is not None and r.omega is not None:
+    if (mcap_rate is not None and r.x is not None and r.omega is not None
+            and r.x.shape[1] <= MAX_VIEW_AGENTS):
         paths.append(_write_mcap(run, out / "run.mcap", mcap_rate))
     return paths
 

@@ -20,6 +20,7 @@ __all__ = [
     "DEFAULT_RATE_HZ",
     "DEFAULT_VIEW",
     "MAX_RATE_HZ",
+    "MAX_VIEW_AGENTS",
     "ViewPlan",
     "check_mcap_path",
     "check_rate",
@@ -32,6 +33,9 @@ DEFAULT_MCAP = "run.mcap"
 DEFAULT_PORT = 8765
 #: About what a viewer takes without falling behind.
 DEFAULT_RATE_HZ = 30.0
+#: The largest fleet a simulation's run.mcap shows (a frame per body per 1/30 s: beyond it the
+#: file and its writing grow past what a viewer takes)
+MAX_VIEW_AGENTS = 2048
 #: The vehicles serve a stream at most this fast (``bridge.mavlink.vehicle``).
 MAX_RATE_HZ = 1000.0
 
