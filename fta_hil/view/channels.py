@@ -16,7 +16,8 @@ server) as
 * ``/fleet/theorem`` (JSON): the verdict and the bound, logged at the start.
 
 The scene and the verdict are logged again every :data:`STATIC_PERIOD_S` of simulated time, so
-a viewer that connects mid-run (or seeks in a recording) gets them. Times are simulated time
+a viewer that seeks in a recording gets them, and with the next frame after a viewer of the
+live server subscribes to them. Times are simulated time
 since tick 0 (ns from the epoch, as MCAP and Foxglove count them: a run starts at 1970-01-01).
 
 Frames: ``world`` is the inertial frame the plants integrate in (MAVLink reports it as NED,
@@ -43,7 +44,7 @@ if TYPE_CHECKING:
 
     from fta_hil.core.protocols import Protocol
 
-__all__ = ["JSON_SCHEMAS", "STATIC_PERIOD_S", "TOPICS", "FleetView", "ViewModel", "layout"]
+__all__ = ["JSON_SCHEMAS", "STATIC_PERIOD_S", "STATIC_TOPICS", "TOPICS", "FleetView", "ViewModel", "layout"]
 
 Array = NDArray[np.float64]
 
@@ -56,8 +57,10 @@ TOPICS: dict[str, str] = {
     "/fleet/theorem": "fta_hil.Theorem",
 }
 
-#: the scene and the verdict are logged again this often (simulated s)
+#: the scene and the verdict are logged again this often (simulated s), and with the next frame
+#: after a viewer subscribes to either
 STATIC_PERIOD_S = 1.0
+STATIC_TOPICS = ("/fleet/scene", "/fleet/theorem")
 #: length of each body's axes (m); the layout keeps bodies this far apart at least twice over
 AXIS_M = 1.0
 _SPACING_M = 3.0 * AXIS_M
@@ -212,6 +215,8 @@ class FleetView:
         self.counts = dict.fromkeys(TOPICS, 0)
         self._positions = layout(model.n)
         self._next_static: float | None = None
+        #: log the scene and the verdict with the next frame (a viewer subscribed to them)
+        self.static_due = False
 
     def restart(self) -> None:
         """A new run begins: the scene and the verdict go out again with its first frame."""
@@ -280,7 +285,8 @@ class FleetView:
         ``omega`` (``(n, 3)``, rad/s) reported at ``omega_stamps`` (s; NaN: none yet)."""
         from foxglove.messages import FrameTransform, FrameTransforms, Quaternion, Timestamp, Vector3
 
-        if self._next_static is None or t >= self._next_static:
+        if self._next_static is None or t >= self._next_static or self.static_due:
+            self.static_due = False
             self.log_static(t)
             self._next_static = (math.floor(t / STATIC_PERIOD_S) + 1) * STATIC_PERIOD_S
         heard = ~np.isnan(q[:, 0])

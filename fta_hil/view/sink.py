@@ -1,5 +1,6 @@
 """Where the view's messages go: one :class:`foxglove.Context` with an MCAP writer and/or a
-Foxglove WebSocket server on 127.0.0.1 (never another address)."""
+Foxglove WebSocket server on 127.0.0.1 (never another address). Imports the Foxglove SDK: import
+it only to write (the launcher and the command line import :mod:`fta_hil.view.plan`)."""
 
 from __future__ import annotations
 
@@ -7,14 +8,29 @@ from pathlib import Path
 from types import TracebackType
 from typing import Any
 
+from foxglove.websocket import ServerListener
+
 from fta_hil.errors import ConfigError
-from fta_hil.view.channels import FleetView, ViewModel
+from fta_hil.view.channels import STATIC_TOPICS, FleetView, ViewModel
 from fta_hil.view.plan import check_mcap_path, check_server_port
 
 __all__ = ["ViewSink"]
 
 #: the only address the server binds
 HOST = "127.0.0.1"
+
+
+class _Subscriptions(ServerListener):
+    """The server's listener: a viewer that subscribes to the scene or the verdict gets them
+    with the next frame (they are otherwise sent once a simulated second)."""
+
+    def __init__(self, sink: ViewSink) -> None:
+        self.sink = sink
+
+    def on_subscribe(self, client: Any, channel: Any) -> None:
+        view: FleetView | None = getattr(self.sink, "view", None)  # None: not made yet
+        if view is not None and channel.topic in STATIC_TOPICS:
+            view.static_due = True  # read by the logging thread at its next frame
 
 
 class ViewSink:
@@ -44,7 +60,7 @@ class ViewSink:
                 try:
                     self.server = foxglove.start_server(
                         name="fta-hil", host=HOST, port=port, context=self.context,
-                        capabilities=[Capability.Time])
+                        capabilities=[Capability.Time], server_listener=_Subscriptions(self))
                 except RuntimeError as e:  # taken since the check (another process raced us)
                     raise ConfigError(fields[1], port, "a port free on 127.0.0.1",
                                       str(e)) from None
