@@ -75,11 +75,11 @@ def _mcap_cost(row: dict[str, Any], d: Path, out: Out) -> dict[str, Any]:
 def run_bench_live(*, quick: bool = False, agents: int | None = None, rounds: int | None = None,
                    out: Out = print) -> dict[str, Any]:
     """Misses with the view off and on, side by side, ``rounds`` pairs of runs of ``agents``
-    (default 256 agents, 4 s runs, 2 rounds; ``quick``: 16 agents, 1 s, 1 round), and the
+    (default 256 agents, 4 s runs, 3 rounds; ``quick``: 16 agents, 1 s, 1 round), and the
     post-run MCAP's cost."""
     n = agents or (16 if quick else 256)
     duration = 1.0 if quick else 4.0
-    rounds = rounds or (1 if quick else 2)
+    rounds = rounds or (1 if quick else 3)
     out(f"real time at 100 Hz, {n} agents (ring), 2 workers (zenoh peers), {duration:g} s runs; "
         "view on: fta-hil view reads the ground-station port (30 Hz streams) and serves "
         "Foxglove")

@@ -65,7 +65,7 @@ def _live_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--agents", type=int_in("--agents", 3, 1000), default=None,
                    help="fleet size, a ring (default 256; --quick: 16)")
     p.add_argument("--rounds", type=int_in("--rounds", 1, 20), default=None,
-                   help="off/on pairs of runs (default 2; --quick: 1)")
+                   help="off/on pairs of runs (default 3; --quick: 1)")
 
 
 def _hil(a: argparse.Namespace) -> tuple[Any, int]:
