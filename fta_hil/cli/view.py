@@ -11,7 +11,13 @@ from types import FrameType
 
 from fta_hil.cli.args import int_in, positive_float
 from fta_hil.errors import ConfigError
-from fta_hil.view.plan import DEFAULT_PORT, DEFAULT_RATE_HZ, check_rate
+from fta_hil.view.plan import (
+    DEFAULT_PORT,
+    DEFAULT_RATE_HZ,
+    check_mcap_path,
+    check_rate,
+    check_server_port,
+)
 
 __all__ = ["add_parser", "run"]
 
@@ -72,11 +78,6 @@ def run(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     from fta_hil.fleet.spec import SYSIDS_PER_NETWORK, PortPlan, networks_for
     from fta_hil.view.channels import ViewModel
 
-    stop = _Stop()
-    if a.nice:
-        import os
-
-        os.nice(a.nice)
     if a.die_with_parent is not None:
         from fta_hil.fleet.process import _die_with_parent
 
@@ -104,6 +105,10 @@ def run(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     def agent_of(network: int, sysid: int) -> int | None:
         return network * SYSIDS_PER_NETWORK + sysid - 1 if 1 <= sysid <= SYSIDS_PER_NETWORK else None
 
+    if a.mcap is not None:  # the sinks' values first: nothing is bound before they are good
+        check_mcap_path(a.mcap, "--mcap")
+    if not a.no_server:
+        check_server_port(a.port, "--port")
     from fta_hil.view.live import MavlinkSource, run_live
     from fta_hil.view.sink import ViewSink
 
@@ -118,6 +123,11 @@ def run(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
                   "docs/foxglove-layout.json", flush=True)
         if a.mcap is not None:
             print(f"recording to {a.mcap}", flush=True)
+        stop = _Stop()  # from here on, SIGTERM and Ctrl-C finish the recording
+        if a.nice:
+            import os
+
+            os.nice(a.nice)
         if a.ready_file is not None:
             tmp = a.ready_file.with_suffix(".tmp")
             tmp.write_text(json.dumps({"url": sink.url}))

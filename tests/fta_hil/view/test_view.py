@@ -283,6 +283,29 @@ def test_bad_input_is_refused_before_the_fleet_starts(tmp_path: Path) -> None:
     assert not any((tmp_path / d / "worker0.log").exists() for d in ("api", "gcs", "far"))
 
 
+def test_the_view_command_refuses_bad_input_before_it_listens(tmp_path: Path) -> None:
+    from fta_hil.cli import main
+
+    def refused(*argv: str) -> str:
+        err = io.StringIO()
+        with contextlib.redirect_stderr(err):
+            assert main(["view", *argv]) == 2
+        return err.getvalue()
+
+    assert "--spec/--agents = None is not allowed; allowed: a fleet spec" in refused()
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as gcs:
+        gcs.bind(("127.0.0.1", 0))
+        port = gcs.getsockname()[1]
+        assert f"--gcs-port = {port} is not allowed; allowed: a UDP port free" in refused(
+            "--agents", "3", "--gcs-port", str(port), "--no-server")
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        assert f"--port = {port} is not allowed" in refused("--agents", "3", "--port", str(port))
+    assert "--mcap = " in refused("--agents", "3", "--no-server", "--mcap", str(tmp_path))
+
+
 def test_the_layout_shows_every_channel() -> None:
     """docs/foxglove-layout.json: every panel is placed, and every path it plots names a
     channel of the view and a field of that channel's schema; between them the panels show
