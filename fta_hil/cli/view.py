@@ -51,12 +51,14 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     v.add_argument("--mcap", type=Path, help="also record what arrives to this MCAP file")
     v.add_argument("--duration", type=positive_float("--duration"),
                    help="stop after this many wall seconds (default: at Ctrl-C)")
-    v.add_argument("--ready-file", type=Path, help=argparse.SUPPRESS)
+    v.add_argument("--ready-file", type=Path, help="once listening, write the server's URL "
+                   "(JSON) to this file (how fta-hil fleet --live knows the view is up)")
     v.add_argument("--nice", type=int_in("--nice", 0, 19), default=10,
                    help="lower the view's scheduling priority by this much (default 10): on a "
                    "busy host a real-time fleet's workers come first, the view lags instead")
     v.add_argument("--stats", type=Path, help="write the view's figures (JSON) here at the end")
-    v.add_argument("--die-with-parent", type=int, metavar="PID", help=argparse.SUPPRESS)
+    v.add_argument("--die-with-parent", type=int, metavar="PID", help="Linux: stop (finishing "
+                   "the MCAP) when process PID, the launcher that started the view, dies")
 
 
 class _Stop:
