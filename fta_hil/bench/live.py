@@ -81,8 +81,8 @@ def run_bench_live(*, quick: bool = False, agents: int | None = None, rounds: in
     duration = 1.0 if quick else 4.0
     rounds = rounds or (1 if quick else 3)
     out(f"real time at 100 Hz, {n} agents (ring), 2 workers (zenoh peers), {duration:g} s runs; "
-        "view on: fta-hil view reads the ground-station port (30 Hz streams) and serves "
-        "Foxglove")
+        "view on: fta-hil view (SCHED_IDLE) reads the ground-station port (30 Hz streams) "
+        "and serves Foxglove")
     out(f"  {'view':>4} {'misses':>8} {'busy p50 ms':>11} {'jitter p99 ms':>13} {'latency p99 ms':>14} "
         f"{'view CPU (core)':>15} {'frames':>6} {'datagrams/s':>11}")
     rows: list[dict[str, Any]] = []

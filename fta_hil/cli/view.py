@@ -53,9 +53,13 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
                    help="stop after this many wall seconds (default: at Ctrl-C)")
     v.add_argument("--ready-file", type=Path, help="once listening, write the server's URL "
                    "(JSON) to this file (how fta-hil fleet --live knows the view is up)")
+    v.add_argument("--sched", choices=("idle", "normal"), default="idle",
+                   help="idle (the default, Linux SCHED_IDLE): the view runs only on CPU time "
+                   "nothing else wants, so a real-time fleet's workers always come first and a "
+                   "view on a saturated host lags (and may lose samples) instead; normal: the "
+                   "usual scheduling, lowered by --nice")
     v.add_argument("--nice", type=int_in("--nice", 0, 19), default=10,
-                   help="lower the view's scheduling priority by this much (default 10): on a "
-                   "busy host a real-time fleet's workers come first, the view lags instead")
+                   help="--sched normal: lower the view's priority by this much (default 10)")
     v.add_argument("--stats", type=Path, help="write the view's figures (JSON) here at the end")
     v.add_argument("--die-with-parent", type=int, metavar="PID", help="Linux: stop (finishing "
                    "the MCAP) when process PID, the launcher that started the view, dies")
@@ -74,6 +78,17 @@ class _Stop:
 
     def __call__(self) -> bool:
         return self.flag
+
+
+def _deprioritise(sched: str, nice: int) -> None:
+    """The view's share of the CPU: SCHED_IDLE (``sched == "idle"``, where the system has it),
+    else ``nice`` steps lower."""
+    import os
+
+    if sched == "idle" and hasattr(os, "SCHED_IDLE"):
+        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+    elif nice:
+        os.nice(nice)
 
 
 def run(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
@@ -126,10 +141,7 @@ def run(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         if a.mcap is not None:
             print(f"recording to {a.mcap}", flush=True)
         stop = _Stop()  # from here on, SIGTERM and Ctrl-C finish the recording
-        if a.nice:
-            import os
-
-            os.nice(a.nice)
+        _deprioritise(a.sched, a.nice)
         if a.ready_file is not None:
             tmp = a.ready_file.with_suffix(".tmp")
             tmp.write_text(json.dumps({"url": sink.url}))

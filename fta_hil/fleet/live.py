@@ -102,6 +102,7 @@ class LiveView:
         mcap = self.plan.mcap_path(self.out)
         cmd = [sys.executable, "-m", "fta_hil.cli", "view", "--spec", str(self.spec_path),
                "--port", str(self.plan.port), "--rate", repr(self.plan.rate),
+               "--sched", self.plan.sched,
                "--ready-file", str(self._ready), "--stats", str(self._stats),
                "--die-with-parent", str(os.getpid())]
         if mcap is not None:

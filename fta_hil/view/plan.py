@@ -56,6 +56,9 @@ class ViewPlan:
     rate: float = DEFAULT_RATE_HZ
     record: bool = True
     mcap: Path | None = None
+    #: the live view's scheduling (``fta-hil view --sched``): "idle" (SCHED_IDLE, the
+    #: default: the fleet's workers always come first) or "normal"
+    sched: str = "idle"
 
     def mcap_path(self, out: Path) -> Path | None:
         """Where this run's MCAP goes (None: not recorded)."""
@@ -70,6 +73,8 @@ class ViewPlan:
         use on 127.0.0.1, a rate outside ``(0, 1000]`` Hz."""
         mcap_field, port_field, rate_field = fields
         check_rate(self.rate, rate_field)
+        if self.sched not in ("idle", "normal"):
+            raise ConfigError("sched", self.sched, "idle | normal")
         path = self.mcap_path(out)
         if path is not None:
             check_mcap_path(path, mcap_field)

@@ -180,7 +180,9 @@ def test_live_view_serves_every_channel_and_a_viewer_leaving_changes_nothing(
     still equals the reference bit for bit, and the MCAP the view recorded from the wire holds
     every vehicle's quaternions equal to trajectory.npz at their ticks, to float32."""
     spec = _spec(duration=1.5, speed_factor=1.0)
-    plan = ViewPlan(live=True, port=free_tcp_port())
+    # normal scheduling: on a CI host whose cores other tests keep busy, an idle-class view
+    # could be starved past the end of this short run
+    plan = ViewPlan(live=True, port=free_tcp_port(), sched="normal")
     started, done = threading.Event(), threading.Event()
     out: dict[str, Any] = {}
 
@@ -355,7 +357,8 @@ def test_a_view_started_by_hand_shows_a_fleet_it_did_not_start(tmp_path: Path) -
     spec = _spec(duration=0.5, speed_factor=1.0)  # paced as a watched fleet: 0.5 s
     mcap, stats = tmp_path / "view.mcap", tmp_path / "view.json"
     cmd = [sys.executable, "-m", "fta_hil.cli", "view", "--agents", "3", "--gcs-port",
-           str(spec.ports.gcs_port), "--no-server", "--mcap", str(mcap), "--stats", str(stats)]
+           str(spec.ports.gcs_port), "--no-server", "--mcap", str(mcap), "--stats", str(stats),
+           "--sched", "normal"]  # not starved by a busy CI host during this short run
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                             cwd=ROOT, start_new_session=True)
     with reaped(proc):
