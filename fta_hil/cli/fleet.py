@@ -252,11 +252,7 @@ def run(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
 
     spec, sc = fleet_spec_from_args(a)
     check_can_log(a.can_log, a.transport)
-    view = view_plan(a)
-    if a.write_spec is None:
-        from fta_hil.fleet.live import check_view
-
-        check_view(spec, view, a.out)
+    view = view_plan(a)  # checked by run_fleet before anything starts
     if a.write_spec is not None:
         a.write_spec.parent.mkdir(parents=True, exist_ok=True)
         a.write_spec.write_text(spec.to_json())
