@@ -2,11 +2,13 @@
 
 The same real-time fleet (the benches' ring, 100 Hz, two workers on Zenoh peers) runs with the
 view off and with ``--live`` on, alternating, so that both see the machine in the same state:
-deadline misses, start jitter p99 and attitude -> command latency p99 side by side, and the
-view process's own CPU (its user + system seconds over the run, as a share of one core), the
-frames it logged and the datagrams it took from the ground-station port. Then the cost a
-default run pays for its ``run.mcap`` (written after the run from the trajectory), against the
-floor of writing ``trajectory.npz`` itself from the same arrays.
+deadline misses, the workers' busy time, start jitter p99 and attitude -> command latency p99
+side by side; the workers' tick work in CPU seconds (their loop threads: what the view's
+streams cost the hot path, whatever else the cores run); the view process's own CPU (user +
+system seconds, as a share of one core over the fleet's run), the frames it logged and the
+datagrams it took from the ground-station port. Then the cost a default run pays for its
+``run.mcap`` (written after the run from the trajectory), against the floor of writing
+``trajectory.npz`` itself from the same arrays.
 """
 
 from __future__ import annotations
@@ -41,6 +43,11 @@ def _run(n: int, duration: float, live: bool, d: Path) -> dict[str, Any]:
                            "miss_fraction": rt["miss_fraction"],
                            "jitter_p99_s": rt["jitter_p99_s"], "latency_p99_s": rt["latency_p99_s"],
                            "busy_p50_s": rt["busy_p50_s"],
+                           # the workers' tick work in CPU seconds (their loop threads): what
+                           # serving the view's streams costs the hot path, whatever else the
+                           # cores run
+                           "workers_cpu_s": sum(st["loop_cpu_s"]
+                                                for st in res.summary["workers_stats"]),
                            "run_s": max(st["run_s"] for st in res.summary["workers_stats"])}
     if live:
         v = res.summary["view"]
@@ -83,7 +90,8 @@ def run_bench_live(*, quick: bool = False, agents: int | None = None, rounds: in
     out(f"real time at 100 Hz, {n} agents (ring), 2 workers (zenoh peers), {duration:g} s runs; "
         "view on: fta-hil view (SCHED_IDLE) reads the ground-station port (30 Hz streams) "
         "and serves Foxglove")
-    out(f"  {'view':>4} {'misses':>8} {'busy p50 ms':>11} {'jitter p99 ms':>13} {'latency p99 ms':>14} "
+    out(f"  {'view':>4} {'misses':>8} {'busy p50 ms':>11} {'workers CPU s':>13} "
+        f"{'jitter p99 ms':>13} {'latency p99 ms':>14} "
         f"{'view CPU (core)':>15} {'frames':>6} {'datagrams/s':>11}")
     rows: list[dict[str, Any]] = []
     with tempfile.TemporaryDirectory() as tmp:
@@ -100,12 +108,18 @@ def run_bench_live(*, quick: bool = False, agents: int | None = None, rounds: in
                     rate = f"{row['datagrams'] / row['run_s']:.0f}"
                     frames = str(row["frames"])
                 out(f"  {row['view']:>4} {100 * row['miss_fraction']:7.2f}% "
-                    f"{row['busy_p50_s'] * 1e3:11.3f} "
+                    f"{row['busy_p50_s'] * 1e3:11.3f} {row['workers_cpu_s']:13.2f} "
                     f"{row['jitter_p99_s'] * 1e3:13.3f} {row['latency_p99_s'] * 1e3:14.3f} "
                     f"{view:>15} {frames:>6} {rate:>11}")
         cost = _mcap_cost(rows[0], Path(tmp), out)
     off = [r["miss_fraction"] for r in rows if r["view"] == "off"]
     on = [r["miss_fraction"] for r in rows if r["view"] == "on"]
+    cpu_off = float(np.median([r["workers_cpu_s"] for r in rows if r["view"] == "off"]))
+    cpu_on = float(np.median([r["workers_cpu_s"] for r in rows if r["view"] == "on"]))
+    view_cpu = float(np.median([r["view_cpu_s"] for r in rows if r["view"] == "on"]))
+    out(f"CPU, median: the workers' ticks {cpu_off:.2f} s with the view off, {cpu_on:.2f} s on "
+        f"({cpu_on / cpu_off:.2f}x: the vehicles' 30 Hz streams); the view itself {view_cpu:.2f} s "
+        f"({view_cpu / cpu_off:.2f}x the workers' off)")
     out(f"misses, median of {rounds} run(s): view off {100 * float(np.median(off)):.2f} %, view on "
         f"{100 * float(np.median(on)):.2f} %; worst: off {100 * max(off):.2f} %, on "
         f"{100 * max(on):.2f} % (target with the view on < 1 %: "
@@ -114,4 +128,5 @@ def run_bench_live(*, quick: bool = False, agents: int | None = None, rounds: in
         del row["q"], row["omega"], row["spec"]
     return {"agents": n, "duration_s": duration, "runs": rows, "worst_miss_off": max(off),
             "worst_miss_on": max(on), "median_miss_off": float(np.median(off)),
-            "median_miss_on": float(np.median(on)), "post_run_mcap": cost}
+            "median_miss_on": float(np.median(on)), "workers_cpu_off_s": cpu_off,
+            "workers_cpu_on_s": cpu_on, "view_cpu_s": view_cpu, "post_run_mcap": cost}

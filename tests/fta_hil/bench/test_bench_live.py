@@ -27,7 +27,9 @@ def test_bench_live_quick() -> None:
     assert 25 <= on["frames"] <= 32
     assert 0 < on["view_cpu_s"] and 0 < on["view_cpu_share"] < 1
     for r in runs:
-        assert 0.0 <= r["miss_fraction"] <= 1.0
+        assert 0.0 <= r["miss_fraction"] <= 1.0 and r["workers_cpu_s"] > 0
+    assert figs["workers_cpu_on_s"] == on["workers_cpu_s"] and figs["view_cpu_s"] > 0
+    assert any(ln.startswith("CPU, median: the workers' ticks") for ln in lines)
     mc = figs["post_run_mcap"]
     assert mc["frames"] == 31 and mc["mcap_bytes"] > 10_000 and mc["mcap_write_s"] > 0
     assert figs["worst_miss_on"] == on["miss_fraction"]
