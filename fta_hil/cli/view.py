@@ -49,6 +49,9 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
                    help=f"frames per simulated second, and the stream rate asked of the "
                    f"vehicles (default {DEFAULT_RATE_HZ:g} Hz)")
     v.add_argument("--mcap", type=Path, help="also record what arrives to this MCAP file")
+    v.add_argument("--signing-key", type=Path, metavar="FILE",
+                   help="a signed fleet's key (as fleet --signing-key): the view signs its "
+                   "requests and takes only frames signed with it (default: the spec's key)")
     v.add_argument("--duration", type=positive_float("--duration"),
                    help="stop after this many wall seconds (default: at Ctrl-C)")
     v.add_argument("--ready-file", type=Path, help="once listening, write the server's URL "
@@ -129,7 +132,16 @@ def run(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     from fta_hil.view.live import MavlinkSource, run_live
     from fta_hil.view.sink import ViewSink
 
-    with MavlinkSource(ports, n, rate=rate, agent_of=agent_of) as source, \
+    key_file = a.signing_key
+    if key_file is None and a.spec is not None and spec.signing_key_file is not None:
+        key_file = Path(spec.signing_key_file)
+    key = None
+    if key_file is not None:
+        from bridge.mavlink.signing import load_key_file
+        from fta_hil.cli.fleet import signing_key_file
+
+        key = load_key_file(signing_key_file(key_file) or "")
+    with MavlinkSource(ports, n, rate=rate, agent_of=agent_of, signing_key=key) as source, \
             ViewSink(model, mcap=a.mcap, port=None if a.no_server else a.port,
                      fields=("--mcap", "--port")) as sink:
         where = ", ".join(f"udp 127.0.0.1:{p}" for p in ports)

@@ -28,7 +28,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from bridge.mavlink.codec import AttitudeQuaternion, AttitudeTarget, FastParser, RawFrame
+from bridge.mavlink.codec import AttitudeQuaternion, AttitudeTarget, FastParser, Frame, RawFrame
+from bridge.mavlink.signing import SignatureVerdict, SignatureVerifier, WallClockSigning
 from fta_hil.errors import ConfigError
 from fta_hil.view.sink import ViewSink
 
@@ -62,7 +63,8 @@ class MavlinkSource:
     requested. Bind errors name ``field``."""
 
     def __init__(self, ports: Sequence[int], n: int, *, rate: float,
-                 agent_of: Callable[[int, int], int | None], field: str = "--gcs-port") -> None:
+                 agent_of: Callable[[int, int], int | None], field: str = "--gcs-port",
+                 signing_key: bytes | None = None) -> None:
         from pymavlink.dialects.v20 import common as mav2
 
         self.n, self.rate, self.agent_of = n, rate, agent_of
@@ -84,6 +86,11 @@ class MavlinkSource:
             raise
         self._parsers = [FastParser() for _ in ports]
         self._mav = mav2.MAVLink(None, srcSystem=VIEW_SYSID, srcComponent=VIEW_COMPID)
+        # a signed fleet (--signing-key): the requests are signed, the vehicles' frames checked
+        self._verifier = None if signing_key is None else SignatureVerifier(signing_key)
+        if signing_key is not None:
+            self._mav.signing = WallClockSigning(signing_key)
+        self._plain = mav2.MAVLink(None)  # decodes verified signed frames
         self.q = np.full((n, 4), np.nan)
         self.q_t = np.full(n, np.nan)
         self.omega = np.zeros((n, 3))
@@ -99,7 +106,8 @@ class MavlinkSource:
         self._tokens, self._token_t = float(_REQUEST_BURST), time.monotonic()
         self.stats = {"datagrams": 0, "attitude_quaternion": 0, "attitude_target": 0,
                       "not_in_fleet": 0, "requests_sent": 0, "requests_acked": 0,
-                      "bad_frames": 0, "non_finite": 0, "restarts": 0}
+                      "bad_frames": 0, "non_finite": 0, "restarts": 0,
+                      "signed_without_key": 0, "bad_signature": 0}
 
     def _requests(self) -> dict[int, float]:
         """msgid -> interval (us) asked of every vehicle: the two streams at the view's rate,
@@ -156,12 +164,10 @@ class MavlinkSource:
                     pending[msgid] = (None, tries)
                     self._queue.append((key, msgid))
 
-    def _ack(self, net: int, frame: RawFrame) -> None:
-        body = frame.data[10:-2] + bytes(3)  # MAVLink 2 payload, zero-extended
-        command = body[0] | (body[1] << 8)
+    def _ack(self, net: int, sysid: int, command: int) -> None:
         if command != _CMD_SET_MESSAGE_INTERVAL:
             return
-        v = self._vehicles.get((net, frame.sysid))
+        v = self._vehicles.get((net, sysid))
         sent = {m: t for m, (t, _) in v[1].items() if t is not None} if v is not None else {}
         if v is not None and sent:
             # acks carry no message id: the oldest request sent is the one answered (the
@@ -208,8 +214,9 @@ class MavlinkSource:
 
     def _datagram(self, net: int, parser: FastParser, data: bytes, addr: Any) -> None:
         before = parser.reject_total
-        for f in parser.feed(data):
-            if f.compid != 1:
+        for raw in parser.feed(data):
+            f = self._signed(raw) if isinstance(raw, RawFrame) and raw.signed else raw
+            if f is None or f.compid != 1:
                 continue
             agent = self.agent_of(net, f.sysid)
             if agent is None or not 0 <= agent < self.n:
@@ -238,8 +245,38 @@ class MavlinkSource:
                 self.omega_t[agent] = f.time_boot_ms / 1000.0
                 self.stats["attitude_target"] += 1
             elif isinstance(f, RawFrame) and f.msgid == _MSG_COMMAND_ACK and f.crc_checked:
-                self._ack(net, f)
+                body = f.data[10:-2] + bytes(2)  # the MAVLink 2 payload, zero-extended
+                self._ack(net, f.sysid, body[0] | (body[1] << 8))
         self.stats["bad_frames"] += parser.reject_total - before
+
+    def _signed(self, f: RawFrame) -> Frame | None:
+        """A signed frame as the unsigned ones are decoded (None: not for the view): verified
+        with the fleet's key first (no key, a bad signature or a replay: dropped, counted),
+        then decoded by pymavlink (signed fleets take this slower path)."""
+        if self._verifier is None:
+            self.stats["signed_without_key"] += 1
+            return None
+        if self._verifier.check(f.data, f.sysid, f.compid) is not SignatureVerdict.OK:
+            self.stats["bad_signature"] += 1
+            return None
+        try:
+            msgs = self._plain.parse_buffer(f.data) or []
+        except Exception:  # pymavlink raises its own MAVError on what it cannot decode
+            self.stats["bad_frames"] += 1
+            return None
+        for m in msgs:
+            if m.get_msgId() == _MSG_ATTITUDE_QUATERNION:
+                return AttitudeQuaternion(_MSG_ATTITUDE_QUATERNION, f.sysid, f.compid, f.seq,
+                                          m.time_boot_ms, m.q1, m.q2, m.q3, m.q4, m.rollspeed,
+                                          m.pitchspeed, m.yawspeed, tuple(m.repr_offset_q))
+            if m.get_msgId() == _MSG_ATTITUDE_TARGET:
+                return AttitudeTarget(_MSG_ATTITUDE_TARGET, f.sysid, f.compid, f.seq,
+                                      m.time_boot_ms, m.type_mask, tuple(m.q), m.body_roll_rate,
+                                      m.body_pitch_rate, m.body_yaw_rate, m.thrust)
+            if m.get_msgId() == _MSG_COMMAND_ACK:
+                return RawFrame(_MSG_COMMAND_ACK, f.sysid, f.compid, f.seq, False, True,
+                                bytes(10) + int(m.command).to_bytes(2, "little") + bytes(3))
+        return None
 
     @property
     def vehicles(self) -> int:

@@ -346,19 +346,25 @@ def test_the_layout_shows_every_channel() -> None:
 
 def test_a_view_started_by_hand_shows_a_fleet_it_did_not_start(tmp_path: Path) -> None:
     """``fta-hil view --agents 3`` (no spec: frames only), started before a fleet it knows
-    nothing of but its ground-station port, records each vehicle's attitudes as they were on
-    the wire; without a graph there are no edges and no V, and the verdict says why."""
+    nothing of but its ground-station port and its signing key, records each vehicle's
+    attitudes as they were on the wire (signed frames, checked with the key; its requests
+    signed, which the vehicles take); without a graph there are no edges and no V, and the
+    verdict says why."""
     import subprocess
     import sys
 
     from fta_hil.fleet.launch import stop_session
     from tests.helpers import ROOT, reaped
 
-    spec = _spec(duration=0.5, speed_factor=1.0)  # paced as a watched fleet: 0.5 s
+    key = tmp_path / "fleet.key"
+    key.write_bytes(bytes(range(32)))
+    spec = replace(_spec(duration=0.5, speed_factor=1.0),  # paced as a watched fleet: 0.5 s
+                   signing_key_file=str(key))
     mcap, stats = tmp_path / "view.mcap", tmp_path / "view.json"
     cmd = [sys.executable, "-m", "fta_hil.cli", "view", "--agents", "3", "--gcs-port",
            str(spec.ports.gcs_port), "--no-server", "--mcap", str(mcap), "--stats", str(stats),
-           "--sched", "normal"]  # not starved by a busy CI host during this short run
+           "--sched", "normal",  # not starved by a busy CI host during this short run
+           "--signing-key", str(key)]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                             cwd=ROOT, start_new_session=True)
     with reaped(proc):
@@ -375,6 +381,8 @@ def test_a_view_started_by_hand_shows_a_fleet_it_did_not_start(tmp_path: Path) -
     assert res.equal_to_reference is True and res.summary["view"] is None
     figs = json.loads(stats.read_text())
     assert figs["vehicles"] == 3 and figs["requests_acked"] == 9 and figs["bad_frames"] == 0
+    assert figs["bad_signature"] == 0 and figs["attitude_quaternion"] > 0
+    assert res.summary["signing"]["rejected_total"]["unsigned_rejected"] == 0
     topics, msgs = _read(mcap)
     _check_channels(topics)
     q32 = res.q.astype(np.float32)
