@@ -45,7 +45,8 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
                        "speaking MAVLink 2 on loopback UDP (PX4 SITL ports: offboard 14580+i <-> "
                        "14540+i, ground station 14550) and a firmware controller behind its "
                        "offboard link; neighbour states travel over the chosen mesh. Writes "
-                       "summary.json, trajectory.npz, plots and a .tlog per vehicle.")
+                       "summary.json, trajectory.npz, plots, a .tlog per vehicle and run.mcap (Foxglove; "
+                       "--live serves it while the fleet runs: docs/live.md).")
     f.add_argument("--spec", type=Path, help="a TOML fleet spec: keys are these options' long "
                    "names with '_' for '-' (e.g. agents = 8, graph = \"ring\"); flags given on "
                    "the command line override it")
