@@ -152,6 +152,10 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     f.add_argument("--live-port", type=int_in("--live-port", 0, 65535), default=8765,
                    help="--live: the Foxglove WebSocket port on 127.0.0.1 (default 8765; 0: any "
                    "free one)")
+    f.add_argument("--live-forward", type=int_in("--live-forward", 1024, 65535), metavar="PORT",
+                   help="--live: the view relays the fleet to a ground station listening on "
+                   "127.0.0.1:PORT and back (QGroundControl with a UDP link on PORT: both at "
+                   "once; docs/live.md)")
     f.add_argument("--view-rate", type=positive_float("--view-rate"), default=30.0,
                    help="frames per simulated second of the view and of run.mcap (default 30)")
     f.add_argument("--mcap", type=Path, metavar="FILE",
@@ -168,7 +172,7 @@ _FLEET_KEYS = {
     "mode", "rate", "duration", "speed_factor", "idle", "workers", "discretisation", "gcs_port",
     "gcs_host", "port_offset", "no_tlog", "no_plots", "out", "zenoh_mode", "signing_key", "external",
     "external_timeout", "controller", "micropython_heap", "link", "device", "baud", "gcs",
-    "can_log", "live", "live_port", "view_rate", "mcap", "no_mcap",
+    "can_log", "live", "live_port", "live_forward", "view_rate", "mcap", "no_mcap",
 }
 
 
@@ -297,8 +301,10 @@ def view_plan(a: argparse.Namespace) -> ViewPlan:
 
     if a.no_mcap and a.mcap is not None:
         raise ConfigError("--no-mcap", True, "without --mcap", f"--mcap {a.mcap} asks for one")
+    if a.live_forward is not None and not a.live:
+        raise ConfigError("--live-forward", a.live_forward, "with --live")
     return ViewPlan(live=a.live, port=a.live_port, rate=a.view_rate, record=not a.no_mcap,
-                    mcap=a.mcap)
+                    mcap=a.mcap, forward=a.live_forward)
 
 
 def fleet_spec_from_args(a: argparse.Namespace) -> tuple[FleetSpec, Scenario]:

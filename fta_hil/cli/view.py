@@ -52,6 +52,11 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     v.add_argument("--signing-key", type=Path, metavar="FILE",
                    help="a signed fleet's key (as fleet --signing-key): the view signs its "
                    "requests and takes only frames signed with it (default: the spec's key)")
+    v.add_argument("--forward", type=int_in("--forward", 1024, 65535), metavar="PORT",
+                   help="relay the fleet to a ground station on 127.0.0.1:PORT (PORT+1 for "
+                   "the second 254 vehicles, ...) and what it sends back to the vehicles, as a "
+                   "MAVLink router would: QGroundControl listening there (a UDP link on PORT) "
+                   "sees the fleet while the view runs")
     v.add_argument("--duration", type=positive_float("--duration"),
                    help="stop after this many wall seconds (default: at Ctrl-C)")
     v.add_argument("--ready-file", type=Path, help="once listening, write the server's URL "
@@ -121,6 +126,12 @@ def run(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     if ports[-1] > 65535:
         raise ConfigError("--gcs-port", gcs, f"1024 .. {65535 - networks_for(n) + 1} for {n} "
                           "vehicles (one port per 254)")
+    if a.forward is not None:
+        fwd = range(a.forward, a.forward + len(ports))
+        if fwd[-1] > 65535 or set(fwd) & set(ports):
+            raise ConfigError("--forward", a.forward, f"a port in 1024 .. {65536 - len(ports)} "
+                              f"whose {len(ports)} port(s) miss the ground-station port(s) "
+                              f"{ports[0]} .. {ports[-1]} (the view holds those)")
 
     def agent_of(network: int, sysid: int) -> int | None:
         return network * SYSIDS_PER_NETWORK + sysid - 1 if 1 <= sysid <= SYSIDS_PER_NETWORK else None
@@ -141,7 +152,8 @@ def run(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         from fta_hil.cli.fleet import signing_key_file
 
         key = load_key_file(signing_key_file(key_file) or "")
-    with MavlinkSource(ports, n, rate=rate, agent_of=agent_of, signing_key=key) as source, \
+    with MavlinkSource(ports, n, rate=rate, agent_of=agent_of, signing_key=key,
+                       forward=a.forward) as source, \
             ViewSink(model, mcap=a.mcap, port=None if a.no_server else a.port,
                      fields=("--mcap", "--port")) as sink:
         where = ", ".join(f"udp 127.0.0.1:{p}" for p in ports)
@@ -150,6 +162,9 @@ def run(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         if sink.url is not None:
             print(f"Foxglove: open a connection (Foxglove WebSocket) to {sink.url}; layout: "
                   "docs/foxglove-layout.json", flush=True)
+        if a.forward is not None:
+            print(f"relaying the fleet to a ground station on udp 127.0.0.1:{a.forward}"
+                  + (f" .. {a.forward + len(ports) - 1}" if len(ports) > 1 else ""), flush=True)
         if a.mcap is not None:
             print(f"recording to {a.mcap}", flush=True)
         stop = _Stop()  # from here on, SIGTERM and Ctrl-C finish the recording

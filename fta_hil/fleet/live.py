@@ -47,7 +47,15 @@ def check_view(spec: FleetSpec, plan: ViewPlan, out: Path) -> None:
                               "the view reads the vehicles' ground-station streams on loopback")
         import socket
 
-        for p in spec.ports.gcs_ports(spec.n):
+        gcs = spec.ports.gcs_ports(spec.n)
+        if plan.forward is not None and (
+                set(range(plan.forward, plan.forward + len(gcs))) & set(gcs)
+                or plan.forward + len(gcs) - 1 > 65535):
+            raise ConfigError("--live-forward", plan.forward, f"a port in 1024 .. "
+                              f"{65536 - len(gcs)} whose {len(gcs)} port(s) miss the "
+                              f"ground-station port(s) {gcs[0]} .. {gcs[-1]} (the view holds "
+                              "those)")
+        for p in gcs:
             with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
                 try:
                     s.bind(("127.0.0.1", p))
@@ -107,6 +115,8 @@ class LiveView:
                "--die-with-parent", str(os.getpid())]
         if mcap is not None:
             cmd += ["--mcap", str(mcap)]
+        if self.plan.forward is not None:
+            cmd += ["--forward", str(self.plan.forward)]
         self._log = open(self.out / "view.log", "wb")
         self.proc = _spawn(cmd, self._log)
         deadline = time.monotonic() + _READY_S

@@ -16,6 +16,7 @@ from the vehicles' ``time_boot_ms``) and logs them on a :class:`~fta_hil.view.si
 
 from __future__ import annotations
 
+import contextlib
 import math
 import resource
 import select
@@ -64,7 +65,7 @@ class MavlinkSource:
 
     def __init__(self, ports: Sequence[int], n: int, *, rate: float,
                  agent_of: Callable[[int, int], int | None], field: str = "--gcs-port",
-                 signing_key: bytes | None = None) -> None:
+                 signing_key: bytes | None = None, forward: int | None = None) -> None:
         from pymavlink.dialects.v20 import common as mav2
 
         self.n, self.rate, self.agent_of = n, rate, agent_of
@@ -81,6 +82,15 @@ class MavlinkSource:
                                       "ground-station port: no other ground station on it)",
                                       e.strerror or str(e)) from None
                 s.setblocking(False)
+            # --forward: a ground station on 127.0.0.1:forward+k gets network k's datagrams
+            # from a socket of the view's, and what it sends there goes to the vehicles
+            self.forward = forward
+            self._fwd: list[socket.socket] = []
+            for _ in ports if forward is not None else ():
+                f = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                self._fwd.append(f)
+                f.bind(("127.0.0.1", 0))
+                f.setblocking(False)
         except BaseException:
             self.close()
             raise
@@ -91,6 +101,8 @@ class MavlinkSource:
         if signing_key is not None:
             self._mav.signing = WallClockSigning(signing_key)
         self._plain = mav2.MAVLink(None)  # decodes verified signed frames
+        self._router = mav2.MAVLink(None)  # reads the forwarded ground station's targets
+        self._router.robust_parsing = True
         self.q = np.full((n, 4), np.nan)
         self.q_t = np.full(n, np.nan)
         self.omega = np.zeros((n, 3))
@@ -107,7 +119,7 @@ class MavlinkSource:
         self.stats = {"datagrams": 0, "attitude_quaternion": 0, "attitude_target": 0,
                       "not_in_fleet": 0, "requests_sent": 0, "requests_acked": 0,
                       "bad_frames": 0, "non_finite": 0, "restarts": 0,
-                      "signed_without_key": 0, "bad_signature": 0}
+                      "signed_without_key": 0, "bad_signature": 0, "forwarded_up": 0}
 
     def _requests(self) -> dict[int, float]:
         """msgid -> interval (us) asked of every vehicle: the two streams at the view's rate,
@@ -191,11 +203,16 @@ class MavlinkSource:
         """Wait up to ``timeout`` s for datagrams, then take every one waiting, calling
         ``after()`` after each (a view that fell behind still sees every moment in order);
         return how many were taken."""
-        ready, _, _ = select.select(self.socks, [], [], timeout)
+        ready, _, _ = select.select(self.socks + self._fwd, [], [], timeout)
         got = 0
         for s in ready:
+            if s in self._fwd:
+                self._from_ground_station(self._fwd.index(s))
+                continue
             net = self.socks.index(s)
             parser = self._parsers[net]
+            fwd = self._fwd[net] if self._fwd else None
+            to = ("127.0.0.1", (self.forward or 0) + net)
             while True:
                 try:
                     data, addr = s.recvfrom(2048)
@@ -205,12 +222,37 @@ class MavlinkSource:
                     continue
                 got += 1
                 self._datagram(net, parser, data, addr)
+                if fwd is not None:
+                    with contextlib.suppress(OSError):  # no ground station there (yet)
+                        fwd.sendto(data, to)
                 if after is not None:
                     after()
         self._retry()
         self._pace()
         self.stats["datagrams"] += got
         return got
+
+    def _from_ground_station(self, net: int) -> None:
+        """What the forwarded ground station sent to network ``net``: to the vehicle it names
+        (``target_system``), or to every vehicle of the network (0, or no target)."""
+        sock = self._fwd[net]
+        while True:
+            try:
+                data, _ = sock.recvfrom(2048)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:
+                continue
+            self.stats["forwarded_up"] += 1
+            try:
+                msgs = self._router.parse_buffer(data) or []
+            except Exception:  # pymavlink's own errors: undecodable, sent to every vehicle
+                msgs = []
+            targets = {int(getattr(m, "target_system", 0) or 0) for m in msgs} or {0}
+            for (n, sysid), (addr, _) in list(self._vehicles.items()):
+                if n == net and (0 in targets or sysid in targets):
+                    with contextlib.suppress(OSError):
+                        self.socks[net].sendto(data, addr)
 
     def _datagram(self, net: int, parser: FastParser, data: bytes, addr: Any) -> None:
         before = parser.reject_total
@@ -284,9 +326,10 @@ class MavlinkSource:
         return len(self._vehicles)
 
     def close(self) -> None:
-        for s in self.socks:
+        for s in [*self.socks, *getattr(self, "_fwd", [])]:
             s.close()
         self.socks = []
+        self._fwd = []
 
     def __enter__(self) -> MavlinkSource:
         return self

@@ -59,6 +59,9 @@ class ViewPlan:
     #: the live view's scheduling (``fta-hil view --sched``): "idle" (SCHED_IDLE, the
     #: default: the fleet's workers always come first) or "normal"
     sched: str = "idle"
+    #: the live view relays the fleet to a ground station on 127.0.0.1:forward (and back):
+    #: ``fta-hil view --forward``; None: no relay
+    forward: int | None = None
 
     def mcap_path(self, out: Path) -> Path | None:
         """Where this run's MCAP goes (None: not recorded)."""

@@ -425,3 +425,40 @@ def test_simulate_writes_run_mcap_of_its_samples(tmp_path: Path) -> None:
         assert [[t.rotation.w, t.rotation.x, t.rotation.y, t.rotation.z]
                 for t in tf.transforms] == q[k].tolist()
     assert msgs["/fleet/theorem"][0][1]["bound_s"] == run.verdict.bound
+
+
+def test_a_ground_station_behind_the_view_sees_the_fleet(tmp_path: Path) -> None:
+    """``--live-forward``: a pymavlink ground station on 127.0.0.1:PORT (where the view relays
+    the fleet) hears every vehicle's HEARTBEAT and reads a parameter of vehicle 2 through the
+    view, while the view shows the run; the run still equals the reference."""
+    from pymavlink import mavutil
+
+    from tests.helpers import free_udp_port
+
+    spec = _spec(duration=2.0, speed_factor=1.0)
+    fwd = free_udp_port()
+    gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{fwd}", source_system=255,
+                                     source_component=190)
+    plan = ViewPlan(live=True, port=0, sched="normal", forward=fwd, record=False)
+    out: dict[str, Any] = {}
+    th = threading.Thread(target=lambda: out.update(res=run_fleet(spec, tmp_path, view=plan)))
+    th.start()
+    try:
+        heard: set[int] = set()
+        while len(heard) < 3:  # each vehicle's HEARTBEAT, relayed (blocking reads: no sleep)
+            m = gcs.recv_match(type="HEARTBEAT", blocking=True, timeout=10)
+            assert m is not None, heard
+            heard.add(m.get_srcSystem())
+        gcs.mav.param_request_read_send(2, 1, b"FTA_GAIN", -1)
+        while True:  # answered by vehicle 2 only, through the view
+            m = gcs.recv_match(type="PARAM_VALUE", blocking=True, timeout=10)
+            assert m is not None
+            if m.param_id == "FTA_GAIN":
+                break
+        assert m.get_srcSystem() == 2 and m.param_value == pytest.approx(spec.params[1]["FTA_GAIN"])
+    finally:
+        th.join(60)
+        gcs.close()
+    res = out["res"]
+    assert heard == {1, 2, 3} and res.equal_to_reference is True
+    assert res.summary["view"]["forwarded_up"] >= 1 and "error" not in res.summary["view"]
