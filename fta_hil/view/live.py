@@ -352,24 +352,27 @@ def run_live(source: MavlinkSource, sink: ViewSink, *, stop: Callable[[], bool],
     t_wall = time.monotonic()
     cpu0 = _cpu_s()
     next_t: float | None = None
-    last_logged: float | None = None
     frames = 0
+    shown = 0  # samples taken when the last frame was logged
+
+    def samples() -> int:
+        return source.stats["attitude_quaternion"] + source.stats["attitude_target"]
 
     def frame() -> None:
-        nonlocal next_t, last_logged, frames
+        nonlocal next_t, frames, shown
         t = source.clock
         assert t is not None
         view.log_frame(t, source.q, source.q_t, source.omega, source.omega_t)
         sink.broadcast_time(t)
         frames += 1
-        last_logged = t
+        shown = samples()
         next_t = (math.floor(t * rate + 1e-9) + 1) / rate
 
     def after() -> None:  # each datagram: a frame once the fleet's time passed the next one
-        nonlocal next_t, last_logged
+        nonlocal next_t
         if source.restarted:
             source.restarted = False
-            next_t = last_logged = None
+            next_t = None
             view.restart()
         if source.clock is not None and (next_t is None or source.clock >= next_t):
             frame()
@@ -381,7 +384,7 @@ def run_live(source: MavlinkSource, sink: ViewSink, *, stop: Callable[[], bool],
             time.sleep(batch_s)
     while source.poll(0.0, after):  # what the fleet sent before it stopped
         pass
-    if source.clock is not None and source.clock != last_logged:
+    if source.clock is not None and samples() != shown:  # the samples since the last frame
         frame()
     return {"frames": frames, "counts": dict(view.counts), "rate_hz": rate,
             "vehicles": source.vehicles, **source.stats,

@@ -271,6 +271,11 @@ def test_bad_input_is_refused_before_the_fleet_starts(tmp_path: Path) -> None:
     msg = _refused(tmp_path, ["--mcap", str(tmp_path)])
     assert "it is a folder" in msg
     assert "--no-mcap = True is not allowed" in _refused(tmp_path, ["--no-mcap", "--mcap", "x"])
+    assert "--live-forward = 14560 is not allowed; allowed: with --live" in _refused(
+        tmp_path, ["--live-forward", "14560"])
+    assert ("--live-forward = 14550 is not allowed; allowed: a port in 1024 .. 65535 whose 1 "
+            "port(s) miss the ground-station port(s) 14550 .. 14550") in _refused(
+        tmp_path, ["--live", "--live-port", "0", "--live-forward", "14550"])
     assert "--view-rate = 5000.0 is not allowed; allowed: a rate in (0, 1000] Hz" in _refused(
         tmp_path, ["--view-rate", "5000"])
     spec = _spec(0.05)
