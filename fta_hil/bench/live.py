@@ -32,11 +32,11 @@ __all__ = ["run_bench_live"]
 Out = Callable[[str], None]
 
 
-def _run(n: int, duration: float, live: bool, d: Path) -> dict[str, Any]:
+def _run(n: int, duration: float, live: bool, d: Path, sched: str) -> dict[str, Any]:
     sc = ring_scenario(n)
     spec = spec_from_scenario(sc, duration=duration, dt=0.01, transport="zenoh", mode="realtime",
                               ports=PortPlan.free(n), protocol=sc.protocol, tlog=False)
-    plan = ViewPlan(live=True, port=0) if live else ViewPlan(record=False)
+    plan = ViewPlan(live=True, port=0, sched=sched) if live else ViewPlan(record=False)
     res = run_fleet(spec, d, workers=2, compare=False, view=plan)
     rt = res.summary["realtime"]
     row: dict[str, Any] = {"n": n, "view": "on" if live else "off",
@@ -80,16 +80,16 @@ def _mcap_cost(row: dict[str, Any], d: Path, out: Out) -> dict[str, Any]:
 
 
 def run_bench_live(*, quick: bool = False, agents: int | None = None, rounds: int | None = None,
-                   out: Out = print) -> dict[str, Any]:
+                   sched: str = "idle", out: Out = print) -> dict[str, Any]:
     """Misses with the view off and on, side by side, ``rounds`` pairs of runs of ``agents``
     (default 256 agents, 4 s runs, 3 rounds; ``quick``: 16 agents, 1 s, 1 round), and the
-    post-run MCAP's cost."""
+    post-run MCAP's cost. ``sched``: the view's scheduling (``fta-hil view --sched``)."""
     n = agents or (16 if quick else 256)
     duration = 1.0 if quick else 4.0
     rounds = rounds or (1 if quick else 3)
     out(f"real time at 100 Hz, {n} agents (ring), 2 workers (zenoh peers), {duration:g} s runs; "
-        "view on: fta-hil view (SCHED_IDLE) reads the ground-station port (30 Hz streams) "
-        "and serves Foxglove")
+        f"view on: fta-hil view ({'SCHED_IDLE' if sched == 'idle' else 'normal scheduling'}) "
+        "reads the ground-station port (30 Hz streams) and serves Foxglove")
     out(f"  {'view':>4} {'misses':>8} {'busy p50 ms':>11} {'workers CPU s':>13} "
         f"{'jitter p99 ms':>13} {'latency p99 ms':>14} "
         f"{'view CPU (core)':>15} {'frames':>6} {'datagrams/s':>11}")
@@ -98,7 +98,7 @@ def run_bench_live(*, quick: bool = False, agents: int | None = None, rounds: in
         for k in range(rounds):
             for live in (False, True):
                 d = Path(tmp) / f"{k}-{int(live)}"
-                row = _run(n, duration, live, d)
+                row = _run(n, duration, live, d, sched)
                 rows.append(row)
                 view = "-"
                 rate = "-"

@@ -16,7 +16,9 @@ from fta_hil.bench.live import run_bench_live
 
 def test_bench_live_quick() -> None:
     lines: list[str] = []
-    figs: dict[str, Any] = run_bench_live(quick=True, out=lines.append)
+    # the view scheduled normally: on a CI host whose cores other tests keep busy, an idle-class
+    # view could be starved past the end of these short runs (the bench's default is idle)
+    figs: dict[str, Any] = run_bench_live(quick=True, sched="normal", out=lines.append)
     runs = figs["runs"]
     assert [r["view"] for r in runs] == ["off", "on"] and figs["agents"] == 16
     on = runs[1]
