@@ -23,6 +23,7 @@ from fta_hil.cli import (
     report,
     router,
     simulate,
+    view,
 )
 from fta_hil.cli.args import VersionAction, subparser
 from fta_hil.errors import FtaHilError
@@ -38,6 +39,7 @@ COMMANDS: dict[str, ModuleType] = {
     "join": join,
     "report": report,
     "gcs-bridge": gcs_bridge,
+    "view": view,
     "params": params,
     "check": check,
     "bench": bench,

@@ -16,6 +16,7 @@ from fta_hil.core.scenarios import Scenario
 from fta_hil.core.theory import Verdict, assess
 from fta_hil.errors import ConfigError
 from fta_hil.sim.engine import Progress, SimConfig, SimResult, simulate
+from fta_hil.view.plan import MAX_VIEW_AGENTS
 
 __all__ = ["RunOutcome", "format_rows", "format_table", "run_scenario", "table_rows",
            "write_outputs"]
@@ -98,8 +99,12 @@ def _jsonable(o: Any) -> Any:
     return o
 
 
-def write_outputs(run: RunOutcome, out: Path, *, plots: bool = True) -> list[Path]:
-    """Write ``summary.json``, ``trajectory.npz`` and (``plots``) the PNGs into ``out``."""
+def write_outputs(run: RunOutcome, out: Path, *, plots: bool = True,
+                  mcap_rate: float | None = 30.0) -> list[Path]:
+    """Write ``summary.json``, ``trajectory.npz``, (``plots``) the PNGs and (``mcap_rate``, with
+    the states recorded, up to :data:`~fta_hil.view.plan.MAX_VIEW_AGENTS` agents)
+    ``run.mcap`` into ``out``: the view's channels
+    (:mod:`fta_hil.view.channels`) at ``mcap_rate`` frames per simulated second."""
     out.mkdir(parents=True, exist_ok=True)
     paths = [out / "summary.json", out / "trajectory.npz"]
     paths[0].write_text(json.dumps(_jsonable(run.summary), indent=2) + "\n")
@@ -116,7 +121,25 @@ def write_outputs(run: RunOutcome, out: Path, *, plots: bool = True) -> list[Pat
         from fta_hil.plots import write_plots
 
         paths += write_plots(r, run.verdict, out, title=run.scenario.name)
+    if (mcap_rate is not None and r.x is not None and r.omega is not None
+            and r.x.shape[1] <= MAX_VIEW_AGENTS):
+        paths.append(_write_mcap(run, out / "run.mcap", mcap_rate))
     return paths
+
+
+def _write_mcap(run: RunOutcome, path: Path, rate: float) -> Path:
+    """``run.mcap`` of a run with recorded states: each sample's attitudes, and with it the
+    command of the sample before (held over the step that ends there when samples are every
+    step, as by default up to 20 000 steps)."""
+    from fta_hil.core import so3
+    from fta_hil.view.channels import ViewModel
+    from fta_hil.view.replay import held_before, write_mcap
+
+    r, sc = run.result, run.scenario
+    assert r.x is not None and r.omega is not None
+    model = ViewModel.of_protocol(sc.graph, sc.protocol, sc.x0, run.config.dt, r.tol)
+    write_mcap(path, model, r.t, so3.quat_exp(r.x), held_before(r.omega[:-1]), rate=rate)
+    return path
 
 
 def format_table(run: RunOutcome) -> str:
