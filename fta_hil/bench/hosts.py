@@ -159,8 +159,9 @@ def hosts_run(n: int, procs: int, routers: int, mode: str, duration: float,
                                           zip(logs, codes, strict=True) if c != 0]}
         if any(codes):
             return row
-        q, _, stats, _ = merge_parts(spec, [WorkerPart(list(range(a, b + 1)), r)
-                                                  for (a, b), r in zip(blocks, results, strict=True)])
+        q, _, _, stats, _ = merge_parts(spec, [WorkerPart(list(range(a, b + 1)), r)
+                                                     for (a, b), r in zip(blocks, results,
+                                                                          strict=True)])
         eq, diff = compare_to_reference(spec, q)
         row.update(equal=eq, max_diff=diff)
     if mode == "lockstep":

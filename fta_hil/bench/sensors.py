@@ -86,7 +86,7 @@ def band_table(duration: float = 8.0) -> list[dict[str, Any]]:
         err = 0.0
         if model.active:
             # the attitude estimates depend on q alone (the rates go into the gyro's only)
-            qm = measured_arrays(spec, q, np.zeros((spec.steps, spec.n, 3)))["q_measured"]
+            qm = measured_arrays(spec, q, np.zeros((spec.steps + 1, spec.n, 3)))["q_measured"]
             err = float(np.mean(2.0 * np.arccos(np.clip(np.abs(np.sum(qm * q, axis=-1)), 0, 1))))
         rows.append({"case": name, "sensor": model.to_dict(), "band_max_rad": band,
                      "band_mean_rad": float(np.mean(dis[-tail:])),

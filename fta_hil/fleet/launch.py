@@ -52,8 +52,8 @@ if TYPE_CHECKING:
 
 __all__ = ["FleetResult", "WorkerPart", "compare_to_reference", "fleet_summary",
            "measured_arrays", "measured_trajectory", "merge_parts", "param_changes",
-           "reference_for", "run_fleet", "sensor_summary", "split_agents", "theorem_over_run",
-           "write_run_files"]
+           "reference_for", "reference_run", "run_fleet", "sensor_summary", "split_agents",
+           "theorem_over_run", "write_run_files"]
 
 Array = NDArray[np.float64]
 
@@ -87,6 +87,10 @@ class FleetResult:
     #: real time: the external controllers' attitude -> command latency samples (s; also in
     #: ``timing.npz``); empty without external agents
     external_latency: Array = field(default_factory=lambda: np.zeros(0))
+    #: the bodies' own rates at every tick, ``(steps+1, n, 3)`` (body FRD, rad/s; also in
+    #: ``trajectory.npz``; :func:`merge_parts`); None: not known (a run read back from before
+    #: they were recorded)
+    rates: Array | None = None
 
 
 def _free_tcp_port() -> int:
@@ -540,11 +544,13 @@ def _failed_results(launch: _Launch, wall: float, workers: int, error: FleetErro
                + ([0] if len(covered) < spec.n else []))
     q = np.empty((done + 1, spec.n, 4))
     omega = np.zeros((done, spec.n, 3))
+    rates = np.zeros((done + 1, spec.n, 3))
     for i in range(spec.n):
         q[:, i] = Plant(tuple(spec.x0[i])).q  # type: ignore[arg-type]
     for agents, z, _ in parts:
         q[:, agents] = z["q"][:done + 1]
         omega[:, agents] = z["omega"][:done]
+        rates[:, agents] = _part_rates(spec, z, 0)[:done + 1]
     errors = [st["error"] for _, _, st in parts if st.get("error") and "SIGTERM" not in st["error"]]
     stats = [st for _, _, st in parts]
     ref = (reference_for(spec, param_changes(stats), steps=done) if spec.mode == "lockstep"
@@ -566,9 +572,9 @@ def _failed_results(launch: _Launch, wall: float, workers: int, error: FleetErro
     if spec.link == "serial":
         summary["serial"] = launch.links.serial
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-    np.savez_compressed(out / "trajectory.npz", q=q, omega=omega,
+    np.savez_compressed(out / "trajectory.npz", q=q, omega=omega, rates=rates,
                         x=so3.quat_log(q, libm=True), t=np.arange(done + 1) * spec.dt,
-                        **measured_arrays(spec, q, omega))  # type: ignore[arg-type]
+                        **measured_arrays(spec, q, rates))  # type: ignore[arg-type]
 
 
 def _worker_pids(launch: _Launch) -> list[int]:
@@ -578,7 +584,8 @@ def _worker_pids(launch: _Launch) -> list[int]:
 @dataclass(frozen=True)
 class WorkerPart:
     """One worker's share of a run: its agents and its result file (``--result`` of
-    :mod:`fta_hil.fleet.process`: ``q``, ``omega``, ``stats``), or, for a process killed by the
+    :mod:`fta_hil.fleet.process`: ``q``, ``omega``, ``stats``, and ``rates`` where it records
+    them), or, for a process killed by the
     fault plan, the trajectory it wrote row by row up to the kill (``killed_traj``)."""
 
     agents: list[int]
@@ -590,14 +597,17 @@ class WorkerPart:
 
 
 def merge_parts(spec: FleetSpec, parts: Sequence[WorkerPart]
-                ) -> tuple[Array, Array, list[dict[str, Any]], TimingSamples]:
-    """The workers' results as one fleet: quaternions, rates, each process's statistics (a
-    killed one's, role ``"killed"``: its timing up to the kill, from its live record), and
-    (real time) every process's latency, jitter and busy samples and the external
-    controllers' latencies, pooled (:mod:`fta_hil.fleet.timing`). (``fta-hil fleet`` merges
-    its workers with it, ``fta-hil join`` the parts of ``agent`` processes.)"""
+                ) -> tuple[Array, Array, Array, list[dict[str, Any]], TimingSamples]:
+    """The workers' results as one fleet: quaternions, commanded rates (``omega``), the
+    bodies' own rates (``rates``: as recorded, or on the kinematic plant without a sensor the
+    commands a tick on; :func:`_part_rates`), each process's statistics (a killed one's, role
+    ``"killed"``: its timing up to the kill, from its live record), and (real time) every
+    process's latency, jitter and busy samples and the external controllers' latencies,
+    pooled (:mod:`fta_hil.fleet.timing`). (``fta-hil fleet`` merges its workers with it,
+    ``fta-hil join`` the parts of ``agent`` processes.)"""
     q = np.full((spec.steps + 1, spec.n, 4), np.nan)
     omega = np.zeros((spec.steps, spec.n, 3))
+    rates = np.zeros((spec.steps + 1, spec.n, 3))  # a row no process ran: the body at rest
     stats: list[dict[str, Any]] = []
     pooled: dict[str, list[Array]] = {"latency": [], "jitter": [], "busy": [],
                                       "external_latency": []}
@@ -626,6 +636,7 @@ def merge_parts(spec: FleetSpec, parts: Sequence[WorkerPart]
             pooled["external_latency"].append(np.asarray(z["external_latency"], dtype=np.float64))
         q[first:, p.agents] = z["q"][first:]
         omega[first:, p.agents] = z["omega"][first:]
+        rates[first:, p.agents] = _part_rates(spec, z, first)[first:]
     # a worker that came up after tick 0 was due (a loaded host) joined at a later tick: until
     # then its bodies sat at their initial attitudes, exactly what its plants start from
     for i in np.flatnonzero(np.isnan(q[0, :, 0])):
@@ -637,11 +648,28 @@ def merge_parts(spec: FleetSpec, parts: Sequence[WorkerPart]
             q[row, gap] = q[row - 1, gap]
     samples = TimingSamples(**{k: np.concatenate(v) if v else np.zeros(0)
                                for k, v in pooled.items()})
-    return q, omega, stats, samples
+    return q, omega, rates, stats, samples
+
+
+def _part_rates(spec: FleetSpec, z: Any, first: int) -> Array:
+    """A result file's bodies' rates, ``(rows, agents, 3)``: its ``rates`` where the worker
+    recorded them (:func:`fta_hil.fleet.workers.records_rates`); else, on the kinematic plant,
+    its commands a tick on (that plant's body rates are the rates it held; at rest at its
+    first tick ``first``); else (a rigid run's part from before the rates were recorded) NaN:
+    not known."""
+    if "rates" in z.files:
+        return np.asarray(z["rates"], dtype=np.float64)
+    omega = np.asarray(z["omega"], dtype=np.float64)
+    out = np.zeros((omega.shape[0] + 1, *omega.shape[1:]))
+    if spec.plant != "kinematic":
+        out.fill(np.nan)
+    else:
+        out[first + 1:] = omega[first:]
+    return out
 
 
 def _merge(spec: FleetSpec, procs: list[_Proc]
-           ) -> tuple[Array, Array, list[dict[str, Any]], TimingSamples]:
+           ) -> tuple[Array, Array, Array, list[dict[str, Any]], TimingSamples]:
     """:func:`merge_parts` of a launch's processes."""
     return merge_parts(spec, [WorkerPart(p.agents, p.result, p.role,
                                          p.traj if p.killed_at is not None else None,
@@ -661,29 +689,35 @@ def compare_to_reference(spec: FleetSpec, q: Array, changes: Sequence[dict[str, 
     return bool(np.array_equal(ref, q)), float(np.max(np.abs(ref - sgn * q)))
 
 
-def write_run_files(out: Path, spec: FleetSpec, q: Array, omega: Array, summary: dict[str, Any],
-                    samples: TimingSamples | None = None) -> None:
-    """A run's ``summary.json``, ``trajectory.npz`` and (real time) ``timing.npz`` (every
+def write_run_files(out: Path, spec: FleetSpec, q: Array, omega: Array, rates: Array,
+                    summary: dict[str, Any], samples: TimingSamples | None = None) -> None:
+    """A run's ``summary.json``, ``trajectory.npz`` (``q``, ``omega`` the commanded rates held
+    over each tick, ``rates`` the bodies' own at each tick, ``x``, ``t``; with a measurement
+    model ``q_measured`` and ``gyro_measured``) and (real time) ``timing.npz`` (every
     process's ``latency``, ``jitter``, ``busy`` and ``external_latency`` samples, s) in
     ``out``."""
     out.mkdir(parents=True, exist_ok=True)
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-    np.savez_compressed(out / "trajectory.npz", q=q, omega=omega,
+    np.savez_compressed(out / "trajectory.npz", q=q, omega=omega, rates=rates,
                         x=so3.quat_log(q, libm=True), t=np.arange(spec.steps + 1) * spec.dt,
-                        **measured_arrays(spec, q, omega))  # type: ignore[arg-type]
+                        **measured_arrays(spec, q, rates))  # type: ignore[arg-type]
     if spec.mode == "realtime":
         sm = samples if samples is not None else TimingSamples()
         np.savez_compressed(out / "timing.npz", latency=sm.latency, jitter=sm.jitter,
                             busy=sm.busy, external_latency=sm.external_latency)
 
 
-def measured_trajectory(model: SensorModel, q: Array, omega: Array) -> tuple[Array, Array]:
+def measured_trajectory(model: SensorModel, q: Array, rates: Array) -> tuple[Array, Array]:
     """What the vehicles reported at each tick of a run whose truth is ``q`` (``(steps+1, n,
-    4)``) and ``omega`` (``(steps, n, 3)``, the rates held over each tick): the attitude
-    estimates ``(steps+1, n, 4)`` and gyro rates ``(steps+1, n, 3)``, the very numbers the
-    vehicles sent (the same sensor replayed over the truth). Without a model: the truth, with
-    rates ``omega`` of the tick before (zero at tick 0)."""
+    4)``) and ``rates`` (``(steps+1, n, 3)``, the bodies' own rates at each tick, the gyros'
+    truth: trajectory.npz's ``rates``, not the commands ``omega``): the attitude estimates
+    ``(steps+1, n, 4)`` and gyro rates ``(steps+1, n, 3)``, the very numbers the vehicles sent
+    (the same sensor replayed over the truth; primed at tick 0 at rest, as a vehicle's).
+    Without a model: the truth."""
     steps, n = q.shape[0] - 1, q.shape[1]
+    if rates.shape != (steps + 1, n, 3):
+        raise ConfigError("rates", f"an array of shape {rates.shape}",
+                          f"shape {(steps + 1, n, 3)} (the body rates at each tick of q)")
     qm = np.empty_like(q)
     wm = np.zeros((steps + 1, n, 3))
     for i in range(n):
@@ -692,7 +726,7 @@ def measured_trajectory(model: SensorModel, q: Array, omega: Array) -> tuple[Arr
         qm[0, i] = s.q
         wm[0, i] = s.w
         for k in range(1, steps + 1):
-            s.sample(k, _q4(q[k, i]), _w3(omega[k - 1, i]))
+            s.sample(k, _q4(q[k, i]), _w3(rates[k, i]))
             qm[k, i] = s.q
             wm[k, i] = s.w
     return qm, wm
@@ -706,23 +740,24 @@ def _w3(r: Array) -> tuple[float, float, float]:
     return (float(r[0]), float(r[1]), float(r[2]))
 
 
-def measured_arrays(spec: FleetSpec, q: Array, omega: Array) -> dict[str, Array]:
+def measured_arrays(spec: FleetSpec, q: Array, rates: Array) -> dict[str, Array]:
     """With a measurement model (docs/sensors.md), what the vehicles reported next to the
-    truth ``q``: ``q_measured`` (attitude estimates, as ``q``) and ``gyro_measured`` (rates,
-    ``(steps+1, n, 3)``); without one, nothing (the vehicles reported ``q``)."""
+    truth ``q`` and the bodies' ``rates`` (:func:`measured_trajectory`): ``q_measured``
+    (attitude estimates, as ``q``) and ``gyro_measured`` (rates, ``(steps+1, n, 3)``); without
+    one, nothing (the vehicles reported ``q``)."""
     if not spec.sensor:
         return {}
-    qm, wm = measured_trajectory(spec.sensor_model, q, omega)
+    qm, wm = measured_trajectory(spec.sensor_model, q, rates)
     return {"q_measured": qm, "gyro_measured": wm}
 
 
-def sensor_summary(spec: FleetSpec, q: Array, omega: Array) -> dict[str, Any] | None:
+def sensor_summary(spec: FleetSpec, q: Array, rates: Array) -> dict[str, Any] | None:
     """The summary's ``sensor`` section: the model and how far the reported attitudes were
     from the truth (the angle of ``q_meas^-1 q``, rad: mean, p99, max over every agent and
     tick); None without a model."""
     if not spec.sensor:
         return None
-    qm = measured_arrays(spec, q, omega)["q_measured"]
+    qm = measured_arrays(spec, q, rates)["q_measured"]
     dot = np.abs(np.sum(qm * q, axis=-1))
     err = 2.0 * np.arccos(np.clip(dot, 0.0, 1.0))
     return {**spec.sensor_model.to_dict(), "delay_s": spec.sensor_model.delay * spec.dt,
@@ -734,7 +769,7 @@ def sensor_summary(spec: FleetSpec, q: Array, omega: Array) -> dict[str, Any] | 
 def _results(launch: _Launch, wall: float, workers: int, compare: bool) -> FleetResult:
     """Merge, compare with the reference, summarise, and write the run's files."""
     spec, out, faults = launch.spec, launch.out, launch.faults
-    q, omega, stats, samples = _merge(spec, launch.procs)
+    q, omega, rates, stats, samples = _merge(spec, launch.procs)
     changes = param_changes(stats)
     eq: bool | None = None
     diff: float | None = None
@@ -744,16 +779,16 @@ def _results(launch: _Launch, wall: float, workers: int, compare: bool) -> Fleet
     summary["controllers"] = controllers_summary(spec, launch.blocks, _worker_pids(launch),
                                                  launch.mpy)
     summary["network"] = network_section(fleet_endpoints(spec))
-    summary["sensor"] = sensor_summary(spec, q, omega)
+    summary["sensor"] = sensor_summary(spec, q, rates)
     if spec.link == "serial":
         summary["serial"] = launch.links.serial
     if faults.active:
         summary["faults"] = _fault_report(spec, faults, launch.kills_done, stats, launch.fleet_t0)
     if launch.can_log is not None:
         summary["can_log"] = _can_log_summary(launch)
-    write_run_files(out, spec, q, omega, summary, samples)
+    write_run_files(out, spec, q, omega, rates, summary, samples)
     return FleetResult(spec, q, omega, wall, eq, diff, summary, samples.latency, samples.jitter,
-                       samples.external_latency)
+                       samples.external_latency, rates)
 
 
 def _can_log_summary(launch: _Launch) -> dict[str, Any]:
@@ -816,6 +851,14 @@ def reference_for(spec: FleetSpec, changes: Sequence[dict[str, Any]] = (),
     all) under its wire model (MAVLink's float32 attitudes and commands; the mesh backend's
     codec on neighbour states; the relay to external controllers), with the run's parameter
     ``changes`` (:func:`param_changes`) applied at the tick each was first in force."""
+    return reference_run(spec, changes, steps)[0]
+
+
+def reference_run(spec: FleetSpec, changes: Sequence[dict[str, Any]] = (),
+                  steps: int | None = None) -> tuple[Array, Array]:
+    """:func:`reference_for`'s quaternions ``(steps+1, n, 4)`` and its plants' body rates at
+    each tick ``(steps+1, n, 3)`` (body FRD, rad/s; at rest at tick 0): what a lockstep
+    fleet's trajectory.npz holds as ``q`` and ``rates``."""
     from bridge.mavlink.px4_params import RateParams
     from firmware_model.params import ParamStore, param_index
     from fta_hil.fleet.reference import ReferenceFleet, WireModel
@@ -837,6 +880,7 @@ def reference_for(spec: FleetSpec, changes: Sequence[dict[str, Any]] = (),
     n_steps = spec.steps if steps is None else steps
     out = np.empty((n_steps + 1, g.n, 4))
     out[0] = fleet.q
+    rates = np.zeros((n_steps + 1, g.n, 3))
     due = sorted(changes, key=lambda c: int(c["tick"]))  # stable: the order they were taken
     nxt = 0
     for k in range(n_steps):
@@ -850,7 +894,9 @@ def reference_for(spec: FleetSpec, changes: Sequence[dict[str, Any]] = (),
             nxt += 1
         fleet.step()
         out[k + 1] = fleet.q
-    return out
+        assert fleet.omega is not None  # after a step: the body rates over it
+        rates[k + 1] = fleet.omega
+    return out, rates
 
 
 _REJECTIONS = ("unsigned_rejected", "bad_signature", "replayed")

@@ -143,7 +143,8 @@ def join_parts(items: Sequence[Path], out: Path, *, compare: bool = True) -> Any
                           "or folders of them")
     parts = sorted((load_part(p) for p in paths), key=lambda p: min(p.agents))
     spec = _check(parts)
-    q, omega, stats, samples = merge_parts(spec, [WorkerPart(p.agents, p.path) for p in parts])
+    q, omega, rates, stats, samples = merge_parts(spec, [WorkerPart(p.agents, p.path)
+                                                         for p in parts])
     changes = param_changes(stats)
     eq: bool | None = None
     diff: float | None = None
@@ -156,15 +157,15 @@ def join_parts(items: Sequence[Path], out: Path, *, compare: bool = True) -> Any
     summary["controllers"] = controllers_summary(spec, blocks, [], None)
     summary["network"] = merge_sections([st.get("network", {}) for st in stats]
                                         + [network_section(fleet_endpoints(spec))])
-    summary["sensor"] = sensor_summary(spec, q, omega)
+    summary["sensor"] = sensor_summary(spec, q, rates)
     summary["parts"] = [{"file": str(p.path), "agents": p.agents, "host": p.stats.get("host"),
                          "spec_sha256": p.digest} for p in parts]
     clocks = clock_rows(parts)
     if clocks:
         summary["clocks"] = clocks
-    write_run_files(out, spec, q, omega, summary, samples)
+    write_run_files(out, spec, q, omega, rates, summary, samples)
     return FleetResult(spec, q, omega, wall, eq, diff, summary, samples.latency, samples.jitter,
-                       samples.external_latency)
+                       samples.external_latency, rates)
 
 
 def clock_rows(parts: Sequence[Part]) -> list[dict[str, Any]]:
@@ -268,7 +269,7 @@ def read_run(run_dir: Path) -> Any:
                        summary.get("equal_to_reference"),
                        summary.get("max_abs_diff_to_reference"), summary,
                        arrays.get("latency", z0), arrays.get("jitter", z0),
-                       arrays.get("external_latency", z0))
+                       arrays.get("external_latency", z0), arrays.get("rates"))
 
 
 def _run_spec(run_dir: Path, summary: dict[str, Any]) -> FleetSpec:

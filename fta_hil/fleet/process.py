@@ -1,7 +1,8 @@
 """One fleet worker process: ``python -m fta_hil.fleet.process --spec SPEC --agents A-B --result R``.
 
 Runs agents ``A..B`` of the fleet spec in lockstep over the spec's transport and writes their
-trajectory (``q``, ``omega``) and timing to ``R`` (``.npz``; in real time also the raw
+trajectory (``q``, ``omega``; ``rates``, the bodies' own, on the rigid plant or with a
+measurement model) and timing to ``R`` (``.npz``; in real time also the raw
 ``latency`` and ``jitter`` samples, s). Exits 0 on success, 2 on bad
 input, 3 when the fleet cannot proceed (a peer or an external controller never answered; a
 lockstep worker then still writes ``R`` with the ticks it completed, its statistics saying
@@ -55,6 +56,8 @@ def _prefault(w: RealtimeWorker) -> None:
     w.q.fill(np.nan)
     for a in (w.omega, w.jitter, w.busy, w._latency, w._ext_latency):
         a.fill(0.0)
+    if w.rates is not None:
+        w.rates.fill(0.0)
     w.skipped.fill(False)
 
 
@@ -337,10 +340,14 @@ def _run_and_save(w: LockstepWorker | RealtimeWorker, spec: FleetSpec, ids: list
         stats["error"] = str(error)
         stats["ticks_done"] = done
         arrays.update(q=w.q[:done + 1], omega=w.omega[:done], stats=json.dumps(stats, default=str))
+        if w.rates is not None:
+            arrays["rates"] = w.rates[:done + 1]
         np.savez(result, **arrays)
         raise error
     stats["ticks_done"] = spec.steps
     arrays.update(q=w.q, omega=w.omega, stats=json.dumps(stats, default=str))
+    if w.rates is not None:  # the bodies' own rates (fta_hil.fleet.workers.records_rates)
+        arrays["rates"] = w.rates
     np.savez(result, **arrays)
 
 

@@ -76,8 +76,9 @@ class MeshBus(Protocol):
 class _Worker:
     """What both workers share: agents ``agent_ids`` of ``spec`` built (plant, vehicle,
     controller, offboard link; ``tlog_dir``: one ``.tlog`` each) and attached to ``bus``, one
-    ``poll(2)`` over their ground-station sockets, the trajectory ``q`` / ``omega``, the plants'
-    advance over one period and ``close``. Each worker keeps its own tick loop."""
+    ``poll(2)`` over their ground-station sockets, the trajectory ``q`` / ``omega`` (and the
+    bodies' ``rates``), the plants' advance over one period and ``close``. Each worker keeps
+    its own tick loop."""
 
     def __init__(self, spec: FleetSpec, agent_ids: Sequence[int], bus: MeshBus,
                  tlog_dir: Path | None) -> None:
@@ -128,6 +129,13 @@ class _Worker:
             self._gcs_of[fd] = a
         self.q = np.empty((spec.steps + 1, len(self.agents), 4))
         self.omega = np.zeros((spec.steps, len(self.agents), 3))
+        #: the bodies' own rates at every tick (body FRD, rad/s; row ``k`` after the plant
+        #: step of tick ``k - 1``, a row the worker did not run 0: at rest), recorded where
+        #: they are not the commands held (the rigid plant) or a sensor reads them (a
+        #: measurement model); None otherwise: the kinematic plant's are ``omega`` a tick on
+        #: (:func:`records_rates`)
+        self.rates: Array | None = (np.zeros((spec.steps + 1, len(self.agents), 3))
+                                    if records_rates(spec) else None)
         #: time spent waiting (s, whole run): for the mesh's states and the neighbours' (the
         #: barrier), for the vehicles' setpoints; and states said again after a wait. Lockstep
         #: waits; in real time nothing waits and these stay 0
@@ -246,7 +254,7 @@ class _Worker:
 
     def _advance_plants(self, k: int) -> None:
         """Every plant holds its vehicle's applied rates for one period: rows ``omega[k]`` and
-        ``q[k + 1]``."""
+        ``q[k + 1]`` (and ``rates[k + 1]``)."""
         h = self.spec.dt
         omegas = []
         qs = []
@@ -259,6 +267,13 @@ class _Worker:
             qs.append(a.plant.q)
         self.omega[k] = omegas
         self.q[k + 1] = qs
+        self._record_rates(k + 1)
+
+    def _record_rates(self, row: int) -> None:
+        """Row ``row`` of ``rates``: every local body's own rates now (if recorded)."""
+        rates = self.rates
+        if rates is not None:
+            rates[row] = [a.plant.body_rates() for a in self.agents]
 
     def close(self) -> None:
         for a in self.agents:
@@ -374,6 +389,7 @@ class LockstepWorker(_Worker):
         1 keeps ground stations' 1 Hz heartbeat timing real)."""
         for r, a in enumerate(self.agents):
             self.q[0, r] = a.plant.q
+        self._record_rates(0)
         if not self.preflown:
             self.preflight(self.tick, wait_external=True)
         sf = self.spec.speed_factor
@@ -490,6 +506,15 @@ class LockstepWorker(_Worker):
         self._advance_plants(k)
         self.t_wait_mav += time.perf_counter() - t0
         self.tick = k + 1
+
+
+def records_rates(spec: FleetSpec) -> bool:
+    """Whether the workers of ``spec`` record their bodies' rates (``rates``): on the rigid
+    plant (its body lags the commands) or with a measurement model (its gyro's truth). The
+    kinematic plant's body rates are the commands it held (``rates[k + 1] = omega[k]``), so a
+    run without either leaves them to :func:`fta_hil.fleet.launch.merge_parts`, and its ticks
+    pay nothing for them."""
+    return spec.plant != "kinematic" or bool(spec.sensor)
 
 
 #: Lockstep: an external controller that has not answered a sample yet gets it again (with
@@ -636,6 +661,7 @@ class RealtimeWorker(_Worker):
             self.q[k0, r] = a.plant.q
             if a.sensor is not None and k0:  # a restart: its body rested where it starts
                 a.sensor.prime(k0, a.plant.attitude())
+        self._record_rates(k0)
         steps = self.spec.steps
         k = k0
         ext = bool(self._externals)
@@ -744,6 +770,7 @@ class RealtimeWorker(_Worker):
             self.t_mesh_tx += now() - tm0
         self.omega[k] = omegas
         self.q[k + 1] = qs
+        self._record_rates(k + 1)
 
     def _external_answers(self, t: float) -> None:
         """Each external vehicle that waits for an answer reads its offboard socket (without

@@ -172,7 +172,8 @@ def test_lockstep_fleet_with_noise_and_delay_equals_the_reference_bit_for_bit(
     assert float(np.max(np.abs(clean - res.q))) > 1e-3
     z = np.load(tmp_path / "trajectory.npz")
     assert np.array_equal(z["q"], res.q)
-    qm, wm = measured_trajectory(spec.sensor_model, res.q, res.omega)
+    assert res.rates is not None and np.array_equal(z["rates"], res.rates)
+    qm, wm = measured_trajectory(spec.sensor_model, res.q, res.rates)
     assert np.array_equal(z["q_measured"], qm) and np.array_equal(z["gyro_measured"], wm)
     sn = res.summary["sensor"]
     assert sn["delay"] == 3 and sn["delay_s"] == pytest.approx(0.03)
@@ -377,14 +378,15 @@ def test_a_restarted_real_time_agent_reports_what_it_would_have_had_it_never_die
     try:
         with RealtimeWorker(spec, [1], bus, tmp_path / "tlog", first_tick=k0) as w:
             w.run()
-            q, omega, first = w.q[:, 0].copy(), w.omega[:, 0].copy(), w.first_tick
+            assert w.rates is not None  # a measurement model: recorded
+            q, rates, first = w.q[:, 0].copy(), w.rates[:, 0].copy(), w.first_tick
     finally:
         bus.close()
-    q[:first] = q[first]  # the body rested where it restarts (rates zero)
-    omega[:first] = 0.0
+    q[:first] = q[first]  # the body rested where it restarts
+    assert not rates[:first + 1].any()  # at rest until its first tick (recorded: 0 there)
     # measured_trajectory's column j is agent j: agent 1's in column 1
     qm, wm = measured_trajectory(spec.sensor_model, np.stack([q, q], axis=1),
-                                 np.stack([omega, omega], axis=1))
+                                 np.stack([rates, rates], axis=1))
     log = mavutil.mavlink_connection(str(tmp_path / "tlog" / "agent2.tlog"))
     seen = 0
     while (m := log.recv_match(type="ATTITUDE_QUATERNION")) is not None:
