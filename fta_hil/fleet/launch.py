@@ -198,7 +198,8 @@ def _prepare_out(spec: FleetSpec, out: Path) -> Path:
     out.mkdir(parents=True, exist_ok=True)
     for stale in [*out.glob("worker*.ready"), out / "go", out / "links.json",
                   *out.glob("worker*.traj.npy"), *out.glob("worker*.canlog.json"),
-                  *out.glob("restart*.traj.npy"), *out.glob("*.record.npy*")]:
+                  *out.glob("restart*.traj.npy"), *out.glob("*.traj.rates.npy"),
+                  *out.glob("*.record.npy*")]:
         stale.unlink(missing_ok=True)
     spec_path = out / "spec.json"
     spec_path.write_text(spec.to_json())
@@ -615,6 +616,12 @@ def merge_parts(spec: FleetSpec, parts: Sequence[WorkerPart]
         if p.killed_traj is not None:
             qk = np.load(p.killed_traj)  # written row by row up to the kill
             q[:, p.agents] = np.where(np.isnan(q[:, p.agents]), qk, q[:, p.agents])
+            from fta_hil.fleet.workers import rates_path
+
+            rk = rates_path(p.killed_traj)
+            if rk.exists():  # its bodies' rates, beside it, over the rows it ran
+                ran = ~np.isnan(qk[:, :, 0])
+                rates[:, p.agents] = np.where(ran[:, :, None], np.load(rk), rates[:, p.agents])
             rec = None if p.killed_record is None else killed_timing(p.killed_record)
             if rec is not None:  # the samples it took before the kill
                 timing, *taken = rec

@@ -517,6 +517,12 @@ def records_rates(spec: FleetSpec) -> bool:
     return spec.plant != "kinematic" or bool(spec.sensor)
 
 
+def rates_path(traj_path: Path) -> Path:
+    """Where a real-time worker writing its trajectory to ``traj_path`` (``NAME.traj.npy``)
+    writes its bodies' rates row by row (``NAME.traj.rates.npy``; only if it records them)."""
+    return traj_path.with_name(traj_path.name.removesuffix(".npy") + ".rates.npy")
+
+
 #: Lockstep: an external controller that has not answered a sample yet gets it again (with
 #: its neighbours' states) every this many seconds
 _RESEND_S = 0.1
@@ -578,6 +584,10 @@ class RealtimeWorker(_Worker):
             self.q = np.lib.format.open_memmap(traj_path, mode="w+", dtype=np.float64,
                                                shape=(n + 1, len(self.agents), 4))
             self.q[:] = np.nan
+            if self.rates is not None:  # the bodies' rates beside it (zero: at rest)
+                self.rates = np.lib.format.open_memmap(
+                    rates_path(traj_path), mode="w+", dtype=np.float64,
+                    shape=(n + 1, len(self.agents), 3))
         self.jitter = np.zeros(n)
         self.busy = np.zeros(n)
         self.misses = 0
@@ -699,8 +709,9 @@ class RealtimeWorker(_Worker):
                 counters[3] = self.n_latency
                 counters[4] = self.n_ext_latency
                 counters[0] = k
-        if isinstance(self.q, np.memmap):
-            self.q.flush()
+        for rows in (self.q, self.rates):
+            if isinstance(rows, np.memmap):
+                rows.flush()
 
     def _skip(self, k: int, m: int, late: float) -> None:
         """Ticks ``k .. k+m-1`` did not run (``late``: how late tick ``k`` would have started,

@@ -83,3 +83,38 @@ def test_the_kinematic_plants_recorded_rates_are_the_commands_it_held(tmp_path: 
         assert not z["rates"][0].any() and np.array_equal(z["rates"][1:], z["omega"])
         assert float(np.max(np.abs(z["omega"]))) > 0.1  # they flew
         assert np.array_equal(z["rates"], reference_run(s)[1])
+
+
+def test_a_killed_real_time_process_keeps_its_bodies_rates_up_to_the_kill(
+        tmp_path: Path) -> None:
+    """A real-time worker writing its trajectory row by row (what the launcher reads of a
+    process the fault plan SIGKILLs) writes its bodies' rates beside it; the merge takes them
+    for the rows that process ran (here: a kill after tick 12, the rows after it unwritten) and
+    leaves the bodies at rest after."""
+    from bridge.mesh.loopback import LoopbackBus, LoopbackHub
+    from fta_hil.fleet.launch import WorkerPart, merge_parts
+    from fta_hil.fleet.workers import RealtimeWorker, rates_path
+
+    spec = replace(_spec("loopback", 0.3), mode="realtime", tlog=False)
+    agents = list(range(spec.n))
+    traj = tmp_path / "worker0.traj.npy"
+    bus = LoopbackBus(LoopbackHub())
+    try:
+        with RealtimeWorker(spec, agents, bus, traj_path=traj) as w:
+            w.run()
+            assert w.rates is not None
+            rates = np.array(w.rates)
+    finally:
+        bus.close()
+    assert rates_path(traj).name == "worker0.traj.rates.npy"
+    assert np.array_equal(np.load(rates_path(traj)), rates)
+    assert float(np.max(np.abs(rates[1:13]))) > 0.1  # they flew
+    killed = 12
+    q = np.lib.format.open_memmap(traj, mode="r+")
+    q[killed + 1:] = np.nan  # the rows a killed process never wrote
+    q.flush()
+    del q
+    _, _, merged, _, _ = merge_parts(spec, [WorkerPart(agents, tmp_path / "none.npz",
+                                                       killed_traj=traj)])
+    assert np.array_equal(merged[: killed + 1], rates[: killed + 1])
+    assert not merged[killed + 1:].any()
