@@ -1,13 +1,15 @@
 """The rigid plant's figures (docs/plant.md): its integrator's conservation and order, the
 intermediate-axis flip, how a stiffening rate loop approaches the kinematic plant, the named
-scenario ``paper-global-rigid`` beside ``paper-global``, and what one plant step costs, rigid
+scenario ``paper-global-rigid`` beside ``paper-global``, what one plant step costs, rigid
 and kinematic side by side with the reference loop (:mod:`fta_hil.bench.floor`) measured in the
-same run.
+same run, and what recording the bodies' rates (trajectory.npz's ``rates``) costs a lockstep
+worker's tick.
 """
 
 from __future__ import annotations
 
 import math
+import time
 import timeit
 from collections.abc import Callable, Sequence
 from typing import Any
@@ -173,6 +175,43 @@ def _step_cost(quick: bool) -> dict[str, float]:
     return out
 
 
+def recording_cost(quick: bool) -> dict[str, float]:
+    """A lockstep worker's whole run (``paper-global``'s 3 kinematic agents over the in-process
+    loopback mesh, MAVLink over loopback UDP, no .tlog) without the bodies' rates recorded (a
+    kinematic run without a sensor: :func:`fta_hil.fleet.workers.records_rates`) and with them
+    recorded (its ``rates`` array set, as a rigid or sensed run's is), alternated, best of 3
+    (1 quick): ticks per second side by side; and whether the recorded rates are the commands a
+    tick on, as that plant's are."""
+    from bridge.mesh.loopback import LoopbackBus, LoopbackHub
+    from fta_hil.fleet.spec import PortPlan, spec_from_scenario
+    from fta_hil.fleet.workers import LockstepWorker
+
+    sc = build_scenario("paper-global")
+    steps = 300 if quick else 3000
+    best = {"off": math.inf, "on": math.inf}
+    same = True
+    for _ in range(1 if quick else 3):
+        for key in best:
+            spec = spec_from_scenario(sc, duration=steps * 0.01, dt=0.01, tlog=False,
+                                      ports=PortPlan.free(sc.graph.n))
+            bus = LoopbackBus(LoopbackHub())
+            try:
+                with LockstepWorker(spec, list(range(spec.n)), bus) as w:
+                    if key == "on":
+                        w.rates = np.zeros((spec.steps + 1, spec.n, 3))
+                    w.preflight(0, wait_external=True)
+                    t0 = time.perf_counter()
+                    w.run()
+                    best[key] = min(best[key], time.perf_counter() - t0)
+                    if w.rates is not None:
+                        same = same and bool(np.array_equal(w.rates[1:], w.omega))
+            finally:
+                bus.close()
+    return {"ticks": float(steps), "ticks_per_s_off": steps / best["off"],
+            "ticks_per_s_on": steps / best["on"], "on_over_off": best["off"] / best["on"],
+            "rates_are_commands": float(same)}
+
+
 def run_bench_plant(quick: bool = False) -> dict[str, Any]:
     """Every figure, printed as it comes; returned as a dict."""
     steps = 10_000 if quick else 100_000
@@ -215,8 +254,14 @@ def run_bench_plant(quick: bool = False) -> dict[str, Any]:
     print(f"  rigid (400 Hz, 4x)  {cost['rigid_us']:7.2f} us = "
           f"{cost['rigid_ref_iterations']:6.0f} reference iterations "
           f"({cost['rigid_over_kinematic']:.1f} x kinematic)")
+    rec = recording_cost(quick)
+    print(f"A lockstep worker, paper-global's 3 kinematic agents, {rec['ticks']:.0f} ticks "
+          f"(best of {1 if quick else 3}), the bodies' rates (trajectory.npz's rates):")
+    print(f"  not recorded {rec['ticks_per_s_off']:7.0f} ticks/s, recorded "
+          f"{rec['ticks_per_s_on']:7.0f} ticks/s (x {rec['on_over_off']:.3f}); recorded = the "
+          f"commands a tick on: {bool(rec['rates_are_commands'])}")
     return {"bandwidths": bw, "momentum_drift": dL, "energy_drift": dE, "order_ratio": coarse / fine,
             "substeps": steps, "flips": [{"axis": a + 1, "lowest": lo, "first_reverse_s": f}
                                          for a, (lo, f) in enumerate(flips)],
             "stiff_loop": [{"K": K, "max_angle_rad": e} for K, e in zip(gains, errs, strict=True)],
-            "scenarios": scen, "step_cost": cost}
+            "scenarios": scen, "step_cost": cost, "recording": rec}
