@@ -35,7 +35,7 @@ def test_a_rigid_fleet_with_noise_bias_and_delay_equals_the_reference_bit_for_bi
     plants') bit for bit; the controllers flew the estimate (the noise-free reference is
     another trajectory); the bodies lag the commands; every ATTITUDE_QUATERNION a vehicle sent
     carries ``q_measured`` / ``gyro_measured`` of its tick, which the commands as the gyro's
-    truth would not reproduce."""
+    truth would not reproduce; joining the workers' files (``fta-hil join``) gives the same."""
     spec = _spec(transport, 1.5)
     assert spec.plant == "rigid" and spec.sensor_model == SENSOR
     res = run_fleet(spec, tmp_path, workers=workers)
@@ -55,6 +55,13 @@ def test_a_rigid_fleet_with_noise_bias_and_delay_equals_the_reference_bit_for_bi
     shifted = np.concatenate([np.zeros((1, spec.n, 3)), z["omega"]])
     _, wm_cmd = measured_trajectory(spec.sensor_model, z["q"], shifted)
     assert float(np.max(np.abs(wm_cmd - z["gyro_measured"]))) > 0.1
+    if workers > 1:  # `fta-hil join` of the workers' result files writes the same arrays
+        from fta_hil.fleet.parts import join_parts
+
+        join_parts([tmp_path / f"worker{w}.npz" for w in range(workers)], tmp_path / "joined")
+        zj = np.load(tmp_path / "joined" / "trajectory.npz")
+        assert sorted(zj.files) == sorted(z.files)
+        assert all(np.array_equal(zj[k], z[k]) for k in z.files)
 
 
 def test_a_rigid_real_time_fleet_records_its_bodies_rates_and_sends_their_gyro_reports(
