@@ -586,8 +586,8 @@ def _worker_pids(launch: _Launch) -> list[int]:
 class WorkerPart:
     """One worker's share of a run: its agents and its result file (``--result`` of
     :mod:`fta_hil.fleet.process`: ``q``, ``omega``, ``stats``, and ``rates`` where it records
-    them), or, for a process killed by the
-    fault plan, the trajectory it wrote row by row up to the kill (``killed_traj``)."""
+    them), or, for a process killed by the fault plan, the trajectory it wrote row by row up to
+    the kill (``killed_traj``; its bodies' rates beside it, if recorded)."""
 
     agents: list[int]
     result: Path
@@ -606,6 +606,8 @@ def merge_parts(spec: FleetSpec, parts: Sequence[WorkerPart]
     process's latency, jitter and busy samples and the external controllers' latencies,
     pooled (:mod:`fta_hil.fleet.timing`). (``fta-hil fleet`` merges its workers with it,
     ``fta-hil join`` the parts of ``agent`` processes.)"""
+    from fta_hil.fleet.workers import rates_path
+
     q = np.full((spec.steps + 1, spec.n, 4), np.nan)
     omega = np.zeros((spec.steps, spec.n, 3))
     rates = np.zeros((spec.steps + 1, spec.n, 3))  # a row no process ran: the body at rest
@@ -616,8 +618,6 @@ def merge_parts(spec: FleetSpec, parts: Sequence[WorkerPart]
         if p.killed_traj is not None:
             qk = np.load(p.killed_traj)  # written row by row up to the kill
             q[:, p.agents] = np.where(np.isnan(q[:, p.agents]), qk, q[:, p.agents])
-            from fta_hil.fleet.workers import rates_path
-
             rk = rates_path(p.killed_traj)
             if rk.exists():  # its bodies' rates, beside it, over the rows it ran
                 ran = ~np.isnan(qk[:, :, 0])
