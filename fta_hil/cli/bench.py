@@ -11,6 +11,7 @@ import argparse
 import json
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 from bridge.mesh.registry import mesh_names
@@ -93,6 +94,18 @@ def _sensors(a: argparse.Namespace) -> tuple[Any, int]:
 
     figs = run_bench_sensors(quick=a.quick)
     return figs, 0 if figs["tick"]["equal_off"] and figs["tick"]["equal_on"] else 1
+
+
+def _robust(a: argparse.Namespace) -> tuple[Any, int]:
+    from fta_hil.bench.robust import run_bench_robust
+
+    return run_bench_robust(quick=a.quick, jobs=a.jobs, out_dir=a.out), 0
+
+
+def _robust_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--jobs", type=int, help="processes for the cases (default: 1 with --quick, "
+                   "else the CPUs, at most 2)")
+    p.add_argument("--out", type=Path, help="folder for robust.json, robust.csv and the PNGs")
 
 
 def _firmware(a: argparse.Namespace) -> tuple[Any, int]:
@@ -181,6 +194,10 @@ BENCHES: dict[str, Bench] = {
     "sensors": Bench("the measurement model: the band consensus settles in with attitude noise, "
                      "gyro noise and bias, sensor delays, and what the sensor costs a tick",
                      _sensors, quick="4 s runs and 300-tick fleets (seconds)"),
+    "robust": Bench("each law and discretisation x plant (kinematic, rigid at 3 rate-loop "
+                    "bandwidths) x noise x delay on Example 2 and a ring of 10: convergence "
+                    "time, band, chattering, effort; the band's scaling law fitted", _robust,
+                    quick="Example 2, 24 cases (seconds)", options=_robust_options),
     "soak": Bench("a real-time fleet left running for minutes: worker memory (RSS), "
                   "descriptors and deadline misses over time", _soak,
                   json="also print every figure as JSON", options=_soak_options,

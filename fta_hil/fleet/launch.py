@@ -49,11 +49,12 @@ from fta_hil.fleet.timing import TimingSamples, realtime_section
 
 if TYPE_CHECKING:
     from fta_hil.core.theory import Verdict
+    from fta_hil.fleet.reference import ReferenceFleet
 
 __all__ = ["FleetResult", "WorkerPart", "compare_to_reference", "fleet_summary",
            "measured_arrays", "measured_trajectory", "merge_parts", "param_changes",
-           "reference_for", "run_fleet", "sensor_summary", "split_agents", "theorem_over_run",
-           "write_run_files"]
+           "reference_fleet", "reference_for", "run_fleet", "sensor_summary", "split_agents",
+           "theorem_over_run", "write_run_files"]
 
 Array = NDArray[np.float64]
 
@@ -810,14 +811,12 @@ def _fault_report(spec: FleetSpec, faults: Faults, kills: dict[int, dict[str, An
     return rep
 
 
-def reference_for(spec: FleetSpec, changes: Sequence[dict[str, Any]] = (),
-                  steps: int | None = None) -> Array:
-    """The in-process reference's quaternions for ``spec`` (its first ``steps`` ticks; default
-    all) under its wire model (MAVLink's float32 attitudes and commands; the mesh backend's
-    codec on neighbour states; the relay to external controllers), with the run's parameter
-    ``changes`` (:func:`param_changes`) applied at the tick each was first in force."""
+def reference_fleet(spec: FleetSpec) -> ReferenceFleet:
+    """The in-process reference of ``spec`` at tick 0, under its wire model (MAVLink's float32
+    attitudes and commands; the mesh backend's codec on neighbour states; the relay to external
+    controllers): a lockstep fleet of ``spec`` equals it bit for bit, tick after tick."""
     from bridge.mavlink.px4_params import RateParams
-    from firmware_model.params import ParamStore, param_index
+    from firmware_model.params import ParamStore
     from fta_hil.fleet.reference import ReferenceFleet, WireModel
 
     g = spec.graph()
@@ -832,8 +831,22 @@ def reference_for(spec: FleetSpec, changes: Sequence[dict[str, Any]] = (),
         return rt((a, b, c))
 
     wire = WireModel.mavlink(roundtrip if rt is not None else None, relayed_to=spec.external)
-    fleet = ReferenceFleet.build(g, None, np.asarray(spec.x0), dt=spec.dt, stores=stores, wire=wire,
-                                 sensor=spec.sensor_model, rigid=rigid, rate_stores=rate_stores)
+    return ReferenceFleet.build(g, None, np.asarray(spec.x0), dt=spec.dt, stores=stores,
+                                wire=wire, sensor=spec.sensor_model, rigid=rigid,
+                                rate_stores=rate_stores)
+
+
+def reference_for(spec: FleetSpec, changes: Sequence[dict[str, Any]] = (),
+                  steps: int | None = None) -> Array:
+    """The in-process reference's quaternions for ``spec`` (its first ``steps`` ticks; default
+    all; :func:`reference_fleet`), with the run's parameter
+    ``changes`` (:func:`param_changes`) applied at the tick each was first in force."""
+    from firmware_model.params import param_index
+
+    fleet = reference_fleet(spec)
+    stores = [c.params for c in fleet.controllers]
+    rate_stores = None if fleet.plants is None else [p.params for p in fleet.plants]
+    g = fleet.graph
     n_steps = spec.steps if steps is None else steps
     out = np.empty((n_steps + 1, g.n, 4))
     out[0] = fleet.q

@@ -159,7 +159,9 @@ class RigidPlant(Plant):
     over PARAM) and are re-read at the start of a step after any change.
 
     :meth:`body_rates` is the body's own rate ``w`` (what the vehicle reports), ``omega`` the
-    setpoint last held, ``torque`` the last sub-step's torque (N m)."""
+    setpoint last held, ``torque`` the last sub-step's torque (N m), ``impulse`` the actuator
+    effort since construction, ``integral |tau| dt`` (N m s, the Euclidean norm of each
+    sub-step's held torque times ``ds``, summed)."""
 
     def __init__(self, x0: tuple[float, float, float],
                  inertia: tuple[float, float, float, float, float, float, float, float, float],
@@ -187,6 +189,7 @@ class RigidPlant(Plant):
         self.params = params
         self.w: tuple[float, float, float] = (0.0, 0.0, 0.0)
         self.torque: tuple[float, float, float] = (0.0, 0.0, 0.0)
+        self.impulse = 0.0
         self._integral = [0.0, 0.0, 0.0]
         self._accel = [0.0, 0.0, 0.0]  # the filtered derivative of the measured rate
         self._d1 = [0.0, 0.0, 0.0]  # the low-pass's delay elements (direct form II)
@@ -240,6 +243,7 @@ class RigidPlant(Plant):
         tl = self.torque_limit
         q, w = self.q, self.w
         u = [0.0, 0.0, 0.0]
+        effort = 0.0
         for _ in range(n):
             for a in range(3):
                 sp = omega[a]
@@ -259,6 +263,7 @@ class RigidPlant(Plant):
                     integ[a] = min(max(ri, -lim[a]), lim[a])
                 u[a] = ua
             tau = (u[0] * tl[0], u[1] * tl[1], u[2] * tl[2])
+            effort += math.sqrt(tau[0] * tau[0] + tau[1] * tau[1] + tau[2] * tau[2])
             q, wn = rigid_substep(q, w, tau, ds, self.J, self.Ji)
             for a in range(3):  # the measured rate's derivative, low-passed (for the D term)
                 x = (wn[a] - w[a]) / ds
@@ -270,3 +275,4 @@ class RigidPlant(Plant):
             self.torque = tau
         self.q = q
         self.w = w
+        self.impulse += effort * ds
