@@ -61,7 +61,7 @@ from fta_hil.errors import ConfigError
 from fta_hil.fleet.plant import RigidPlant
 
 __all__ = ["LAWS", "Case", "disagreement", "fit_scaling", "loop_bandwidths", "run_bench_robust",
-           "run_case", "tuned_width"]
+           "run_case", "scaling_x", "tuned_width"]
 
 Array = NDArray[np.float64]
 
@@ -284,10 +284,22 @@ def run_cases(cases: Sequence[Case], jobs: int) -> list[dict[str, Any]]:
         return list(ex.map(run_case, cases, chunksize=max(1, len(cases) // (8 * jobs))))
 
 
+#: the scaling law's delay factor per law: the implicit step lands at zero delay (its band is
+#: at rounding there), so its band is ``c g h d``; the others' ``c g h (1 + d)``
+_NO_PERIOD_TERM = frozenset({"implicit"})
+
+
+def scaling_x(law: str, gain: float, dt: float, delay: int) -> float:
+    """The scaling law's variable (rad): ``g (h + d h)``, or ``g d h`` for the implicit step."""
+    return gain * dt * (delay if law in _NO_PERIOD_TERM else 1 + delay)
+
+
 def fit_scaling(rows: Iterable[dict[str, Any]]) -> dict[str, dict[str, float]]:
-    """Per law, least squares of the band on ``x = g h (1 + d)`` through the origin
-    (``band ~ c x``: ``c``, ``r2`` and the largest relative residual ``max_rel_err``) and of
-    ``band / (g h)`` on ``d`` (``band ~ g h (a + b d)``: ``a``, ``b``, ``r2_affine``)."""
+    """Per law, least squares of the band on :func:`scaling_x` through the origin (``band ~
+    c x``: ``c``, ``r2`` and the largest relative residual ``max_rel_err``, over the points
+    with ``x > 0``; for the implicit step ``zero_delay_max``, its largest band at ``d = 0``)
+    and of the band on ``g h`` and ``g h d`` (``band ~ g h (a + b d)``: ``a``, ``b``,
+    ``r2_affine``), over every point."""
     by: dict[str, list[tuple[float, float, float, float]]] = {}
     for r in rows:
         by.setdefault(r["law"], []).append((r["gain"], r["dt"], r["delay"], r["band_rad"]))
@@ -295,16 +307,21 @@ def fit_scaling(rows: Iterable[dict[str, Any]]) -> dict[str, dict[str, float]]:
     for law, pts in by.items():
         a = np.array(pts)
         gh, d, band = a[:, 0] * a[:, 1], a[:, 2], a[:, 3]
-        x = gh * (1.0 + d)
-        c = float(np.dot(x, band) / np.dot(x, x))
-        r2 = 1.0 - float(np.sum((band - c * x) ** 2) / np.sum((band - band.mean()) ** 2))
+        x = np.array([scaling_x(law, *p[:2], int(p[2])) for p in pts])
+        on = x > 0.0
+        c = float(np.dot(x[on], band[on]) / np.dot(x[on], x[on]))
+        r2 = 1.0 - float(np.sum((band[on] - c * x[on]) ** 2)
+                         / np.sum((band[on] - band[on].mean()) ** 2))
         A = np.stack([gh, gh * d], axis=1)
         (ca, cb), *_ = np.linalg.lstsq(A, band, rcond=None)
         r2a = 1.0 - float(np.sum((band - A @ np.array([ca, cb])) ** 2)
                           / np.sum((band - band.mean()) ** 2))
-        rel = np.abs(band - c * x) / band
-        out[law] = {"c": c, "r2": r2, "max_rel_err": float(np.max(rel)), "a": float(ca),
-                    "b": float(cb), "r2_affine": r2a, "points": float(len(pts))}
+        fit = {"c": c, "r2": r2, "max_rel_err": float(np.max(np.abs(band[on] - c * x[on])
+                                                             / band[on])),
+               "a": float(ca), "b": float(cb), "r2_affine": r2a, "points": float(len(pts))}
+        if law in _NO_PERIOD_TERM:
+            fit["zero_delay_max"] = float(np.max(band[~on]))
+        out[law] = fit
     return out
 
 
@@ -381,33 +398,34 @@ def write_outputs(out_dir: Path, rows: Sequence[dict[str, Any]],
     fig.suptitle("Example 2, no noise: band (max disagreement, last 2 s) vs delay", fontsize=8)
     paths.append(_save(fig, out_dir / "robust_band_vs_delay.png"))
 
-    fig, ax = plt.subplots(figsize=(4.2, 2.8))
+    fig, ax = plt.subplots(figsize=(4.6, 2.8))
     d0 = [r for r in ex2 if r["delay"] == 0]
+    loops = sorted({r["bandwidth_rad_s"] for r in d0 if r["bandwidth_rad_s"] is not None})
+    ticks = [*loops, math.inf]  # the kinematic plant: an infinitely fast loop, at the right
     for law in LAWS:
-        pts = sorted((r["bandwidth_rad_s"], r["chatter_rad_s"]) for r in d0
-                     if r["law"] == law and r["bandwidth_rad_s"] is not None)
-        kin = [r["chatter_rad_s"] for r in d0 if r["law"] == law and r["bandwidth_rad_s"] is None]
-        if pts:
-            line, = ax.loglog([a for a, _ in pts], [max(b, 1e-12) for _, b in pts], "o-",
-                              ms=3, lw=1, label=law)
-            if kin:
-                ax.axhline(max(kin[0], 1e-12), color=line.get_color(), ls=":", lw=0.8)
+        ys = {r["bandwidth_rad_s"] or math.inf: r["chatter_rad_s"] for r in d0
+              if r["law"] == law}
+        if ys:
+            ax.semilogy(range(len(ticks)), [max(ys.get(b, math.nan), 1e-9) for b in ticks],
+                        "o-", ms=3, lw=1, label=law)
+    ax.set_xticks(range(len(ticks)), [f"{b:.3g}" for b in loops] + ["kinematic"])
     ax.set_xlabel("rate-loop bandwidth, slowest axis [rad/s]", fontsize=8)
-    ax.set_ylabel("chatter RMS |dw_cmd| [rad/s]", fontsize=8)
-    ax.set_title("Example 2, delay 0: chattering vs bandwidth (dotted: kinematic)", fontsize=8)
+    ax.set_ylabel("chatter: RMS |dw_cmd| [rad/s]", fontsize=8)
+    ax.set_title("Example 2, delay 0, no noise (1e-9: none)", fontsize=8)
     ax.tick_params(labelsize=7)
     ax.legend(fontsize=6)
     paths.append(_save(fig, out_dir / "robust_chatter_vs_bandwidth.png"))
 
     fig, ax = plt.subplots(figsize=(4.2, 2.8))
     for law, fit in fits.items():
-        sel = [r for r in scaling if r["law"] == law]
-        x = np.array([r["gain"] * r["dt"] * (1 + r["delay"]) for r in sel])
-        ax.loglog(x, [r["band_rad"] for r in sel], "o", ms=3,
+        sel = [(scaling_x(law, r["gain"], r["dt"], r["delay"]), r["band_rad"]) for r in scaling
+               if r["law"] == law]
+        x = np.array([v for v, _ in sel if v > 0.0])
+        ax.loglog(x, [b for v, b in sel if v > 0.0], "o", ms=3,
                   label=f"{law}: c = {fit['c']:.2f}, R^2 = {fit['r2']:.3f}")
         xs = np.array([x.min(), x.max()])
         ax.loglog(xs, fit["c"] * xs, "-", lw=0.8, color=ax.lines[-1].get_color())
-    ax.set_xlabel("g (h + d h) [rad]", fontsize=8)
+    ax.set_xlabel("g (h + d h); implicit: g d h [rad]", fontsize=8)
     ax.set_ylabel("band [rad]", fontsize=8)
     ax.set_title("band ~ c g (h + d h): Example 2, kinematic", fontsize=8)
     ax.tick_params(labelsize=7)
@@ -465,8 +483,12 @@ def run_bench_robust(*, quick: bool = False, jobs: int | None = None, out_dir: P
         f"{', '.join(f'{v * 1e3:g}' for v in sorted({c.dt for c in scal}))} ms; d "
         f"{', '.join(str(v) for v in sorted({c.delay for c in scal}))} ticks)")
     for law, f in fits.items():
-        out(f"  {law:9s} c = {f['c']:.3f}  R^2 = {f['r2']:.4f}  max rel. error {f['max_rel_err']:.2f}"
-            f"   |  band ~ g h ({f['a']:.3f} + {f['b']:.3f} d), R^2 = {f['r2_affine']:.4f}")
+        form = "c g d h    " if law in _NO_PERIOD_TERM else "c g (h+d h)"
+        zero = (f"; at d = 0 at most {f['zero_delay_max']:.2g} rad"
+                if "zero_delay_max" in f else "")
+        out(f"  {law:9s} band ~ {form}: c = {f['c']:.3f}, R^2 = {f['r2']:.4f}, max rel. error "
+            f"{f['max_rel_err']:.2f}{zero}  |  band ~ g h ({f['a']:.3f} + {f['b']:.3f} d), "
+            f"R^2 = {f['r2_affine']:.4f}")
     paths: list[str] = []
     if out_dir is not None:
         paths = [str(p) for p in write_outputs(out_dir, rows, scaling, fits)]

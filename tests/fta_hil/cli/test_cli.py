@@ -146,6 +146,7 @@ _RUN_WHOLE_BY_THEIR_TESTS = {
     ("bench", "sim"): ("tests/fta_hil/bench/test_bench_sim.py", "run_bench_sim"),
     ("bench", "hosts"): ("tests/fta_hil/bench/test_bench_hosts.py", "run_bench_hosts"),
     ("bench", "sensors"): ("tests/fta_hil/bench/test_bench_sensors.py", "run_bench_sensors"),
+    ("bench", "robust"): ("tests/fta_hil/bench/test_bench_robust.py", "run_bench_robust"),
 }
 
 

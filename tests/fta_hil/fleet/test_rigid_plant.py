@@ -5,6 +5,7 @@ the refusals of bad inertia, torque and rate-loop values."""
 from __future__ import annotations
 
 import io
+import math
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -63,7 +64,8 @@ def test_the_rate_loop_is_pxs_pid_on_the_torque_limit() -> None:
     """The first sub-step after a setpoint step: torque = (K P e + FF sp) * torque limit, no
     D kick (D acts on the measured rate, not the error) and no integral yet; a steady command
     is tracked (the integrator removes the gyroscopic torque's offset); a command beyond
-    what the torque can reach saturates without winding the integrator past INT_LIM."""
+    what the torque can reach saturates without winding the integrator past INT_LIM. The
+    impulse integral |tau| dt adds each sub-step's |tau| ds."""
     pre = PRESETS["quadrotor"]
     J: Matrix3 = (pre.inertia[0], 0.0, 0.0, 0.0, pre.inertia[1], 0.0, 0.0, 0.0, pre.inertia[2])
     rp = RateParams({"MC_ROLLRATE_FF": 0.1})
@@ -71,13 +73,19 @@ def test_the_rate_loop_is_pxs_pid_on_the_torque_limit() -> None:
     p.step(0.0025, (0.5, 0.0, -0.2))  # one 400 Hz sub-step
     assert p.torque == pytest.approx(((0.15 * 0.5 + 0.1 * 0.5) * 2.8, 0.0, 0.2 * -0.2 * 0.8),
                                      rel=1e-15)
+    assert p.impulse == pytest.approx(0.0025 * math.hypot(*p.torque), rel=1e-15)
     for _ in range(2400):  # 6 s (PX4's yaw gains on this torque: a ~3 rad/s loop)
         p.step(0.0025, (0.5, 0.3, -0.2))
     assert p.body_rates() == pytest.approx((0.5, 0.3, -0.2), abs=3e-3)
     assert p.omega == (0.5, 0.3, -0.2)
+    before = p.impulse
+    s = RigidPlant((0.0, 0.0, 0.0), J, pre.torque_limit, 4, RateParams())
+    s.step(0.01, (500.0, -500.0, 500.0))  # four sub-steps, every axis saturated
+    assert s.impulse == pytest.approx(0.01 * math.hypot(*pre.torque_limit), rel=1e-14)
     for _ in range(400):
         p.step(0.0025, (200.0, 0.0, 0.0))  # beyond reach in 1 s (96 rad/s^2): saturated
     assert p.torque[0] == 2.8
+    assert p.impulse - before >= 400 * 0.0025 * 2.8
     assert abs(p._integral[0]) <= 0.3
 
 
