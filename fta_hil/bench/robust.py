@@ -141,12 +141,15 @@ def fleet(name: str) -> tuple[Graph, Array]:
 
 def loop_bandwidths(rate_k: float) -> tuple[float, float, float]:
     """The rate loop's closed-loop bandwidth per axis (rad/s) of the quadrotor preset with
-    MC_*RATE_K = ``rate_k``: its P-only first-order loop ``J dw/dt = torque_limit K P (sp - w)``
-    has the pole ``K P torque_limit / J`` (PX4's default P; the I and D terms move it little:
-    :func:`measured_bandwidths` checks it on the plant)."""
+    PX4's default gains and MC_*RATE_K = ``rate_k``: per axis, with the torque ``torque_limit
+    K (P (sp - w) - D dw/dt)`` (PX4's D acts on the measured rate; its 30 Hz low-pass and the I
+    term neglected), ``(J + K D torque_limit) dw/dt = K P torque_limit (sp - w)``, a first-order
+    loop with its pole at ``K P torque_limit / (J + K D torque_limit)``
+    (:func:`measured_bandwidths` checks it on the plant)."""
     pre = PRESETS[PRESET]
     rp = RateParams()
-    return tuple(rate_k * rp.get(f"MC_{a}RATE_P") * pre.torque_limit[i] / pre.inertia[i]
+    return tuple(rate_k * rp.get(f"MC_{a}RATE_P") * pre.torque_limit[i]
+                 / (pre.inertia[i] + rate_k * rp.get(f"MC_{a}RATE_D") * pre.torque_limit[i])
                  for i, a in enumerate(_AXES))  # type: ignore[return-value]
 
 
@@ -360,6 +363,20 @@ def format_bands(rows: Sequence[dict[str, Any]], graph: str, noise: bool) -> lis
     return lines
 
 
+def format_widths(rows: Sequence[dict[str, Any]]) -> list[str]:
+    """The tuned boundary layers' widths (rad) by delay, one line per fleet and plant."""
+    sel = [r for r in rows if r["law"] == "tuned" and not r["noise"]]
+    delays = sorted({r["delay"] for r in sel})
+    lines = [f"  {'fleet':24s} {'plant':11s} " + " ".join(f"{f'd={d}':>7s}" for d in delays)]
+    for g in dict.fromkeys(r["graph"] for r in sel):
+        lam = lambda_max(fleet(g)[0])
+        for p in dict.fromkeys(r["plant"] for r in sel):
+            w = {r["delay"]: r["width_rad"] for r in sel if r["graph"] == g and r["plant"] == p}
+            lines.append(f"  {f'{g} (lambda_max {lam:.3g})':24s} {p:11s} "
+                         + " ".join(f"{w[d]:7.3g}" for d in delays))
+    return lines
+
+
 def write_outputs(out_dir: Path, rows: Sequence[dict[str, Any]],
                   scaling: Sequence[dict[str, Any]], fits: dict[str, dict[str, float]]
                   ) -> list[Path]:
@@ -460,8 +477,9 @@ def run_bench_robust(*, quick: bool = False, jobs: int | None = None, out_dir: P
           for k in sorted({c.rate_k for c in cases if c.rate_k is not None})}
     out(f"Robustness sweep: {len(rows)} runs of the in-process reference fleet (bit-equal to a "
         f"lockstep fleet), h = {DT * 1e3:g} ms, g = {GAIN:g} rad/s, {DURATION_S:g} s each")
-    out("Rate loop (quadrotor, PX4 gains x MC_*RATE_K): bandwidth K P torque_limit / J per axis "
-        "roll, pitch, yaw [rad/s], and 1/t63 of a 0.1 rad/s step on the plant")
+    out("Rate loop (quadrotor, PX4 gains x MC_*RATE_K): bandwidth K P torque_limit / (J + K D "
+        "torque_limit) per axis roll, pitch, yaw [rad/s], and 1/t63 of a 0.1 rad/s step on the "
+        "plant")
     for k, b in bw.items():
         out(f"  K = {k:<4g} model {', '.join(f'{v:.3g}' for v in b['model'])}   measured "
             f"{', '.join(f'{v:.3g}' for v in b['measured'])}")
@@ -469,6 +487,11 @@ def run_bench_robust(*, quick: bool = False, jobs: int | None = None, out_dir: P
         f"over the last {TAIL_S:g} s; chatter: RMS |w_cmd(k) - w_cmd(k-1)| there; variation: "
         "sum_k |dw_cmd| per agent; impulse: integral |tau| dt per agent")
     for line in format_rows(rows):
+        out(line)
+    out("")
+    out(f"Boundary layers: 'boundary' {10 * GAIN * DT:g} rad (10 g h); 'tuned' g lambda_max "
+        "((d + 1/2) h + 1 / slowest bandwidth), at least 10 g h [rad]:")
+    for line in format_widths(rows):
         out(line)
     for g in dict.fromkeys(r["graph"] for r in rows):
         for nz in dict.fromkeys(r["noise"] for r in rows):
