@@ -40,6 +40,7 @@ import csv
 import json
 import math
 import os
+import time
 from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, replace
@@ -76,6 +77,8 @@ SETTLED_RAD = 0.1
 #: the rate loop's stiffness of the rigid cases: MC_ROLLRATE_K = MC_PITCHRATE_K = MC_YAWRATE_K
 RATE_K = (0.5, 1.0, 3.0)
 DELAYS = (0, 1, 3, 10)
+#: the band the printed gain budget is for (rad)
+BAND_BUDGET_RAD = 0.05
 #: the realistic noise level: ``paper-global-noisy``'s attitude and gyro noise, without its delay
 NOISE = replace(NOISY_SENSOR, delay=0)
 #: law name -> what it is (the table's rows, in order)
@@ -468,6 +471,7 @@ def run_bench_robust(*, quick: bool = False, jobs: int | None = None, out_dir: P
         jobs = 1 if quick else min(2, os.cpu_count() or 1)
     if isinstance(jobs, bool) or not isinstance(jobs, int) or not 1 <= jobs <= 64:
         raise ConfigError("--jobs", jobs, "an integer in 1 .. 64 (processes)")
+    t0 = time.perf_counter()
     cases = sweep_cases(quick)
     scal = scaling_cases(quick)
     rows = run_cases(cases, jobs)
@@ -512,6 +516,14 @@ def run_bench_robust(*, quick: bool = False, jobs: int | None = None, out_dir: P
         out(f"  {law:9s} band ~ {form}: c = {f['c']:.3f}, R^2 = {f['r2']:.4f}, max rel. error "
             f"{f['max_rel_err']:.2f}{zero}  |  band ~ g h ({f['a']:.3f} + {f['b']:.3f} d), "
             f"R^2 = {f['r2_affine']:.4f}")
+    sign = fits.get("sign")
+    if sign is not None:
+        out(f"  the largest g for a band of {BAND_BUDGET_RAD:g} rad at h = {DT * 1e3:g} ms (plain "
+            "sign, band ~ g h (a + b d)): " + ", ".join(
+                f"d = {d}: {BAND_BUDGET_RAD / (DT * (sign['a'] + sign['b'] * d)):.3g} rad/s"
+                for d in DELAYS))
+    out(f"{len(rows) + len(scaling)} runs in {time.perf_counter() - t0:.0f} s on {jobs} "
+        f"process{'es' if jobs > 1 else ''}")
     paths: list[str] = []
     if out_dir is not None:
         paths = [str(p) for p in write_outputs(out_dir, rows, scaling, fits)]
