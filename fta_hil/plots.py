@@ -16,7 +16,7 @@ from numpy.typing import NDArray
 from fta_hil.core.theory import Verdict
 from fta_hil.sim.engine import SimResult
 
-__all__ = ["ZOOM_S", "PlotPaths", "write_fleet_plots", "write_plots"]
+__all__ = ["ZOOM_S", "PlotPaths", "save_png", "write_fleet_plots", "write_plots"]
 
 Array = NDArray[np.float64]
 
@@ -128,11 +128,15 @@ def _rates_figure(t: Array, omega: Array, path: Path, *, title: str, data: dict[
     return _save(fig, path)
 
 
-def _save(fig: Figure, path: Path) -> Path:
+def save_png(fig: Figure, path: Path, *, dpi: int = 110) -> Path:
+    """Lay ``fig`` out tightly, write it to ``path`` as a PNG at ``dpi`` and close it."""
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=dpi)
     plt.close(fig)
     return path
+
+
+_save = save_png
 
 
 def write_fleet_plots(res: Any, out: Path) -> PlotPaths:

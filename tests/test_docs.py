@@ -128,6 +128,7 @@ BAD = [
     (["join", "{spec}"], "part = '"),
     (["router", "--listen", "tcp/127.0.0.1:99999"], "port 99999; allowed range [1, 65535]"),
     (["check", "theorem", "--trials", "0"], "--trials = 0 is not allowed; allowed: an integer >= 1"),
+    (["bench", "robust", "--jobs", "0"], "--jobs = 0 is not allowed; allowed: an integer in 1 .. 64"),
 ]
 
 

@@ -386,10 +386,9 @@ def write_outputs(out_dir: Path, rows: Sequence[dict[str, Any]],
     """``robust.json`` (every row, the fits), ``robust.csv`` (the main sweep's rows) and the
     PNGs: ``robust_band_vs_delay.png``, ``robust_chatter_vs_bandwidth.png``,
     ``robust_scaling.png``."""
-    import matplotlib
-
-    matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
+    import fta_hil.plots  # noqa: F401  (the headless Agg backend, chosen before pyplot draws)
 
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = [out_dir / "robust.json", out_dir / "robust.csv"]
@@ -429,12 +428,9 @@ def write_outputs(out_dir: Path, rows: Sequence[dict[str, Any]],
             ax.semilogy(range(len(ticks)), [max(ys.get(b, math.nan), 1e-9) for b in ticks],
                         "o-", ms=3, lw=1, label=law)
     ax.set_xticks(range(len(ticks)), [f"{b:.3g}" for b in loops] + ["kinematic"])
-    ax.set_xlabel("rate-loop bandwidth, slowest axis [rad/s]", fontsize=8)
-    ax.set_ylabel("chatter: RMS |dw_cmd| [rad/s]", fontsize=8)
-    ax.set_title("Example 2, delay 0, no noise (1e-9: none)", fontsize=8)
-    ax.tick_params(labelsize=7)
-    ax.legend(fontsize=6)
-    paths.append(_save(fig, out_dir / "robust_chatter_vs_bandwidth.png"))
+    paths.append(_finish(fig, ax, "rate-loop bandwidth, slowest axis [rad/s]",
+                         "chatter: RMS |dw_cmd| [rad/s]", "Example 2, delay 0, no noise "
+                         "(1e-9: none)", out_dir / "robust_chatter_vs_bandwidth.png"))
 
     fig, ax = plt.subplots(figsize=(4.2, 2.8))
     for law, fit in fits.items():
@@ -445,22 +441,26 @@ def write_outputs(out_dir: Path, rows: Sequence[dict[str, Any]],
                   label=f"{law}: c = {fit['c']:.2f}, R^2 = {fit['r2']:.3f}")
         xs = np.array([x.min(), x.max()])
         ax.loglog(xs, fit["c"] * xs, "-", lw=0.8, color=ax.lines[-1].get_color())
-    ax.set_xlabel("g (h + d h); implicit: g d h [rad]", fontsize=8)
-    ax.set_ylabel("band [rad]", fontsize=8)
-    ax.set_title("band ~ c g (h + d h): Example 2, kinematic", fontsize=8)
-    ax.tick_params(labelsize=7)
-    ax.legend(fontsize=6)
-    paths.append(_save(fig, out_dir / "robust_scaling.png"))
+    paths.append(_finish(fig, ax, "g (h + d h); implicit: g d h [rad]", "band [rad]",
+                         "band ~ c g (h + d h): Example 2, kinematic",
+                         out_dir / "robust_scaling.png"))
     return paths
 
 
-def _save(fig: Any, path: Path) -> Path:
-    fig.tight_layout()
-    fig.savefig(path, dpi=80)
-    import matplotlib.pyplot as plt
+def _finish(fig: Any, ax: Any, xlabel: str, ylabel: str, title: str, path: Path) -> Path:
+    """Label one panel's axes, title and legend in the plots' small type, and save it."""
+    ax.set_xlabel(xlabel, fontsize=8)
+    ax.set_ylabel(ylabel, fontsize=8)
+    ax.set_title(title, fontsize=8)
+    ax.tick_params(labelsize=7)
+    ax.legend(fontsize=6)
+    return _save(fig, path)
 
-    plt.close(fig)
-    return path
+
+def _save(fig: Any, path: Path) -> Path:
+    from fta_hil.plots import save_png
+
+    return save_png(fig, path, dpi=80)  # small: docs/img keeps them
 
 
 def run_bench_robust(*, quick: bool = False, jobs: int | None = None, out_dir: Path | None = None,
