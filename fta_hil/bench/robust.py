@@ -360,9 +360,9 @@ def format_bands(rows: Sequence[dict[str, Any]], graph: str, noise: bool) -> lis
         for p in plants:
             cells = {r["delay"]: r for r in sel if r["law"] == law and r["plant"] == p}
             if cells:
-                lines.append(f"  {law:9s} {p:11s} " + " ".join(
+                lines.append((f"  {law:9s} {p:11s} " + " ".join(
                     f"{cells[d]['band_rad']:9.3g}" + ("*" if cells[d]["T_s"] is None else " ")
-                    for d in delays))
+                    for d in delays)).rstrip())
     return lines
 
 
