@@ -56,11 +56,12 @@ from fta_hil.view.plan import DEFAULT_VIEW, ViewPlan
 
 if TYPE_CHECKING:
     from fta_hil.core.theory import Verdict
+    from fta_hil.fleet.reference import ReferenceFleet
 
 __all__ = ["FleetResult", "WorkerPart", "compare_to_reference", "fleet_summary",
            "measured_arrays", "measured_trajectory", "merge_parts", "param_changes",
-           "reference_for", "reference_run", "run_fleet", "sensor_summary", "split_agents",
-           "theorem_over_run", "write_run_files"]
+           "reference_fleet", "reference_for", "reference_run", "run_fleet", "sensor_summary",
+           "split_agents", "theorem_over_run", "write_run_files"]
 
 Array = NDArray[np.float64]
 
@@ -866,22 +867,12 @@ def _fault_report(spec: FleetSpec, faults: Faults, kills: dict[int, dict[str, An
     return rep
 
 
-def reference_for(spec: FleetSpec, changes: Sequence[dict[str, Any]] = (),
-                  steps: int | None = None) -> Array:
-    """The in-process reference's quaternions for ``spec`` (its first ``steps`` ticks; default
-    all) under its wire model (MAVLink's float32 attitudes and commands; the mesh backend's
-    codec on neighbour states; the relay to external controllers), with the run's parameter
-    ``changes`` (:func:`param_changes`) applied at the tick each was first in force."""
-    return reference_run(spec, changes, steps)[0]
-
-
-def reference_run(spec: FleetSpec, changes: Sequence[dict[str, Any]] = (),
-                  steps: int | None = None) -> tuple[Array, Array]:
-    """:func:`reference_for`'s quaternions ``(steps+1, n, 4)`` and its plants' body rates at
-    each tick ``(steps+1, n, 3)`` (body FRD, rad/s; at rest at tick 0): what a lockstep
-    fleet's trajectory.npz holds as ``q`` and ``rates``."""
+def reference_fleet(spec: FleetSpec) -> ReferenceFleet:
+    """The in-process reference of ``spec`` at tick 0, under its wire model (MAVLink's float32
+    attitudes and commands; the mesh backend's codec on neighbour states; the relay to external
+    controllers): a lockstep fleet of ``spec`` equals it bit for bit, tick after tick."""
     from bridge.mavlink.px4_params import RateParams
-    from firmware_model.params import ParamStore, param_index
+    from firmware_model.params import ParamStore
     from fta_hil.fleet.reference import ReferenceFleet, WireModel
 
     g = spec.graph()
@@ -896,8 +887,31 @@ def reference_run(spec: FleetSpec, changes: Sequence[dict[str, Any]] = (),
         return rt((a, b, c))
 
     wire = WireModel.mavlink(roundtrip if rt is not None else None, relayed_to=spec.external)
-    fleet = ReferenceFleet.build(g, None, np.asarray(spec.x0), dt=spec.dt, stores=stores, wire=wire,
-                                 sensor=spec.sensor_model, rigid=rigid, rate_stores=rate_stores)
+    return ReferenceFleet.build(g, None, np.asarray(spec.x0), dt=spec.dt, stores=stores,
+                                wire=wire, sensor=spec.sensor_model, rigid=rigid,
+                                rate_stores=rate_stores)
+
+
+def reference_for(spec: FleetSpec, changes: Sequence[dict[str, Any]] = (),
+                  steps: int | None = None) -> Array:
+    """The in-process reference's quaternions for ``spec`` (its first ``steps`` ticks; default
+    all) under its wire model (MAVLink's float32 attitudes and commands; the mesh backend's
+    codec on neighbour states; the relay to external controllers), with the run's parameter
+    ``changes`` (:func:`param_changes`) applied at the tick each was first in force."""
+    return reference_run(spec, changes, steps)[0]
+
+
+def reference_run(spec: FleetSpec, changes: Sequence[dict[str, Any]] = (),
+                  steps: int | None = None) -> tuple[Array, Array]:
+    """:func:`reference_for`'s quaternions ``(steps+1, n, 4)`` and its plants' body rates at
+    each tick ``(steps+1, n, 3)`` (body FRD, rad/s; at rest at tick 0): what a lockstep
+    fleet's trajectory.npz holds as ``q`` and ``rates``."""
+    from firmware_model.params import param_index
+
+    fleet = reference_fleet(spec)
+    stores = [c.params for c in fleet.controllers]
+    rate_stores = None if fleet.plants is None else [p.params for p in fleet.plants]
+    g = fleet.graph
     n_steps = spec.steps if steps is None else steps
     out = np.empty((n_steps + 1, g.n, 4))
     out[0] = fleet.q

@@ -148,6 +148,7 @@ _RUN_WHOLE_BY_THEIR_TESTS = {
     ("bench", "hosts"): ("tests/fta_hil/bench/test_bench_hosts.py", "run_bench_hosts"),
     ("bench", "sensors"): ("tests/fta_hil/bench/test_bench_sensors.py", "run_bench_sensors"),
     ("bench", "live"): ("tests/fta_hil/bench/test_bench_live.py", "run_bench_live"),
+    ("bench", "robust"): ("tests/fta_hil/bench/test_bench_robust.py", "run_bench_robust"),
 }
 
 
