@@ -32,9 +32,11 @@ __all__ = ["run_bench_live"]
 Out = Callable[[str], None]
 
 
-def _run(n: int, duration: float, live: bool, d: Path, sched: str) -> dict[str, Any]:
+def _run(n: int, duration: float, live: bool, d: Path, sched: str, rate_hz: float = 100.0
+         ) -> dict[str, Any]:
     sc = ring_scenario(n)
-    spec = spec_from_scenario(sc, duration=duration, dt=0.01, transport="zenoh", mode="realtime",
+    spec = spec_from_scenario(sc, duration=duration, dt=1.0 / rate_hz, transport="zenoh",
+                              mode="realtime",
                               ports=PortPlan.free(n), protocol=sc.protocol, tlog=False)
     plan = ViewPlan(live=True, port=0, sched=sched) if live else ViewPlan(record=False)
     res = run_fleet(spec, d, workers=2, compare=False, view=plan)
@@ -80,14 +82,15 @@ def _mcap_cost(row: dict[str, Any], d: Path, out: Out) -> dict[str, Any]:
 
 
 def run_bench_live(*, quick: bool = False, agents: int | None = None, rounds: int | None = None,
-                   sched: str = "idle", out: Out = print) -> dict[str, Any]:
+                   rate_hz: float = 100.0, sched: str = "idle", out: Out = print
+                   ) -> dict[str, Any]:
     """Misses with the view off and on, side by side, ``rounds`` pairs of runs of ``agents``
-    (default 256 agents, 4 s runs, 3 rounds; ``quick``: 16 agents, 1 s, 1 round), and the
-    post-run MCAP's cost. ``sched``: the view's scheduling (``fta-hil view --sched``)."""
+    (default 256 agents, 4 s runs, 3 rounds; ``quick``: 16 agents, 1 s, 1 round) at ``rate_hz``,
+    and the post-run MCAP's cost. ``sched``: the view's scheduling (``fta-hil view --sched``)."""
     n = agents or (16 if quick else 256)
     duration = 1.0 if quick else 4.0
     rounds = rounds or (1 if quick else 3)
-    out(f"real time at 100 Hz, {n} agents (ring), 2 workers (zenoh peers), {duration:g} s runs; "
+    out(f"real time at {rate_hz:g} Hz, {n} agents (ring), 2 workers (zenoh peers), {duration:g} s runs; "
         f"view on: fta-hil view ({'SCHED_IDLE' if sched == 'idle' else 'normal scheduling'}) "
         "reads the ground-station port (30 Hz streams) and serves Foxglove")
     out(f"  {'view':>4} {'misses':>8} {'busy p50 ms':>11} {'workers CPU s':>13} "
@@ -98,7 +101,7 @@ def run_bench_live(*, quick: bool = False, agents: int | None = None, rounds: in
         for k in range(rounds):
             for live in (False, True):
                 d = Path(tmp) / f"{k}-{int(live)}"
-                row = _run(n, duration, live, d, sched)
+                row = _run(n, duration, live, d, sched, rate_hz)
                 rows.append(row)
                 view = "-"
                 rate = "-"
@@ -126,7 +129,7 @@ def run_bench_live(*, quick: bool = False, agents: int | None = None, rounds: in
         f"{'met' if max(on) < 0.01 else 'NOT met'})")
     for row in rows:
         del row["q"], row["omega"], row["spec"]
-    return {"agents": n, "duration_s": duration, "runs": rows, "worst_miss_off": max(off),
+    return {"agents": n, "rate_hz": rate_hz, "duration_s": duration, "runs": rows, "worst_miss_off": max(off),
             "worst_miss_on": max(on), "median_miss_off": float(np.median(off)),
             "median_miss_on": float(np.median(on)), "workers_cpu_off_s": cpu_off,
             "workers_cpu_on_s": cpu_on, "view_cpu_s": view_cpu, "post_run_mcap": cost}

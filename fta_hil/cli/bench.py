@@ -64,7 +64,7 @@ def _plant(a: argparse.Namespace) -> tuple[Any, int]:
 def _live(a: argparse.Namespace) -> tuple[Any, int]:
     from fta_hil.bench.live import run_bench_live
 
-    figs = run_bench_live(quick=a.quick, agents=a.agents, rounds=a.rounds)
+    figs = run_bench_live(quick=a.quick, agents=a.agents, rounds=a.rounds, rate_hz=a.rate)
     return figs, 0 if not any(r.get("error") for r in figs["runs"]) else 1
 
 
@@ -73,6 +73,8 @@ def _live_options(p: argparse.ArgumentParser) -> None:
                    help="fleet size, a ring (default 256; --quick: 16)")
     p.add_argument("--rounds", type=int_in("--rounds", 1, 20), default=None,
                    help="off/on pairs of runs (default 3; --quick: 1)")
+    p.add_argument("--rate", type=int_in("--rate", 10, 1000), default=100, metavar="HZ",
+                   help="the fleet's control rate (default 100 Hz)")
 
 
 def _hil(a: argparse.Namespace) -> tuple[Any, int]:
