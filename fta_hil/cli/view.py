@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 from types import FrameType
 
+from bridge.net import check_host, is_loopback
 from fta_hil.cli.args import int_in, positive_float
 from fta_hil.errors import ConfigError
 from fta_hil.view.plan import (
@@ -41,6 +42,11 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     v.add_argument("--gcs-port", type=int_in("--gcs-port", 1024, 65535),
                    help="the fleet's ground-station port (and the next ones for fleets of more "
                    "than 254 vehicles); default the spec's, else 14550")
+    v.add_argument("--listen", metavar="HOST", default="127.0.0.1",
+                   help="the address the ground-station port(s) are bound on (default "
+                   "127.0.0.1): to watch a fleet on another host, this host's unicast address "
+                   "(or 0.0.0.0, every interface), the fleet started with --gcs-host naming it "
+                   "(docs/hosts.md)")
     v.add_argument("--port", type=int_in("--port", 0, 65535), default=DEFAULT_PORT,
                    help=f"Foxglove WebSocket port on 127.0.0.1 (default {DEFAULT_PORT}; 0: any "
                    "free one)")
@@ -136,6 +142,15 @@ def run(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     def agent_of(network: int, sysid: int) -> int | None:
         return network * SYSIDS_PER_NETWORK + sysid - 1 if 1 <= sysid <= SYSIDS_PER_NETWORK else None
 
+    try:
+        listen = check_host("--listen", a.listen, unspecified=True)
+    except ValueError as e:
+        raise ConfigError("--listen", a.listen, "a unicast IPv4 or IPv6 literal of this host "
+                          "(default 127.0.0.1), or 0.0.0.0 / :: (every interface)",
+                          str(e).split("; allowed")[0].split(" is ", 1)[-1]) from None
+    if not is_loopback(listen):
+        print(f"note: --listen {listen} is not loopback: this view hears vehicles off this "
+              "machine", file=sys.stderr, flush=True)
     if a.mcap is not None:  # the sinks' values first: nothing is bound before they are good
         check_mcap_path(a.mcap, "--mcap")
     if not a.no_server:
@@ -153,10 +168,10 @@ def run(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
 
         key = load_key_file(signing_key_file(key_file) or "")
     with MavlinkSource(ports, n, rate=rate, agent_of=agent_of, signing_key=key,
-                       forward=a.forward) as source, \
+                       forward=a.forward, host=listen) as source, \
             ViewSink(model, mcap=a.mcap, port=None if a.no_server else a.port,
                      fields=("--mcap", "--port")) as sink:
-        where = ", ".join(f"udp 127.0.0.1:{p}" for p in ports)
+        where = ", ".join(f"udp {listen}:{p}" for p in ports)
         print(f"listening for {n} vehicles on {where} (the ground-station port: a ground "
               "station cannot bind it too)", flush=True)
         if sink.url is not None:

@@ -57,6 +57,14 @@ _REQUESTS_PER_S = 400.0
 _REQUEST_BURST = 16.0
 
 
+def bind_addresses(host: str, ports: Sequence[int]) -> list[tuple[int, tuple[str, int]]]:
+    """Where the view binds each ground-station port: ``(family, (host, port))``, IPv6 for an
+    IPv6 literal. ``host`` is checked already (:func:`bridge.net.check_host`): 127.0.0.1 by
+    default, another unicast address of this machine (or every interface) only when named."""
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    return [(family, (host, int(p))) for p in ports]
+
+
 class MavlinkSource:
     """The latest attitude and rate command of each of ``n`` agents, heard on the ground-station
     ``ports`` (UDP on 127.0.0.1; network ``k`` on ``ports[k]``). ``agent_of(network, sysid)``
@@ -65,20 +73,21 @@ class MavlinkSource:
 
     def __init__(self, ports: Sequence[int], n: int, *, rate: float,
                  agent_of: Callable[[int, int], int | None], field: str = "--gcs-port",
-                 signing_key: bytes | None = None, forward: int | None = None) -> None:
+                 signing_key: bytes | None = None, forward: int | None = None,
+                 host: str = "127.0.0.1") -> None:
         from pymavlink.dialects.v20 import common as mav2
 
         self.n, self.rate, self.agent_of = n, rate, agent_of
         self.socks: list[socket.socket] = []
         try:
-            for p in ports:
-                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            for family, addr in bind_addresses(host, ports):
+                s = socket.socket(family, socket.SOCK_DGRAM)
                 self.socks.append(s)
                 s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, _RCVBUF)
                 try:
-                    s.bind(("127.0.0.1", p))
+                    s.bind(addr)
                 except OSError as e:
-                    raise ConfigError(field, p, "a UDP port free on 127.0.0.1 (the fleet's "
+                    raise ConfigError(field, addr[1], f"a UDP port free on {host} (the fleet's "
                                       "ground-station port: no other ground station on it)",
                                       e.strerror or str(e)) from None
                 s.setblocking(False)

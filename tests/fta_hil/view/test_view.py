@@ -311,6 +311,21 @@ def test_the_view_command_refuses_bad_input_before_it_listens(tmp_path: Path) ->
         port = busy.getsockname()[1]
         assert f"--port = {port} is not allowed" in refused("--agents", "3", "--port", str(port))
     assert "--mcap = " in refused("--agents", "3", "--no-server", "--mcap", str(tmp_path))
+    for host, why in (("224.0.0.1", "a multicast address"), ("255.255.255.255", "broadcast"),
+                      ("example.com", "host names are not looked up")):
+        msg = refused("--agents", "3", "--no-server", "--listen", host)
+        assert f"--listen = {host!r} is not allowed; allowed: a unicast" in msg and why in msg
+
+
+def test_the_view_binds_the_address_it_is_given() -> None:
+    """Loopback unless told: another host's fleet is heard on the address the user names (checked
+    here without a socket on it), IPv6 literals on an IPv6 socket."""
+    from fta_hil.view.live import bind_addresses
+
+    assert bind_addresses("127.0.0.1", [14550]) == [(socket.AF_INET, ("127.0.0.1", 14550))]
+    assert bind_addresses("192.0.2.7", [14550, 14551]) == [
+        (socket.AF_INET, ("192.0.2.7", 14550)), (socket.AF_INET, ("192.0.2.7", 14551))]
+    assert bind_addresses("2001:db8::7", [14550]) == [(socket.AF_INET6, ("2001:db8::7", 14550))]
 
 
 def test_the_layout_shows_every_channel() -> None:
