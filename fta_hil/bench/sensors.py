@@ -3,7 +3,7 @@
 Two tables (docs/sensors.md):
 
 1. **The band.** The paper's Example 2 (``paper-global``: line 1-2-3, agent 1 linear, 2 and 3
-   on sign, implicit discretisation, g = 1 rad/s) at the fleet's 100 Hz for 8 s, flown on what
+   on the plain sign law, g = 1 rad/s) at the fleet's 100 Hz for 8 s, flown on what
    the vehicles report: the truth, attitude noise alone, gyro noise and bias alone, delays of
    1, 3 and 10 ticks alone, and everything of ``paper-global-noisy``. Per case: the largest and
    the mean pairwise disagreement of the truth over the last quarter (2 s; the band the sign laws
@@ -146,7 +146,7 @@ def run_bench_sensors(*, quick: bool = False, out: Callable[[str], None] = print
     """Both tables; ``quick``: the band over 4 s (its last 2 s) and 300-tick fleets, once."""
     duration = 4.0 if quick else 8.0
     rows = band_table(duration)
-    out(f"paper-global (Example 2, g = 1 rad/s, implicit), {1 / DT:g} Hz, {duration:g} s, on what "
+    out(f"paper-global (Example 2, g = 1 rad/s, plain sign), {1 / DT:g} Hz, {duration:g} s, on what "
         f"the vehicles report; band = pairwise disagreement of the truth over the last "
         f"{TAIL * duration:g} s (the reference: a lockstep fleet equals it bit for bit)")
     out(f"  {'case':30s} {'band max':>10} {'band mean':>10} {'x truth':>8} "
