@@ -176,9 +176,9 @@ def table_rows(s: dict[str, Any]) -> list[tuple[str, str]]:
         ("final disagreement", f"{s['final_disagreement']:.3e} rad"),
         ("consensus point", "[" + ", ".join(f"{c:+.4f}" for c in s["consensus_point"]) + "] rad"),
     ]
-    pl = plant_text(s["plant"])
+    pl = plant_text(s.get("plant") or {})
     if pl is not None:
-        rows[4] = ("theorem", f"{v.summary} (the paper's, for the kinematic plant)")
+        rows[4] = ("theorem", f"{v['summary']} (the paper's, for the kinematic plant)")
         rows.insert(4, ("plant", pl))
     if s["decay_rate_fit"] is not None and s["expect"] == "asymptotic":
         rows.append(("fitted decay rate", f"{s['decay_rate_fit']:.4f} 1/s"))

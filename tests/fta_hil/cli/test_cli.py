@@ -204,6 +204,16 @@ def _parses(args: list[str]) -> None:
     assert a.command == args[0]
 
 
+#: documented fleets that a test runs as they are, and checks more closely than exit 0 can (it
+#: names the scenario in its source): the command's line is parsed here, not run a second time
+_FLEETS_RUN_BY_THEIR_TESTS = {
+    # the README's faulted run: a ring of 5, agent 2 killed at 1.0 s and restarted at 2.2 s
+    "fta-hil fleet --mode realtime --transport zenoh --graph ring --agents 5 --duration 4 "
+    "--fault-kill 2@1.0:2.2": ("tests/fta_hil/fleet/test_faults.py",
+                               ("_spec(5, ", "Faults(kills=(Kill(2, 1.0, 2.2),))")),
+}
+
+
 def _runs_elsewhere(cmd: str, reduced: list[str]) -> bool:
     """Whether a documented line that sorts before ``cmd`` reduces to the same ``reduced``
     command (``bench fleet`` and ``bench fleet --quick``: one run of it is the check)."""
@@ -224,7 +234,8 @@ def test_every_readme_command_runs(cmd: str, tmp_path: Path) -> None:
     Fleets run on ports that were free a moment ago (the suite runs on two cores)."""
     args = shlex.split(cmd)[1:]
     if "NAME" in args:  # the table's placeholder: run every scenario name
-        names = ["paper-sliding", "paper-global", "paper-modified", "protocol2-local", "random"]
+        names = ["paper-sliding", "paper-global", "paper-global-rigid", "paper-modified",
+                 "protocol2-local", "random"]
         runs = [[a if a != "NAME" else n for a in args] for n in names]
     else:
         runs = [args]
@@ -233,6 +244,10 @@ def test_every_readme_command_runs(cmd: str, tmp_path: Path) -> None:
         a = _smaller(a)
         if _runs_elsewhere(cmd, a):
             continue  # another documented line reduces to this same command, and runs it
+        if cmd in _FLEETS_RUN_BY_THEIR_TESTS:
+            test_file, needles = _FLEETS_RUN_BY_THEIR_TESTS[cmd]
+            assert all(nd in (ROOT / test_file).read_text() for nd in needles), (cmd, test_file)
+            continue
         whole = _RUN_WHOLE_BY_THEIR_TESTS.get(tuple(a[:2]))
         if whole is not None and "--help" not in a:
             from fta_hil.cli.bench import BENCHES

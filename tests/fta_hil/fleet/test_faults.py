@@ -201,12 +201,12 @@ def test_kill_and_restart_over_zenoh(tmp_path: Path) -> None:
 
 def test_lossy_slow_mesh_still_converges(tmp_path: Path) -> None:
     """20 % of the states lost on every edge and the rest 20 ms late: the fleet still reaches
-    consensus; the summary counts what was lost and delayed (compare T with a clean run)."""
-    clean = run_fleet(_spec(4, 4.0, Faults()), tmp_path / "clean", workers=2)  # type: ignore[arg-type]
+    consensus; the summary counts what was lost and delayed (T against a clean run's is
+    `fta-hil bench faults`'s figure)."""
     faulty = run_fleet(_spec(4, 4.0, Faults(drop=0.2, delay=0.02, seed=1)),  # type: ignore[arg-type]
                        tmp_path / "faulty", workers=2)
-    s0, s1 = clean.summary, faulty.summary
-    assert s0["convergence_time"] is not None and s1["convergence_time"] is not None
+    s1 = faulty.summary
+    assert s1["convergence_time"] is not None
     assert s1["final_disagreement"] < s1["tol"] < s1["initial_disagreement"]
     fr = s1["faults"]
     # every state every agent heard (local and remote neighbours): 20 % of them lost, by a
@@ -214,7 +214,6 @@ def test_lossy_slow_mesh_still_converges(tmp_path: Path) -> None:
     assert fr["mesh_seen"] > 2000
     assert 0.16 < fr["mesh_dropped"] / fr["mesh_seen"] < 0.24
     assert fr["mesh_delayed"] == pytest.approx(fr["mesh_seen"] - fr["mesh_dropped"], abs=40)
-    assert "faults" not in s0
 
 
 def test_lockstep_wait_holds_remote_states_by_the_delay_and_local_ones_not() -> None:

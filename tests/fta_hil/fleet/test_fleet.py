@@ -41,6 +41,7 @@ def test_lockstep_fleet_equals_reference_bit_for_bit(transport: str, workers: in
     assert res.equal_to_reference is True and res.max_diff_to_reference == 0.0
     assert res.q.shape == (spec.steps + 1, 3, 4)
     assert res.summary["initial_disagreement"] > res.summary["final_disagreement"]
+    assert "faults" not in res.summary  # a run without faults has no faults section
     assert (tmp_path / "summary.json").exists() and (tmp_path / "trajectory.npz").exists()
 
 
