@@ -112,6 +112,9 @@ def test_a_process_lost_mid_run_is_named_with_the_tick_and_the_others_keep_their
         killed_at, seen = time.monotonic(), watch()
         codes = {i: h.agents[i].wait(timeout=30) for i in (0, 2)}
         took = time.monotonic() - killed_at
+        # what agent 1 published before it died: the watcher may still have been catching up
+        # when the kill was sent (seen), not once its neighbours have given up on it
+        last = watch()
     logs = {i: h.log(i) for i in (0, 2)}
     assert codes == {0: 3, 2: 3}, logs
     assert took < spec.peer_timeout + 3.0, took  # the timeout, and writing the part
@@ -122,7 +125,7 @@ def test_a_process_lost_mid_run_is_named_with_the_tick_and_the_others_keep_their
                       rf"state within 1.0 s: agent {i} from \[1\]", logs[i])
         assert m is not None, logs[i]
         k = int(m.group(1))
-        assert seen <= k <= seen + 2, (seen, k)
+        assert seen <= k <= last + 2, (seen, last, k)
         z = np.load(tmp_path / "out" / f"agents{i}-{i}.npz")
         st = json.loads(str(z["stats"]))
         assert st["ticks_done"] == k and m.group(0) in st["error"]
