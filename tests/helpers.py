@@ -33,19 +33,18 @@ FTA_HIL: list[str] = [str(_SCRIPT)] if _SCRIPT.exists() else [sys.executable, "-
 
 
 def _free_port(kind: socket.SocketKind) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        port: int = s.getsockname()[1]
-        return port
+    from fta_hil.fleet.spec import free_port
+
+    return free_port(int(kind))  # below the kernel's ephemeral ports (see there)
 
 
 def free_udp_port() -> int:
-    """A UDP port on 127.0.0.1 that the kernel just found free."""
+    """A UDP port free on 127.0.0.1 a moment ago (below the kernel's ephemeral ports)."""
     return _free_port(socket.SOCK_DGRAM)
 
 
 def free_tcp_port() -> int:
-    """A TCP port on 127.0.0.1 that the kernel just found free."""
+    """A TCP port free on 127.0.0.1 a moment ago (below the kernel's ephemeral ports)."""
     return _free_port(socket.SOCK_STREAM)
 
 

@@ -55,9 +55,9 @@ Out = Callable[[str], None]
 
 
 def _free_tcp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+    from fta_hil.fleet.spec import free_port
+
+    return free_port(socket.SOCK_STREAM)
 
 
 @contextlib.contextmanager

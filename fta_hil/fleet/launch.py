@@ -102,11 +102,9 @@ class FleetResult:
 
 
 def _free_tcp_port() -> int:
-    import socket
+    from fta_hil.fleet.spec import free_port
 
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+    return free_port()
 
 
 def stop_session(proc: subprocess.Popen[Any], grace: float = 5.0) -> None:

@@ -63,6 +63,31 @@ def fixed_port_range(width: int) -> tuple[int, int]:
     return 20000, 60000 - width
 
 
+def free_port(kind: int = 1, host: str = "127.0.0.1") -> int:
+    """A port of ``kind`` (``socket.SOCK_STREAM``, 1, or ``SOCK_DGRAM``) free on ``host`` a
+    moment ago, drawn at random below :func:`ephemeral_floor` (:func:`fixed_port_range`), so
+    that no socket the kernel numbers itself takes it before whoever asked binds it (a port the
+    kernel hands out for ``bind(0)`` is the next one it hands out to anyone); the kernel's pick
+    if 200 draws find none."""
+    import random
+    import socket
+
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    lo, hi = fixed_port_range(1)
+    rng = random.SystemRandom()
+    for _ in range(200):
+        port = rng.randrange(lo, hi)
+        with socket.socket(family, kind) as s:
+            try:
+                s.bind((host, port))
+            except OSError:
+                continue
+            return port
+    with socket.socket(family, kind) as s:
+        s.bind((host, 0))
+        return int(s.getsockname()[1])
+
+
 def networks_for(n: int) -> int:
     """MAVLink networks (ground-station ports) a fleet of ``n`` agents needs."""
     return max(1, -(-n // SYSIDS_PER_NETWORK))

@@ -58,9 +58,9 @@ def _zenoh_payload(rng: random.Random) -> tuple[bytes, str, int]:
 
 
 def _free_tcp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+    from fta_hil.fleet.spec import free_port
+
+    return free_port(socket.SOCK_STREAM)
 
 
 def fuzz_zenoh_decode(payloads: int, seed: int) -> TargetReport:
