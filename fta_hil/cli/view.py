@@ -15,6 +15,7 @@ from fta_hil.errors import ConfigError
 from fta_hil.view.plan import (
     DEFAULT_PORT,
     DEFAULT_RATE_HZ,
+    check_forward,
     check_mcap_path,
     check_rate,
     check_server_port,
@@ -133,11 +134,7 @@ def run(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         raise ConfigError("--gcs-port", gcs, f"1024 .. {65535 - networks_for(n) + 1} for {n} "
                           "vehicles (one port per 254)")
     if a.forward is not None:
-        fwd = range(a.forward, a.forward + len(ports))
-        if fwd[-1] > 65535 or set(fwd) & set(ports):
-            raise ConfigError("--forward", a.forward, f"a port in 1024 .. {65536 - len(ports)} "
-                              f"whose {len(ports)} port(s) miss the ground-station port(s) "
-                              f"{ports[0]} .. {ports[-1]} (the view holds those)")
+        check_forward(a.forward, ports, "--forward")
 
     def agent_of(network: int, sysid: int) -> int | None:
         return network * SYSIDS_PER_NETWORK + sysid - 1 if 1 <= sysid <= SYSIDS_PER_NETWORK else None

@@ -24,7 +24,7 @@ from numpy.typing import NDArray
 
 from fta_hil.errors import ConfigError, FleetError
 from fta_hil.fleet.spec import FleetSpec
-from fta_hil.view.plan import ViewPlan
+from fta_hil.view.plan import ViewPlan, check_forward
 
 __all__ = ["LiveView", "check_view", "view_model", "write_run_mcap"]
 
@@ -40,29 +40,19 @@ def check_view(spec: FleetSpec, plan: ViewPlan, out: Path) -> None:
     to a UDP ground station on 127.0.0.1."""
     plan.check(out)
     if plan.live:
-        from bridge.net import is_loopback
+        from bridge.net import is_loopback, port_in_use
 
         if spec.gcs != "udp" or not is_loopback(spec.ports.gcs_host):
             raise ConfigError("--live", True, "with --gcs udp and --gcs-host 127.0.0.1",
                               "the view reads the vehicles' ground-station streams on loopback")
-        import socket
-
         gcs = spec.ports.gcs_ports(spec.n)
-        if plan.forward is not None and (
-                set(range(plan.forward, plan.forward + len(gcs))) & set(gcs)
-                or plan.forward + len(gcs) - 1 > 65535):
-            raise ConfigError("--live-forward", plan.forward, f"a port in 1024 .. "
-                              f"{65536 - len(gcs)} whose {len(gcs)} port(s) miss the "
-                              f"ground-station port(s) {gcs[0]} .. {gcs[-1]} (the view holds "
-                              "those)")
+        if plan.forward is not None:
+            check_forward(plan.forward, gcs, "--live-forward")
         for p in gcs:
-            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-                try:
-                    s.bind(("127.0.0.1", p))
-                except OSError as e:
-                    raise ConfigError("--gcs-port", p, "a UDP port free on 127.0.0.1 for the "
-                                      "live view (a ground station holds it? give the fleet "
-                                      "another --gcs-port)", e.strerror or str(e)) from None
+            if (why := port_in_use("127.0.0.1", p, "udp")) is not None:
+                raise ConfigError("--gcs-port", p, "a UDP port free on 127.0.0.1 for the "
+                                  "live view (a ground station holds it? give the fleet "
+                                  "another --gcs-port)", why)
 
 
 def view_model(spec: FleetSpec) -> Any:

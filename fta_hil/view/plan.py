@@ -9,6 +9,7 @@ from __future__ import annotations
 import errno
 import math
 import socket
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -22,6 +23,7 @@ __all__ = [
     "MAX_RATE_HZ",
     "MAX_VIEW_AGENTS",
     "ViewPlan",
+    "check_forward",
     "check_mcap_path",
     "check_rate",
     "check_server_port",
@@ -96,6 +98,18 @@ def check_rate(rate: float, field: str = "--view-rate") -> float:
         raise ConfigError(field, rate, f"a rate in (0, {MAX_RATE_HZ:g}] Hz (default "
                           f"{DEFAULT_RATE_HZ:g})")
     return float(rate)
+
+
+def check_forward(forward: int, gcs_ports: Sequence[int], field: str = "--forward") -> int:
+    """``forward`` if the ground station the view relays to (``forward``, ``forward + 1``, ...:
+    one port per ground-station port) fits below 65536 and misses ``gcs_ports`` (the view
+    holds those); else :class:`ConfigError` naming ``field``."""
+    fwd = range(forward, forward + len(gcs_ports))
+    if fwd[-1] > 65535 or set(fwd) & set(gcs_ports):
+        raise ConfigError(field, forward, f"a port in 1024 .. {65536 - len(gcs_ports)} whose "
+                          f"{len(gcs_ports)} port(s) miss the ground-station port(s) "
+                          f"{gcs_ports[0]} .. {gcs_ports[-1]} (the view holds those)")
+    return forward
 
 
 def check_mcap_path(path: Path, field: str = "--mcap") -> Path:
