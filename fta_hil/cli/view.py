@@ -166,8 +166,7 @@ def run(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         key = load_key_file(signing_key_file(key_file) or "")
     with MavlinkSource(ports, n, rate=rate, agent_of=agent_of, signing_key=key,
                        forward=a.forward, host=listen) as source, \
-            ViewSink(model, mcap=a.mcap, port=None if a.no_server else a.port,
-                     fields=("--mcap", "--port")) as sink:
+            ViewSink(model, mcap=a.mcap, port=None if a.no_server else a.port) as sink:
         where = ", ".join(f"udp {listen}:{p}" for p in ports)
         print(f"listening for {n} vehicles on {where} (the ground-station port: a ground "
               "station cannot bind it too)", flush=True)

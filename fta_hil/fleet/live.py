@@ -17,7 +17,7 @@ import sys
 import time
 from pathlib import Path
 from types import TracebackType
-from typing import IO, Any
+from typing import IO, TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -25,6 +25,9 @@ from numpy.typing import NDArray
 from fta_hil.errors import ConfigError, FleetError
 from fta_hil.fleet.spec import FleetSpec
 from fta_hil.view.plan import ViewPlan, check_forward
+
+if TYPE_CHECKING:
+    from fta_hil.view.channels import ViewModel
 
 __all__ = ["LiveView", "check_view", "view_model", "write_run_mcap"]
 
@@ -55,8 +58,8 @@ def check_view(spec: FleetSpec, plan: ViewPlan, out: Path) -> None:
                                   "another --gcs-port)", why)
 
 
-def view_model(spec: FleetSpec) -> Any:
-    """The :class:`fta_hil.view.channels.ViewModel` of ``spec`` (graph, verdict, band)."""
+def view_model(spec: FleetSpec) -> ViewModel:
+    """The :class:`~fta_hil.view.channels.ViewModel` of ``spec`` (graph, verdict, band)."""
     from fta_hil.core.metrics import disagreement_band
     from fta_hil.view.channels import ViewModel
 
@@ -145,7 +148,7 @@ class LiveView:
 
     def summary(self) -> dict[str, Any]:
         """The summary's ``view`` section of a live run."""
-        return {"live": True, "url": self.url, "mcap": (None if self.plan.mcap_path(self.out)
-                                                        is None else str(self.plan.mcap_path(self.out))),
+        mcap = self.plan.mcap_path(self.out)
+        return {"live": True, "url": self.url, "mcap": None if mcap is None else str(mcap),
                 "source": "mavlink", "pid": None if self.proc is None else self.proc.pid,
                 **self.figures}

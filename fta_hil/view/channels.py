@@ -206,7 +206,6 @@ class FleetView:
         from foxglove.channels import FrameTransformsChannel, SceneUpdateChannel
 
         self.model = model
-        self._fg = foxglove
         self._tf = FrameTransformsChannel("/fleet/transforms", context=context)
         self._scene = SceneUpdateChannel("/fleet/scene", context=context)
         self._json = {topic: foxglove.Channel(topic, schema=JSON_SCHEMAS[TOPICS[topic]],

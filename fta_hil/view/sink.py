@@ -49,7 +49,6 @@ class ViewSink:
         from foxglove.websocket import Capability
 
         self.context = foxglove.Context()
-        self.mcap = mcap
         self._writer: Any = None
         self.server: Any = None
         try:
