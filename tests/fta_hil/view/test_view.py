@@ -311,6 +311,9 @@ def test_the_view_command_refuses_bad_input_before_it_listens(tmp_path: Path) ->
         port = busy.getsockname()[1]
         assert f"--port = {port} is not allowed" in refused("--agents", "3", "--port", str(port))
     assert "--mcap = " in refused("--agents", "3", "--no-server", "--mcap", str(tmp_path))
+    assert ("--forward = 14550 is not allowed; allowed: a port in 1024 .. 65535 whose 1 port(s) "
+            "miss the ground-station port(s) 14550 .. 14550") in refused(
+        "--agents", "3", "--gcs-port", "14550", "--no-server", "--forward", "14550")
     for host, why in (("224.0.0.1", "a multicast address"), ("255.255.255.255", "broadcast"),
                       ("example.com", "host names are not looked up")):
         msg = refused("--agents", "3", "--no-server", "--listen", host)
