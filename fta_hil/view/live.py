@@ -78,6 +78,11 @@ class MavlinkSource:
         from pymavlink.dialects.v20 import common as mav2
 
         self.n, self.rate, self.agent_of = n, rate, agent_of
+        # msgid -> interval (us) asked of every vehicle: the two streams at the view's rate,
+        # ATTITUDE off (-1)
+        us = 1e6 / rate
+        self._requests = {_MSG_ATTITUDE_QUATERNION: us, _MSG_ATTITUDE_TARGET: us,
+                          _MSG_ATTITUDE: -1.0}
         self.socks: list[socket.socket] = []
         try:
             for family, addr in bind_addresses(host, ports):
@@ -130,12 +135,6 @@ class MavlinkSource:
                       "bad_frames": 0, "non_finite": 0, "restarts": 0,
                       "signed_without_key": 0, "bad_signature": 0, "forwarded_up": 0}
 
-    def _requests(self) -> dict[int, float]:
-        """msgid -> interval (us) asked of every vehicle: the two streams at the view's rate,
-        ATTITUDE off (-1)."""
-        us = 1e6 / self.rate
-        return {_MSG_ATTITUDE_QUATERNION: us, _MSG_ATTITUDE_TARGET: us, _MSG_ATTITUDE: -1.0}
-
     def _request(self, sock: socket.socket, addr: Any, sysid: int, msgid: int,
                  interval_us: float, tries: int) -> None:
         msg = self._mav.command_long_encode(sysid, 1, _CMD_SET_MESSAGE_INTERVAL, tries,
@@ -154,15 +153,14 @@ class MavlinkSource:
             return
         # every request queued: sent at the pace of _REQUESTS_PER_S (_pace), so that a fleet
         # of hundreds heard at once does not get hundreds of commands in one of its ticks
-        self._vehicles[key] = [addr, dict.fromkeys(self._requests(), (None, 0))]
-        self._queue.extend((key, msgid) for msgid in self._requests())
+        self._vehicles[key] = [addr, dict.fromkeys(self._requests, (None, 0))]
+        self._queue.extend((key, msgid) for msgid in self._requests)
 
     def _pace(self) -> None:
         """Send the queued requests the budget allows (a token bucket of _REQUESTS_PER_S)."""
         now = time.monotonic()
         self._tokens = min(_REQUEST_BURST, self._tokens + (now - self._token_t) * _REQUESTS_PER_S)
         self._token_t = now
-        req = self._requests()
         while self._queue and self._tokens >= 1.0:
             key, msgid = self._queue.popleft()
             v = self._vehicles.get(key)
@@ -170,7 +168,7 @@ class MavlinkSource:
                 continue  # answered meanwhile, or the vehicles were forgotten (a new run)
             addr, pending = v
             tries = pending[msgid][1]
-            self._request(self.socks[key[0]], addr, key[1], msgid, req[msgid], tries)
+            self._request(self.socks[key[0]], addr, key[1], msgid, self._requests[msgid], tries)
             pending[msgid] = (now, tries + 1)
             self._tokens -= 1.0
 
@@ -189,8 +187,10 @@ class MavlinkSource:
         if command != _CMD_SET_MESSAGE_INTERVAL:
             return
         v = self._vehicles.get((net, sysid))
-        sent = {m: t for m, (t, _) in v[1].items() if t is not None} if v is not None else {}
-        if v is not None and sent:
+        if v is None:
+            return
+        sent = {m: t for m, (t, _) in v[1].items() if t is not None}
+        if sent:
             # acks carry no message id: the oldest request sent is the one answered (the
             # vehicle handles its link's commands in order)
             del v[1][min(sent, key=sent.__getitem__)]
