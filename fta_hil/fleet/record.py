@@ -31,6 +31,8 @@ from typing import Any, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
+from fta_hil.core.metrics import pooled_percentile
+
 __all__ = ["HEADER", "FleetProgress", "Record", "create_record", "killed_timing", "open_counters",
            "read_counters"]
 
@@ -128,7 +130,7 @@ def killed_timing(path: Path) -> tuple[dict[str, Any], Array, Array, Array, Arra
     for name, vals in (("jitter", jit), ("busy", busy), ("latency", lat),
                        ("external_latency", ext)):
         for p in (50, 99):
-            timing[f"{name}_p{p}_s"] = float(np.percentile(vals, p)) if vals.size else float("nan")
+            timing[f"{name}_p{p}_s"] = pooled_percentile(vals, p)
     return timing, lat, jit, busy, ext
 
 
