@@ -157,7 +157,6 @@ class FleetProgress:
         self.realtime = realtime
         self.every = every
         self.ticks = 0
-        self.misses = 0
         self._next = 0.0
         self._mapped: dict[Path, Array] = {}
 
@@ -190,7 +189,6 @@ class FleetProgress:
             if p.role == "worker" and p.killed_at is None:
                 running.append(c["tick"])
         self.ticks = max(self.ticks, min(running, default=0))
-        self.misses = misses
         note = f"misses {misses}" if self.realtime else ""
         if self.ticks == 0:
             note = "setting up" + (f", {note}" if note and misses else "")
