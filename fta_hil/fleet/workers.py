@@ -51,6 +51,7 @@ from fta_hil.fleet.agent import (
     relay_states,
     sense,
 )
+from fta_hil.fleet.record import T_EXTERNAL, T_FIRST, T_LATENCY, T_MISSES, T_SKIPPED, T_TICK
 from fta_hil.fleet.spec import FleetSpec, load_signing_key, mavlink_address
 
 Array = NDArray[np.float64]
@@ -403,7 +404,7 @@ class LockstepWorker(_Worker):
                         time.sleep(delay)
                 self.step()
                 if counters is not None:
-                    counters[0] = self.tick  # record.T_TICK: the ticks done
+                    counters[T_TICK] = self.tick  # the ticks done
 
     def step(self) -> None:
         k = self.tick
@@ -677,7 +678,7 @@ class RealtimeWorker(_Worker):
         ext = bool(self._externals)
         counters = self._counters
         if counters is not None:
-            counters[5] = counters[0] = k0  # record.T_FIRST, T_TICK
+            counters[T_FIRST] = counters[T_TICK] = k0
         while k < steps:
             due = t0 + k * h
             if ext:  # the external controllers' answers as they arrive, until the spin
@@ -704,11 +705,11 @@ class RealtimeWorker(_Worker):
                 self._skip(k, m, end - (t0 + k * h))
                 k += m
             if counters is not None:  # after the samples they count (record.T_*)
-                counters[1] = self.misses
-                counters[2] = self.skipped_ticks
-                counters[3] = self.n_latency
-                counters[4] = self.n_ext_latency
-                counters[0] = k
+                counters[T_MISSES] = self.misses
+                counters[T_SKIPPED] = self.skipped_ticks
+                counters[T_LATENCY] = self.n_latency
+                counters[T_EXTERNAL] = self.n_ext_latency
+                counters[T_TICK] = k
         for rows in (self.q, self.rates):
             if isinstance(rows, np.memmap):
                 rows.flush()
