@@ -13,7 +13,7 @@ terminal, goes out above the bar (rich's redirection) instead of through it.
 Uses: ``simulate`` and ``check theorem`` (the simulator's fraction callback: call the object
 with a fraction), ``fleet`` (ticks, and in real time the deadline misses so far:
 :class:`fta_hil.fleet.record.FleetProgress`), every benchmark (a row per ``bench`` command, its
-steps as notes: :func:`note`, :func:`track`) and the fuzzers (one step per target).
+steps on a row of their own, each named as it runs: :func:`track`) and the fuzzers (one step per target).
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ if TYPE_CHECKING:
     from rich.progress import Progress as RichProgress
     from rich.progress import TaskID
 
-__all__ = ["DELAY_S", "Progress", "active", "note", "track"]
+__all__ = ["DELAY_S", "Progress", "active", "track"]
 
 #: a run shows its bar once it has lasted this long (s)
 DELAY_S = 1.0
@@ -211,13 +211,6 @@ def active() -> Progress | None:
     """The innermost row open in this process (None: none, or not on a terminal)."""
     with _DISPLAY.lock:
         return _DISPLAY.open[-1] if _DISPLAY.open else None
-
-
-def note(text: str) -> None:
-    """Say what the innermost open row is doing now (a benchmark's current case)."""
-    p = active()
-    if p is not None:
-        p.update(note=text)
 
 
 def track(items: Iterable[T], label: str, *, total: int | None = None,
