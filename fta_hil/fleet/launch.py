@@ -708,17 +708,20 @@ def compare_to_reference(spec: FleetSpec, q: Array, changes: Sequence[dict[str, 
 
 
 def write_run_files(out: Path, spec: FleetSpec, q: Array, omega: Array, rates: Array,
-                    summary: dict[str, Any], samples: TimingSamples | None = None) -> None:
+                    summary: dict[str, Any], samples: TimingSamples | None = None, *,
+                    measured: dict[str, Array] | None = None) -> None:
     """A run's ``summary.json``, ``trajectory.npz`` (``q``, ``omega`` the commanded rates held
     over each tick, ``rates`` the bodies' own at each tick, ``x``, ``t``; with a measurement
-    model ``q_measured`` and ``gyro_measured``) and (real time) ``timing.npz`` (every
-    process's ``latency``, ``jitter``, ``busy`` and ``external_latency`` samples, s) in
-    ``out``."""
+    model ``q_measured`` and ``gyro_measured``: ``measured``, or :func:`measured_arrays` of
+    them when not given) and (real time) ``timing.npz`` (every process's ``latency``,
+    ``jitter``, ``busy`` and ``external_latency`` samples, s) in ``out``."""
+    if measured is None:
+        measured = measured_arrays(spec, q, rates)
     out.mkdir(parents=True, exist_ok=True)
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     np.savez_compressed(out / "trajectory.npz", q=q, omega=omega, rates=rates,
                         x=so3.quat_log(q, libm=True), t=np.arange(spec.steps + 1) * spec.dt,
-                        **measured_arrays(spec, q, rates))  # type: ignore[arg-type]
+                        **measured)  # type: ignore[arg-type]
     if spec.mode == "realtime":
         sm = samples if samples is not None else TimingSamples()
         np.savez_compressed(out / "timing.npz", latency=sm.latency, jitter=sm.jitter,
@@ -769,13 +772,13 @@ def measured_arrays(spec: FleetSpec, q: Array, rates: Array) -> dict[str, Array]
     return {"q_measured": qm, "gyro_measured": wm}
 
 
-def sensor_summary(spec: FleetSpec, q: Array, rates: Array) -> dict[str, Any] | None:
-    """The summary's ``sensor`` section: the model and how far the reported attitudes were
-    from the truth (the angle of ``q_meas^-1 q``, rad: mean, p99, max over every agent and
-    tick); None without a model."""
+def sensor_summary(spec: FleetSpec, q: Array, measured: dict[str, Array]) -> dict[str, Any] | None:
+    """The summary's ``sensor`` section: the model and how far the reported attitudes
+    (``measured``: :func:`measured_arrays` of the run) were from the truth ``q`` (the angle of
+    ``q_meas^-1 q``, rad: mean, p99, max over every agent and tick); None without a model."""
     if not spec.sensor:
         return None
-    qm = measured_arrays(spec, q, rates)["q_measured"]
+    qm = measured["q_measured"]
     dot = np.abs(np.sum(qm * q, axis=-1))
     err = 2.0 * np.arccos(np.clip(dot, 0.0, 1.0))
     return {**spec.sensor_model.to_dict(), "delay_s": spec.sensor_model.delay * spec.dt,
@@ -797,7 +800,8 @@ def _results(launch: _Launch, wall: float, workers: int, compare: bool) -> Fleet
     summary["controllers"] = controllers_summary(spec, launch.blocks, _worker_pids(launch),
                                                  launch.mpy)
     summary["network"] = network_section(fleet_endpoints(spec))
-    summary["sensor"] = sensor_summary(spec, q, rates)
+    measured = measured_arrays(spec, q, rates)  # the sensor replayed once, for both
+    summary["sensor"] = sensor_summary(spec, q, measured)
     if spec.link == "serial":
         summary["serial"] = launch.links.serial
     if faults.active:
@@ -806,7 +810,7 @@ def _results(launch: _Launch, wall: float, workers: int, compare: bool) -> Fleet
         summary["can_log"] = _can_log_summary(launch)
     summary["view"] = (launch.live.summary() if launch.view.live
                        else write_run_mcap(spec, launch.view, out, q, omega))
-    write_run_files(out, spec, q, omega, rates, summary, samples)
+    write_run_files(out, spec, q, omega, rates, summary, samples, measured=measured)
     return FleetResult(spec, q, omega, wall, eq, diff, summary, samples.latency, samples.jitter,
                        samples.external_latency, rates)
 

@@ -130,6 +130,7 @@ def join_parts(items: Sequence[Path], out: Path, *, compare: bool = True) -> Any
         WorkerPart,
         compare_to_reference,
         fleet_summary,
+        measured_arrays,
         merge_parts,
         param_changes,
         sensor_summary,
@@ -157,13 +158,14 @@ def join_parts(items: Sequence[Path], out: Path, *, compare: bool = True) -> Any
     summary["controllers"] = controllers_summary(spec, blocks, [], None)
     summary["network"] = merge_sections([st.get("network", {}) for st in stats]
                                         + [network_section(fleet_endpoints(spec))])
-    summary["sensor"] = sensor_summary(spec, q, rates)
+    measured = measured_arrays(spec, q, rates)  # the sensor replayed once, for both
+    summary["sensor"] = sensor_summary(spec, q, measured)
     summary["parts"] = [{"file": str(p.path), "agents": p.agents, "host": p.stats.get("host"),
                          "spec_sha256": p.digest} for p in parts]
     clocks = clock_rows(parts)
     if clocks:
         summary["clocks"] = clocks
-    write_run_files(out, spec, q, omega, rates, summary, samples)
+    write_run_files(out, spec, q, omega, rates, summary, samples, measured=measured)
     return FleetResult(spec, q, omega, wall, eq, diff, summary, samples.latency, samples.jitter,
                        samples.external_latency, rates)
 
