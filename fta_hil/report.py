@@ -19,7 +19,7 @@ import base64
 import html
 import json
 import tempfile
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -129,7 +129,7 @@ def run_kind(run_dir: Path, s: dict[str, Any]) -> str:
 
 
 def figures_of(run_dir: Path, known: dict[str, str], wanted: Sequence[str],
-               draw: Any) -> tuple[list[Figure], list[str]]:
+               draw: Callable[[Path], Sequence[Path]]) -> tuple[list[Figure], list[str]]:
     """The page's figures: the ``wanted`` plots in ``known``'s order, each from the folder or,
     when the folder lacks one, from ``draw(tmp) -> paths`` (the plot functions writing into a
     temporary folder, called once at most), then every other PNG of the folder; and the

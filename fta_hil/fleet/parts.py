@@ -17,13 +17,16 @@ import json
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from fta_hil.errors import ConfigError
 from fta_hil.fleet.spec import FleetSpec
+
+if TYPE_CHECKING:
+    from fta_hil.fleet.launch import FleetResult
 
 __all__ = ["Part", "expand_parts", "join_parts", "load_part", "part_rows", "read_run"]
 
@@ -242,7 +245,7 @@ def _keeps_reference(spec: FleetSpec) -> bool:
     return Faults.from_dict(spec.faults).keeps_reference(spec.mode)
 
 
-def read_run(run_dir: Path) -> Any:
+def read_run(run_dir: Path) -> FleetResult:
     """A finished run of ``fta-hil fleet`` or ``fta-hil join`` read back from its folder
     (``summary.json``, ``trajectory.npz``, real time ``timing.npz``; the spec from
     ``spec.json`` or, for a join, from the parts its summary names or the folder holds) as the
