@@ -79,10 +79,9 @@ class PortUse:
     option: str
 
 
-def _port_option(spec: FleetSpec, field: str) -> str:
-    """The option that moves the spec's ``ports.FIELD`` range: ``--port-offset`` when the plan
-    is the one ``fta-hil fleet`` makes (``PortPlan.for_fleet``, shifted), else the spec's field
-    (a plan made in code, e.g. ``PortPlan.free``)."""
+def _plan_of_the_cli(spec: FleetSpec) -> bool:
+    """Whether the spec's port plan is the one ``fta-hil fleet`` makes (``PortPlan.for_fleet``,
+    shifted by ``--port-offset``), not one made in code (e.g. ``PortPlan.free``)."""
     from fta_hil.fleet.spec import PortPlan
 
     p = spec.ports
@@ -90,8 +89,8 @@ def _port_option(spec: FleetSpec, field: str) -> str:
     try:
         cli = PortPlan.for_fleet(spec.n, offset=offset, gcs_port=p.gcs_port, gcs_host=p.gcs_host)
     except ConfigError:
-        cli = None
-    return "--port-offset" if cli == p else f"ports.{field}"
+        return False
+    return cli == p
 
 
 def fleet_ports(spec: FleetSpec, agents: Iterable[int] | None = None) -> list[PortUse]:
@@ -104,8 +103,10 @@ def fleet_ports(spec: FleetSpec, agents: Iterable[int] | None = None) -> list[Po
     itself is the ground station's to bind; the mesh's ports are picked free by the launcher."""
     p = spec.ports
     ids = range(spec.n) if agents is None else agents
-    opts = {f: _port_option(spec, f) for f in ("base_offboard", "base_offboard_remote",
-                                              "base_gcs_local")}
+    # the option that moves each range: --port-offset for the command's plan, else the field
+    cli = _plan_of_the_cli(spec)
+    opts = {f: "--port-offset" if cli else f"ports.{f}"
+            for f in ("base_offboard", "base_offboard_remote", "base_gcs_local")}
     gcs_host = p.gcs_bind_host()
     out: list[PortUse] = []
     for i in ids:
