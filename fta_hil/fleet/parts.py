@@ -17,13 +17,16 @@ import json
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from fta_hil.errors import ConfigError
 from fta_hil.fleet.spec import FleetSpec
+
+if TYPE_CHECKING:
+    from fta_hil.fleet.launch import FleetResult
 
 __all__ = ["Part", "expand_parts", "join_parts", "load_part", "part_rows", "read_run"]
 
@@ -130,6 +133,7 @@ def join_parts(items: Sequence[Path], out: Path, *, compare: bool = True) -> Any
         WorkerPart,
         compare_to_reference,
         fleet_summary,
+        measured_arrays,
         merge_parts,
         param_changes,
         sensor_summary,
@@ -157,13 +161,14 @@ def join_parts(items: Sequence[Path], out: Path, *, compare: bool = True) -> Any
     summary["controllers"] = controllers_summary(spec, blocks, [], None)
     summary["network"] = merge_sections([st.get("network", {}) for st in stats]
                                         + [network_section(fleet_endpoints(spec))])
-    summary["sensor"] = sensor_summary(spec, q, rates)
+    measured = measured_arrays(spec, q, rates)  # the sensor replayed once, for both
+    summary["sensor"] = sensor_summary(spec, q, measured)
     summary["parts"] = [{"file": str(p.path), "agents": p.agents, "host": p.stats.get("host"),
                          "spec_sha256": p.digest} for p in parts]
     clocks = clock_rows(parts)
     if clocks:
         summary["clocks"] = clocks
-    write_run_files(out, spec, q, omega, rates, summary, samples)
+    write_run_files(out, spec, q, omega, rates, summary, samples, measured=measured)
     return FleetResult(spec, q, omega, wall, eq, diff, summary, samples.latency, samples.jitter,
                        samples.external_latency, rates)
 
@@ -240,7 +245,7 @@ def _keeps_reference(spec: FleetSpec) -> bool:
     return Faults.from_dict(spec.faults).keeps_reference(spec.mode)
 
 
-def read_run(run_dir: Path) -> Any:
+def read_run(run_dir: Path) -> FleetResult:
     """A finished run of ``fta-hil fleet`` or ``fta-hil join`` read back from its folder
     (``summary.json``, ``trajectory.npz``, real time ``timing.npz``; the spec from
     ``spec.json`` or, for a join, from the parts its summary names or the folder holds) as the

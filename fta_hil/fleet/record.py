@@ -31,6 +31,8 @@ from typing import Any, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
+from fta_hil.core.metrics import pooled_percentile
+
 __all__ = ["HEADER", "FleetProgress", "Record", "create_record", "killed_timing", "open_counters",
            "read_counters"]
 
@@ -128,7 +130,7 @@ def killed_timing(path: Path) -> tuple[dict[str, Any], Array, Array, Array, Arra
     for name, vals in (("jitter", jit), ("busy", busy), ("latency", lat),
                        ("external_latency", ext)):
         for p in (50, 99):
-            timing[f"{name}_p{p}_s"] = float(np.percentile(vals, p)) if vals.size else float("nan")
+            timing[f"{name}_p{p}_s"] = pooled_percentile(vals, p)
     return timing, lat, jit, busy, ext
 
 
@@ -155,7 +157,6 @@ class FleetProgress:
         self.realtime = realtime
         self.every = every
         self.ticks = 0
-        self.misses = 0
         self._next = 0.0
         self._mapped: dict[Path, Array] = {}
 
@@ -188,7 +189,6 @@ class FleetProgress:
             if p.role == "worker" and p.killed_at is None:
                 running.append(c["tick"])
         self.ticks = max(self.ticks, min(running, default=0))
-        self.misses = misses
         note = f"misses {misses}" if self.realtime else ""
         if self.ticks == 0:
             note = "setting up" + (f", {note}" if note and misses else "")
