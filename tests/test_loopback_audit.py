@@ -402,9 +402,8 @@ def test_zenoh_configs_of_the_fleet_have_multicast_scouting_off(
     by the fleet's own code paths and captured on their way to ``zenoh.open``."""
     from bridge.mesh import zenoh_bus
     from fta_hil.core.scenarios import build_scenario
-    from fta_hil.fleet.launch import _free_tcp_port
     from fta_hil.fleet.process import _open_bus, _parser
-    from fta_hil.fleet.spec import PortPlan, spec_from_scenario
+    from fta_hil.fleet.spec import PortPlan, free_port, spec_from_scenario
 
     captured: list[tuple[Any, str]] = []
     real_open = zenoh_bus._open_session
@@ -416,8 +415,8 @@ def test_zenoh_configs_of_the_fleet_have_multicast_scouting_off(
     monkeypatch.setattr(zenoh_bus, "_open_session", spy)
     sc = build_scenario("paper-global", dt=0.01)
     spec = spec_from_scenario(sc, duration=0.1, dt=0.01, transport="zenoh", ports=PortPlan.free(3))
-    router_port = _free_tcp_port()
-    peer_port = _free_tcp_port()
+    router_port = free_port()
+    peer_port = free_port()
 
     def worker_args(*mesh: str) -> Any:  # a worker's command line, as the launcher writes it
         return _parser().parse_args(["--spec", "spec.json", "--agents", "0", "--result", "r.npz",

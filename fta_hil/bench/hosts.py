@@ -35,7 +35,6 @@ from __future__ import annotations
 
 import contextlib
 import os
-import socket
 import statistics
 import subprocess
 import sys
@@ -46,18 +45,13 @@ from pathlib import Path
 from typing import Any
 
 from fta_hil.fleet.launch import stop_children
-from fta_hil.fleet.spec import FleetSpec, PortPlan, spec_from_scenario
+from fta_hil.fleet.spec import FleetSpec, PortPlan, free_port, spec_from_scenario
 from fta_hil.progress import track
 
 __all__ = ["hosts_run", "run_bench_hosts"]
 
 Out = Callable[[str], None]
 
-
-def _free_tcp_port() -> int:
-    from fta_hil.fleet.spec import free_port
-
-    return free_port(socket.SOCK_STREAM)
 
 
 @contextlib.contextmanager
@@ -66,7 +60,7 @@ def _routers(count: int) -> Iterator[list[str]]:
     endpoints."""
     from bridge.mesh.zenoh_bus import endpoint, run_router
 
-    eps = [endpoint(_free_tcp_port()) for _ in range(count)]
+    eps = [endpoint(free_port()) for _ in range(count)]
     with contextlib.ExitStack() as stack:
         for k, ep in enumerate(eps):
             stack.enter_context(run_router(ep, connect=eps[:1] if k else ()))

@@ -50,7 +50,7 @@ from fta_hil.fleet.network import check_ports_free, fleet_endpoints, fleet_ports
 from fta_hil.fleet.plant import Plant
 from fta_hil.fleet.record import FleetProgress, killed_timing
 from fta_hil.fleet.sensor import Sensor
-from fta_hil.fleet.spec import FleetSpec
+from fta_hil.fleet.spec import FleetSpec, free_port
 from fta_hil.fleet.timing import TimingSamples, realtime_section
 from fta_hil.view.plan import DEFAULT_VIEW, ViewPlan
 
@@ -100,11 +100,6 @@ class FleetResult:
     #: they were recorded)
     rates: Array | None = None
 
-
-def _free_tcp_port() -> int:
-    from fta_hil.fleet.spec import free_port
-
-    return free_port()
 
 
 def stop_session(proc: subprocess.Popen[Any], grace: float = 5.0) -> None:
@@ -212,9 +207,9 @@ def _mesh_args(spec: FleetSpec, blocks: list[list[int]], zenoh_mode: str
     if not spec.mesh.endpoints:
         return [[] for _ in blocks], None
     if zenoh_mode == "router":
-        port = _free_tcp_port()
+        port = free_port()
         return [["--zenoh-router", f"tcp/127.0.0.1:{port}"] for _ in blocks], port
-    wports = [_free_tcp_port() for _ in blocks]
+    wports = [free_port() for _ in blocks]
     owner = {i: w for w, b in enumerate(blocks) for i in b}
     A = spec.graph().csr
     args: list[list[str]] = []

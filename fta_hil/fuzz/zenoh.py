@@ -7,13 +7,13 @@ from __future__ import annotations
 
 import math
 import random
-import socket
 import struct
 import time
 import uuid
 from collections import Counter
 from typing import Any
 
+from fta_hil.fleet.spec import free_port
 from fta_hil.fuzz.frames import rand_state
 from fta_hil.fuzz.report import BATCH_BOUND_S, TargetReport, check_states, counted_inputs
 
@@ -57,11 +57,6 @@ def _zenoh_payload(rng: random.Random) -> tuple[bytes, str, int]:
     return bytes(b), kind, key
 
 
-def _free_tcp_port() -> int:
-    from fta_hil.fleet.spec import free_port
-
-    return free_port(socket.SOCK_STREAM)
-
 
 def fuzz_zenoh_decode(payloads: int, seed: int) -> TargetReport:
     """Random and mutated payloads straight into :func:`decode_state`: each returns a state or
@@ -103,7 +98,7 @@ def fuzz_zenoh(payloads: int, seed: int, *, batch: int = 128) -> TargetReport:
     rep = TargetReport("zenoh/session")
     rng = random.Random(f"zenoh/{seed}")
     fleet = "fuzz" + uuid.UUID(int=rng.getrandbits(128)).hex[:8]
-    port = _free_tcp_port()
+    port = free_port()
     bus = ZenohBus(fleet, ZenohConfig.peer(port), ring_capacity=4 * batch)
     raw: Any = None
     kinds: Counter[str] = Counter()

@@ -246,7 +246,8 @@ def test_agents_started_by_hand_join_through_a_router(tmp_path: Path) -> None:
     (each printing its own table), then `fta-hil join`: the lockstep fleet of the written spec,
     equal to the reference bit for bit, with the table `fta-hil fleet` prints."""
     from fta_hil.cli.fleet import result_rows
-    from fta_hil.fleet.launch import _free_tcp_port, fleet_summary, reference_for
+    from fta_hil.fleet.launch import fleet_summary, reference_for
+    from fta_hil.fleet.spec import free_port
 
     ports = PortPlan.free(3)
     spec_file = tmp_path / "spec.json"
@@ -259,7 +260,7 @@ def test_agents_started_by_hand_join_through_a_router(tmp_path: Path) -> None:
     assert w.returncode == 0, w.stderr
 
     spec = FleetSpec.from_json(spec_file.read_text())
-    router_ep = f"tcp/127.0.0.1:{_free_tcp_port()}"
+    router_ep = f"tcp/127.0.0.1:{free_port()}"
     procs: list[subprocess.Popen[str]] = []
     outputs: list[str] = []
     try:
