@@ -20,7 +20,7 @@ import array
 
 from firmware_model.params import DEFAULT, check_value, param_index
 
-__all__ = ["RATE_PARAMS", "RateParams", "rate_param_names"]
+__all__ = ["RATE_PARAMS", "RateParams"]
 
 _Row = tuple[str, str, int | float, int | float, int | float, str, str]
 
@@ -61,17 +61,11 @@ AXIS_ROWS = 6
 DGYRO_CUTOFF = 3 * AXIS_ROWS
 
 
-def rate_param_names() -> list[str]:
-    return [r[0] for r in RATE_PARAMS]
-
-
 class RateParams:
     """One vehicle's rate-controller values, indexed like :data:`RATE_PARAMS`; ``version``
     increments on every accepted change (the rate loop re-reads its gains then). Unknown
     names, wrong types and values out of range are refused as the firmware's table refuses
     them (``KeyError`` / ``ValueError`` naming the parameter, the value and the range)."""
-
-    rows = RATE_PARAMS
 
     def __init__(self, overrides: dict[str, float] | None = None) -> None:
         self.values = array.array("d", [float(r[DEFAULT]) for r in RATE_PARAMS])
@@ -83,9 +77,6 @@ class RateParams:
     def index(self, name: str) -> int:
         """Row of ``name``; -1 when unknown."""
         return param_index(name, RATE_PARAMS)
-
-    def check(self, name: str, value: object) -> float:
-        return check_value(name, value, RATE_PARAMS)
 
     def set(self, name: str, value: object) -> float:
         """Validate and store; return the stored value. On error nothing changes."""
