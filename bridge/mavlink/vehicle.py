@@ -70,7 +70,7 @@ from bridge.mavlink.extra import PROTOCOL_VERSION_ID, ProtocolVersion
 from bridge.mavlink.px4_params import RATE_PARAMS, RateParams
 from bridge.mavlink.signing import SignatureVerdict, SignatureVerifier, WallClockSigning
 from bridge.net import Endpoint, UdpLink
-from firmware_model.params import PARAMS, ParamStore, check_value, param_index
+from firmware_model.params import PARAMS, ParamStore, param_index
 from firmware_model.so3lite import rotvec_to_quat
 
 __all__ = [
@@ -742,7 +742,6 @@ class MavlinkVehicle:
     def _param_store(self, k: int, name: str, value: float) -> None:
         """Validate and store (``KeyError`` / ``ValueError`` naming the range on refusal)."""
         if k < len(PARAMS):
-            check_value(name, value)
             self.params.set(name, value)
         else:
             assert self.rate_params is not None
