@@ -23,7 +23,6 @@ from bridge.mesh.base import StateMsg
 from firmware_model.controller import Controller
 from firmware_model.params import ParamStore
 from fta_hil.core.graphs import Graph
-from fta_hil.core.rigid import RigidModel
 from fta_hil.fleet.plant import Plant, RigidPlant
 from fta_hil.fleet.sensor import Sensor, sensor_for
 from fta_hil.fleet.spec import FleetSpec, mavlink_address
@@ -186,12 +185,11 @@ def build_controller(i: int, spec: FleetSpec, graph: Graph | None = None
     return ctrl, store, neighbours
 
 
-def build_plant(i: int, spec: FleetSpec, model: RigidModel | None = None
-                ) -> tuple[Plant, RateParams | None]:
-    """Agent ``i``'s plant as ``spec`` says (``model``: its rigid plant, resolved already),
-    and the rate loop's parameters its vehicle serves (None: kinematic, no rate loop)."""
+def build_plant(i: int, spec: FleetSpec) -> tuple[Plant, RateParams | None]:
+    """Agent ``i``'s plant as ``spec`` says, and the rate loop's parameters its vehicle serves
+    (None: kinematic, no rate loop)."""
     x0 = (float(spec.x0[i][0]), float(spec.x0[i][1]), float(spec.x0[i][2]))
-    m = model if model is not None else spec.rigid()
+    m = spec.rigid()
     if m is None:
         return Plant(x0), None
     rp = RateParams(m.rate_params)
