@@ -15,7 +15,6 @@ from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
 
 from bridge.mavlink.px4_params import RateParams
 from fta_hil.bench.floor import in_reference_iterations, reference_loop
@@ -36,13 +35,6 @@ Matrix3 = tuple[float, float, float, float, float, float, float, float, float]
 J_ASYM: Matrix3 = (1.0, 0.1, 0.05, 0.1, 2.0, 0.02, 0.05, 0.02, 3.0)
 
 
-def _rot(q: tuple[float, float, float, float]) -> NDArray[np.float64]:
-    w, x, y, z = q
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
-
-
 def free_drift(ds: float, steps: int, J: Matrix3 = J_ASYM) -> tuple[float, float]:
     """Torque-free from ``w0 = (0.3, 1.0, -0.4)`` rad/s: the relative drift of the inertial
     angular momentum ``|R J w - L0| / |L0|`` and of the kinetic energy after ``steps`` sub-steps
@@ -54,7 +46,7 @@ def free_drift(ds: float, steps: int, J: Matrix3 = J_ASYM) -> tuple[float, float
     for _ in range(steps):
         q, w = rigid_substep(q, w, (0.0, 0.0, 0.0), ds, J, Ji)  # type: ignore[arg-type]
     wv = np.array(w)
-    L = _rot(q) @ Jm @ wv
+    L = so3.quat_to_rotmat(q) @ Jm @ wv
     return (float(np.linalg.norm(L - L0) / np.linalg.norm(L0)),
             float(abs(0.5 * wv @ Jm @ wv - E0) / E0))
 
