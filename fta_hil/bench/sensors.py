@@ -30,10 +30,10 @@ from typing import Any
 import numpy as np
 
 from fta_hil.core import so3
-from fta_hil.core.metrics import max_pairwise_disagreement
+from fta_hil.core.metrics import convergence_time, max_pairwise_disagreement
 from fta_hil.core.scenarios import NOISY_SENSOR, build_scenario
 from fta_hil.core.sensing import SensorModel
-from fta_hil.fleet.launch import measured_arrays, reference_for, run_fleet
+from fta_hil.fleet.launch import reference_for, run_fleet, sensor_summary
 from fta_hil.fleet.plant import Plant
 from fta_hil.fleet.sensor import Sensor
 from fta_hil.fleet.spec import FleetSpec, PortPlan, spec_from_scenario
@@ -77,17 +77,16 @@ def band_table(duration: float = 8.0) -> list[dict[str, Any]]:
         q = reference_for(spec)
         x = so3.quat_log(q, libm=True)
         dis = np.array([max_pairwise_disagreement(xk) for xk in x])
-        above = np.flatnonzero(dis >= SETTLED_RAD)
-        settled = None if above.size and above[-1] == len(dis) - 1 else (
-            float((above[-1] + 1 if above.size else 0) * DT))
+        settled = convergence_time(np.arange(len(dis), dtype=np.float64) * DT, dis, SETTLED_RAD)
         band = float(np.max(dis[-tail:]))
         if not model.active:
             clean_band = band
         err = 0.0
         if model.active:
             # the attitude estimates depend on q alone (the rates go into the gyro's only)
-            qm = measured_arrays(spec, q, np.zeros((spec.steps + 1, spec.n, 3)))["q_measured"]
-            err = float(np.mean(2.0 * np.arccos(np.clip(np.abs(np.sum(qm * q, axis=-1)), 0, 1))))
+            summary = sensor_summary(spec, q, np.zeros((spec.steps + 1, spec.n, 3)))
+            assert summary is not None
+            err = summary["estimate_error_mean_rad"]
         rows.append({"case": name, "sensor": model.to_dict(), "band_max_rad": band,
                      "band_mean_rad": float(np.mean(dis[-tail:])),
                      "band_ratio": band / clean_band, "settled_s": settled,
