@@ -58,7 +58,7 @@ from fta_hil.core.protocols import Discretisation, Protocol
 from fta_hil.core.rigid import PRESETS, rigid_model
 from fta_hil.core.scenarios import NOISY_SENSOR, Scenario
 from fta_hil.core.sensing import SensorModel
-from fta_hil.errors import ConfigError
+from fta_hil.errors import ConfigError, check_writable
 from fta_hil.fleet.plant import RigidPlant
 
 __all__ = ["LAWS", "Case", "disagreement", "fit_scaling", "loop_bandwidths", "run_bench_robust",
@@ -471,6 +471,9 @@ def run_bench_robust(*, quick: bool = False, jobs: int | None = None, out_dir: P
         jobs = 1 if quick else min(2, os.cpu_count() or 1)
     if isinstance(jobs, bool) or not isinstance(jobs, int) or not 1 <= jobs <= 64:
         raise ConfigError("--jobs", jobs, "an integer in 1 .. 64 (processes)")
+    if out_dir is not None:  # before the sweep, not after its minutes
+        check_writable(out_dir / "robust.json", "--out",
+                       "a folder robust.json, robust.csv and the PNGs can be written in")
     t0 = time.perf_counter()
     cases = sweep_cases(quick)
     scal = scaling_cases(quick)

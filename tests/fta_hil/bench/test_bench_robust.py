@@ -104,3 +104,11 @@ def test_bad_cases_are_refused_by_name(kw: dict[str, object], field: str) -> Non
 def test_bad_jobs_are_refused_before_anything_runs() -> None:
     with pytest.raises(ConfigError, match="--jobs"):
         run_bench_robust(quick=True, jobs=0, out=lambda s: None)
+
+
+def test_an_unwritable_out_is_refused_before_anything_runs(tmp_path: Path) -> None:
+    (tmp_path / "taken").write_text("a file, not a folder")
+    lines: list[str] = []
+    with pytest.raises(ConfigError, match=r"--out = .*taken.*robust\.json"):
+        run_bench_robust(quick=True, out_dir=tmp_path / "taken", out=lines.append)
+    assert lines == []
