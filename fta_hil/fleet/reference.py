@@ -179,13 +179,12 @@ class ReferenceFleet:
                                  rate_stores[i] if rate_stores is not None
                                  else RateParams(rigid.rate_params)) for i in range(graph.n)]
         q = so3.quat_exp(x, libm=True)
-        sensors = None
-        if sensor is not None and sensor.active:  # the measurement model, primed at tick 0
-            sensors = [sensor_for(sensor, i, (float(r[0]), float(r[1]), float(r[2]), float(r[3])))
-                       for i, r in enumerate(q)]
+        # the measurement model, primed at tick 0 (an inactive one builds no sensor)
+        built = [] if sensor is None else [
+            sensor_for(sensor, i, (float(r[0]), float(r[1]), float(r[2]), float(r[3])))
+            for i, r in enumerate(q)]
         return cls(graph, ctrls, q, base_dt, wire=wire or WireModel(),
-                   sensors=[s for s in sensors if s is not None] if sensors else None,
-                   plants=plants)
+                   sensors=[s for s in built if s is not None] or None, plants=plants)
 
     def step(self) -> Array:
         """One lockstep base tick; returns the commands applied over it, ``(n, 3)`` rad/s."""
