@@ -40,11 +40,7 @@ def _quat(v: np.ndarray) -> Q4:
 
 def _err_rotvec(q: Q4, qm: Q4) -> np.ndarray:
     """The body-frame rotation vector of ``q^-1 qm`` (rad)."""
-    aw, ax, ay, az = q[0], -q[1], -q[2], -q[3]
-    bw, bx, by, bz = qm
-    e = np.array([aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
-                  aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw])
-    return so3.quat_log(e if e[0] >= 0 else -e, libm=True)
+    return so3.quat_log(so3.quat_mul(so3.quat_conj(q), qm), libm=True)
 
 
 # -- the counter-based draws -----------------------------------------------------------------
