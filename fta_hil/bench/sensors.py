@@ -33,7 +33,7 @@ from fta_hil.core import so3
 from fta_hil.core.metrics import convergence_time, max_pairwise_disagreement
 from fta_hil.core.scenarios import NOISY_SENSOR, build_scenario
 from fta_hil.core.sensing import SensorModel
-from fta_hil.fleet.launch import reference_for, run_fleet, sensor_summary
+from fta_hil.fleet.launch import measured_arrays, reference_for, run_fleet, sensor_summary
 from fta_hil.fleet.plant import Plant
 from fta_hil.fleet.sensor import Sensor
 from fta_hil.fleet.spec import FleetSpec, PortPlan, spec_from_scenario
@@ -84,7 +84,8 @@ def band_table(duration: float = 8.0) -> list[dict[str, Any]]:
         err = 0.0
         if model.active:
             # the attitude estimates depend on q alone (the rates go into the gyro's only)
-            summary = sensor_summary(spec, q, np.zeros((spec.steps + 1, spec.n, 3)))
+            summary = sensor_summary(spec, q, measured_arrays(
+                spec, q, np.zeros((spec.steps + 1, spec.n, 3))))
             assert summary is not None
             err = summary["estimate_error_mean_rad"]
         rows.append({"case": name, "sensor": model.to_dict(), "band_max_rad": band,
