@@ -101,12 +101,12 @@ def scenario_from_args(a: argparse.Namespace) -> tuple[Scenario, SimConfig]:
 
 def run(a: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     from fta_hil.sim.run import format_table, run_scenario, write_outputs
-    from fta_hil.view.plan import check_mcap_path, check_rate
+    from fta_hil.view.plan import DEFAULT_MCAP, check_mcap_path, check_rate
 
     sc, cfg = scenario_from_args(a)
     rate = None if a.no_mcap else check_rate(a.view_rate)
     if rate is not None:
-        check_mcap_path(a.out / "run.mcap", "--out")
+        check_mcap_path(a.out / DEFAULT_MCAP, "--out")
     with Progress("simulate", cfg.steps, unit="steps") as bar:
         run = run_scenario(sc, cfg, progress=bar)
     paths = write_outputs(run, a.out, plots=not a.no_plots, mcap_rate=rate)

@@ -16,7 +16,7 @@ from fta_hil.core.scenarios import Scenario
 from fta_hil.core.theory import Verdict, assess
 from fta_hil.errors import ConfigError
 from fta_hil.sim.engine import Progress, SimConfig, SimResult, simulate
-from fta_hil.view.plan import MAX_VIEW_AGENTS
+from fta_hil.view.plan import DEFAULT_MCAP, MAX_VIEW_AGENTS
 
 __all__ = ["RunOutcome", "format_rows", "format_table", "run_scenario", "table_rows",
            "write_outputs"]
@@ -123,7 +123,7 @@ def write_outputs(run: RunOutcome, out: Path, *, plots: bool = True,
         paths += write_plots(r, run.verdict, out, title=run.scenario.name)
     if (mcap_rate is not None and r.x is not None and r.omega is not None
             and r.x.shape[1] <= MAX_VIEW_AGENTS):
-        paths.append(_write_mcap(run, out / "run.mcap", mcap_rate))
+        paths.append(_write_mcap(run, out / DEFAULT_MCAP, mcap_rate))
     return paths
 
 
